@@ -1,0 +1,164 @@
+"""Linear blend skinning as pure torch functions (the SMPL body model, Loper et al. 2015).
+
+The model: shaped rest vertices ``T(beta) = T_bar + B_S(beta)``, optional pose correctives
+``B_P(theta)``, joints ``J(beta)`` and the skinned vertices
+
+    v_i = sum_k w_ik G_k(theta, J(beta)) [T_i(beta) + B_P,i(theta)]
+
+where ``G_k`` is the rigid transform of joint ``k`` relative to the rest pose. ClothCap's single-
+mesh and multi-cloth models reuse the same skinning for free-form meshes in the model's topology
+(paper Eq. 8: ``C(A_bar, theta) = W(A_bar + B_P(theta), J(beta), theta, W)``), so everything here
+takes the rest vertices as an argument instead of owning them.
+
+Shapes use B for batch, V vertices, K joints, S shape components, P = 9 (K - 1) pose features.
+Units: metres and radians. All functions are differentiable and follow their inputs' device and
+dtype.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+_SMALL_ANGLE_SQ = 1e-6
+
+
+def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula, smooth everywhere (also at the zero rotation).
+
+    Args:
+        rotvec: ``(..., 3)`` axis-angle vectors, angle = norm in radians.
+    Returns:
+        ``(..., 3, 3)`` rotation matrices ``R = I + a [r]_x + b [r]_x^2`` with
+        ``a = sin(t)/t`` and ``b = (1 - cos t)/t^2``; Taylor series below ``t^2 < 1e-6``.
+    """
+    theta_sq = (rotvec * rotvec).sum(-1)
+    small = theta_sq < _SMALL_ANGLE_SQ
+    safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
+    theta = torch.sqrt(safe_sq)
+    a = torch.where(small, 1.0 - theta_sq / 6.0 + theta_sq * theta_sq / 120.0,
+                    torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta_sq / 24.0 + theta_sq * theta_sq / 720.0,
+                    (1.0 - torch.cos(theta)) / safe_sq)
+    x, y, z = rotvec.unbind(-1)
+    zero = torch.zeros_like(x)
+    hat = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1)
+    hat = hat.reshape(rotvec.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    return eye + a[..., None, None] * hat + b[..., None, None] * (hat @ hat)
+
+
+def shape_blend(betas: torch.Tensor, shapedirs: torch.Tensor) -> torch.Tensor:
+    """Shape blend shapes ``B_S(beta) = sum_s beta_s S_s``.
+
+    Args:
+        betas: ``(B, S)`` shape coefficients (unitless, ~N(0, 1) for PCA models).
+        shapedirs: ``(N, 3, S)`` displacement directions in metres per unit beta (N vertices or
+            joints).
+    Returns:
+        ``(B, N, 3)`` displacements in metres.
+    """
+    return torch.einsum("bs,nis->bni", betas, shapedirs)
+
+
+def pose_features(rotations: torch.Tensor) -> torch.Tensor:
+    """SMPL's pose-corrective features ``R_k(theta) - I`` of every joint but the root.
+
+    Args:
+        rotations: ``(B, K, 3, 3)`` local joint rotations.
+    Returns:
+        ``(B, 9 (K - 1))``.
+    """
+    eye = torch.eye(3, dtype=rotations.dtype, device=rotations.device)
+    return (rotations[:, 1:] - eye).flatten(1)
+
+
+def pose_blend(rotations: torch.Tensor, posedirs: torch.Tensor) -> torch.Tensor:
+    """Pose blend shapes ``B_P(theta) = sum_p (R(theta) - I)_p P_p``.
+
+    Args:
+        rotations: ``(B, K, 3, 3)`` local joint rotations.
+        posedirs: ``(V, 3, 9 (K - 1))`` corrective directions in metres.
+    Returns:
+        ``(B, V, 3)`` rest-pose displacements in metres.
+    """
+    return torch.einsum("bp,vip->bvi", pose_features(rotations), posedirs)
+
+
+def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
+                       parents: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posed joint positions and the rest-to-posed transform of every joint.
+
+    Local rotations are about world-aligned axes at the joint (SMPL's convention): the global
+    rotation is ``G_k = G_parent(k) R_k`` and the posed joint is
+    ``j_k = j_parent + G_parent (J_k - J_parent)``.
+
+    Args:
+        rotations: ``(B, K, 3, 3)`` local rotations.
+        joints: ``(B, K, 3)`` rest joint positions in metres.
+        parents: K parent indices in topological order, ``parents[0] == -1``.
+    Returns:
+        posed joints ``(B, K, 3)`` and transforms ``(B, K, 3, 4)`` mapping a rest-pose point x
+        to ``G_k x + t_k`` with ``t_k = j_k - G_k J_k``.
+    """
+    global_rot: list[torch.Tensor] = []
+    posed: list[torch.Tensor] = []
+    for k, parent in enumerate(parents):
+        if parent < 0:
+            global_rot.append(rotations[:, k])
+            posed.append(joints[:, k])
+        else:
+            offset = joints[:, k] - joints[:, parent]
+            posed.append(posed[parent] + (global_rot[parent] @ offset[..., None])[..., 0])
+            global_rot.append(global_rot[parent] @ rotations[:, k])
+    rot = torch.stack(global_rot, dim=1)
+    posed_joints = torch.stack(posed, dim=1)
+    trans = posed_joints - (rot @ joints[..., None])[..., 0]
+    return posed_joints, torch.cat([rot, trans[..., None]], dim=-1)
+
+
+def blend_transforms(weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Per-vertex blended affine transforms ``sum_k w_ik [G_k | t_k]``.
+
+    Args:
+        weights: ``(V, K)`` skinning weights, rows summing to one.
+        transforms: ``(B, K, 3, 4)`` joint transforms from :func:`forward_kinematics`.
+    Returns:
+        ``(B, V, 3, 4)``.
+    """
+    return torch.einsum("vk,bkij->bvij", weights, transforms)
+
+
+def skin(rest_vertices: torch.Tensor, weights: torch.Tensor,
+         transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning of rest-pose vertices.
+
+    Args:
+        rest_vertices: ``(B, V, 3)`` in metres (pose correctives already added).
+        weights: ``(V, K)``.
+        transforms: ``(B, K, 3, 4)``.
+    Returns:
+        ``(B, V, 3)`` posed vertices (before global translation).
+    """
+    blended = blend_transforms(weights, transforms)
+    return (blended[..., :3] @ rest_vertices[..., None])[..., 0] + blended[..., 3]
+
+
+def unskin(posed_vertices: torch.Tensor, weights: torch.Tensor,
+           transforms: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`skin` for fixed pose (the solve behind paper Eq. 8).
+
+    Each vertex's blended transform ``M_i x + m_i`` is affine, so the rest-pose point that lands
+    on a posed point is the solution of one 3x3 linear system per vertex. It is singular only
+    where the blended rotations of the weighted joints cancel (an elbow bent by ~180 degrees).
+
+    Args:
+        posed_vertices: ``(B, V, 3)`` in metres (global translation already removed).
+        weights: ``(V, K)``; transforms: ``(B, K, 3, 4)``.
+    Returns:
+        ``(B, V, 3)`` rest-pose vertices (pose correctives still included).
+    """
+    blended = blend_transforms(weights, transforms)
+    rhs = (posed_vertices - blended[..., 3])[..., None]
+    return torch.linalg.solve(blended[..., :3], rhs)[..., 0]

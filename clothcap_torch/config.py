@@ -1,0 +1,164 @@
+"""Configuration: frozen dataclasses loaded from YAML, unknown keys rejected, dotted overrides.
+
+``load_config()`` reads the packaged ``configs/default.yaml``, then an optional user file that
+overrides some of its keys, then ``section.key=value`` overrides (values parsed as YAML).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import torch
+import yaml
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    device: str = "cpu"
+    dtype: str = "float32"
+    threads: int = 1
+    flush_denormal: bool = True
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
+
+    def validate(self) -> None:
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError("runtime.dtype", expected="float32 or float64", got=repr(self.dtype))
+        if self.threads < 1:
+            raise ConfigError("runtime.threads", expected="an integer >= 1", got=str(self.threads))
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigError("runtime.device", expected="a torch device such as cpu or cuda:0",
+                              got=repr(self.device)) from exc
+
+    def apply(self) -> torch.device:
+        """Set torch's thread count and denormal flushing; return the device."""
+        torch.set_num_threads(self.threads)
+        if self.flush_denormal:
+            torch.set_flush_denormal(True)
+        device = torch.device(self.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("runtime.device", expected="an available device",
+                              got=f"{self.device} but torch sees no CUDA device",
+                              fix="use --device cpu")
+        return device
+
+
+@dataclass(frozen=True)
+class BodyConfig:
+    model: str = "open"
+    num_betas: int | None = None
+
+    def validate(self) -> None:
+        if self.num_betas is not None and self.num_betas < 1:
+            raise ConfigError("body.num_betas", expected="null or an integer >= 1",
+                              got=str(self.num_betas))
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    frames: int = 8
+
+    def validate(self) -> None:
+        if self.frames < 1:
+            raise ConfigError("demo.frames", expected="an integer >= 1", got=str(self.frames))
+
+
+@dataclass(frozen=True)
+class Config:
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    body: BodyConfig = field(default_factory=BodyConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def default_config_path() -> Path:
+    return Path(str(importlib.resources.files("clothcap_torch.configs") / "default.yaml"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist", fix="check the --config path")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path} is not valid YAML", got=str(exc)) from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}", expected="a mapping of sections",
+                          got=type(data).__name__)
+    return data
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any], where: str) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in update.items():
+        if key not in base:
+            raise ConfigError(f"unknown config key '{where}{key}'",
+                              expected=f"one of {sorted(base)}", got=repr(key),
+                              fix="check the spelling against configs/default.yaml")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config section '{where}{key}'", expected="a mapping",
+                                  got=repr(value))
+            out[key] = _merge(base[key], value, f"{where}{key}.")
+        else:
+            out[key] = value
+    return out
+
+
+def _parse_override(text: str) -> dict[str, Any]:
+    if "=" not in text:
+        raise ConfigError("config override", expected="section.key=value", got=repr(text))
+    dotted, raw = text.split("=", 1)
+    value = yaml.safe_load(raw) if raw.strip() else None
+    nested: dict[str, Any] = {}
+    cursor = nested
+    parts = dotted.strip().split(".")
+    for part in parts[:-1]:
+        cursor = cursor.setdefault(part, {})
+    cursor[parts[-1]] = value
+    return nested
+
+
+def _build(values: dict[str, Any]) -> Config:
+    sections = {}
+    for section in dataclasses.fields(Config):
+        cls = section.default_factory
+        defaults = cls()
+        for f in dataclasses.fields(cls):
+            value, default = values[section.name][f.name], getattr(defaults, f.name)
+            wrong_type = (value is not None and default is not None
+                          and not isinstance(value, type(default)))
+            if wrong_type or isinstance(value, bool) != isinstance(default, bool):
+                if value is None and default is None:
+                    continue
+                raise ConfigError(f"config key '{section.name}.{f.name}'",
+                                  expected=type(default).__name__ if default is not None
+                                  else "null or a value", got=repr(value))
+        obj = cls(**values[section.name])
+        obj.validate()
+        sections[section.name] = obj
+    return Config(**sections)
+
+
+def load_config(path: str | os.PathLike | None = None,
+                overrides: Iterable[str] = ()) -> Config:
+    """Defaults, then the file at ``path`` (if any), then ``section.key=value`` overrides."""
+    values = _merge(Config().to_dict(), _read_yaml(default_config_path()), "")
+    if path is not None:
+        values = _merge(values, _read_yaml(Path(path)), "")
+    for text in overrides:
+        values = _merge(values, _parse_override(text), "")
+    return _build(values)

@@ -1,0 +1,1 @@
+"""Everything that touches disk: writers (atomic), and later scan readers and datasets."""

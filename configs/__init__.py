@@ -1,0 +1,1 @@
+"""Configuration files (YAML), installed as the package resource ``clothcap_torch.configs``."""

@@ -1,0 +1,1 @@
+"""JSON Schemas, installed as the package resource ``clothcap_torch.data_schema``."""
