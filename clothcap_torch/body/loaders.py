@@ -195,7 +195,16 @@ def smpl_arrays_to_data(arrays: dict[str, Any], name: str, source: str) -> BodyM
             f"body model {source} lacks required keys {missing}",
             expected=f"SMPL-format keys {list(_SMPL_REQUIRED)}", got=f"keys {sorted(arrays)}",
             fix="pass an official SMPL/SMPL+H/SMPL-X model file, or the open model ('open')")
-    f64 = lambda key: np.asarray(arrays[key], dtype=np.float64)  # noqa: E731
+    def f64(key: str) -> np.ndarray:
+        value = arrays[key]
+        if scipy.sparse.issparse(value):
+            value = value.toarray()
+        try:
+            return np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise BodyModelFileError(f"body model {source}: '{key}' is not a numeric array",
+                                     got=type(value).__name__) from exc
+
     v_template = f64("v_template")
     shapedirs = f64("shapedirs")
     J_regressor = f64("J_regressor")
@@ -268,6 +277,8 @@ def _clothcap_npz_to_data(arrays: dict[str, Any], source: str) -> BodyModelData:
     metadata = json.loads(str(arrays["metadata_json"]))
     metadata["source"] = source
     joint_names = tuple(str(n) for n in arrays["joint_names"])
+    weights = f64("weights")
+    weights /= weights.sum(1, keepdims=True)  # stored in float32: exact partition of unity again
     prior = None
     if "pose_prior_mean" in arrays:
         prior = GaussianPrior(f64("pose_prior_mean"), f64("pose_prior_cov"))
@@ -277,7 +288,7 @@ def _clothcap_npz_to_data(arrays: dict[str, Any], source: str) -> BodyModelData:
         name=str(arrays["name"]), v_template=f64("v_template"),
         faces=np.asarray(arrays["faces"]).astype(np.int64), shapedirs=f64("shapedirs"),
         posedirs=optional("posedirs", f64), J_template=f64("J_template"),
-        J_shapedirs=f64("J_shapedirs"), weights=f64("weights"),
+        J_shapedirs=f64("J_shapedirs"), weights=weights,
         parents=np.asarray(arrays["parents"]).astype(np.int64), joint_names=joint_names,
         part_labels=np.asarray(arrays["part_labels"]).astype(np.int64),
         J_regressor=optional("J_regressor", f64),

@@ -1,0 +1,63 @@
+"""Shared fixtures: the open body model (float32 and float64) and a tiny SMPL-layout model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from clothcap_torch.body import load_body_model
+
+torch.set_flush_denormal(True)
+
+
+@pytest.fixture(scope="session")
+def open_model():
+    return load_body_model("open")
+
+
+@pytest.fixture(scope="session")
+def open_model64():
+    return load_body_model("open", dtype=torch.float64)
+
+
+def make_smpl_arrays(num_vertices: int = 120, num_betas: int = 10, num_joints: int = 24,
+                     seed: int = 0) -> dict:
+    """Random arrays in SMPL's exact key layout (a stand-in: SMPL files cannot be shipped).
+
+    Joints sit on a random tree in SMPL's parent order; each vertex is skinned to up to three
+    joints; J_regressor is a sparse convex combination of vertices, as in SMPL.
+    """
+    from clothcap_torch.body.parts import JOINT_NAMES_BY_COUNT, SMPL_PARENTS
+
+    rng = np.random.default_rng(seed)
+    V, K = num_vertices, num_joints
+    if K == 24:
+        parents = np.array(SMPL_PARENTS)
+    else:
+        parents = np.array([-1] + [int(rng.integers(0, k)) for k in range(1, K)])
+    assert len(JOINT_NAMES_BY_COUNT.get(K, ())) in (0, K)
+    v_template = rng.normal(scale=0.3, size=(V, 3))
+    weights = np.zeros((V, K))
+    for v in range(V):
+        js = rng.choice(K, size=3, replace=False)
+        weights[v, js] = rng.dirichlet(np.ones(3))
+    reg = np.zeros((K, V))
+    for k in range(K):
+        vs = rng.choice(V, size=6, replace=False)
+        reg[k, vs] = rng.dirichlet(np.ones(6))
+    import scipy.sparse
+
+    kintree = np.stack([parents, np.arange(K)]).astype(np.int64)
+    kintree[0, 0] = 4294967295  # how the official files store the root's parent
+    return {
+        "v_template": v_template,
+        "f": rng.integers(0, V, size=(2 * V, 3)).astype(np.uint32),
+        "shapedirs": rng.normal(scale=0.01, size=(V, 3, num_betas)),
+        "posedirs": rng.normal(scale=0.001, size=(V, 3, 9 * (K - 1))),
+        "J_regressor": scipy.sparse.csc_matrix(reg),
+        "weights": weights,
+        "kintree_table": kintree.astype(np.uint32) if K == 24 else kintree,
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }

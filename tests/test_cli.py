@@ -1,0 +1,79 @@
+"""The command line end to end: body info, demo (resumable), errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from clothcap_torch.body import BodyParams
+from clothcap_torch.cli import main
+from clothcap_torch.io.schema import SchemaError, validate
+
+
+def test_body_info_open_model(capsys):
+    assert main(["body", "info"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    validate(info, "body_info", "clothcap body info output")
+    assert info["vertices"] == 13348 and info["joints"] == 24 and info["faces"] == 26692
+    assert info["shape_components"] >= 20 and info["watertight"] is True
+    assert sum(info["parts"].values()) == info["vertices"]
+    assert 1.55 < info["stature_m"] < 1.85 and info["rest_pose"] == "A"
+
+
+def test_body_info_on_an_smpl_file(tmp_path, capsys):
+    from conftest import make_smpl_arrays
+
+    arrays = make_smpl_arrays()
+    path = tmp_path / "SMPL_NEUTRAL.npz"
+    np.savez(path, **{**arrays, "J_regressor": arrays["J_regressor"].toarray()})
+    assert main(["body", "info", "--model", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    validate(info, "body_info")
+    assert info["vertices"] == 120 and info["pose_blendshapes"] is True
+    assert info["rest_pose"] == "T" and info["watertight"] is False
+
+
+def test_schema_rejects_a_broken_document():
+    with pytest.raises(SchemaError, match="vertices"):
+        validate({"model": "x"}, "body_info")
+
+
+def test_body_info_missing_model_is_a_one_line_error(tmp_path, capsys):
+    assert main(["body", "info", "--model", str(tmp_path / "nope.pkl")]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Fix:" in err and "Traceback" not in err
+
+
+def test_unknown_config_key_is_an_error(capsys):
+    assert main(["body", "info", "--set", "body.modle=open"]) == 2
+    assert "unknown config key 'body.modle'" in capsys.readouterr().err
+
+
+def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
+    out = tmp_path / "demo_out"
+    assert main(["demo", "--out", str(out), "--frames", "3"]) == 0
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["frames_written"] == [0, 1, 2] and summary["stages"] == ["body_model"]
+    mesh = trimesh.load(out / "body" / "frames" / "frame_00001.ply", process=False)
+    assert mesh.vertices.shape == (13348, 3) and mesh.faces.shape == (26692, 3)
+    params = BodyParams.load(out / "body" / "frames" / "frame_00001_params.npz")
+    assert params.pose.shape == (1, 72)
+    # a rerun skips finished frames and leaves them untouched
+    before = (out / "body" / "frames" / "frame_00001.ply").stat().st_mtime_ns
+    (out / "body" / "frames" / "frame_00002.ply").unlink()
+    assert main(["demo", "--out", str(out), "--frames", "3"]) == 0
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["frames_written"] == [2] and summary["frames_skipped"] == [0, 1]
+    assert (out / "body" / "frames" / "frame_00001.ply").stat().st_mtime_ns == before
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_console_script_runs_in_a_subprocess():
+    result = subprocess.run([sys.executable, "-m", "clothcap_torch.cli", "body", "info"],
+                            capture_output=True, text=True, check=True)
+    assert json.loads(result.stdout)["model"] == "open"
