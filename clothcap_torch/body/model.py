@@ -267,18 +267,22 @@ class BodyModel(torch.nn.Module):
     # ----- the model ----------------------------------------------------------------------
     def shape(self, betas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rest vertices ``T_bar + B_S(beta)`` ``(B, V, 3)`` and joints ``J(beta)`` ``(B, K, 3)``."""
-        S = betas.shape[1]
-        v_shaped = self.v_template + lbs.shape_blend(betas, self.shapedirs[..., :S])
-        joints = self.J_template + lbs.shape_blend(betas, self.J_shapedirs[..., :S])
-        return v_shaped, joints
+        v_shaped = self.v_template + lbs.shape_blend(betas, self.shapedirs[..., :betas.shape[1]])
+        return v_shaped, self.joints(betas)
 
-    def _rotations_and_offsets(self, pose: torch.Tensor, use_pose_blendshapes: bool
-                               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def joints(self, betas: torch.Tensor) -> torch.Tensor:
+        """Rest joints ``J(beta)`` ``(B, K, 3)``."""
+        return self.J_template + lbs.shape_blend(betas, self.J_shapedirs[..., :betas.shape[1]])
+
+    def _posing(self, rest_joints: torch.Tensor, pose: torch.Tensor, use_pose_blendshapes: bool
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Posed joints, joint transforms and pose-corrective offsets (or None)."""
         rotations = lbs.axis_angle_to_matrix(pose)
         offsets = None
         if use_pose_blendshapes and self.posedirs is not None:
             offsets = lbs.pose_blend(rotations, self.posedirs)
-        return rotations, offsets
+        posed_joints, transforms = lbs.forward_kinematics(rotations, rest_joints, self.parents)
+        return posed_joints, transforms, offsets
 
     def forward(self, betas: torch.Tensor | None = None, pose: torch.Tensor | None = None,
                 transl: torch.Tensor | None = None, use_pose_blendshapes: bool = True
@@ -286,12 +290,18 @@ class BodyModel(torch.nn.Module):
         """Evaluate M(beta, theta) + transl. Missing arguments are zeros."""
         betas, pose, transl = self._check(betas, pose, transl)
         v_shaped, rest_joints = self.shape(betas)
-        rotations, offsets = self._rotations_and_offsets(pose, use_pose_blendshapes)
-        posed_joints, transforms = lbs.forward_kinematics(rotations, rest_joints, self.parents)
+        posed_joints, transforms, offsets = self._posing(rest_joints, pose, use_pose_blendshapes)
         rest = v_shaped if offsets is None else v_shaped + offsets
         vertices = lbs.skin(rest, self.weights, transforms) + transl[:, None]
         return BodyOutput(vertices=vertices, joints=posed_joints + transl[:, None],
                           v_shaped=v_shaped, rest_joints=rest_joints, transforms=transforms)
+
+    def joint_transforms(self, betas: torch.Tensor | None = None,
+                         pose: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, K, 3, 4)`` rest-to-posed joint transforms for the joints J(beta), to skin
+        meshes of another topology with their own weights (see :func:`.lbs.skin`)."""
+        betas, pose, _ = self._check(betas, pose, None)
+        return self._posing(self.joints(betas), pose, False)[1]
 
     def _check_vertices(self, vertices: torch.Tensor, name: str) -> None:
         if vertices.ndim != 3 or vertices.shape[1:] != (self.num_vertices, 3):
@@ -314,9 +324,7 @@ class BodyModel(torch.nn.Module):
         """
         self._check_vertices(rest_vertices, "rest_vertices")
         betas, pose, transl = self._check(betas, pose, transl)
-        _, rest_joints = self.shape(betas)
-        rotations, offsets = self._rotations_and_offsets(pose, use_pose_blendshapes)
-        _, transforms = lbs.forward_kinematics(rotations, rest_joints, self.parents)
+        _, transforms, offsets = self._posing(self.joints(betas), pose, use_pose_blendshapes)
         rest = rest_vertices if offsets is None else rest_vertices + offsets
         return lbs.skin(rest, self.weights, transforms) + transl[:, None]
 
@@ -336,9 +344,7 @@ class BodyModel(torch.nn.Module):
         """
         self._check_vertices(posed_vertices, "posed_vertices")
         betas, pose, transl = self._check(betas, pose, transl)
-        _, rest_joints = self.shape(betas)
-        rotations, offsets = self._rotations_and_offsets(pose, use_pose_blendshapes)
-        _, transforms = lbs.forward_kinematics(rotations, rest_joints, self.parents)
+        _, transforms, offsets = self._posing(self.joints(betas), pose, use_pose_blendshapes)
         rest = lbs.unskin(posed_vertices - transl[:, None], self.weights, transforms)
         return rest if offsets is None else rest - offsets
 

@@ -1,0 +1,58 @@
+"""A sequence as a torch Dataset, and a DataLoader that prefetches frames in worker processes.
+
+Frames come one at a time, in manifest order (deterministic), while the current frame is being
+optimised the workers read and convert the next ones.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .sequence import Sequence, load_sequence
+
+
+class ScanSequence(Dataset):
+    """Frame ``i`` of a sequence as a dict of tensors (metres, +Y up).
+
+    Keys: ``index``, ``frame_id``, ``time`` (s), ``points`` (N, 3) float32, and when present
+    ``colors`` (N, 3) uint8, ``normals`` (N, 3) float32, ``faces`` (F, 3) int64, ``labels``
+    (N,) int32; ``path`` (str).
+    """
+
+    def __init__(self, sequence: Sequence | str | os.PathLike, check: bool = True) -> None:
+        self.sequence = sequence if isinstance(sequence, Sequence) else load_sequence(sequence)
+        self.check = check
+
+    def __len__(self) -> int:
+        return len(self.sequence.frames)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        entry = self.sequence.frames[index]
+        scan = self.sequence.read_frame(index, check=self.check)
+        item: dict[str, Any] = {"index": index, "frame_id": entry.frame_id, "time": entry.time,
+                                "path": scan.path, "points": torch.from_numpy(scan.points)}
+        for key in ("colors", "normals", "faces", "labels"):
+            value = getattr(scan, key)
+            if value is not None:
+                item[key] = torch.from_numpy(value)
+        return item
+
+
+def _identity(item: dict[str, Any]) -> dict[str, Any]:
+    return item
+
+
+def frame_loader(dataset: ScanSequence, workers: int = 2, prefetch: int = 2,
+                 start: int = 0) -> DataLoader:
+    """Frames from ``start`` on, in order, prefetched by ``workers`` processes (0: in the
+    calling process), each holding up to ``prefetch`` frames ready."""
+    indices = list(range(start, len(dataset)))
+    kwargs: dict[str, Any] = {}
+    if workers > 0:
+        kwargs.update(prefetch_factor=prefetch, persistent_workers=False)
+    return DataLoader(dataset, batch_size=None, shuffle=False, sampler=indices,
+                      num_workers=workers, collate_fn=_identity, **kwargs)

@@ -1,0 +1,442 @@
+"""Synthetic garments: layered cloth surfaces cut from the body at smooth boundaries.
+
+A garment is the part of the (once subdivided) rest body surface where every one of its
+boundary functions is negative: the neckline is a tilted plane, the waist hem a wavy height,
+each sleeve (leg) hem a distance along the arm (leg) axis blended with the skinning weights. The
+surface is cut at the zero crossings inside the triangles, so the boundaries do not follow body
+edges, and each cut vertex knows which function made it: that names the garment's rings.
+
+The cloth sits at an offset along the rest normal: a base ease that grows towards the hems (so
+sleeves and hems stand away from the body with a visible gap), a smooth random variation, and
+time-varying folds whose amplitude follows how much the body moves. An outer garment is kept
+outside an inner one where they overlap. Each garment has an outer sheet, an inner sheet one
+cloth thickness below it and a rim joining them along the boundaries. The garment is posed with
+the skinning weights of the body points it was cut from.
+
+Every garment vertex is a fixed linear combination of body vertices (``embedding``, a sparse
+(Vg, V) matrix), so its correspondence across frames is exact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import ConfigError
+
+
+# ----- body geometry in the rest pose -------------------------------------------------------
+@dataclass
+class RestBody:
+    """The subject's rest body, subdivided once for cloth resolution (~1 cm edges).
+
+    Attributes (S subdivided vertices):
+        vertices (S, 3), normals (S, 3), weights (S, K): interpolated from the body;
+        faces (Fs, 3); subdivision (S, V) sparse map from body vertices;
+        joints (K, 3); joint_names.
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    faces: np.ndarray
+    subdivision: sp.csr_matrix
+    joints: np.ndarray
+    joint_names: tuple[str, ...]
+
+    def joint(self, name: str) -> np.ndarray:
+        return self.joints[self.joint_names.index(name)]
+
+    def weight(self, *names: str) -> np.ndarray:
+        return self.weights[:, [self.joint_names.index(n) for n in names]].sum(1)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of a triangle mesh."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], fn)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+def subdivide(num_vertices: int, faces: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    """One midpoint subdivision: faces (4F, 3) and the sparse map (V + E, V) to the new
+    vertices (original vertices first, then one per edge)."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    unique, inverse = np.unique(edges, axis=0, return_inverse=True)
+    inverse = inverse.reshape(3, -1).T + num_vertices  # (F, 3): midpoint of edges 01, 12, 20
+    a, b, c = faces.T
+    ab, bc, ca = inverse.T
+    new_faces = np.concatenate([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
+                                np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)])
+    E = len(unique)
+    rows = np.concatenate([np.arange(num_vertices), np.repeat(num_vertices + np.arange(E), 2)])
+    cols = np.concatenate([np.arange(num_vertices), unique.reshape(-1)])
+    vals = np.concatenate([np.ones(num_vertices), np.full(2 * E, 0.5)])
+    return new_faces, sp.csr_matrix((vals, (rows, cols)), shape=(num_vertices + E, num_vertices))
+
+
+def rest_body(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray,
+              joint_names: tuple[str, ...], keep_faces: np.ndarray | None = None) -> RestBody:
+    """Subdivide the rest body (optionally only its ``keep_faces``) once."""
+    faces = faces if keep_faces is None else faces[keep_faces]
+    sub_faces, S = subdivide(len(vertices), faces)
+    verts = S @ vertices
+    return RestBody(vertices=verts, normals=vertex_normals(verts, sub_faces),
+                    weights=np.asarray(S @ weights), faces=sub_faces, subdivision=S,
+                    joints=joints, joint_names=joint_names)
+
+
+# ----- garment types ------------------------------------------------------------------------
+#: ring names of each garment type, in a fixed order
+GARMENT_RINGS = {
+    "tshirt": ("neck", "waist", "sleeve_l", "sleeve_r"),
+    "jersey": ("neck", "waist", "sleeve_l", "sleeve_r"),
+    "longpants": ("waist", "ankle_l", "ankle_r"),
+    "shorts": ("waist", "thigh_l", "thigh_r"),
+    "shortpants": ("waist", "thigh_l", "thigh_r"),
+}
+GARMENT_TYPES = tuple(GARMENT_RINGS)
+
+
+@dataclass(frozen=True)
+class GarmentParams:
+    """Sampled shape of one garment (metres)."""
+
+    type: str
+    hem: dict[str, float]         # boundary parameter per ring (height / length)
+    hem_ease: dict[str, float]    # cloth-to-body distance at each ring
+    hem_scale: dict[str, float]   # how far from the ring the extra ease reaches
+    base_ease: float
+    thickness: float
+    fold_amplitude: float
+    neck_tilt: float = 0.35
+    wave: float = 0.01
+
+
+def sample_garment_params(garment_type: str, rng: np.random.Generator) -> GarmentParams:
+    """Random but plausible proportions and looseness for ``garment_type``."""
+    u = rng.uniform
+    if garment_type in ("tshirt", "jersey"):
+        loose = garment_type == "jersey"
+        sleeve = u(0.05, 0.09) if loose else u(0.10, 0.17)
+        hem = {"neck": u(0.02, 0.04), "waist": u(-0.03, 0.05) - (0.05 if loose else 0.0),
+               "sleeve_l": sleeve, "sleeve_r": sleeve}
+        waist_ease = u(0.025, 0.045) if loose else u(0.015, 0.03)
+        sleeve_ease = u(0.02, 0.035) if loose else u(0.012, 0.025)
+        hem_ease = {"neck": u(0.003, 0.006), "waist": waist_ease, "sleeve_l": sleeve_ease,
+                    "sleeve_r": sleeve_ease}
+        hem_scale = {"neck": 0.04, "waist": 0.15, "sleeve_l": 0.07, "sleeve_r": 0.07}
+        return GarmentParams(garment_type, hem, hem_ease, hem_scale,
+                             base_ease=u(0.008, 0.014) if loose else u(0.004, 0.008),
+                             thickness=0.001 if loose else 0.0015,
+                             fold_amplitude=u(0.003, 0.007) if loose else u(0.002, 0.005),
+                             neck_tilt=u(0.5, 0.8) if loose else u(0.25, 0.45))
+    if garment_type in ("longpants", "shorts", "shortpants"):
+        long = garment_type == "longpants"
+        length = u(0.80, 0.86) if long else (u(0.35, 0.45) if garment_type == "shorts"
+                                                 else u(0.25, 0.33))
+        side = "ankle" if long else "thigh"
+        hem = {"waist": u(0.03, 0.08), f"{side}_l": length, f"{side}_r": length}
+        leg_ease = u(0.015, 0.03) if garment_type != "shortpants" else u(0.025, 0.04)
+        hem_ease = {"waist": u(0.002, 0.004), f"{side}_l": leg_ease, f"{side}_r": leg_ease}
+        hem_scale = {"waist": 0.04, f"{side}_l": 0.25 if long else 0.1,
+                     f"{side}_r": 0.25 if long else 0.1}
+        return GarmentParams(garment_type, hem, hem_ease, hem_scale,
+                             base_ease=u(0.004, 0.008) if garment_type != "shortpants"
+                             else u(0.008, 0.014),
+                             thickness=0.002 if long else 0.0015,
+                             fold_amplitude=u(0.002, 0.005))
+    raise ConfigError("garment type", expected=f"one of {list(GARMENT_TYPES)}",
+                      got=repr(garment_type), fix="use a type the generator knows")
+
+
+def _axis_coordinate(points: np.ndarray, chain: list[np.ndarray]) -> np.ndarray:
+    """Arc length (m) along a joint polyline of the projection of each point (clamped to the
+    polyline's segments, extrapolated past its ends)."""
+    best_d = np.full(len(points), np.inf)
+    best_s = np.zeros(len(points))
+    offset = 0.0
+    for k in range(len(chain) - 1):
+        a, b = chain[k], chain[k + 1]
+        seg = b - a
+        length = float(np.linalg.norm(seg))
+        t = (points - a) @ seg / length ** 2
+        if k > 0:
+            t = np.maximum(t, 0.0)
+        if k < len(chain) - 2:
+            t = np.minimum(t, 1.0)
+        d = np.linalg.norm(points - (a + t[:, None] * seg), axis=1)
+        better = d < best_d
+        best_d[better] = d[better]
+        best_s[better] = offset + t[better] * length
+        offset += length
+    return best_s
+
+
+def boundary_functions(body: RestBody, params: GarmentParams) -> dict[str, np.ndarray]:
+    """Per subdivided vertex, one function per ring of the garment, negative inside (metres,
+    roughly the distance to the boundary)."""
+    v = body.vertices
+    azimuth = np.arctan2(v[:, 0], v[:, 2])
+    wave = params.wave * np.sin(2 * azimuth + 1.3)
+    pelvis_y = body.joint("pelvis")[1]
+    out: dict[str, np.ndarray] = {}
+    far = -0.3
+    for ring in GARMENT_RINGS[params.type]:
+        if ring == "neck":
+            normal = np.array([0.0, 1.0, params.neck_tilt])
+            normal /= np.linalg.norm(normal)
+            point = body.joint("neck") + np.array([0.0, -params.hem["neck"], 0.02])
+            out[ring] = (v - point) @ normal
+        elif ring == "waist" and params.type in ("tshirt", "jersey"):
+            out[ring] = (pelvis_y + params.hem["waist"] + wave) - v[:, 1]
+        elif ring == "waist":
+            out[ring] = v[:, 1] - (pelvis_y + params.hem["waist"] + wave)
+        else:
+            part, side = ring.rsplit("_", 1)
+            word = "left" if side == "l" else "right"
+            if part == "sleeve":
+                names = [f"{word}_shoulder", f"{word}_elbow", f"{word}_wrist"]
+                limb = body.weight(f"{word}_shoulder", f"{word}_elbow", f"{word}_wrist",
+                                   f"{word}_hand")
+            else:
+                names = [f"{word}_hip", f"{word}_knee", f"{word}_ankle"]
+                limb = body.weight(f"{word}_hip", f"{word}_knee", f"{word}_ankle",
+                                   f"{word}_foot")
+            chain = [body.joint(n) for n in names]
+            length = params.hem[ring]
+            if part in ("ankle", "thigh"):
+                leg = sum(np.linalg.norm(chain[k + 1] - chain[k]) for k in range(2))
+                length = params.hem[ring] * leg  # a fraction of the leg
+            s = _axis_coordinate(v, chain)
+            out[ring] = limb * (s - length) + (1.0 - limb) * far
+    if params.type in ("longpants", "shorts", "shortpants"):
+        arms = body.weight("left_shoulder", "left_elbow", "left_wrist", "left_hand",
+                           "right_shoulder", "right_elbow", "right_wrist", "right_hand")
+        out["_no_arms"] = arms - 0.5
+    return out
+
+
+# ----- cutting the surface along the zero level set ----------------------------------------
+@dataclass
+class CutMesh:
+    embedding: sp.csr_matrix      # (Vg, S): garment vertices from subdivided body vertices
+    faces: np.ndarray             # (Fg, 3)
+    active: np.ndarray            # (Vg,) index of the function that cut the vertex, -1 inside
+
+
+def cut_surface(faces: np.ndarray, functions: np.ndarray) -> CutMesh:
+    """The part of a mesh where ``max_c functions[c] < 0``, cut inside the triangles.
+
+    Args:
+        faces: (F, 3); functions: (C, S) per-vertex function values.
+    """
+    C, S = functions.shape
+    value = functions.max(0)
+    inside = value < 0
+    rows, cols, vals = [], [], []
+    vertex_of: dict[tuple[int, int], int] = {}
+    active: list[int] = []
+
+    def body_vertex(i: int) -> int:
+        key = (i, i)
+        if key not in vertex_of:
+            vertex_of[key] = len(active)
+            rows.append(len(active)); cols.append(i); vals.append(1.0)
+            active.append(-1)
+        return vertex_of[key]
+
+    def cut_vertex(i: int, j: int) -> int:
+        key = (min(i, j), max(i, j))
+        if key not in vertex_of:
+            a, b = key
+            t = value[a] / (value[a] - value[b])
+            new = len(active)
+            vertex_of[key] = new
+            rows.extend([new, new]); cols.extend([a, b]); vals.extend([1.0 - t, t])
+            mix = (1.0 - t) * functions[:, a] + t * functions[:, b]
+            active.append(int(np.argmax(mix)))
+        return vertex_of[key]
+
+    out_faces: list[tuple[int, int, int]] = []
+    count = inside[faces].sum(1)
+    for face, n_in in zip(faces, count):
+        if n_in == 0:
+            continue
+        if n_in == 3:
+            out_faces.append(tuple(body_vertex(int(i)) for i in face))
+            continue
+        # rotate so that the lone vertex (inside for n_in == 1, outside for 2) comes first
+        flags = inside[face]
+        lone = int(np.flatnonzero(flags if n_in == 1 else ~flags)[0])
+        a, b, c = (int(face[(lone + k) % 3]) for k in range(3))
+        if n_in == 1:
+            out_faces.append((body_vertex(a), cut_vertex(a, b), cut_vertex(a, c)))
+        else:  # b, c inside, a outside
+            ab, ac = cut_vertex(a, b), cut_vertex(a, c)
+            vb, vc = body_vertex(b), body_vertex(c)
+            out_faces.append((ab, vb, vc))
+            out_faces.append((ab, vc, ac))
+    n = len(active)
+    embedding = sp.csr_matrix((vals, (rows, cols)), shape=(n, S))
+    return CutMesh(embedding, np.array(out_faces, dtype=np.int64).reshape(-1, 3),
+                   np.array(active, dtype=np.int64))
+
+
+def largest_component(cut: CutMesh) -> CutMesh:
+    """Keep the connected component with the most faces (drops stray islands)."""
+    n = cut.embedding.shape[0]
+    f = cut.faces
+    adj = sp.coo_matrix((np.ones(3 * len(f)), (f.reshape(-1), np.roll(f, 1, 1).reshape(-1))),
+                        shape=(n, n))
+    _, comp = sp.csgraph.connected_components(adj, directed=False)
+    face_comp = comp[f[:, 0]]
+    keep_comp = np.bincount(face_comp).argmax()
+    faces = f[face_comp == keep_comp]
+    used = np.unique(faces)
+    remap = -np.ones(n, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return CutMesh(cut.embedding[used], remap[faces], cut.active[used])
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Ordered vertex loops of the boundary (edges used by one face), following face
+    orientation."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(directed, 1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = directed[counts[inverse.reshape(-1)] == 1]
+    nxt = {int(a): int(b) for a, b in boundary}
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+# ----- the garment ------------------------------------------------------------------------
+@dataclass
+class Garment:
+    """One synthetic garment on one subject (rest pose; posed per frame by the generator)."""
+
+    name: str
+    params: GarmentParams
+    embedding: sp.csr_matrix            # (Vg, S) outer-sheet vertices from subdivided body
+    faces: np.ndarray                   # (Fg, 3) outer sheet
+    rings: dict[str, np.ndarray]        # ring name -> ordered outer-sheet vertex ids
+    functions: dict[str, np.ndarray]    # ring functions on the subdivided body (S,)
+    ease: np.ndarray                    # (S,) cloth-to-body distance before folds, metres
+    folds: list[dict[str, float | np.ndarray]] = field(default_factory=list)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.embedding.shape[0])
+
+    def region(self) -> np.ndarray:
+        """(S,) max of the ring functions: < 0 where the garment covers the body."""
+        return np.max(np.stack(list(self.functions.values())), axis=0)
+
+    def surface_faces(self) -> tuple[np.ndarray, np.ndarray]:
+        """Faces over the 2 Vg vertices [outer sheet, inner sheet]: outer, inner (reversed),
+        rim; and the sheet of each face (0 outer, 1 inner, 2 rim)."""
+        n = self.num_vertices
+        rim = []
+        for loop in self.rings.values():
+            a, b = loop, np.roll(loop, -1)
+            rim.append(np.stack([b, a, a + n], 1))
+            rim.append(np.stack([b, a + n, b + n], 1))
+        rim_faces = np.concatenate(rim) if rim else np.zeros((0, 3), np.int64)
+        faces = np.concatenate([self.faces, self.faces[:, ::-1] + n, rim_faces])
+        sheet = np.concatenate([np.zeros(len(self.faces)), np.ones(len(self.faces)),
+                                np.full(len(rim_faces), 2)]).astype(np.int8)
+        return faces, sheet
+
+
+def make_garment(name: str, body: RestBody, params: GarmentParams,
+                 rng: np.random.Generator) -> Garment:
+    functions = boundary_functions(body, params)
+    names = list(functions)
+    cut = largest_component(cut_surface(body.faces, np.stack([functions[n] for n in names])))
+    rings: dict[str, np.ndarray] = {}
+    for loop in boundary_loops(cut.faces):
+        votes = cut.active[loop]
+        votes = votes[votes >= 0]
+        if len(loop) < 8 or len(votes) == 0:
+            continue
+        ring = names[int(np.bincount(votes).argmax())]
+        if ring in rings:
+            ring = f"{ring}_{len(rings)}"
+        rings[ring] = loop
+    expected = GARMENT_RINGS[params.type]
+    missing = [r for r in expected if r not in rings]
+    if missing or len(rings) != len(expected):
+        raise ConfigError(f"garment '{name}' ({params.type}) came out with rings "
+                          f"{sorted(rings)}", expected=str(list(expected)),
+                          fix="the body shape or garment parameters cut the cloth apart; "
+                              "try another seed")
+    # ease: base plus extra towards each ring, smooth random variation
+    ease = np.full(len(body.vertices), params.base_ease)
+    for ring in expected:
+        extra = params.hem_ease[ring] - params.base_ease
+        ease += extra * np.exp(np.minimum(functions[ring], 0.0) / params.hem_scale[ring])
+    centres = body.vertices[rng.choice(len(body.vertices), size=6, replace=False)]
+    for c in centres:
+        d2 = ((body.vertices - c) ** 2).sum(1)
+        ease += rng.uniform(-0.002, 0.003) * np.exp(-d2 / (2 * 0.08 ** 2))
+    ease = np.maximum(ease, params.thickness + 0.0015)
+    folds = []
+    for _ in range(4):
+        direction = rng.normal(size=3)
+        folds.append({"direction": direction / np.linalg.norm(direction),
+                      "wavelength": rng.uniform(0.06, 0.15), "frequency": rng.uniform(0.3, 1.0),
+                      "phase": rng.uniform(0, 2 * math.pi),
+                      "amplitude": rng.uniform(0.4, 1.0) * params.fold_amplitude})
+    return Garment(name=name, params=params, embedding=cut.embedding, faces=cut.faces,
+                   rings={r: rings[r] for r in expected},
+                   functions={k: v for k, v in functions.items()}, ease=ease, folds=folds)
+
+
+def garment_offsets(garments: list[Garment], body: RestBody, time: float,
+                    activity: float) -> list[np.ndarray]:
+    """Per garment, the (S,) offset field at ``time`` (s): ease plus folds, each outer garment
+    kept at least a cloth thickness + 3 mm outside the inner ones where they overlap
+    (garments are listed inner to outer)."""
+    offsets = []
+    for g in garments:
+        off = g.ease.copy()
+        for fold in g.folds:
+            coord = body.vertices @ fold["direction"]
+            off += fold["amplitude"] * (0.6 + 0.4 * activity) * np.sin(
+                2 * math.pi * (coord / fold["wavelength"] + fold["frequency"] * time)
+                + fold["phase"])
+        off = np.maximum(off, g.params.thickness + 0.0015)
+        inside = g.region() < 0.03
+        for inner, inner_off in zip(garments, offsets):
+            overlap = inside & (inner.region() < 0.03)
+            off[overlap] = np.maximum(off[overlap], inner_off[overlap]
+                                      + inner.params.thickness + 0.003)
+        offsets.append(off)
+    return offsets
+
+
+def garment_rest_vertices(garment: Garment, body: RestBody, offset: np.ndarray) -> np.ndarray:
+    """(2 Vg, 3) rest positions of the outer then inner sheet for one offset field."""
+    base = garment.embedding @ body.vertices
+    normal = garment.embedding @ body.normals
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    off = garment.embedding @ offset
+    outer = base + off[:, None] * normal
+    inner = base + (off - garment.params.thickness)[:, None] * normal
+    return np.concatenate([outer, inner])
