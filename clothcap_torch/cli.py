@@ -3,6 +3,10 @@
 Commands:
   clothcap body info [--model open|PATH]   describe a body model as JSON
   clothcap demo --out DIR                  the main job on the embedded default
+  clothcap synth OUT [--garments C ...]    write a synthetic clothed 4D sequence + ground truth
+  clothcap import DIR [--units ...]        write sequence.json for a folder of scans
+  clothcap validate DIR                    list every problem of a scan folder (exit 0 if clean)
+  clothcap preview DIR --frame K --out PNG render a frame, front and side
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -58,11 +62,87 @@ def _cmd_body_info(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    extra = [f"demo.frames={args.frames}"] if args.frames is not None else []
+    extra = [f"demo.{key}={value}" for key, value in (("frames", args.frames),
+                                                      ("points", args.points))
+             if value is not None]
     summary = run_demo(args.out, _config(args, extra), force=args.force)
     log.info("demo: wrote %d frames, skipped %d finished ones, into %s",
              len(summary["frames_written"]), len(summary["frames_skipped"]), args.out)
     print(json.dumps({k: summary[k] for k in ("stages", "frames_written", "frames_skipped")}))
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .synth import synthesize
+
+    extra = [f"synth.{key}={value}" for key, value in (
+        ("garments", args.garments), ("frames", args.frames), ("points", args.points),
+        ("seed", args.seed), ("units", args.units)) if value is not None]
+    config = _config(args, extra)
+    config.runtime.apply()
+    with tqdm(total=config.synth.frames, desc="synth", unit="frame") as bar:
+        summary = synthesize(args.out, config.synth, force=args.force,
+                             progress=lambda k: bar.update(1))
+    print(json.dumps(summary))
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from .io.sequence import import_folder
+
+    manifest = import_folder(args.dir, units=args.units, fps=args.fps, up_axis=args.up_axis,
+                             layout=args.layout)
+    print(json.dumps({"manifest": str(Path(args.dir) / "sequence.json"),
+                      "frames": len(manifest["frames"]), "units": manifest["units"],
+                      "up_axis": manifest["up_axis"], "layout": manifest["source"]["dataset"]}))
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from .io.sequence import validate_sequence
+
+    problems = validate_sequence(args.dir)
+    for problem in problems:
+        print(problem)
+    if problems:
+        print(f"{len(problems)} problem(s) in {args.dir}", file=sys.stderr)
+        return 1
+    print(f"{args.dir}: clean")
+    return 0
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .io.sequence import load_sequence
+    from .viz.preview import label_colours, preview_image, save_png
+
+    seq = load_sequence(args.dir)
+    ids = [f.frame_id for f in seq.frames]
+    if args.frame not in ids:
+        raise ClothCapError(f"frame {args.frame} is not in {args.dir}",
+                            expected=f"one of {ids[:10]}{' ...' if len(ids) > 10 else ''}")
+    scan = seq.read_frame(ids.index(args.frame))
+    if args.color == "labels":
+        labels = scan.labels
+        if labels is None and seq.ground_truth is not None:
+            gt = seq.ground_truth / "frames" / f"frame_{args.frame:06d}.npz"
+            if gt.is_file():
+                with np.load(gt) as data:
+                    labels = data["labels"].astype(np.int32)
+        if labels is None:
+            raise ClothCapError(f"no labels for frame {args.frame} of {args.dir}",
+                                fix="use --color scan, or a sequence with labels")
+        colours = label_colours(labels)
+    else:
+        if scan.colors is None:
+            raise ClothCapError(f"frame {args.frame} of {args.dir} has no colours",
+                                fix="use --color labels")
+        colours = scan.colors
+    save_png(args.out, preview_image(scan.points, colours, size=args.size))
+    print(json.dumps({"png": str(args.out), "frame": args.frame, "points": scan.num_points}))
     return 0
 
 
@@ -82,9 +162,43 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the main job on the embedded default")
     demo.add_argument("--out", type=Path, required=True, help="output folder")
     demo.add_argument("--frames", type=int, default=None, help="number of frames")
+    demo.add_argument("--points", type=int, default=None, help="scan points per frame")
     demo.add_argument("--force", action="store_true", help="rewrite finished frames")
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
+
+    synth = sub.add_parser("synth", help="write a synthetic clothed 4D sequence")
+    synth.add_argument("out", type=Path, help="output folder (a scan folder + ground_truth/)")
+    synth.add_argument("--garments", default=None, help="garment configuration name or YAML")
+    synth.add_argument("--frames", type=int, default=None)
+    synth.add_argument("--points", type=int, default=None, help="scan points per frame")
+    synth.add_argument("--seed", type=int, default=None)
+    synth.add_argument("--units", choices=["m", "cm", "mm"], default=None)
+    synth.add_argument("--force", action="store_true", help="rewrite finished frames")
+    _common(synth)
+    synth.set_defaults(func=_cmd_synth)
+
+    imp = sub.add_parser("import", help="write sequence.json for a folder of scans")
+    imp.add_argument("dir", type=Path)
+    imp.add_argument("--units", choices=["m", "cm", "mm"], default=None,
+                     help="units of the files (default: the layout's, else guessed)")
+    imp.add_argument("--up-axis", default=None, choices=["+x", "-x", "+y", "-y", "+z", "-z"])
+    imp.add_argument("--fps", type=float, default=60.0)
+    imp.add_argument("--layout", default="auto", choices=["auto", "generic", "BUFF",
+                                                          "4D-DRESS"])
+    imp.set_defaults(func=_cmd_import)
+
+    val = sub.add_parser("validate", help="check a scan folder and its files")
+    val.add_argument("dir", type=Path)
+    val.set_defaults(func=_cmd_validate)
+
+    prev = sub.add_parser("preview", help="render one frame to a PNG (front and side)")
+    prev.add_argument("dir", type=Path)
+    prev.add_argument("--frame", type=int, required=True, help="frame id")
+    prev.add_argument("--out", type=Path, required=True, help="PNG path")
+    prev.add_argument("--color", choices=["scan", "labels"], default="scan")
+    prev.add_argument("--size", type=int, default=512)
+    prev.set_defaults(func=_cmd_preview)
     return parser
 
 

@@ -66,8 +66,38 @@ class BodyConfig:
 
 
 @dataclass(frozen=True)
+class SynthConfig:
+    """The synthetic sequence generator (``clothcap synth``; see clothcap_torch/synth)."""
+
+    garments: str = "tshirt_longpants"
+    frames: int = 30
+    points: int = 150_000
+    seed: int = 0
+    fps: float = 60.0
+    units: str = "mm"
+    noise_sigma: float = 0.002
+    outlier_fraction: float = 0.001
+    skin_like_garment: str | None = None
+
+    def validate(self) -> None:
+        if self.frames < 1 or self.points < 1000:
+            raise ConfigError("synth settings", expected="frames >= 1 and points >= 1000",
+                              got=f"frames {self.frames}, points {self.points}")
+        if self.units not in ("m", "cm", "mm"):
+            raise ConfigError("synth.units", expected="m, cm or mm", got=repr(self.units))
+        if not 0 <= self.outlier_fraction < 0.5 or self.noise_sigma < 0:
+            raise ConfigError("synth noise", expected="noise_sigma >= 0, outlier_fraction in "
+                              "[0, 0.5)", got=f"{self.noise_sigma}, {self.outlier_fraction}")
+
+
+@dataclass(frozen=True)
 class DemoConfig:
-    frames: int = 8
+    """``clothcap demo``: a short synthetic sequence through every landed stage."""
+
+    frames: int = 10
+    points: int = 150_000
+    garments: str = "tshirt_longpants"
+    seed: int = 0
 
     def validate(self) -> None:
         if self.frames < 1:
@@ -78,6 +108,7 @@ class DemoConfig:
 class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
+    synth: SynthConfig = field(default_factory=SynthConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -139,6 +170,9 @@ def _build(values: dict[str, Any]) -> Config:
         defaults = cls()
         for f in dataclasses.fields(cls):
             value, default = values[section.name][f.name], getattr(defaults, f.name)
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(
+                    value, bool):
+                values[section.name][f.name] = value = float(value)
             wrong_type = (value is not None and default is not None
                           and not isinstance(value, type(default)))
             if wrong_type or isinstance(value, bool) != isinstance(default, bool):
@@ -162,3 +196,55 @@ def load_config(path: str | os.PathLike | None = None,
     for text in overrides:
         values = _merge(values, _parse_override(text), "")
     return _build(values)
+
+
+# ----- garment configurations ---------------------------------------------------------------
+@dataclass(frozen=True)
+class GarmentEntry:
+    name: str
+    type: str
+
+
+@dataclass(frozen=True)
+class GarmentConfig:
+    """A garment configuration: garments innermost first; label 0 is skin."""
+
+    name: str
+    garments: tuple[GarmentEntry, ...]
+
+    @property
+    def label_names(self) -> tuple[str, ...]:
+        return ("skin",) + tuple(g.name for g in self.garments)
+
+
+def garment_config_names() -> list[str]:
+    folder = importlib.resources.files("clothcap_torch.configs") / "garments"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
+    """A packaged configuration by name (``tshirt_longpants``) or a YAML file of one."""
+    from .io.schema import SchemaError, validate
+
+    text = str(name_or_path)
+    if text.endswith((".yaml", ".yml")) or os.sep in text:
+        path = Path(text)
+    else:
+        path = Path(str(importlib.resources.files("clothcap_torch.configs") / "garments"
+                        / f"{text}.yaml"))
+        if not path.is_file():
+            raise ConfigError(f"unknown garment configuration {text!r}",
+                              expected=f"one of {garment_config_names()} or a YAML file",
+                              got=repr(text), fix="add configs/garments/<name>.yaml")
+    data = _read_yaml(path)
+    try:
+        validate(data, "garments", str(path))
+    except SchemaError as exc:
+        raise ConfigError(exc.what, got=exc.got,
+                          fix="see data_schema/garments.schema.json") from exc
+    names = [g["name"] for g in data["garments"]]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"garment configuration {path}: garment names must be unique",
+                          got=str(names))
+    return GarmentConfig(data["name"], tuple(GarmentEntry(g["name"], g["type"])
+                                             for g in data["garments"]))

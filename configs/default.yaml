@@ -8,5 +8,18 @@ runtime:
 body:
   model: open          # "open" (shipped, licence-free) or the path of an SMPL .pkl/.npz
   num_betas: null      # use only the first N shape components (null: all)
-demo:
-  frames: 8            # frames of the demo motion
+synth:                 # clothcap synth: synthetic clothed 4D sequences with ground truth
+  garments: tshirt_longpants  # a configuration in configs/garments/ (or a YAML path)
+  frames: 30
+  points: 150000       # scan points per frame
+  seed: 0
+  fps: 60.0
+  units: mm            # units of the written scan files (ground truth is always metres)
+  noise_sigma: 0.002   # depth noise along the view ray, metres
+  outlier_fraction: 0.001
+  skin_like_garment: null  # name of a garment coloured like the skin (hard segmentation)
+demo:                  # clothcap demo: a synthetic sequence through every landed stage
+  frames: 10
+  points: 150000
+  garments: tshirt_longpants
+  seed: 0

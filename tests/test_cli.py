@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from clothcap_torch.body import BodyParams
 from clothcap_torch.cli import main
 from clothcap_torch.io.schema import SchemaError, validate
 
@@ -56,21 +55,40 @@ def test_unknown_config_key_is_an_error(capsys):
 
 def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     out = tmp_path / "demo_out"
-    assert main(["demo", "--out", str(out), "--frames", "3"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "5000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
-    assert summary["frames_written"] == [0, 1, 2] and summary["stages"] == ["body_model"]
-    mesh = trimesh.load(out / "body" / "frames" / "frame_00001.ply", process=False)
-    assert mesh.vertices.shape == (13348, 3) and mesh.faces.shape == (26692, 3)
-    params = BodyParams.load(out / "body" / "frames" / "frame_00001_params.npz")
-    assert params.pose.shape == (1, 72)
+    assert summary["frames_written"] == [0, 1]
+    assert summary["stages"] == ["synth", "validate", "preview"]
+    assert (out / "preview" / "frame_000000_labels.png").stat().st_size > 1000
+    scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)
+    assert len(scan.vertices) == 5000
     # a rerun skips finished frames and leaves them untouched
-    before = (out / "body" / "frames" / "frame_00001.ply").stat().st_mtime_ns
-    (out / "body" / "frames" / "frame_00002.ply").unlink()
-    assert main(["demo", "--out", str(out), "--frames", "3"]) == 0
+    frame1 = out / "sequence" / "scans" / "frame_000001.ply"
+    before = frame1.stat().st_mtime_ns
+    (out / "sequence" / "scans" / "frame_000000.ply").unlink()
+    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "5000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
-    assert summary["frames_written"] == [2] and summary["frames_skipped"] == [0, 1]
-    assert (out / "body" / "frames" / "frame_00001.ply").stat().st_mtime_ns == before
+    assert summary["frames_written"] == [0] and summary["frames_skipped"] == [1]
+    assert frame1.stat().st_mtime_ns == before
     assert not list(out.rglob("*.tmp"))
+
+
+def test_synth_import_validate_preview_commands(tmp_path, capsys):
+    seq = tmp_path / "seq"
+    assert main(["synth", str(seq), "--frames", "1", "--points", "5000", "--seed", "1",
+                 "--garments", "jersey_shortpants", "--units", "m"]) == 0
+    assert json.loads((seq / "sequence.json").read_text())["units"] == "m"
+    assert main(["validate", str(seq)]) == 0
+    png = tmp_path / "p.png"
+    assert main(["preview", str(seq), "--frame", "0", "--out", str(png), "--color",
+                 "labels"]) == 0
+    from PIL import Image
+
+    image = np.asarray(Image.open(png))
+    assert image.shape == (512, 1024, 3) and (image != 255).any()
+    assert main(["preview", str(seq), "--frame", "9", "--out", str(png)]) == 2
+    assert main(["synth", str(tmp_path / "x"), "--garments", "tuxedo"]) == 2
+    assert "unknown garment configuration" in capsys.readouterr().err
 
 
 def test_console_script_runs_in_a_subprocess():

@@ -207,19 +207,23 @@ def _read_ply(path: Path) -> Scan:
 
     loaded = trimesh.load(path, file_type="ply", process=False)
     raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-    if raw is None or raw.dtype.names is None:
-        raise ScanError(f"PLY {path} has no vertex element", expected="x, y, z properties")
-    names = raw.dtype.names
-    points = np.stack([raw[k] for k in ("x", "y", "z")], axis=1).astype(np.float32)
-    normals = (np.stack([raw[k] for k in ("nx", "ny", "nz")], axis=1).astype(np.float32)
+    # binary files come back as one structured array, ASCII ones as a dict of columns
+    names = tuple(raw) if isinstance(raw, dict) else getattr(getattr(raw, "dtype", None),
+                                                              "names", None)
+    if not names or not {"x", "y", "z"} <= set(names):
+        raise ScanError(f"PLY {path} has no vertex positions", expected="x, y, z properties",
+                        got=str(names))
+    column = lambda k: np.asarray(raw[k]).reshape(-1)  # noqa: E731
+    points = np.stack([column(k) for k in ("x", "y", "z")], axis=1).astype(np.float32)
+    normals = (np.stack([column(k) for k in ("nx", "ny", "nz")], axis=1).astype(np.float32)
                if {"nx", "ny", "nz"} <= set(names) else None)
     colors = None
     for keys in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green",
                                                              "diffuse_blue")):
         if set(keys) <= set(names):
-            colors = _colors_u8(np.stack([raw[k] for k in keys], axis=1))
+            colors = _colors_u8(np.stack([column(k) for k in keys], axis=1))
             break
-    labels = raw["label"].astype(np.int32) if "label" in names else None
+    labels = np.asarray(raw["label"]).astype(np.int32).reshape(-1) if "label" in names else None
     faces = np.asarray(loaded.faces, dtype=np.int64) if hasattr(loaded, "faces") else None
     if faces is not None and len(faces) == 0:
         faces = None

@@ -139,7 +139,7 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                              neck_tilt=u(0.5, 0.8) if loose else u(0.25, 0.45))
     if garment_type in ("longpants", "shorts", "shortpants"):
         long = garment_type == "longpants"
-        length = u(0.80, 0.86) if long else (u(0.35, 0.45) if garment_type == "shorts"
+        length = u(0.93, 0.97) if long else (u(0.35, 0.45) if garment_type == "shorts"
                                                  else u(0.25, 0.33))
         side = "ankle" if long else "thigh"
         hem = {"waist": u(0.03, 0.08), f"{side}_l": length, f"{side}_r": length}

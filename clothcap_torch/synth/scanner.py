@@ -5,7 +5,7 @@ when it faces the camera (within 78 deg of the view ray) and nothing lies in fro
 test uses per-camera depth buffers splatted from dense samples of every surface, one buffer per
 layer (body, then each garment's inner and outer sheet, inner to outer): a point must be within
 a slope-dependent tolerance of the nearest depth (self-occlusion, the arm in front of the torso)
-and strictly in front of every layer outside its own (dilated by one pixel), so cloth hides the
+and strictly in front of every layer outside its own (sampling holes filled), so cloth hides the
 body under it except where a camera looks in through a sleeve or a hem. Body points deeper than
 6 cm under a garment, and inner-sheet points deeper than 10 cm into their garment, cannot be
 seen through any opening and are skipped. Soles, armpits and the crotch come out as holes.
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.ndimage import minimum_filter
+from scipy.ndimage import convolve, minimum_filter
 
 COS_MAX_VIEW_ANGLE = math.cos(math.radians(78.0))
 
@@ -142,6 +142,19 @@ def _project(cam: Camera, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return pixel, depth
 
 
+def fill_sampling_holes(depth: np.ndarray) -> np.ndarray:
+    """Fill empty pixels (inf) that at least 6 of their 8 neighbours cover with the nearest
+    neighbouring depth: holes left by random sampling close, real openings (wider than a pixel)
+    and silhouettes stay."""
+    covered = np.isfinite(depth)
+    neighbours = convolve(covered.astype(np.int32), np.ones((3, 3), np.int32),
+                          mode="constant") - covered
+    fill = ~covered & (neighbours >= 6)
+    out = depth.copy()
+    out[fill] = minimum_filter(depth, size=3, mode="nearest")[fill]
+    return out
+
+
 def visibility(cameras: list[Camera], occluders: Samples, occluder_layer: np.ndarray,
                candidates: Samples, candidate_layer: np.ndarray, num_layers: int,
                pixel_size: float) -> tuple[np.ndarray, np.ndarray]:
@@ -163,11 +176,11 @@ def visibility(cameras: list[Camera], occluders: Samples, occluder_layer: np.nda
         buffers.scatter_reduce_(0, (occ_layer[ok] * n_pix + pix[ok]), depth[ok], "amin")
         buffers = buffers.reshape(num_layers, cam.size, cam.size).numpy()
         nearest = buffers.min(0).reshape(-1)
-        # min over the layers strictly outside each layer, dilated by one pixel
+        # min over the layers strictly outside each layer, sampling holes filled
         outside = np.full_like(buffers, np.inf)
         for layer in range(num_layers - 2, -1, -1):
             outside[layer] = np.minimum(outside[layer + 1], buffers[layer + 1])
-        outside = np.stack([minimum_filter(o, size=3, mode="nearest") for o in outside])
+        outside = np.stack([fill_sampling_holes(o) for o in outside])
         outside = torch.as_tensor(outside.reshape(num_layers, -1))
         nearest = torch.as_tensor(nearest)
 

@@ -1,0 +1,1 @@
+"""Geometry on meshes: closest points (compiled BVH), topology helpers."""

@@ -1,0 +1,385 @@
+"""Synthetic clothed 4D sequences with ground truth (``clothcap synth``).
+
+The subject: the open body model with a random adult shape plus a smooth displacement field
+that the model's shape space cannot represent (its projection onto the shape space is removed),
+dressed in the garments of a configuration (:mod:`.garments`), moving through a 60 fps capture
+motion from the A-pose (:mod:`.motion`), recorded by a virtual 4D scanner (:mod:`.scanner`).
+
+Written, in exactly the pipeline's input format::
+
+    OUT/sequence.json                       manifest (units, fps, frames, ground_truth)
+    OUT/scans/frame_000000.ply ...          point clouds with colour, in ``units`` (default mm)
+    OUT/ground_truth/gt.json                what was generated and how (metres, +Y up)
+    OUT/ground_truth/subject.npz            betas, detail field, rest body, garment templates
+    OUT/ground_truth/frames/frame_000000.npz  per-point labels and clean points, pose, posed
+                                            body and garments (fixed topology over time)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..body import BodyModel, load_body_model, lbs
+from ..config import GarmentConfig, SynthConfig, load_garment_config
+from ..errors import ConfigError
+from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
+from ..io.writer import write_json, write_npz
+from .garments import (Garment, RestBody, garment_offsets, garment_rest_vertices, make_garment,
+                       rest_body, sample_garment_params)
+from .motion import capture_motion
+from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
+
+SKIN_TONES = np.array([[0.93, 0.80, 0.70], [0.87, 0.72, 0.60], [0.76, 0.57, 0.45],
+                       [0.63, 0.45, 0.33], [0.47, 0.32, 0.22], [0.33, 0.22, 0.15]])
+GARMENT_COLOURS = {
+    "navy": (0.12, 0.16, 0.35), "red": (0.72, 0.12, 0.14), "white": (0.92, 0.92, 0.90),
+    "black": (0.08, 0.08, 0.09), "grey": (0.50, 0.50, 0.52), "green": (0.18, 0.42, 0.25),
+    "denim": (0.20, 0.30, 0.50), "khaki": (0.65, 0.58, 0.42), "beige": (0.85, 0.74, 0.62),
+    "yellow": (0.90, 0.75, 0.20), "pink": (0.90, 0.60, 0.70), "teal": (0.10, 0.50, 0.50),
+}
+COVERED_MAX_DEPTH = 0.06
+INNER_MAX_DEPTH = 0.10
+
+
+@dataclass
+class Subject:
+    betas: np.ndarray
+    detail: np.ndarray            # (V, 3) rest-pose displacement outside the shape space
+    rest_vertices: np.ndarray     # (V, 3) v_template + B_S(beta) + detail
+    body_faces: np.ndarray        # the faces a scanner can see (no mouth / eye sockets)
+    rest: RestBody
+    garments: list[Garment]
+    skin_tone: np.ndarray
+    appearance: list[dict[str, Any]]
+
+
+def detail_field(model: BodyModel, rest: np.ndarray, normals: np.ndarray,
+                 rng: np.random.Generator, bumps: int = 14) -> np.ndarray:
+    """Smooth random displacement along the normals (a few mm to ~1.5 cm), with its least-
+    squares projection onto the model's shape space removed."""
+    field = np.zeros(len(rest))
+    for _ in range(bumps):
+        centre = rest[rng.integers(len(rest))]
+        radius = rng.uniform(0.05, 0.15)
+        field += rng.uniform(-0.012, 0.012) * np.exp(-((rest - centre) ** 2).sum(1)
+                                                     / (2 * radius ** 2))
+    disp = field[:, None] * normals
+    dirs = model.data.shapedirs.reshape(-1, model.num_betas)
+    coef = np.linalg.lstsq(dirs, disp.reshape(-1), rcond=None)[0]
+    return disp - (dirs @ coef).reshape(-1, 3)
+
+
+def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
+                rng: np.random.Generator) -> list[dict[str, Any]]:
+    names = list(GARMENT_COLOURS)
+    chosen = rng.choice(len(names), size=2 * len(config.garments), replace=False)
+    out = []
+    for k, g in enumerate(config.garments):
+        base = np.array(GARMENT_COLOURS[names[chosen[2 * k]]])
+        second = np.array(GARMENT_COLOURS[names[chosen[2 * k + 1]]])
+        if g.name == settings.skin_like_garment:
+            base = np.clip(skin * 1.03 + 0.02, 0, 1)
+        pattern = str(rng.choice(["solid", "stripes", "print"], p=[0.4, 0.35, 0.25]))
+        out.append({"base": base, "second": second, "pattern": pattern,
+                    "period": float(rng.uniform(0.03, 0.08)),
+                    "print_radius": float(rng.uniform(0.06, 0.1)),
+                    "print_side": float(rng.choice([-1.0, 1.0]))})
+    return out
+
+
+def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
+                 rng: np.random.Generator) -> Subject:
+    data = model.data
+    betas = 0.8 * rng.normal(size=model.num_betas)
+    with torch.no_grad():
+        shaped, joints = model.shape(torch.as_tensor(betas, dtype=model.v_template.dtype)[None])
+    shaped, joints = shaped[0].double().numpy(), joints[0].double().numpy()
+    from .garments import vertex_normals
+
+    detail = detail_field(model, shaped, vertex_normals(shaped, data.faces), rng)
+    rest_vertices = shaped + detail
+    interior = data.interior_mask if data.interior_mask is not None else np.zeros(
+        data.num_vertices, bool)
+    body_faces = ~interior[data.faces].all(1)
+    rest = rest_body(rest_vertices, data.faces, data.weights, joints, data.joint_names,
+                     keep_faces=body_faces)
+    garments = [make_garment(g.name, rest, sample_garment_params(g.type, rng), rng)
+                for g in config.garments]
+    skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.95, 1.05, size=3)
+    appearance = _appearance(config, settings, skin, rng)
+    return Subject(betas, detail, rest_vertices, data.faces[body_faces], rest, garments,
+                   np.clip(skin, 0, 1), appearance)
+
+
+def _albedo(label: int, coords: np.ndarray, subject: Subject, inner: bool,
+            rng: np.random.Generator) -> np.ndarray:
+    n = len(coords)
+    if label == 0:
+        albedo = np.tile(subject.skin_tone, (n, 1))
+    else:
+        look = subject.appearance[label - 1]
+        albedo = np.tile(look["base"], (n, 1))
+        if not inner and look["pattern"] == "stripes":
+            stripe = np.floor(coords[:, 1] / look["period"]).astype(int) % 2 == 1
+            albedo[stripe] = look["second"]
+        elif not inner and look["pattern"] == "print":
+            centre = subject.rest.joint("spine3")
+            side = look["print_side"]
+            d = np.hypot(coords[:, 0] - centre[0], coords[:, 1] - (centre[1] - 0.05))
+            albedo[(d < look["print_radius"]) & (side * (coords[:, 2] - centre[2]) > 0)] = \
+                look["second"]
+        if inner:
+            albedo *= 0.85
+    return np.clip(albedo * rng.uniform(0.97, 1.03, size=(n, 1)), 0, 1)
+
+
+class Generator:
+    """Makes one synthetic subject and renders its frames (see the module docstring)."""
+
+    def __init__(self, garments: GarmentConfig, settings: SynthConfig,
+                 model: BodyModel | None = None) -> None:
+        settings.validate()
+        if settings.skin_like_garment is not None and settings.skin_like_garment not in [
+                g.name for g in garments.garments]:
+            raise ConfigError("synth.skin_like_garment",
+                              expected=str([g.name for g in garments.garments]),
+                              got=repr(settings.skin_like_garment))
+        self.config = garments
+        self.settings = settings
+        self.model = model if model is not None else load_body_model("open",
+                                                                     dtype=torch.float64)
+        self.rng = np.random.default_rng(settings.seed)
+        self.subject = make_subject(self.model, garments, settings, self.rng)
+        a_pose = self.model.pose_prior().mean
+        self.poses, drift, self.yaw = capture_motion(self.model.joint_names, a_pose,
+                                                     settings.frames, settings.fps, self.rng)
+        self.activity = np.minimum(1.0, np.linalg.norm(self.poses - self.poses[:1], axis=1)
+                                   / 1.5)
+        place = np.array([self.rng.uniform(-0.3, 0.3), 0.0, self.rng.uniform(-0.3, 0.3)])
+        self.transl = drift + place
+        self.light_phase = float(self.rng.uniform(0, 2 * math.pi))
+        self.camera_rotation = float(self.rng.uniform(0, 2 * math.pi))
+        weights = [np.asarray(g.embedding @ self.subject.rest.weights) for g in
+                   self.subject.garments]
+        self.garment_weights = [np.concatenate([w, w]) for w in weights]
+        self.garment_faces = [g.surface_faces() for g in self.subject.garments]
+        self.garment_base = [g.embedding @ self.subject.rest.vertices
+                             for g in self.subject.garments]
+
+    # ----- geometry of one frame ---------------------------------------------------------
+    def pose_frame(self, k: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """Posed body (V, 3), posed garments [(2 Vg, 3)], translation (3,) of frame k, with the
+        feet on the floor (y = 0)."""
+        model, subject = self.model, self.subject
+        betas = torch.as_tensor(subject.betas)[None]
+        pose = torch.as_tensor(self.poses[k])[None]
+        with torch.no_grad():
+            body = model.pose_vertices(torch.as_tensor(subject.rest_vertices)[None], betas,
+                                       pose)[0].numpy()
+            transforms = model.joint_transforms(betas, pose)
+        offsets = garment_offsets(subject.garments, subject.rest, k / self.settings.fps,
+                                  float(self.activity[k]))
+        garments = []
+        for g, off, w in zip(subject.garments, offsets, self.garment_weights):
+            rest = torch.as_tensor(garment_rest_vertices(g, subject.rest, off))[None]
+            with torch.no_grad():
+                garments.append(lbs.skin(rest, torch.as_tensor(w), transforms)[0].numpy())
+        transl = self.transl[k].copy()
+        transl[1] = -body[:, 1].min()
+        return body + transl, [g + transl for g in garments], transl
+
+    def surfaces(self, body: np.ndarray, garments: list[np.ndarray]) -> list[Surface]:
+        subject = self.subject
+        rest = subject.rest
+        regions = [g.region() for g in subject.garments]
+        sub_body = rest.subdivision @ body
+        covered = np.max([np.maximum(0.0, -r) for r in regions], axis=0) if regions else \
+            np.zeros(len(sub_body))
+        out = [Surface(sub_body, rest.faces, 0, 0, 0, np.zeros(len(rest.faces), bool),
+                       covered, COVERED_MAX_DEPTH, rest.vertices)]
+        for i, (g, verts, (faces, sheet)) in enumerate(zip(subject.garments, garments,
+                                                           self.garment_faces)):
+            n = g.num_vertices
+            base = self.garment_base[i]
+            outer_cover = np.zeros(n)
+            for j in range(i + 1, len(regions)):
+                outer_cover = np.maximum(outer_cover, np.maximum(0.0, -(g.embedding
+                                                                         @ regions[j])))
+            own = np.maximum(0.0, -(g.embedding @ regions[i]))
+            coords = np.concatenate([base, base])
+            outer_faces = faces[sheet != 1]
+            inner_faces = faces[sheet == 1]
+            depth_outer = np.concatenate([outer_cover, outer_cover])
+            depth_inner = np.concatenate([np.maximum(own, outer_cover * INNER_MAX_DEPTH
+                                                     / COVERED_MAX_DEPTH)] * 2)
+            out.append(Surface(verts, inner_faces, i + 1, 1 + 2 * i, 1 + 2 * i,
+                               np.zeros(len(inner_faces), bool), depth_inner, INNER_MAX_DEPTH,
+                               coords))
+            out.append(Surface(verts, outer_faces, i + 1, 2 + 2 * i, 2 + 2 * i,
+                               sheet[sheet != 1] == 2, depth_outer, COVERED_MAX_DEPTH, coords))
+        return out
+
+    # ----- scanning -----------------------------------------------------------------------
+    def scan_frame(self, k: int) -> tuple[Scan, dict[str, np.ndarray]]:
+        """The scan of frame k (metres, +Y up) and its ground truth."""
+        settings, rng = self.settings, np.random.default_rng([self.settings.seed, k])
+        body, garments, transl = self.pose_frame(k)
+        surfaces = self.surfaces(body, garments)
+        num_layers = 1 + 2 * len(garments)
+        area = sum(float(np.linalg.norm(np.cross(s.vertices[s.faces[:, 1]] - s.vertices[
+            s.faces[:, 0]], s.vertices[s.faces[:, 2]] - s.vertices[s.faces[:, 0]]),
+            axis=1).sum() / 2) for s in surfaces)
+        n_occ = int(np.clip(6 * settings.points, 300_000, 1_500_000))
+        pixel = 2.5 * math.sqrt(area / n_occ)
+        occluders = sample_surfaces(surfaces, n_occ, rng)
+        occ_layer = np.array([s.layer for s in surfaces])[occluders.surface]
+        target = body.mean(0)
+        cams = camera_ring(target, 0.0, pixel, rotation=self.camera_rotation)
+        n_surface = settings.points - int(round(settings.outlier_fraction * settings.points))
+        kept: list[tuple[Samples, np.ndarray, np.ndarray]] = []
+        have = 0
+        for _ in range(6):
+            cand = sample_surfaces(surfaces, int(1.8 * (n_surface - have)) + 1000, rng)
+            layer = np.array([s.layer for s in surfaces])[cand.surface]
+            seen, cam = visibility(cams, occluders, occ_layer, cand, layer, num_layers, pixel)
+            kept.append((cand, seen, cam))
+            have += int(seen.sum())
+            if have >= n_surface:
+                break
+        pts, nrm, sid, cam_of, face, bary = [], [], [], [], [], []
+        for cand, seen, cam in kept:
+            pts.append(cand.points[seen]); nrm.append(cand.normals[seen])
+            sid.append(cand.surface[seen]); cam_of.append(cam[seen])
+            face.append(cand.face[seen]); bary.append(cand.bary[seen])
+        pts, nrm, sid = np.concatenate(pts), np.concatenate(nrm), np.concatenate(sid)
+        cam_of, face, bary = np.concatenate(cam_of), np.concatenate(face), np.concatenate(bary)
+        n = min(n_surface, len(pts))
+        keep = rng.permutation(len(pts))[:n]  # candidates come grouped by surface
+        pts, nrm, sid, cam_of, face, bary = (a[keep] for a in (pts, nrm, sid, cam_of, face, bary))
+        cam_pos = np.stack([c.position for c in cams])[cam_of]
+        ray = pts - cam_pos
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        nrm = np.where(((nrm * ray).sum(1) > 0)[:, None], -nrm, nrm)  # face the camera
+        noisy = pts + rng.normal(scale=settings.noise_sigma, size=(n, 1)) * ray
+        labels = np.array([s.label for s in surfaces])[sid]
+        surface_id = np.array([s.surface_id for s in surfaces])[sid]
+        albedo = np.zeros((n, 3))
+        for s_index, surf in enumerate(surfaces):
+            mask = sid == s_index
+            if mask.any():
+                coords = np.einsum("nk,nkj->nj", bary[mask],
+                                   surf.albedo_coords[surf.faces[face[mask]]])
+                albedo[mask] = _albedo(surf.label, coords, self.subject,
+                                       inner=surf.layer % 2 == 1, rng=rng)
+        t = k / settings.fps
+        angle = self.light_phase + 2 * math.pi * 0.15 * t
+        light = np.array([math.cos(angle), 0.8, math.sin(angle)])
+        colors = shade(albedo, nrm, light / np.linalg.norm(light), rng)
+        # outliers
+        n_out = settings.points - n
+        lo, hi = noisy.min(0) - 0.15, noisy.max(0) + 0.15
+        out_pts = rng.uniform(lo, hi, size=(n_out, 3))
+        out_col = np.repeat(rng.integers(40, 200, size=(n_out, 1)), 3, 1).astype(np.uint8)
+        order = rng.permutation(settings.points)
+        all_pts = np.concatenate([noisy, out_pts])[order].astype(np.float32)
+        all_col = np.concatenate([colors, out_col])[order]
+        gt = {
+            "labels": np.concatenate([labels, -np.ones(n_out, int)])[order].astype(np.int16),
+            "surface": np.concatenate([surface_id, -np.ones(n_out, int)])[order].astype(np.int8),
+            "clean_points": np.concatenate([pts, out_pts])[order].astype(np.float32),
+            "outlier": np.concatenate([np.zeros(n, bool), np.ones(n_out, bool)])[order],
+            "pose": self.poses[k].astype(np.float32), "transl": transl.astype(np.float32),
+            "body_vertices": body.astype(np.float32), "time": np.float64(t),
+            "light": light.astype(np.float32),
+            "cameras": np.stack([c.position for c in cams]).astype(np.float32),
+        }
+        for g, verts in zip(self.subject.garments, garments):
+            gt[f"garment_{g.name}"] = verts.astype(np.float32)
+        return Scan(points=all_pts, colors=all_col), gt
+
+    # ----- writing ------------------------------------------------------------------------
+    def subject_arrays(self) -> dict[str, np.ndarray]:
+        s = self.subject
+        arrays = {"betas": s.betas.astype(np.float32), "detail": s.detail.astype(np.float32),
+                  "rest_vertices": s.rest_vertices.astype(np.float32),
+                  "poses": self.poses.astype(np.float32), "yaw": np.float64(self.yaw)}
+        for g, (faces, sheet) in zip(s.garments, self.garment_faces):
+            emb = g.embedding @ s.rest.subdivision  # onto body model vertices
+            emb = emb.tocoo()
+            arrays[f"garment_{g.name}_faces"] = faces.astype(np.int32)
+            arrays[f"garment_{g.name}_sheet"] = sheet
+            arrays[f"garment_{g.name}_embedding"] = np.stack(
+                [emb.row, emb.col]).astype(np.int32)
+            arrays[f"garment_{g.name}_embedding_weights"] = emb.data.astype(np.float32)
+            for ring, loop in g.rings.items():
+                arrays[f"garment_{g.name}_ring_{ring}"] = loop.astype(np.int32)
+        return arrays
+
+    def description(self) -> dict[str, Any]:
+        s = self.subject
+        return {
+            "clothcap_torch": __version__, "generator": "clothcap_torch.synth",
+            "settings": asdict(self.settings), "garment_config": self.config.name,
+            "label_names": list(self.config.label_names), "ignore_label": -1,
+            "units": "m", "up_axis": "+y", "fps": self.settings.fps,
+            "body_model": {"name": self.model.name,
+                           "fingerprint": self.model.data.fingerprint()},
+            "facing_yaw_rad": self.yaw,
+            "skin_tone": s.skin_tone.round(4).tolist(),
+            "garments": [{"name": g.name, "type": g.params.type, "vertices": g.num_vertices,
+                          "rings": sorted(g.rings), "thickness_m": g.params.thickness,
+                          "base_ease_m": g.params.base_ease, "hem_ease_m": g.params.hem_ease,
+                          "look": {k: (v.round(4).tolist() if isinstance(v, np.ndarray) else v)
+                                   for k, v in look.items()}}
+                         for g, look in zip(s.garments, s.appearance)],
+            "scanner": {"cameras": 24, "noise_sigma_m": self.settings.noise_sigma,
+                        "outlier_fraction": self.settings.outlier_fraction},
+            "detail_rms_m": float(np.sqrt((s.detail ** 2).sum(1).mean())),
+            "files": {"subject": "subject.npz", "frames": "frames/frame_{frame:06d}.npz"},
+        }
+
+
+def synthesize(out: str | Path, settings: SynthConfig | None = None, force: bool = False,
+               progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Write a synthetic sequence folder (see the module docstring); finished frames are kept
+    on a rerun with the same settings."""
+    out = Path(out)
+    settings = settings or SynthConfig()
+    config = load_garment_config(settings.garments)
+    gen = Generator(config, settings)
+    gt_dir = out / "ground_truth"
+    write_json(gt_dir / "gt.json", gen.description())
+    write_npz(gt_dir / "subject.npz", **gen.subject_arrays())
+    scale = UNIT_SCALE[settings.units]
+    frames, written = [], []
+    for k in range(settings.frames):
+        scan_path = out / "scans" / f"frame_{k:06d}.ply"
+        gt_path = gt_dir / "frames" / f"frame_{k:06d}.npz"
+        frames.append({"frame_id": k, "scan": {"path": f"scans/frame_{k:06d}.ply",
+                                               "format": "ply"}})
+        if not force and scan_path.exists() and gt_path.exists():
+            continue
+        scan, gt = gen.scan_frame(k)
+        write_npz(gt_path, **gt)
+        scan.points = (scan.points / scale).astype(np.float32)
+        write_scan_ply(scan_path, scan)
+        written.append(k)
+        if progress is not None:
+            progress(k)
+    manifest = {
+        "schema_version": "1.0", "name": out.name, "fps": settings.fps, "units": settings.units,
+        "up_axis": "+y", "source": {"dataset": "generic", "subject": f"synthetic_seed{settings.seed}"},
+        "garments": config.name, "label_set": {"names": list(config.label_names),
+                                               "ignore_index": -1},
+        "ground_truth": "ground_truth", "frames": frames,
+    }
+    write_json(out / "sequence.json", manifest)
+    return {"out": str(out), "frames": settings.frames, "written": written,
+            "garments": config.name}

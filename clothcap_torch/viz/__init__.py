@@ -1,0 +1,1 @@
+"""Pictures of scans and results for a person to look at."""

@@ -1,0 +1,76 @@
+"""PNG previews of a scan frame: front and side views, coloured by scan colour or by label.
+
+Points are splatted orthographically with a depth buffer (nearest point wins) and lit by their
+depth, so shapes read without a mesh; views look along -Z (front) and -X (side) of the library
+frame (+Y up), or along the subject's own facing when ``facing_yaw`` is given.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..io.writer import atomic_path
+
+#: colours of labels 0.. (skin grey, then garments), and of ignored points (-1)
+LABEL_COLOURS = np.array([[150, 150, 150], [200, 60, 60], [60, 160, 70], [60, 90, 200],
+                          [220, 170, 40], [160, 70, 190], [40, 180, 190]], dtype=np.uint8)
+IGNORE_COLOUR = np.array([255, 0, 255], dtype=np.uint8)
+
+
+def label_colours(labels: np.ndarray) -> np.ndarray:
+    out = LABEL_COLOURS[np.clip(labels, 0, None) % len(LABEL_COLOURS)]
+    out[labels < 0] = IGNORE_COLOUR
+    return out
+
+
+def render_points(points: np.ndarray, colors: np.ndarray, view_yaw: float,
+                  size: int = 512, extent: float | None = None) -> np.ndarray:
+    """(size, size, 3) uint8 image of points seen from the direction ``view_yaw`` (rad about
+    +Y; 0 looks at the +Z side)."""
+    c, s = math.cos(view_yaw), math.sin(view_yaw)
+    x = c * points[:, 0] - s * points[:, 2]
+    depth = -(s * points[:, 0] + c * points[:, 2])  # smaller = nearer the viewer
+    y = points[:, 1]
+    centre = np.array([(x.max() + x.min()) / 2, (y.max() + y.min()) / 2])
+    extent = extent or 1.05 * max(np.ptp(x), np.ptp(y)) / 2
+    scale = (size / 2) / extent
+    u = np.round((x - centre[0]) * scale + size / 2).astype(int)
+    v = np.round((centre[1] - y) * scale + size / 2).astype(int)
+    ok = (u >= 0) & (u < size - 1) & (v >= 0) & (v < size - 1)
+    image = np.full((size, size, 3), 255, dtype=np.uint8)
+    zbuf = np.full(size * size, np.inf)
+    owner = np.full(size * size, -1)
+    idx = np.flatnonzero(ok)
+    order = idx[np.argsort(-depth[idx])]  # far to near: nearer points overwrite
+    for du in (0, 1):
+        for dv in (0, 1):
+            pix = (v[order] + dv) * size + u[order] + du
+            owner[pix] = order
+            zbuf[pix] = depth[order]
+    hit = owner >= 0
+    shade = np.ones(size * size)
+    if hit.any():
+        z = zbuf[hit]
+        shade[hit] = 1.0 - 0.35 * (z - z.min()) / max(np.ptp(z), 1e-9)
+    flat = image.reshape(-1, 3)
+    flat[hit] = np.clip(colors[owner[hit]] * shade[hit, None], 0, 255).astype(np.uint8)
+    return image
+
+
+def preview_image(points: np.ndarray, colors: np.ndarray, facing_yaw: float = 0.0,
+                  size: int = 512) -> np.ndarray:
+    """Front and side views side by side, (size, 2 size, 3) uint8."""
+    extent = 1.05 * max(np.ptp(points[:, 1]), 1e-3) / 2
+    front = render_points(points, colors, facing_yaw, size, extent)
+    side = render_points(points, colors, facing_yaw + math.pi / 2, size, extent)
+    return np.concatenate([front, side], axis=1)
+
+
+def save_png(path: str | Path, image: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")

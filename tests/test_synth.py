@@ -1,0 +1,167 @@
+"""The synthetic generator's ground truth is self-consistent and its output is valid input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from clothcap_torch.body import load_body_model
+from clothcap_torch.config import SynthConfig
+from clothcap_torch.geometry.closest import MeshIndex
+from clothcap_torch.io.sequence import load_sequence, validate_sequence
+from clothcap_torch.synth import synthesize
+
+SIGMA = 0.002
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "seq"
+    settings = SynthConfig(garments="tshirt_longpants", frames=2, points=20_000, seed=3)
+    summary = synthesize(out, settings)
+    return out, summary
+
+
+def _frame(out, k):
+    with np.load(out / "ground_truth" / "frames" / f"frame_{k:06d}.npz") as data:
+        return {key: data[key] for key in data.files}
+
+
+def _subject(out):
+    with np.load(out / "ground_truth" / "subject.npz") as data:
+        return {key: data[key] for key in data.files}
+
+
+def test_output_is_a_valid_scan_folder(synthetic):
+    out, summary = synthetic
+    assert summary["written"] == [0, 1]
+    assert validate_sequence(out) == []
+    seq = load_sequence(out)
+    assert seq.units == "mm" and seq.garments == "tshirt_longpants"
+    assert seq.label_names == ("skin", "longpants", "tshirt")
+    scan = seq.read_frame(0)
+    assert scan.num_points == 20_000 and scan.colors is not None
+
+
+def _surfaces(out, k):
+    """GT surfaces of frame k per label: (vertices, faces)."""
+    gt, subj = _frame(out, k), _subject(out)
+    model = load_body_model("open")
+    faces = model.data.faces[~model.data.interior_mask[model.data.faces].all(1)]
+    surfaces = {0: (gt["body_vertices"], faces)}
+    for label, name in ((1, "longpants"), (2, "tshirt")):
+        surfaces[label] = (gt[f"garment_{name}"], subj[f"garment_{name}_faces"])
+    return surfaces
+
+
+def test_every_point_lies_within_noise_of_its_labelled_surface(synthetic):
+    out, _ = synthetic
+    seq = load_sequence(out)
+    for k in range(2):
+        gt = _frame(out, k)
+        points = seq.read_frame(k).points.astype(np.float64)
+        labels = gt["labels"]
+        assert (labels[gt["outlier"]] == -1).all() and (labels[~gt["outlier"]] >= 0).all()
+        assert 0.0005 < gt["outlier"].mean() < 0.002
+        for label, (verts, faces) in _surfaces(out, k).items():
+            mask = labels == label
+            assert mask.sum() > 1000, f"label {label} nearly invisible"
+            index = MeshIndex(verts, faces)
+            tri = torch.as_tensor(verts.astype(np.float64))[torch.as_tensor(faces)]
+            from clothcap_torch.geometry.closest import closest_point_on_triangles
+
+            for pts, limit in ((gt["clean_points"][mask].astype(np.float64), 1e-5),
+                               (points[mask], None)):
+                ids = index.nearest_faces(pts)
+                closest, _ = closest_point_on_triangles(torch.as_tensor(pts), tri[ids])
+                dist = np.linalg.norm(closest.numpy() - pts, axis=1)
+                if limit is not None:
+                    assert np.quantile(dist, 0.999) < limit
+                else:  # depth noise sigma = 2 mm along the view ray
+                    assert np.quantile(dist, 0.999) < 4.5 * SIGMA
+                    assert 0.3 * SIGMA < np.median(dist) < 1.0 * SIGMA
+
+
+def test_labelled_points_are_visible_from_a_camera(synthetic):
+    """An independent check of the scanner's visibility: a line of sight (exact ray casting
+    against every surface) from some camera to each labelled point."""
+    import fcpw
+
+    out, _ = synthetic
+    gt = _frame(out, 0)
+    verts, faces, offset = [], [], 0
+    for v, f in _surfaces(out, 0).values():
+        verts.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    scene = fcpw.scene_3D()
+    scene.set_object_count(1)
+    scene.set_object_vertices(np.asfortranarray(np.concatenate(verts), dtype=np.float32), 0)
+    scene.set_object_triangles(np.asfortranarray(np.concatenate(faces), dtype=np.int32), 0)
+    scene.build(fcpw.aggregate_type.bvh_surface_area, True)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(np.flatnonzero(~gt["outlier"]), size=2000, replace=False)
+    pts = gt["clean_points"][pick].astype(np.float64)
+    seen = np.zeros(len(pts), bool)
+    for cam in gt["cameras"]:
+        direction = cam - pts
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        # fcpw 1.2's numpy overload of has_line_of_sight answers 0 for every segment; the
+        # list overload is correct
+        start, end, result = fcpw.float_3D_list(), fcpw.float_3D_list(), fcpw.uint32_list()
+        for p in (pts + 0.004 * direction).astype(np.float32):
+            start.append(p)
+        for _ in range(len(pts)):
+            end.append(cam.astype(np.float32))
+        scene.has_line_of_sight(start, end, result)
+        seen |= np.array(list(result), dtype=bool)
+    print(f"labelled points with a line of sight: {seen.mean():.4f}")
+    assert seen.mean() > 0.97, f"only {seen.mean():.3f} of the labelled points are visible"
+
+
+def test_first_frame_is_the_open_model_a_pose(synthetic):
+    out, _ = synthetic
+    gt = _frame(out, 0)
+    mean = load_body_model("open").pose_prior().mean.reshape(24, 3)
+    pose = gt["pose"].reshape(24, 3)
+    assert np.abs(pose[1:] - mean[1:]).max() < 1e-6
+    yaw = json.loads((out / "ground_truth" / "gt.json").read_text())["facing_yaw_rad"]
+    from scipy.spatial.transform import Rotation
+
+    expected = Rotation.from_rotvec([0, yaw, 0]).as_rotvec()
+    assert np.abs((Rotation.from_rotvec(pose[0]).inv()
+                   * Rotation.from_rotvec(expected)).magnitude()) < 1e-6
+
+
+def test_body_detail_is_outside_the_shape_space_and_garments_keep_topology(synthetic):
+    out, _ = synthetic
+    subj = _subject(out)
+    model = load_body_model("open", dtype=torch.float64)
+    dirs = model.data.shapedirs.reshape(-1, model.num_betas)
+    detail = subj["detail"].reshape(-1).astype(np.float64)
+    rms = np.sqrt((subj["detail"] ** 2).sum(1).mean())
+    assert 0.001 < rms < 0.02
+    coef = np.linalg.lstsq(dirs, detail, rcond=None)[0]
+    assert np.linalg.norm(dirs @ coef) < 1e-3 * np.linalg.norm(detail)
+    f0, f1 = _frame(out, 0), _frame(out, 1)
+    for name, rings in (("tshirt", ("neck", "waist", "sleeve_l", "sleeve_r")),
+                        ("longpants", ("waist", "ankle_l", "ankle_r"))):
+        assert f0[f"garment_{name}"].shape == f1[f"garment_{name}"].shape
+        for ring in rings:
+            assert len(subj[f"garment_{name}_ring_{ring}"]) >= 8
+
+
+def test_seeds_differ_and_reruns_resume(synthetic, tmp_path):
+    out, _ = synthetic
+    other = tmp_path / "other"
+    synthesize(other, SynthConfig(frames=1, points=5000, seed=4))
+    a, b = _subject(out), _subject(other)
+    assert np.abs(a["betas"] - b["betas"]).max() > 0.1
+    ga = json.loads((out / "ground_truth" / "gt.json").read_text())["garments"]
+    gb = json.loads((other / "ground_truth" / "gt.json").read_text())["garments"]
+    assert ga[1]["hem_ease_m"] != gb[1]["hem_ease_m"]
+    again = synthesize(other, SynthConfig(frames=1, points=5000, seed=4))
+    assert again["written"] == []
