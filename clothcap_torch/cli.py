@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--up-axis", default=None, choices=["+x", "-x", "+y", "-y", "+z", "-z"])
     imp.add_argument("--fps", type=float, default=60.0)
     imp.add_argument("--layout", default="auto", choices=["auto", "generic", "BUFF",
-                                                          "4D-DRESS"])
+                                                          "4D-DRESS", "X-Humans"])
     imp.set_defaults(func=_cmd_import)
 
     val = sub.add_parser("validate", help="check a scan folder and its files")

@@ -4,11 +4,15 @@
 Each row is the median over repeats of one operation; every ratio is against a baseline measured
 in the same run (absolute times on shared machines are noisy).
 
-Rows so far (the body model):
+Rows so far:
   * forward (betas, pose, transl -> vertices) of the open model, B = 1 and B = 16, float32,
     with denormal flushing (the default) and without it (the baseline the flag fixes);
   * forward + backward (gradients w.r.t. all parameters, as in an LBFGS step);
-  * unposing (Eq. 8) of a posed free-form mesh.
+  * unposing (Eq. 8) of a posed free-form mesh;
+  * reading a sequence of 150k-point binary PLY scans through the frame loader, without and
+    with worker prefetch, alone and next to ~0.1 s of CPU work per frame (the optimiser's
+    place); ratios against the single-process loader in the same run;
+  * the synthetic generator, seconds per 150k-point frame.
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -80,14 +84,83 @@ def body_model_rows(repeats: int) -> list[dict]:
     return rows
 
 
+def _cpu_work(seconds: float) -> None:
+    """Busy torch arithmetic for about ``seconds`` (the stand-in for a frame's optimisation)."""
+    a = torch.randn(256, 256)
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        a = torch.tanh(a @ a.T * 1e-3)
+
+
+def loader_rows(frames: int, points: int) -> list[dict]:
+    import tempfile
+
+    import numpy as np
+
+    from clothcap_torch.io.dataset import ScanSequence, frame_loader
+    from clothcap_torch.io.scans import Scan, write_scan_ply
+    from clothcap_torch.io.sequence import import_folder
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        rng = np.random.default_rng(0)
+        for k in range(frames):
+            pts = rng.normal(size=(points, 3)) * [150, 400, 100]
+            pts[:, 1] = rng.uniform(0, 1750, points)
+            write_scan_ply(folder / f"frame_{k:06d}.ply",
+                           Scan(points=pts.astype(np.float32),
+                                colors=rng.integers(0, 256, (points, 3)).astype(np.uint8)))
+        import_folder(folder, units="mm")
+        dataset = ScanSequence(folder)
+
+        def run(workers: int, work: float) -> float:
+            start = time.perf_counter()
+            for _ in frame_loader(dataset, workers=workers, prefetch=2):
+                if work:
+                    _cpu_work(work)
+            return time.perf_counter() - start
+
+        for work in (0.0, 0.1):
+            base = run(0, work)
+            label = "read only" if not work else "read + 0.1 s work/frame"
+            rows.append({"case": f"loader {label}, workers=0 ({frames} x {points} pts)",
+                         "seconds": base / frames, "baseline": "-", "ratio": 1.0,
+                         "frames_per_s": frames / base})
+            for workers in (1, 2):
+                t = run(workers, work)
+                rows.append({"case": f"loader {label}, workers={workers}",
+                             "seconds": t / frames, "baseline": "workers=0, same work",
+                             "ratio": t / base, "frames_per_s": frames / t})
+    return rows
+
+
+def synth_rows(points: int) -> list[dict]:
+    import tempfile
+
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        synthesize(Path(tmp) / "seq", SynthConfig(frames=3, points=points))
+        t = (time.perf_counter() - start) / 3
+    return [{"case": f"synth frame ({points} pts, incl. subject set-up / 3)", "seconds": t,
+             "baseline": "-", "ratio": 1.0}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=Path("benchmark_results.json"))
+    parser.add_argument("--loader-frames", type=int, default=16)
+    parser.add_argument("--points", type=int, default=150_000)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = body_model_rows(args.repeats)
+    rows += loader_rows(args.loader_frames, args.points)
+    rows += synth_rows(args.points)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:

@@ -95,3 +95,27 @@ def test_console_script_runs_in_a_subprocess():
     result = subprocess.run([sys.executable, "-m", "clothcap_torch.cli", "body", "info"],
                             capture_output=True, text=True, check=True)
     assert json.loads(result.stdout)["model"] == "open"
+
+
+def test_run_manifest_example_and_array_contracts(tmp_path):
+    from pathlib import Path
+
+    from clothcap_torch.io.schema import check_arrays
+
+    root = Path(__file__).resolve().parents[1]
+    example = json.loads((root / "data_schema" / "example-run.json").read_text())
+    validate(example, "run", "data_schema/example-run.json")
+    broken = {**example, "coordinate_frame": {"units": "mm", "up_axis": "+y"}}
+    with pytest.raises(SchemaError, match="coordinate_frame"):
+        validate(broken, "run")
+    contract = example["artifacts"]["scan_labels"]["arrays"]
+    good = tmp_path / "good.npz"
+    np.savez(good, scan_labels=np.zeros(10, np.int16), vertex_labels=np.zeros(7, np.int16))
+    assert check_arrays(str(good), contract) == {"N": 10, "V": 7}
+    with pytest.raises(SchemaError, match="V = 7, elsewhere 13348"):
+        check_arrays(str(good), contract, {"V": 13348})
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, scan_labels=np.zeros(10, np.float32))
+    with pytest.raises(SchemaError) as err:
+        check_arrays(str(bad), contract)
+    assert "missing array 'vertex_labels'" in str(err.value) and "float32" in str(err.value)

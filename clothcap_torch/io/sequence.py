@@ -161,6 +161,8 @@ def _scan_files(folder: Path) -> list[Path]:
 def detect_layout(folder: Path) -> str:
     if (folder / "Meshes_pkl").is_dir():
         return "4D-DRESS"
+    if (folder / "meshes_pkl").is_dir():
+        return "X-Humans"
     if list(folder.glob("*.[0-9][0-9][0-9][0-9][0-9][0-9].ply")):
         return "BUFF"
     return "generic"
@@ -172,9 +174,10 @@ def import_folder(folder: str | os.PathLike, units: str | None = None, fps: floa
     """Build (and by default write into ``folder``) a ``sequence.json`` for a folder of frames.
 
     Layouts: ``generic`` (scans in the folder or its ``scans/``; ``labels/<stem>.npy`` picked up
-    when present), ``BUFF`` (``<name>.<%06d>.ply``, mm, +Y up) and ``4D-DRESS`` (a take folder:
+    when present), ``BUFF`` (``<name>.<%06d>.ply``, mm, +Y up), ``4D-DRESS`` (a take folder:
     ``Meshes_pkl/mesh-f*.pkl``, ``Semantic/labels/label-f*.pkl``, ``basic_info.pkl``
-    rotation, m, +Y up). Units not given are guessed from the first frame's height.
+    rotation, m, +Y up) and ``X-Humans`` (``meshes_pkl/mesh-f*.pkl``, m). Units not given are
+    guessed from the first frame's height.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -183,7 +186,7 @@ def import_folder(folder: str | os.PathLike, units: str | None = None, fps: floa
     manifest: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "name": folder.name,
                                 "fps": fps, "source": {"dataset": layout}}
     frames: list[dict[str, Any]] = []
-    if layout == "4D-DRESS":
+    if layout in ("4D-DRESS", "X-Humans"):
         units, up_axis = units or "m", up_axis or "+y"
         info = folder / "basic_info.pkl"
         if info.is_file():
@@ -193,11 +196,15 @@ def import_folder(folder: str | os.PathLike, units: str | None = None, fps: floa
                 matrix = np.eye(4)
                 matrix[:3, :3] = np.asarray(rotation)
                 manifest["to_canonical"] = matrix.tolist()
-        manifest["label_set"] = {"names": ["skin", "hair", "shoe", "upper", "lower", "outer"]}
-        for path in _scan_files(folder / "Meshes_pkl"):
+        if layout == "4D-DRESS":
+            manifest["label_set"] = {"names": ["skin", "hair", "shoe", "upper", "lower",
+                                               "outer"]}
+        meshes = folder / ("Meshes_pkl" if layout == "4D-DRESS" else "meshes_pkl")
+        fmt = "pkl-4ddress" if layout == "4D-DRESS" else "pkl-xhumans"
+        for path in _scan_files(meshes):
             entry: dict[str, Any] = {"frame_id": frame_id_from_name(path.name),
                                      "scan": {"path": str(path.relative_to(folder)),
-                                              "format": "pkl-4ddress"}}
+                                              "format": fmt}}
             label = folder / "Semantic" / "labels" / path.name.replace("mesh-f", "label-f")
             if label.is_file():
                 entry["labels"] = str(label.relative_to(folder))
