@@ -88,10 +88,18 @@ def test_validate_reports_each_problem_with_a_fix(generic_folder):
     scans = generic_folder / "scans"
     (scans / "000004.ply").unlink()                                       # missing frame
     write_scan_ply(scans / "000007.ply", Scan(points=np.full((5, 3), np.nan, np.float32)))
+    write_scan_ply(scans / "000003.ply", Scan(points=np.zeros((0, 3), np.float32)))
     problems = validate_sequence(generic_folder)
     text = "\n".join(map(str, problems))
-    assert len(problems) == 2, text
-    assert "does not exist" in text and "NaN" in text and "fix:" in text
+    assert len(problems) == 3, text
+    assert "does not exist" in text and "NaN" in text and "empty" in text and "fix:" in text
+    # the loader refuses the same frames with the same typed errors
+    from clothcap_torch.io.scans import ScanError
+
+    seq = load_sequence(generic_folder)
+    for index, message in ((0, "empty"), (1, "does not exist"), (2, "NaN")):
+        with pytest.raises(ScanError, match=message):
+            seq.read_frame(index)
 
 
 def test_validate_truncated_and_wrong_units(generic_folder):
@@ -115,6 +123,10 @@ def test_validate_schema_invalid_manifest_and_cli_exit_codes(generic_folder, cap
     (generic_folder / "sequence.json").write_text(json.dumps(manifest))
     problems = validate_sequence(generic_folder)
     assert len(problems) == 1 and "fps" in str(problems[0]) and "inches" in str(problems[0])
+    from clothcap_torch.io.schema import SchemaError
+
+    with pytest.raises(SchemaError, match="inches"):
+        load_sequence(generic_folder)
     assert main(["validate", str(generic_folder)]) == 1
     assert "problem" in capsys.readouterr().err
 
