@@ -7,6 +7,8 @@ Commands:
   clothcap import DIR [--units ...]        write sequence.json for a folder of scans
   clothcap validate DIR                    list every problem of a scan folder (exit 0 if clean)
   clothcap preview DIR --frame K --out PNG render a frame, front and side
+  clothcap align SCAN_DIR --out OUT        single-mesh alignment and tracking (paper 5.1)
+  clothcap evaluate OUT --truth GT_DIR     metrics of an alignment against synthetic truth
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -146,6 +148,34 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_align(args: argparse.Namespace) -> int:
+    from .body import load_body_model
+    from .stages.sequence import align_sequence
+
+    config = _config(args)
+    device = config.runtime.apply()
+    model = load_body_model(config.body.model, num_betas=config.body.num_betas,
+                            dtype=config.runtime.torch_dtype, device=device)
+    result = align_sequence(args.scan_dir, args.out, model, config, force=args.force,
+                            workers=args.workers, fail_fast=args.fail_fast)
+    print(json.dumps(result))
+    return 0 if not result["failed"] else 3
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .body import load_body_model
+    from .eval.alignment import evaluate_alignment
+    from .io.writer import write_json
+
+    config = _config(args)
+    config.runtime.apply()
+    model = load_body_model(config.body.model, num_betas=config.body.num_betas)
+    metrics = evaluate_alignment(args.out, args.truth, model)
+    write_json(Path(args.out) / "metrics.json", metrics)
+    print(json.dumps(metrics["summary"], indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clothcap", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -199,6 +229,22 @@ def build_parser() -> argparse.ArgumentParser:
     prev.add_argument("--color", choices=["scan", "labels"], default="scan")
     prev.add_argument("--size", type=int, default=512)
     prev.set_defaults(func=_cmd_preview)
+
+    align = sub.add_parser("align", help="single-mesh alignment of a scan sequence")
+    align.add_argument("scan_dir", type=Path)
+    align.add_argument("--out", type=Path, required=True)
+    align.add_argument("--force", action="store_true", help="start over, ignoring outputs")
+    align.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
+    align.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _common(align)
+    align.set_defaults(func=_cmd_align)
+
+    ev = sub.add_parser("evaluate", help="metrics of an alignment against ground truth")
+    ev.add_argument("out", type=Path, help="the output folder of clothcap align")
+    ev.add_argument("--truth", type=Path, required=True,
+                    help="synthetic sequence folder (or its ground_truth/)")
+    _common(ev)
+    ev.set_defaults(func=_cmd_evaluate)
     return parser
 
 

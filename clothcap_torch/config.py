@@ -91,6 +91,43 @@ class SynthConfig:
 
 
 @dataclass(frozen=True)
+class AlignConfig:
+    """Single-mesh alignment (paper 5.1). Distances in metres; energies are means over points
+    or edges, so weights do not depend on the point count (see energies/terms.py)."""
+
+    max_points: int = 30_000          # scan points used by the optimiser (random subset)
+    min_points: int = 1_000           # fewer points in the first frame is an error
+    correspondence_radius: float = 0.08  # BVH search radius; points farther are ignored
+    # stage 1 (A-pose frame)
+    yaw_candidates: int = 4           # facings tried by the global alignment
+    init_sigmas: tuple = (0.1, 0.1, 0.05, 0.05)  # rounds per facing candidate (no shape)
+    model_sigmas: tuple = (0.05, 0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.005, 0.005)
+    model_iterations: int = 8         # LBFGS iterations per round (one correspondence update)
+    w_pose_prior: float = 0.002
+    w_shape_prior: float = 0.0005
+    free_sigmas: tuple = (0.01, 0.005, 0.005, 0.005, 0.003, 0.003)  # free-form rounds
+    free_couplings: tuple = (3.0, 1.0, 1.0, 0.3, 0.3, 0.3)  # w_c per round: A leaves the body
+    free_iterations: int = 25
+    coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head
+    # stage 2 (tracking)
+    track_sigmas: tuple = (0.03, 0.01, 0.005)
+    track_pose_iterations: int = 20
+    track_free_iterations: int = 20
+    track_coupling: float = 0.3
+    # sanity
+    max_mean_residual: float = 0.02   # a fit whose mean scan-to-mesh distance exceeds this fails
+
+    def validate(self) -> None:
+        if len(self.free_sigmas) != len(self.free_couplings):
+            raise ConfigError("align.free_sigmas / align.free_couplings",
+                              expected="lists of the same length",
+                              got=f"{len(self.free_sigmas)} and {len(self.free_couplings)}")
+        if self.max_points < 100 or self.yaw_candidates < 1:
+            raise ConfigError("align", expected="max_points >= 100, yaw_candidates >= 1",
+                              got=f"{self.max_points}, {self.yaw_candidates}")
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every landed stage."""
 
@@ -109,6 +146,7 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
     synth: SynthConfig = field(default_factory=SynthConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -173,6 +211,8 @@ def _build(values: dict[str, Any]) -> Config:
             if isinstance(default, float) and isinstance(value, int) and not isinstance(
                     value, bool):
                 values[section.name][f.name] = value = float(value)
+            if isinstance(default, tuple) and isinstance(value, list):
+                values[section.name][f.name] = value = tuple(float(x) for x in value)
             wrong_type = (value is not None and default is not None
                           and not isinstance(value, type(default)))
             if wrong_type or isinstance(value, bool) != isinstance(default, bool):

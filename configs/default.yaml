@@ -18,6 +18,28 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   noise_sigma: 0.002   # depth noise along the view ray, metres
   outlier_fraction: 0.001
   skin_like_garment: null  # name of a garment coloured like the skin (hard segmentation)
+align:                 # single-mesh alignment (paper 5.1); metres; energies are means
+  max_points: 30000    # scan points the optimiser uses (random subset; all are evaluated)
+  min_points: 1000     # a first frame with fewer points is an error
+  correspondence_radius: 0.08  # BVH search radius (m); farther points are ignored
+  yaw_candidates: 4    # facings tried by the global alignment
+  init_sigmas: [0.1, 0.1, 0.05, 0.05]  # model-only rounds per facing candidate (no shape)
+  model_sigmas: [0.05, 0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.005, 0.005]  # Geman-McClure
+                       # bandwidth (m) per model-only round; each round updates correspondences
+  model_iterations: 8  # LBFGS iterations per round
+  w_pose_prior: 0.002
+  w_shape_prior: 0.0005
+  free_sigmas: [0.01, 0.005, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
+                                      # body to explain the cloth
+  free_couplings: [3.0, 1.0, 1.0, 0.3, 0.3, 0.3]  # coupling weight per round (E_c is a
+                                      # dimensionless squared edge strain)
+  free_iterations: 25
+  coupling_extremity_weight: 10.0     # coupling on hands, feet and head (paper 5.1)
+  track_sigmas: [0.03, 0.01, 0.005]   # stage 2 per frame: pose rounds
+  track_pose_iterations: 20
+  track_free_iterations: 20
+  track_coupling: 0.3
+  max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10
   points: 150000

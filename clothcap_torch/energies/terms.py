@@ -1,0 +1,65 @@
+"""The energy terms of single-mesh alignment (paper section 5.1, Eq. 3-10).
+
+Each term is a pure function of tensors; weights are applied by the stage. Units: metres.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def geman_mcclure(sq_dist: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Geman-McClure robustifier rho(x) = x^2 / (x^2 + sigma^2) (paper Eq. 4), in [0, 1).
+
+    Args:
+        sq_dist: squared distances x^2 (any shape), m^2.
+        sigma: bandwidth in metres: residuals much larger than sigma cost ~1.
+    """
+    return sq_dist / (sq_dist + sigma * sigma)
+
+
+def point_to_surface(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
+                     face_ids: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """Squared distances ``|s - A(f, b)|^2`` from scan points to their corresponding surface
+    points (barycentric points on A, fixed between correspondence updates).
+
+    Args:
+        points: (N, 3) scan points; vertices: (V, 3) mesh A; faces: (F, 3);
+        face_ids: (N,) face of each point's correspondence; bary: (N, 3).
+    Returns:
+        (N,) squared distances, differentiable in ``vertices``.
+    """
+    tri = vertices[faces[face_ids]]
+    surface = (bary[..., None] * tri).sum(1)
+    return ((points - surface) ** 2).sum(-1)
+
+
+def data_term(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
+              face_ids: torch.Tensor, bary: torch.Tensor, sigma: float,
+              weights: torch.Tensor | None = None) -> torch.Tensor:
+    """E_g (Eq. 4): mean robust point-to-surface cost over the scan points.
+
+    The mean (not the paper's sum) keeps weights independent of the scan's point count.
+    ``weights`` (N,) can switch points off (outliers with no correspondence).
+    """
+    rho = geman_mcclure(point_to_surface(points, vertices, faces, face_ids, bary), sigma)
+    if weights is None:
+        return rho.mean()
+    return (weights * rho).sum() / weights.sum().clamp(min=1.0)
+
+
+def edge_coupling(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
+                  edge_weights: torch.Tensor, edge_scale: float = 1.0) -> torch.Tensor:
+    """E_c (Eq. 5): edge differences between the free-form mesh A and the model M,
+    ``sum_e w_e |(A_i - A_j) - (M_i - M_j)|^2 / (sum_e w_e * edge_scale)``.
+
+    With ``edge_scale`` the mean squared edge length (m^2) the term is a dimensionless squared
+    strain, so its weight does not depend on the mesh resolution.
+
+    Args:
+        free, model: (V, 3); edges: (E, 2); edge_weights: (E,).
+    """
+    d_free = free[edges[:, 0]] - free[edges[:, 1]]
+    d_model = model[edges[:, 0]] - model[edges[:, 1]]
+    weighted = (edge_weights * ((d_free - d_model) ** 2).sum(-1)).sum()
+    return weighted / (edge_weights.sum() * edge_scale)

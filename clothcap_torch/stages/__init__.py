@@ -1,0 +1,1 @@
+"""The stages of ClothCap, each reading like its section of the paper."""

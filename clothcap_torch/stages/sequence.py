@@ -1,0 +1,230 @@
+"""The single-mesh alignment driver: a whole sequence, resumable (``clothcap align``).
+
+Frames come through the prefetching loader in order. The first frame (the A-pose) runs stage 1
+and fixes the cloth template; every later frame is tracked from the previous good one. Per
+frame it writes (``data_schema/run.schema.json``, artifacts listed in ``run.json``)::
+
+    OUT/alignment/template.npz, template.ply          the cloth template A_bar (rest pose)
+    OUT/alignment/frames/frame_<id:06d>.ply          the aligned mesh A_k
+    OUT/alignment/frames/frame_<id:06d>.npz          betas, pose, transl, vertices, statistics
+    OUT/alignment/frames/frame_<id:06d>_energies.json  per-round energies
+    OUT/body/frames/frame_<id:06d>.ply               the posed body M(beta, theta_k)
+    OUT/run.json                                     manifest with per-frame status and metrics
+
+Every file is written atomically and ``run.json`` after each frame, so a killed run resumes at
+the first unfinished frame. A frame whose scan cannot be read, or whose fit is implausible (mean
+scan-to-mesh distance above ``align.max_mean_residual``), is recorded as failed with the reason;
+tracking continues from the last good frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .. import __version__
+from ..body import BodyModel
+from ..config import Config
+from ..errors import ClothCapError
+from ..io.dataset import ScanSequence, frame_loader
+from ..io.schema import validate
+from ..io.sequence import load_sequence
+from ..io.writer import write_json, write_npz, write_ply
+from .single_mesh import AlignmentError, FitState, SingleMeshAligner, fit_summary
+
+FRAME = "frame_{frame:06d}"
+ARTIFACTS: dict[str, dict[str, Any]] = {
+    "template": {"path": "alignment/template.npz", "format": "npz",
+                 "description": "cloth template A_bar in the rest pose (Eq. 8)",
+                 "arrays": {"vertices": {"dtype": "float32", "shape": ["V", 3]},
+                            "faces": {"dtype": "int32", "shape": ["F", 3]},
+                            "betas": {"dtype": "float32", "shape": ["S"]},
+                            "frame_id": {"dtype": "int64", "shape": []}}},
+    "aligned_mesh": {"path": f"alignment/frames/{FRAME}.ply", "format": "ply",
+                     "description": "the free-form mesh A_k"},
+    "alignment": {"path": f"alignment/frames/{FRAME}.npz", "format": "npz",
+                  "description": "body parameters, A_k and fit statistics (mm)",
+                  "arrays": {"betas": {"dtype": "float32", "shape": ["S"]},
+                             "pose": {"dtype": "float32", "shape": ["P"]},
+                             "transl": {"dtype": "float32", "shape": [3]},
+                             "vertices": {"dtype": "float32", "shape": ["V", 3]},
+                             "scan_to_mesh_mean_mm": {"dtype": "float64", "shape": []},
+                             "scan_to_mesh_p95_mm": {"dtype": "float64", "shape": []},
+                             "flipped_faces": {"dtype": "int64", "shape": []}}},
+    "energies": {"path": f"alignment/frames/{FRAME}_energies.json", "format": "json",
+                 "description": "per-round energies of the fit"},
+    "body_mesh": {"path": f"body/frames/{FRAME}.ply", "format": "ply",
+                  "description": "the posed body model M(beta, theta_k)"},
+}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _path(out: Path, artifact: str, frame_id: int | None = None) -> Path:
+    pattern = ARTIFACTS[artifact]["path"]
+    return out / (pattern.format(frame=frame_id) if frame_id is not None else pattern)
+
+
+class RunManifest:
+    """``run.json``: created or resumed, updated atomically after every frame."""
+
+    def __init__(self, out: Path, manifest_path: Path, frame_ids: list[int], fps: float,
+                 label_names: tuple[str, ...] | None, model: BodyModel, config: Config,
+                 force: bool) -> None:
+        self.path = out / "run.json"
+        sha = _sha256(manifest_path)
+        existing = json.loads(self.path.read_text()) if self.path.is_file() else None
+        if existing is not None and not force and existing["input"]["sha256"] != sha:
+            raise ClothCapError(f"{self.path} belongs to another input sequence",
+                                expected=f"input sha256 {sha[:12]}...",
+                                got=f"{existing['input']['sha256'][:12]}...",
+                                fix="choose another --out, or pass --force to start over")
+        status = {f["frame_id"]: f for f in existing["frames"]} if existing and not force else {}
+        self.doc: dict[str, Any] = {
+            "schema_version": "1.0",
+            "software": {"name": "clothcap_torch", "version": __version__},
+            "input": {"manifest": str(manifest_path), "sha256": sha},
+            "config": config.to_dict(),
+            "coordinate_frame": {"units": "m", "up_axis": "+y"},
+            "fps": fps,
+            "body_model": {"name": model.name, "fingerprint": model.data.fingerprint(),
+                           "num_betas": model.num_betas, "joints": model.num_joints},
+            "stages": ["align"],
+            "frames": [status.get(i, {"frame_id": i, "status": "pending"}) for i in frame_ids],
+            "artifacts": ARTIFACTS,
+        }
+        if label_names:
+            self.doc["label_set"] = {"names": list(label_names)}
+        self.index = {f["frame_id"]: k for k, f in enumerate(self.doc["frames"])}
+
+    def frame(self, frame_id: int) -> dict[str, Any]:
+        return self.doc["frames"][self.index[frame_id]]
+
+    def set(self, frame_id: int, **entry: Any) -> None:
+        self.doc["frames"][self.index[frame_id]] = {"frame_id": frame_id, **entry}
+        self.write()
+
+    def write(self) -> None:
+        validate(self.doc, "run", str(self.path))
+        write_json(self.path, self.doc)
+
+
+def _frame_done(out: Path, frame_id: int) -> bool:
+    return all(_path(out, a, frame_id).is_file() for a in ("aligned_mesh", "alignment",
+                                                           "body_mesh", "energies"))
+
+
+def _write_frame(out: Path, frame_id: int, model: BodyModel, aligner: SingleMeshAligner,
+                 state: FitState, stats: dict[str, Any]) -> None:
+    faces = model.data.faces
+    free = state.free[0].detach().cpu().numpy()
+    with torch.no_grad():
+        body = model(state.betas, state.pose, state.transl).vertices[0].cpu().numpy()
+    write_ply(_path(out, "aligned_mesh", frame_id), free, faces)
+    write_ply(_path(out, "body_mesh", frame_id), body, faces)
+    write_json(_path(out, "energies", frame_id),
+               [asdict(r) for r in state.history])
+    # the npz last: its presence marks the frame finished
+    write_npz(_path(out, "alignment", frame_id),
+              betas=state.betas[0].detach().cpu().numpy().astype(np.float32),
+              pose=state.pose[0].detach().cpu().numpy().astype(np.float32),
+              transl=state.transl[0].detach().cpu().numpy().astype(np.float32),
+              vertices=free.astype(np.float32),
+              scan_to_mesh_mean_mm=np.float64(stats["scan_to_mesh_mean_mm"]),
+              scan_to_mesh_p95_mm=np.float64(stats["scan_to_mesh_p95_mm"]),
+              flipped_faces=np.int64(stats["flipped_faces"]))
+
+
+def _load_state(out: Path, frame_id: int, model: BodyModel) -> FitState:
+    ref = model.v_template
+    with np.load(_path(out, "alignment", frame_id)) as data:
+        t = lambda k: torch.as_tensor(data[k], dtype=ref.dtype, device=ref.device)[None]  # noqa
+        return FitState(t("betas"), t("pose"), t("transl"), free=t("vertices"))
+
+
+def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, config: Config,
+                   force: bool = False, workers: int = 1, fail_fast: bool = False
+                   ) -> dict[str, Any]:
+    """Run single-mesh alignment over a sequence folder (see the module docstring)."""
+    out = Path(out)
+    seq = load_sequence(scan_dir)
+    ids = [f.frame_id for f in seq.frames]
+    run = RunManifest(out, seq.manifest, ids, seq.fps, seq.label_names, model, config, force)
+    aligner = SingleMeshAligner(model, config.align)
+    device = model.v_template.device
+    start_index = 0
+    previous: FitState | None = None
+    template = _path(out, "template")
+    if not force and template.is_file():
+        with np.load(template) as data:
+            aligner.template = torch.as_tensor(data["vertices"], dtype=model.v_template.dtype,
+                                               device=device)[None]
+            aligner.betas = torch.as_tensor(data["betas"], dtype=model.v_template.dtype,
+                                            device=device)[None]
+        done = [i for i in ids if run.frame(i)["status"] == "done" and _frame_done(out, i)]
+        for i in ids:  # resume after the last frame that finished in order
+            if run.frame(i)["status"] not in ("done", "failed") or (
+                    run.frame(i)["status"] == "done" and i not in done):
+                break
+            start_index += 1
+        good = [i for i in ids[:start_index] if i in done]
+        if good:
+            previous = _load_state(out, good[-1], model)
+    run.write()
+    dataset = ScanSequence(seq)
+    results = {"done": [], "failed": [], "skipped": ids[:start_index]}
+    bar = tqdm(total=len(ids), initial=start_index, desc="align", unit="frame")
+    loader = frame_loader(dataset, workers=workers, start=start_index) if start_index < len(
+        ids) else []
+    for item in loader:
+        frame_id = item["frame_id"]
+        began = time.perf_counter()
+        try:
+            points = item["points"].to(device=device, dtype=model.v_template.dtype)
+            if aligner.template is None:
+                state = aligner.fit_first_frame(points)
+                write_npz(template, vertices=aligner.template[0].cpu().numpy().astype(
+                    np.float32), faces=model.data.faces.astype(np.int32),
+                    betas=aligner.betas[0].cpu().numpy().astype(np.float32),
+                    frame_id=np.int64(frame_id))
+                write_ply(out / "alignment" / "template.ply",
+                          aligner.template[0].cpu().numpy(), model.data.faces)
+                reference = aligner.cloth(state)
+            else:
+                state = aligner.track_frame(points, previous, seed=frame_id)
+                reference = aligner.cloth(state)
+            stats = fit_summary(state, points, aligner.topology, reference.detach())
+            if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
+                raise AlignmentError(
+                    f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
+                    f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
+                    got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
+                    "frame is an A-pose of one person and that units and up axis are right")
+            _write_frame(out, frame_id, model, aligner, state, stats)
+            metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
+                                                    "scan_to_mesh_median_mm",
+                                                    "scan_to_mesh_p95_mm", "flipped_faces")}
+            run.set(frame_id, status="done", stage="align",
+                    seconds=round(time.perf_counter() - began, 3), metrics=metrics)
+            previous = state
+            results["done"].append(frame_id)
+            bar.set_postfix(mean_mm=f"{metrics['scan_to_mesh_mean_mm']:.2f}")
+        except ClothCapError as exc:
+            run.set(frame_id, status="failed", stage="align", error=str(exc))
+            results["failed"].append(frame_id)
+            if fail_fast or aligner.template is None:
+                bar.close()
+                raise
+        bar.update(1)
+    bar.close()
+    return results

@@ -1,0 +1,65 @@
+"""Energy terms of single-mesh alignment against slow references, and their gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from clothcap_torch.energies.terms import (data_term, edge_coupling, geman_mcclure,
+                                           point_to_surface)
+
+
+def _mesh(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    verts = torch.randn(12, 3, generator=g, dtype=torch.float64)
+    faces = torch.randint(0, 12, (20, 3), generator=g)
+    points = torch.randn(30, 3, generator=g, dtype=torch.float64)
+    face_ids = torch.randint(0, 20, (30,), generator=g)
+    bary = torch.rand(30, 3, generator=g, dtype=torch.float64)
+    return verts, faces, points, face_ids, bary / bary.sum(1, keepdim=True)
+
+
+def test_geman_mcclure_values():
+    x = torch.tensor([0.0, 0.01, 0.1], dtype=torch.float64)
+    assert torch.allclose(geman_mcclure(x ** 2, 0.01), torch.tensor([0.0, 0.5, 100 / 101],
+                                                                  dtype=torch.float64))
+
+
+def test_data_term_matches_a_loop():
+    verts, faces, points, face_ids, bary = _mesh()
+    ref = 0.0
+    for p, f, b in zip(points, face_ids, bary):
+        q = sum(b[k] * verts[faces[f, k]] for k in range(3))
+        d2 = float(((p - q) ** 2).sum())
+        ref += d2 / (d2 + 0.3 ** 2)
+    ours = data_term(points, verts, faces, face_ids, bary, 0.3)
+    assert abs(float(ours) - ref / len(points)) < 1e-12
+    w = torch.zeros(30, dtype=torch.float64)
+    w[:10] = 1
+    sub = data_term(points[:10], verts, faces, face_ids[:10], bary[:10], 0.3)
+    assert torch.allclose(data_term(points, verts, faces, face_ids, bary, 0.3, w), sub)
+
+
+def test_edge_coupling_matches_a_loop():
+    g = torch.Generator().manual_seed(1)
+    free, model = torch.randn(2, 10, 3, generator=g, dtype=torch.float64)
+    edges = torch.tensor([[0, 1], [1, 2], [2, 3], [5, 9], [4, 8]])
+    w = torch.tensor([1.0, 2.0, 1.0, 10.0, 0.5], dtype=torch.float64)
+    ref = sum(float(w[e]) * float((((free[i] - free[j]) - (model[i] - model[j])) ** 2).sum())
+              for e, (i, j) in enumerate(edges.tolist())) / float(w.sum()) / 0.25
+    assert abs(float(edge_coupling(free, model, edges, w, 0.25)) - ref) < 1e-12
+    assert float(edge_coupling(model + 0.3, model, edges, w)) < 1e-20  # translation is free
+
+
+def test_gradients_in_float64():
+    verts, faces, points, face_ids, bary = _mesh(2)
+    verts.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda v: data_term(points, v, faces, face_ids, bary, 0.5), (verts,))
+    assert torch.autograd.gradcheck(
+        lambda v: point_to_surface(points, v, faces, face_ids, bary), (verts,))
+    edges = torch.tensor([[0, 1], [1, 2], [3, 7]])
+    model = torch.randn(12, 3, dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda v: edge_coupling(v, model, edges, torch.ones(3, dtype=torch.float64), 0.1),
+        (verts,))
