@@ -165,25 +165,25 @@ class SingleMeshAligner:
         pick = torch.randperm(len(points), generator=gen)[: self.config.max_points]
         return points[pick.to(points.device)]
 
-    def _model_round(self, points: torch.Tensor, state: FitState, sigma: float,
-                     iterations: int, phase: str, with_betas: bool = True,
-                     priors: bool = True) -> None:
-        """One model-only round: A = M(beta, theta) + transl."""
+    def _round(self, points: torch.Tensor, state: FitState, sigma: float, iterations: int,
+               phase: str, surface: Callable[[], torch.Tensor], params: list[torch.Tensor],
+               extra: Callable[[torch.Tensor], dict[str, torch.Tensor]] | None = None) -> None:
+        """One round: correspondences of ``points`` on ``surface()`` (V, 3), then LBFGS on the
+        robust data term plus ``extra(surface)`` over ``params``; the energies are recorded."""
         start = time.perf_counter()
         faces = self.topology.surface_faces
         with torch.no_grad():
-            verts = self.model(state.betas, state.pose, state.transl).vertices[0]
-        corr = find_correspondences(points, verts, faces, self.config.correspondence_radius)
-        params = [state.pose, state.transl] + ([state.betas] if with_betas else [])
+            corr = find_correspondences(points, surface(), faces,
+                                        self.config.correspondence_radius)
         for p in params:
             p.requires_grad_(True)
 
         def energy() -> dict[str, torch.Tensor]:
-            v = self.model(state.betas, state.pose, state.transl).vertices[0]
-            terms = {"data": data_term(points, v, faces, corr.face_ids, corr.bary, sigma,
+            verts = surface()
+            terms = {"data": data_term(points, verts, faces, corr.face_ids, corr.bary, sigma,
                                        corr.valid)}
-            if priors:
-                terms.update(self._priors(state))
+            if extra is not None:
+                terms.update(extra(verts))
             return terms
 
         terms = _lbfgs(params, energy, iterations)
@@ -192,35 +192,30 @@ class SingleMeshAligner:
         state.history.append(RoundRecord(phase, sigma, iterations, terms,
                                          time.perf_counter() - start))
 
+    def _model_round(self, points: torch.Tensor, state: FitState, sigma: float,
+                     iterations: int, phase: str, with_betas: bool = True) -> None:
+        """A model-only round: A = M(beta, theta) + transl, with the priors."""
+        self._round(points, state, sigma, iterations, phase,
+                    lambda: self.model(state.betas, state.pose, state.transl).vertices[0],
+                    [state.pose, state.transl] + ([state.betas] if with_betas else []),
+                    lambda _: self._priors(state))
+
     def _free_round(self, points: torch.Tensor, state: FitState, sigma: float,
                     coupling: float, iterations: int, phase: str,
-                    target: Callable[[], torch.Tensor], extra_params: list[torch.Tensor],
-                    priors: bool) -> None:
-        """One free-form round: A against the data, coupled to ``target()`` (M or C)."""
-        start = time.perf_counter()
-        faces = self.topology.surface_faces
-        corr = find_correspondences(points, state.free[0], faces,
-                                    self.config.correspondence_radius)
-        params = [state.free] + extra_params
-        for p in params:
-            p.requires_grad_(True)
+                    target: Callable[[], torch.Tensor], priors: bool) -> None:
+        """A free-form round: A (and pose, translation) against the data, coupled to
+        ``target()`` (M in stage 1, C(A_bar, theta) in stage 2)."""
         topo = self.topology
 
-        def energy() -> dict[str, torch.Tensor]:
-            free = state.free[0]
-            terms = {"data": data_term(points, free, faces, corr.face_ids, corr.bary, sigma,
-                                       corr.valid),
-                     "coupling": coupling * edge_coupling(free, target()[0], topo.edges,
+        def extra(free: torch.Tensor) -> dict[str, torch.Tensor]:
+            terms = {"coupling": coupling * edge_coupling(free, target()[0], topo.edges,
                                                           topo.edge_weights, topo.edge_scale)}
             if priors:
                 terms.update(self._priors(state))
             return terms
 
-        terms = _lbfgs(params, energy, iterations)
-        for p in params:
-            p.requires_grad_(False)
-        state.history.append(RoundRecord(phase, sigma, iterations, terms,
-                                         time.perf_counter() - start))
+        self._round(points, state, sigma, iterations, phase, lambda: state.free[0],
+                    [state.free, state.pose, state.transl], extra)
 
     # global alignment ----------------------------------------------------------------------
     def initial_states(self, points: torch.Tensor) -> list[FitState]:
@@ -281,7 +276,7 @@ class SingleMeshAligner:
 
         for sigma, coupling in zip(c.free_sigmas, c.free_couplings):
             self._free_round(points, state, sigma, coupling, c.free_iterations, "free",
-                             target, [state.pose, state.transl], priors=True)
+                             target, priors=True)
         with torch.no_grad():
             self.template = self.model.unpose(state.free, state.betas, state.pose,
                                               state.transl)
@@ -303,31 +298,14 @@ class SingleMeshAligner:
         points = self._subset(scan_points, seed)
         state = FitState(self.betas, previous.pose.detach().clone(),
                          previous.transl.detach().clone())
-        faces = self.topology.surface_faces
         for sigma in c.track_sigmas:
-            start = time.perf_counter()
-            with torch.no_grad():
-                verts = self.cloth(state)[0]
-            corr = find_correspondences(points, verts, faces, c.correspondence_radius)
-            params = [state.pose, state.transl]
-            for p in params:
-                p.requires_grad_(True)
-
-            def energy() -> dict[str, torch.Tensor]:
-                v = self.cloth(state)[0]
-                return {"data": data_term(points, v, faces, corr.face_ids, corr.bary, sigma,
-                                          corr.valid)}
-
-            terms = _lbfgs(params, energy, c.track_pose_iterations)
-            for p in params:
-                p.requires_grad_(False)
-            state.history.append(RoundRecord("track_pose", sigma, c.track_pose_iterations,
-                                             terms, time.perf_counter() - start))
+            self._round(points, state, sigma, c.track_pose_iterations, "track_pose",
+                        lambda: self.cloth(state)[0], [state.pose, state.transl])
         with torch.no_grad():
             state.free = self.cloth(state).clone()
         self._free_round(points, state, c.track_sigmas[-1], c.track_coupling,
                          c.track_free_iterations, "track_free", lambda: self.cloth(state),
-                         [state.pose, state.transl], priors=False)
+                         priors=False)
         return state
 
 
