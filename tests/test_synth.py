@@ -165,3 +165,27 @@ def test_seeds_differ_and_reruns_resume(synthetic, tmp_path):
     assert ga[1]["hem_ease_m"] != gb[1]["hem_ease_m"]
     again = synthesize(other, SynthConfig(frames=1, points=5000, seed=4))
     assert again["written"] == []
+
+
+@pytest.mark.parametrize("config", ["tshirt_longpants", "tshirt_shorts", "jersey_shortpants"])
+def test_every_configuration_dresses_several_subjects(config):
+    """Each configuration yields closed, layered garments with their named rings for several
+    random subjects (the geometry alone, no scanning)."""
+    from clothcap_torch.config import load_garment_config
+    from clothcap_torch.synth.garments import GARMENT_RINGS, garment_offsets
+    from clothcap_torch.synth.generator import make_subject
+
+    model = load_body_model("open", dtype=torch.float64)
+    garments = load_garment_config(config)
+    for seed in range(3):
+        subject = make_subject(model, garments, SynthConfig(garments=config),
+                               np.random.default_rng(seed))
+        for g in subject.garments:
+            assert sorted(g.rings) == sorted(GARMENT_RINGS[g.params.type])
+            assert g.num_vertices > 1000
+        inner, outer = subject.garments
+        offsets = garment_offsets(subject.garments, subject.rest, 0.5, 1.0)
+        overlap = (inner.region() < 0) & (outer.region() < 0)
+        assert overlap.any()  # e.g. the shirt hangs over the waistband
+        gap = offsets[1][overlap] - offsets[0][overlap]
+        assert gap.min() >= inner.params.thickness + 0.003 - 1e-9
