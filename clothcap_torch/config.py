@@ -100,20 +100,22 @@ class AlignConfig:
     correspondence_radius: float = 0.08  # BVH search radius; points farther are ignored
     # stage 1 (A-pose frame)
     yaw_candidates: int = 4           # facings tried by the global alignment
-    init_sigmas: tuple = (0.1, 0.1, 0.05, 0.05)  # rounds per facing candidate (no shape)
-    model_sigmas: tuple = (0.05, 0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.005, 0.005)
-    model_iterations: int = 8         # LBFGS iterations per round (one correspondence update)
+    init_sigmas: tuple = (0.3, 0.1, 0.1, 0.05)  # rounds per facing candidate (no shape)
+    model_sigmas: tuple = (0.3, 0.1, 0.03, 0.01)  # Geman-McClure bandwidths, annealed
+    model_rounds: int = 15            # rounds per bandwidth, one correspondence update each
+    model_iterations: int = 5         # LBFGS iterations per round
+    beta_scale: float = 10.0          # shape is optimised as beta / beta_scale
     w_pose_prior: float = 0.002
     w_shape_prior: float = 0.0005
     free_sigmas: tuple = (0.01, 0.005, 0.005, 0.005, 0.003, 0.003)  # free-form rounds
-    free_couplings: tuple = (3.0, 1.0, 1.0, 0.3, 0.3, 0.3)  # w_c per round: A leaves the body
+    free_couplings: tuple = (3.0, 1.0, 1.0, 0.5, 0.5, 0.5)  # w_c per round: A leaves the body
     free_iterations: int = 25
     coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head
     # stage 2 (tracking)
     track_sigmas: tuple = (0.03, 0.01, 0.005)
     track_pose_iterations: int = 20
     track_free_iterations: int = 20
-    track_coupling: float = 0.3
+    track_coupling: float = 0.5
     # sanity
     max_mean_residual: float = 0.02   # a fit whose mean scan-to-mesh distance exceeds this fails
 

@@ -2,15 +2,17 @@
 
 The embedded default is a synthetic clothed 4D sequence made from the open body model
 (``clothcap synth`` with the ``demo`` settings). Stages so far: synthesise the sequence (scan
-folder + ground truth), validate it as any input folder is validated, and render previews of its
-first frame. Frames already on disk are kept, so a killed demo resumes where it stopped.
+folder + ground truth), validate it as any input folder is validated, render previews of its
+first frame, align it (single-mesh alignment, paper 5.1) and evaluate the alignment against the
+ground truth. Finished frames are kept, so a killed demo resumes where it stopped.
 
 Output::
 
     OUT/sequence/          the synthetic scan folder (sequence.json, scans/, ground_truth/)
     OUT/preview/frame_000000_scan.png, frame_000000_labels.png
+    OUT/align/             the alignment (run.json, alignment/, body/, metrics.json)
     OUT/body_info.json     the body model used
-    OUT/demo.json          what ran, with the configuration
+    OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
 
 from __future__ import annotations
@@ -27,8 +29,10 @@ from .body import load_body_model
 from .body.info import body_info
 from .config import Config
 from .errors import ClothCapError
+from .eval.alignment import evaluate_alignment
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
+from .stages.sequence import align_sequence
 from .synth import synthesize
 from .viz.preview import label_colours, preview_image, save_png
 
@@ -56,15 +60,20 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_scan.png", preview_image(scan.points, scan.colors))
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
+    aligned = align_sequence(seq_dir, out / "align", model, config, force=force)
+    metrics = evaluate_alignment(out / "align", seq_dir, model)
+    write_json(out / "align" / "metrics.json", metrics)
     summary = {
         "clothcap_torch": __version__,
-        "stages": ["synth", "validate", "preview"],
+        "stages": ["synth", "validate", "preview", "align", "evaluate"],
         "body_model": {"name": model.name, "fingerprint": info["fingerprint"]},
         "config": config.to_dict(),
         "sequence": str(seq_dir),
         "frames": demo.frames,
         "frames_written": synth["written"],
         "frames_skipped": [k for k in range(demo.frames) if k not in synth["written"]],
+        "align": {"done": aligned["done"], "failed": aligned["failed"]},
+        "metrics": metrics["summary"],
     }
     write_json(out / "demo.json", summary)
     return summary

@@ -23,22 +23,23 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   min_points: 1000     # a first frame with fewer points is an error
   correspondence_radius: 0.08  # BVH search radius (m); farther points are ignored
   yaw_candidates: 4    # facings tried by the global alignment
-  init_sigmas: [0.1, 0.1, 0.05, 0.05]  # model-only rounds per facing candidate (no shape)
-  model_sigmas: [0.05, 0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.005, 0.005]  # Geman-McClure
-                       # bandwidth (m) per model-only round; each round updates correspondences
-  model_iterations: 8  # LBFGS iterations per round
+  init_sigmas: [0.3, 0.1, 0.1, 0.05]  # model-only rounds per facing candidate (no shape)
+  model_sigmas: [0.3, 0.1, 0.03, 0.01]  # Geman-McClure bandwidths (m), annealed
+  model_rounds: 15     # rounds per bandwidth; each round updates the correspondences
+  model_iterations: 5  # LBFGS iterations per round (one optimiser over all rounds)
+  beta_scale: 10.0     # shape is optimised as beta / beta_scale (pose and shape step alike)
   w_pose_prior: 0.002
   w_shape_prior: 0.0005
   free_sigmas: [0.01, 0.005, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
                                       # body to explain the cloth
-  free_couplings: [3.0, 1.0, 1.0, 0.3, 0.3, 0.3]  # coupling weight per round (E_c is a
-                                      # dimensionless squared edge strain)
+  free_couplings: [3.0, 1.0, 1.0, 0.5, 0.5, 0.5]  # coupling weight per round (E_c is a
+                                      # dimensionless squared strain per edge)
   free_iterations: 25
   coupling_extremity_weight: 10.0     # coupling on hands, feet and head (paper 5.1)
   track_sigmas: [0.03, 0.01, 0.005]   # stage 2 per frame: pose rounds
   track_pose_iterations: 20
   track_free_iterations: 20
-  track_coupling: 0.3
+  track_coupling: 0.5
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10

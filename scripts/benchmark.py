@@ -12,7 +12,11 @@ Rows so far:
   * reading a sequence of 150k-point binary PLY scans through the frame loader, without and
     with worker prefetch, alone and next to ~0.1 s of CPU work per frame (the optimiser's
     place); ratios against the single-process loader in the same run;
-  * the synthetic generator, seconds per 150k-point frame.
+  * the synthetic generator, seconds per 150k-point frame;
+  * single-mesh alignment: stage 1 (the A-pose frame) and stage 2 (tracking, per frame) on
+    synthetic sequences of 50k, 150k and 500k points, with the time split into BVH
+    correspondence queries, energy + gradient evaluations and the rest, and the ratio of the
+    total to its floor (correspondence updates x one query).
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -149,6 +153,51 @@ def synth_rows(points: int) -> list[dict]:
              "baseline": "-", "ratio": 1.0}]
 
 
+def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
+    import tempfile
+
+    import numpy as np
+
+    from clothcap_torch.body import load_body_model
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+
+    model = load_body_model("open")
+    rows = []
+    for points in point_counts:
+        with tempfile.TemporaryDirectory() as tmp:
+            from clothcap_torch.synth import synthesize
+
+            synthesize(Path(tmp) / "seq", SynthConfig(frames=frames, points=points, seed=0))
+            seq = load_sequence(Path(tmp) / "seq")
+            scans = [torch.as_tensor(seq.read_frame(k).points) for k in range(frames)]
+        aligner = SingleMeshAligner(model, load_config().align)
+        for stage, run in (("stage 1", lambda: [aligner.fit_first_frame(scans[0])]),
+                           ("stage 2", None)):
+            start = time.perf_counter()
+            if run is not None:
+                states = run()
+                first = states[0]
+            else:
+                states, prev = [], first
+                for scan in scans[1:]:
+                    prev = aligner.track_frame(scan, prev)
+                    states.append(prev)
+            total = (time.perf_counter() - start) / len(states)
+            history = [r for st in states for r in st.history]
+            query = sum(r.correspondence_seconds for r in history) / len(states)
+            evaluating = sum(r.evaluation_seconds for r in history) / len(states)
+            updates = len(history) / len(states)
+            floor = updates * (query / updates)
+            rows.append({"case": f"align {stage}, {points} pts (s/frame)", "seconds": total,
+                         "baseline": "floor: updates x one query", "ratio": total / floor,
+                         "correspondence_s": query, "evaluation_s": evaluating,
+                         "other_s": total - query - evaluating, "updates": updates,
+                         "evaluations": sum(r.evaluations for r in history) / len(states)})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -156,15 +205,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=Path("benchmark_results.json"))
     parser.add_argument("--loader-frames", type=int, default=16)
     parser.add_argument("--points", type=int, default=150_000)
+    parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
+                                                                        500_000])
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = body_model_rows(args.repeats)
     rows += loader_rows(args.loader_frames, args.points)
     rows += synth_rows(args.points)
+    rows += align_rows(args.align_points)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
         print(f"{r['case']:<{width}}  {r['seconds']:>10.5f}  {r['ratio']:>7.3f}  {r['baseline']}")
+    for r in rows:
+        if "correspondence_s" in r:
+            print(f"  {r['case']}: queries {r['correspondence_s']:.3f} s ({r['updates']:.0f} "
+                  f"updates), evaluations {r['evaluation_s']:.3f} s ({r['evaluations']:.0f}), "
+                  f"rest {r['other_s']:.3f} s")
     result = {"clothcap_torch": __version__, "torch": torch.__version__,
               "threads": args.threads, "repeats": args.repeats,
               "machine": platform.machine(), "processor": platform.processor(), "rows": rows}

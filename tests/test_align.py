@@ -1,8 +1,5 @@
-"""Single-mesh alignment end to end on a tiny synthetic sequence (work in progress: issue 4).
-
-What is asserted holds today; the recovery of beta/pose from a perturbed A-pose is not yet met
-and is not claimed here.
-"""
+"""Single-mesh alignment (paper 5.1): recovery of known parameters, accuracy on synthetic clothed
+sequences, resumable outputs, bad input."""
 
 from __future__ import annotations
 
@@ -10,20 +7,57 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from clothcap_torch.body import load_body_model
 from clothcap_torch.config import SynthConfig, load_config
 from clothcap_torch.eval.alignment import evaluate_alignment
+from clothcap_torch.io.scans import Scan, write_scan_ply
 from clothcap_torch.io.schema import check_arrays, validate
+from clothcap_torch.io.sequence import import_folder
 from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence
+from clothcap_torch.stages.single_mesh import AlignmentError, SingleMeshAligner
 from clothcap_torch.synth import synthesize
+from clothcap_torch.synth.scanner import Surface, sample_surfaces
+
+
+def _model_scan(model, betas, pose, transl, n=15_000, seed=0):
+    """Points sampled uniformly on the posed body model itself (no clothes, no noise)."""
+    with torch.no_grad():
+        out = model(betas, pose, transl)
+    data = model.data
+    faces = data.faces[~data.interior_mask[data.faces].all(1)]
+    verts = out.vertices[0].double().numpy()
+    surf = Surface(verts, faces, 0, 0, 0, np.zeros(len(faces), bool), np.zeros(len(verts)),
+                   1.0, verts)
+    pts = sample_surfaces([surf], n, np.random.default_rng(seed)).points
+    return torch.as_tensor(pts, dtype=torch.float32), out
+
+
+def test_recovers_known_shape_and_pose_from_a_model_scan():
+    model = load_body_model("open")
+    gen = torch.Generator().manual_seed(0)
+    betas = 0.8 * torch.randn(1, model.num_betas, generator=gen)
+    pose = torch.as_tensor(model.pose_prior().mean, dtype=torch.float32)[None] \
+        + 0.05 * torch.randn(1, 72, generator=gen)
+    pose[0, :3] = torch.tensor([0.0, 1.0, 0.0])  # any facing
+    transl = torch.tensor([[0.3, 0.9, -0.2]])
+    points, truth = _model_scan(model, betas, pose, transl)
+    aligner = SingleMeshAligner(model, load_config().align)
+    state = aligner.fit_model(points)
+    with torch.no_grad():
+        fit = model(state.betas, state.pose, state.transl)
+    v2v = (fit.vertices - truth.vertices).norm(dim=-1).mean() * 1e3
+    mpjpe = (fit.joints - truth.joints).norm(dim=-1).mean() * 1e3
+    assert v2v < 5.0 and mpjpe < 5.0, (float(v2v), float(mpjpe))
+    assert abs(float(state.pose[0, 1]) - 1.0) < 0.02  # the facing was found
 
 
 @pytest.fixture(scope="module")
 def aligned(tmp_path_factory):
     root = tmp_path_factory.mktemp("align")
     seq = root / "seq"
-    synthesize(seq, SynthConfig(garments="tshirt_longpants", frames=3, points=20_000, seed=2))
+    synthesize(seq, SynthConfig(garments="tshirt_longpants", frames=4, points=30_000, seed=2))
     out = root / "out"
     model = load_body_model("open")
     result = align_sequence(seq, out, model, load_config(), workers=0)
@@ -32,7 +66,7 @@ def aligned(tmp_path_factory):
 
 def test_frames_are_aligned_and_written(aligned):
     seq, out, model, result = aligned
-    assert result["done"] == [0, 1, 2] and result["failed"] == []
+    assert result["done"] == [0, 1, 2, 3] and result["failed"] == []
     run = json.loads((out / "run.json").read_text())
     validate(run, "run", "run.json")
     sizes = check_arrays(str(out / "alignment" / "template.npz"),
@@ -41,6 +75,9 @@ def test_frames_are_aligned_and_written(aligned):
         assert frame["status"] == "done"
         path = out / "alignment" / "frames" / f"frame_{frame['frame_id']:06d}.npz"
         check_arrays(str(path), ARTIFACTS["alignment"]["arrays"], {"V": sizes["V"]})
+    energies = json.loads((out / "alignment" / "frames" / "frame_000000_energies.json")
+                          .read_text())
+    assert {"data", "coupling", "pose_prior", "shape_prior"} <= set(energies[-1]["energies"])
 
 
 def test_alignment_accuracy_against_ground_truth(aligned):
@@ -48,28 +85,58 @@ def test_alignment_accuracy_against_ground_truth(aligned):
     metrics = evaluate_alignment(out, seq, model)
     for frame in metrics["frames"]:
         assert frame["scan_to_alignment_mean_mm"] < 3.0, frame
-        assert frame["mpjpe_mm"] < 35.0, frame
+        assert frame["mpjpe_mm"] < 25.0, frame
+
+
+def test_second_configuration_and_seed(tmp_path):
+    seq = tmp_path / "seq"
+    synthesize(seq, SynthConfig(garments="jersey_shortpants", frames=2, points=30_000, seed=7))
+    model = load_body_model("open")
+    align_sequence(seq, tmp_path / "out", model, load_config(), workers=0)
+    metrics = evaluate_alignment(tmp_path / "out", seq, model)
+    assert metrics["summary"]["scan_to_alignment_mean_mm"]["max"] < 3.0, metrics["summary"]
+    assert metrics["summary"]["mpjpe_mm"]["max"] < 25.0, metrics["summary"]
 
 
 def test_rerun_resumes_after_the_last_finished_frame(aligned):
     seq, out, model, _ = aligned
-    last = out / "alignment" / "frames" / "frame_000002.npz"
+    last = out / "alignment" / "frames" / "frame_000003.npz"
     before = (out / "alignment" / "frames" / "frame_000001.ply").stat().st_mtime_ns
     last.unlink()
     result = align_sequence(seq, out, model, load_config(), workers=0)
-    assert result["skipped"] == [0, 1] and result["done"] == [2]
+    assert result["skipped"] == [0, 1, 2] and result["done"] == [3]
     assert (out / "alignment" / "frames" / "frame_000001.ply").stat().st_mtime_ns == before
 
 
-def test_nearly_empty_first_frame_is_an_error(tmp_path):
-    from clothcap_torch.io.scans import Scan, write_scan_ply
-    from clothcap_torch.io.sequence import import_folder
-    from clothcap_torch.stages.single_mesh import AlignmentError
+def _single_frame(folder, points):
+    write_scan_ply(folder / "frame_000000.ply", Scan(points=points.astype(np.float32)))
+    import_folder(folder, units="m")
 
-    pts = np.zeros((50, 3), np.float32)
+
+def test_nearly_empty_first_frame_is_an_error(tmp_path):
+    pts = np.zeros((50, 3))
     pts[:, 1] = np.linspace(0, 1.7, 50)
-    write_scan_ply(tmp_path / "frame_000000.ply", Scan(points=pts))
-    import_folder(tmp_path, units="m")
+    _single_frame(tmp_path, pts)
     with pytest.raises(AlignmentError, match="too few"):
         align_sequence(tmp_path, tmp_path / "out", load_body_model("open"), load_config(),
                        workers=0)
+
+
+def test_far_from_origin_is_handled_and_upside_down_is_refused(tmp_path):
+    model = load_body_model("open")
+    pose = torch.as_tensor(model.pose_prior().mean, dtype=torch.float32)[None]
+    points, _ = _model_scan(model, torch.zeros(1, model.num_betas), pose,
+                            torch.tensor([[0.0, 0.85, 0.0]]), n=8000)
+    far = tmp_path / "far"
+    far.mkdir()
+    _single_frame(far, points.numpy() + [40.0, 0.0, -25.0])
+    result = align_sequence(far, far / "out", model, load_config(), workers=0)
+    run = json.loads((far / "out" / "run.json").read_text())
+    assert result["done"] == [0] and run["frames"][0]["metrics"]["scan_to_mesh_mean_mm"] < 3
+    flipped = tmp_path / "flipped"
+    flipped.mkdir()
+    _single_frame(flipped, points.numpy() * [1.0, -1.0, 1.0] + [0.0, 1.7, 0.0])
+    with pytest.raises(AlignmentError, match="implausible"):
+        align_sequence(flipped, flipped / "out", model, load_config(), workers=0)
+    run = json.loads((flipped / "out" / "run.json").read_text())
+    assert run["frames"][0]["status"] == "failed" and "implausible" in run["frames"][0]["error"]

@@ -55,18 +55,19 @@ def test_unknown_config_key_is_an_error(capsys):
 
 def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     out = tmp_path / "demo_out"
-    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "5000"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
-    assert summary["stages"] == ["synth", "validate", "preview"]
+    assert summary["stages"] == ["synth", "validate", "preview", "align", "evaluate"]
+    assert summary["metrics"]["scan_to_alignment_mean_mm"]["max"] < 3.0
     assert (out / "preview" / "frame_000000_labels.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)
-    assert len(scan.vertices) == 5000
+    assert len(scan.vertices) == 20000
     # a rerun skips finished frames and leaves them untouched
     frame1 = out / "sequence" / "scans" / "frame_000001.ply"
     before = frame1.stat().st_mtime_ns
     (out / "sequence" / "scans" / "frame_000000.ply").unlink()
-    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "5000"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0] and summary["frames_skipped"] == [1]
     assert frame1.stat().st_mtime_ns == before

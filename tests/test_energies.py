@@ -48,6 +48,10 @@ def test_edge_coupling_matches_a_loop():
     ref = sum(float(w[e]) * float((((free[i] - free[j]) - (model[i] - model[j])) ** 2).sum())
               for e, (i, j) in enumerate(edges.tolist())) / float(w.sum()) / 0.25
     assert abs(float(edge_coupling(free, model, edges, w, 0.25)) - ref) < 1e-12
+    lengths = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5], dtype=torch.float64)
+    ref = sum(float(w[e]) * float((((free[i] - free[j]) - (model[i] - model[j])) ** 2).sum())
+              / float(lengths[e]) for e, (i, j) in enumerate(edges.tolist())) / float(w.sum())
+    assert abs(float(edge_coupling(free, model, edges, w, lengths)) - ref) < 1e-12
     assert float(edge_coupling(model + 0.3, model, edges, w)) < 1e-20  # translation is free
 
 

@@ -49,17 +49,20 @@ def data_term(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
 
 
 def edge_coupling(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
-                  edge_weights: torch.Tensor, edge_scale: float = 1.0) -> torch.Tensor:
+                  edge_weights: torch.Tensor,
+                  edge_scale: float | torch.Tensor = 1.0) -> torch.Tensor:
     """E_c (Eq. 5): edge differences between the free-form mesh A and the model M,
-    ``sum_e w_e |(A_i - A_j) - (M_i - M_j)|^2 / (sum_e w_e * edge_scale)``.
+    ``sum_e w_e |(A_i - A_j) - (M_i - M_j)|^2 / l_e^2 / sum_e w_e``.
 
-    With ``edge_scale`` the mean squared edge length (m^2) the term is a dimensionless squared
-    strain, so its weight does not depend on the mesh resolution.
+    With ``edge_scale`` the squared rest length of each edge ``l_e^2`` (E,) (or one value for
+    all, m^2), the term is a dimensionless squared strain: its weight does not depend on the
+    mesh resolution, and the small triangles of the face and hands are held as firmly as the
+    large ones of the torso.
 
     Args:
         free, model: (V, 3); edges: (E, 2); edge_weights: (E,).
     """
     d_free = free[edges[:, 0]] - free[edges[:, 1]]
     d_model = model[edges[:, 0]] - model[edges[:, 1]]
-    weighted = (edge_weights * ((d_free - d_model) ** 2).sum(-1)).sum()
-    return weighted / (edge_weights.sum() * edge_scale)
+    strain = ((d_free - d_model) ** 2).sum(-1) / edge_scale
+    return (edge_weights * strain).sum() / edge_weights.sum()

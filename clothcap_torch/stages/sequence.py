@@ -149,7 +149,7 @@ def _load_state(out: Path, frame_id: int, model: BodyModel) -> FitState:
     ref = model.v_template
     with np.load(_path(out, "alignment", frame_id)) as data:
         t = lambda k: torch.as_tensor(data[k], dtype=ref.dtype, device=ref.device)[None]  # noqa
-        return FitState(t("betas"), t("pose"), t("transl"), free=t("vertices"))
+        return FitState.from_betas(t("betas"), t("pose"), t("transl"), free=t("vertices"))
 
 
 def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, config: Config,
@@ -191,25 +191,27 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         began = time.perf_counter()
         try:
             points = item["points"].to(device=device, dtype=model.v_template.dtype)
-            if aligner.template is None:
+            first = aligner.template is None
+            if first:
                 state = aligner.fit_first_frame(points)
+            else:
+                state = aligner.track_frame(points, previous, seed=frame_id)
+            stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
+            if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
+                if first:  # no cloth template from an implausible fit
+                    aligner.template = aligner.betas = None
+                raise AlignmentError(
+                    f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
+                    f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
+                    got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
+                    "frame is an A-pose of one person and that units and up axis are right")
+            if first:
                 write_npz(template, vertices=aligner.template[0].cpu().numpy().astype(
                     np.float32), faces=model.data.faces.astype(np.int32),
                     betas=aligner.betas[0].cpu().numpy().astype(np.float32),
                     frame_id=np.int64(frame_id))
                 write_ply(out / "alignment" / "template.ply",
                           aligner.template[0].cpu().numpy(), model.data.faces)
-                reference = aligner.cloth(state)
-            else:
-                state = aligner.track_frame(points, previous, seed=frame_id)
-                reference = aligner.cloth(state)
-            stats = fit_summary(state, points, aligner.topology, reference.detach())
-            if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
-                raise AlignmentError(
-                    f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
-                    f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
-                    got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
-                    "frame is an A-pose of one person and that units and up axis are right")
             _write_frame(out, frame_id, model, aligner, state, stats)
             metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
                                                     "scan_to_mesh_median_mm",

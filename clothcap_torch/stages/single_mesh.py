@@ -53,7 +53,7 @@ class Topology:
     surface_faces: torch.Tensor   # faces a scan can see (no mouth / eye sockets)
     edges: torch.Tensor           # (E, 2) unique edges
     edge_weights: torch.Tensor    # (E,) coupling weight per edge
-    edge_scale: float             # mean squared edge length of the template, m^2
+    edge_scale: torch.Tensor      # (E,) squared rest edge lengths of the template, m^2
 
     @classmethod
     def of(cls, model: BodyModel, extremity_weight: float) -> "Topology":
@@ -69,12 +69,13 @@ class Topology:
                                                             "foot_l", "foot_r")])
         vw = np.where(extremity, extremity_weight, 1.0)
         ew = 0.5 * (vw[edges[:, 0]] + vw[edges[:, 1]])
-        scale = float((np.linalg.norm(data.v_template[edges[:, 0]]
-                                      - data.v_template[edges[:, 1]], axis=1) ** 2).mean())
+        scale = np.linalg.norm(data.v_template[edges[:, 0]]
+                               - data.v_template[edges[:, 1]], axis=1) ** 2
         dtype, device = model.v_template.dtype, model.v_template.device
         return cls(faces.to(device), torch.as_tensor(data.faces[keep]).to(device),
-                   torch.as_tensor(edges).to(device), torch.as_tensor(ew, dtype=dtype,
-                                                                        device=device), scale)
+                   torch.as_tensor(edges).to(device),
+                   torch.as_tensor(ew, dtype=dtype, device=device),
+                   torch.as_tensor(scale, dtype=dtype, device=device))
 
 
 @dataclass
@@ -100,40 +101,71 @@ def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: to
 
 @dataclass
 class RoundRecord:
+    """One round of a fit: its energies after LBFGS and where its time went (seconds:
+    the BVH correspondence query, the energy + gradient evaluations, and in all)."""
+
     phase: str
     sigma: float
     iterations: int
     energies: dict[str, float]
     seconds: float
+    correspondence_seconds: float = 0.0
+    evaluation_seconds: float = 0.0
+    evaluations: int = 0
 
 
 @dataclass
 class FitState:
-    betas: torch.Tensor           # (1, S)
+    """Parameters of one frame's fit. The shape is optimised as ``shape = beta / beta_scale``:
+    a unit of beta moves the body by millimetres to centimetres while a radian of pose moves a
+    limb by decimetres, and the rescaling lets LBFGS move both (see ``align.beta_scale``)."""
+
+    shape: torch.Tensor           # (1, S) beta / beta_scale
     pose: torch.Tensor            # (1, 3K)
     transl: torch.Tensor          # (1, 3)
+    beta_scale: float = 1.0
     free: torch.Tensor | None = None   # (1, V, 3) the free-form mesh A
     history: list[RoundRecord] = field(default_factory=list)
 
+    @classmethod
+    def from_betas(cls, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
+                   beta_scale: float = 1.0, free: torch.Tensor | None = None) -> "FitState":
+        return cls(betas.detach() / beta_scale, pose, transl, beta_scale, free)
 
-def _lbfgs(params: list[torch.Tensor], energy: Callable[[], dict[str, torch.Tensor]],
-           iterations: int) -> dict[str, float]:
-    """One LBFGS run (strong Wolfe) on ``energy``'s total; returns the final terms."""
-    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, history_size=20,
-                                  line_search_fn="strong_wolfe", tolerance_grad=1e-12,
-                                  tolerance_change=1e-14)
+    @property
+    def betas(self) -> torch.Tensor:
+        return self.shape * self.beta_scale
+
+
+def make_lbfgs(params: list[torch.Tensor], iterations: int) -> torch.optim.LBFGS:
+    """``torch.optim.LBFGS`` with strong-Wolfe line search. One optimiser is kept over all the
+    rounds of a phase: its curvature history survives the correspondence updates (which change
+    the energy only a little), and that is what lets it scale pose and shape steps."""
+    return torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, history_size=20,
+                             line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                             tolerance_change=1e-14)
+
+
+def _lbfgs(optimizer: torch.optim.LBFGS, energy: Callable[[], dict[str, torch.Tensor]]
+           ) -> tuple[dict[str, float], float, int]:
+    """``optimizer.max_iter`` LBFGS iterations on ``energy``'s total: the final terms, the
+    seconds spent evaluating energy and gradient, and the number of evaluations."""
+    spent = [0.0, 0]
 
     def closure():
+        start = time.perf_counter()
         optimizer.zero_grad()
         terms = energy()
         total = sum(terms.values())
         total.backward()
+        spent[0] += time.perf_counter() - start
+        spent[1] += 1
         return total
 
     optimizer.step(closure)
     with torch.no_grad():
         terms = energy()
-    return {k: float(v) for k, v in terms.items()}
+    return {k: float(v) for k, v in terms.items()}, spent[0], spent[1]
 
 
 # ----- stage 1 -----------------------------------------------------------------------------
@@ -165,16 +197,19 @@ class SingleMeshAligner:
         pick = torch.randperm(len(points), generator=gen)[: self.config.max_points]
         return points[pick.to(points.device)]
 
-    def _round(self, points: torch.Tensor, state: FitState, sigma: float, iterations: int,
-               phase: str, surface: Callable[[], torch.Tensor], params: list[torch.Tensor],
+    def _round(self, points: torch.Tensor, state: FitState, sigma: float,
+               optimizer: torch.optim.LBFGS, phase: str, surface: Callable[[], torch.Tensor],
                extra: Callable[[torch.Tensor], dict[str, torch.Tensor]] | None = None) -> None:
         """One round: correspondences of ``points`` on ``surface()`` (V, 3), then LBFGS on the
-        robust data term plus ``extra(surface)`` over ``params``; the energies are recorded."""
+        robust data term plus ``extra(surface)`` over the optimiser's parameters; the energies
+        are recorded."""
+        params = optimizer.param_groups[0]["params"]
         start = time.perf_counter()
         faces = self.topology.surface_faces
         with torch.no_grad():
             corr = find_correspondences(points, surface(), faces,
                                         self.config.correspondence_radius)
+        query = time.perf_counter() - start
         for p in params:
             p.requires_grad_(True)
 
@@ -186,36 +221,44 @@ class SingleMeshAligner:
                 terms.update(extra(verts))
             return terms
 
-        terms = _lbfgs(params, energy, iterations)
+        terms, evaluating, evaluations = _lbfgs(optimizer, energy)
         for p in params:
             p.requires_grad_(False)
-        state.history.append(RoundRecord(phase, sigma, iterations, terms,
-                                         time.perf_counter() - start))
+        state.history.append(RoundRecord(phase, sigma, optimizer.defaults["max_iter"], terms,
+                                         time.perf_counter() - start, query, evaluating,
+                                         evaluations))
 
-    def _model_round(self, points: torch.Tensor, state: FitState, sigma: float,
-                     iterations: int, phase: str, with_betas: bool = True) -> None:
-        """A model-only round: A = M(beta, theta) + transl, with the priors."""
-        self._round(points, state, sigma, iterations, phase,
-                    lambda: self.model(state.betas, state.pose, state.transl).vertices[0],
-                    [state.pose, state.transl] + ([state.betas] if with_betas else []),
-                    lambda _: self._priors(state))
+    def _model_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
+                      rounds: int, iterations: int, phase: str, with_shape: bool = True
+                      ) -> None:
+        """Model-only rounds (A = M(beta, theta) + transl, with the priors): ``rounds`` per
+        bandwidth in ``sigmas``, one LBFGS optimiser throughout."""
+        params = [state.pose, state.transl] + ([state.shape] if with_shape else [])
+        optimizer = make_lbfgs(params, iterations)
+        for sigma in sigmas:
+            for _ in range(rounds):
+                self._round(points, state, sigma, optimizer, phase,
+                            lambda: self.model(state.betas, state.pose, state.transl).vertices[0],
+                            lambda _: self._priors(state))
 
-    def _free_round(self, points: torch.Tensor, state: FitState, sigma: float,
-                    coupling: float, iterations: int, phase: str,
-                    target: Callable[[], torch.Tensor], priors: bool) -> None:
-        """A free-form round: A (and pose, translation) against the data, coupled to
-        ``target()`` (M in stage 1, C(A_bar, theta) in stage 2)."""
+    def _free_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
+                     couplings: tuple, iterations: int, phase: str,
+                     target: Callable[[], torch.Tensor], priors: bool) -> None:
+        """Free-form rounds: A (and pose, translation) against the data, coupled to
+        ``target()`` (M in stage 1, C(A_bar, theta) in stage 2) with weight ``couplings[k]``
+        in round k."""
         topo = self.topology
+        optimizer = make_lbfgs([state.free, state.pose, state.transl], iterations)
+        for sigma, coupling in zip(sigmas, couplings):
+            def extra(free: torch.Tensor, coupling: float = coupling
+                      ) -> dict[str, torch.Tensor]:
+                terms = {"coupling": coupling * edge_coupling(
+                    free, target()[0], topo.edges, topo.edge_weights, topo.edge_scale)}
+                if priors:
+                    terms.update(self._priors(state))
+                return terms
 
-        def extra(free: torch.Tensor) -> dict[str, torch.Tensor]:
-            terms = {"coupling": coupling * edge_coupling(free, target()[0], topo.edges,
-                                                          topo.edge_weights, topo.edge_scale)}
-            if priors:
-                terms.update(self._priors(state))
-            return terms
-
-        self._round(points, state, sigma, iterations, phase, lambda: state.free[0],
-                    [state.free, state.pose, state.transl], extra)
+            self._round(points, state, sigma, optimizer, phase, lambda: state.free[0], extra)
 
     # global alignment ----------------------------------------------------------------------
     def initial_states(self, points: torch.Tensor) -> list[FitState]:
@@ -242,7 +285,7 @@ class SingleMeshAligner:
             transl[0, [0, 2]] = centre - surface_centroid(turned, self.topology.surface_faces)[
                 [0, 2]]
             transl[0, 1] = low - turned[:, 1].min()
-            states.append(FitState(betas.clone(), pose, transl))
+            states.append(FitState.from_betas(betas, pose, transl, self.config.beta_scale))
         return states
 
     # stage 1 -----------------------------------------------------------------------------
@@ -251,12 +294,11 @@ class SingleMeshAligner:
         c = self.config
         candidates = self.initial_states(points)
         for state in candidates:
-            for sigma in c.init_sigmas:
-                self._model_round(points, state, sigma, c.model_iterations, "facing",
-                                  with_betas=False)
+            self._model_rounds(points, state, c.init_sigmas, 1, c.model_iterations, "facing",
+                               with_shape=False)
         state = min(candidates, key=lambda s: s.history[-1].energies["data"])
-        for sigma in c.model_sigmas:
-            self._model_round(points, state, sigma, c.model_iterations, "model")
+        self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
+                           "model")
         return state
 
     def fit_first_frame(self, scan_points: torch.Tensor) -> FitState:
@@ -274,9 +316,8 @@ class SingleMeshAligner:
         def target() -> torch.Tensor:
             return self.model(state.betas, state.pose, state.transl).vertices
 
-        for sigma, coupling in zip(c.free_sigmas, c.free_couplings):
-            self._free_round(points, state, sigma, coupling, c.free_iterations, "free",
-                             target, priors=True)
+        self._free_rounds(points, state, c.free_sigmas, c.free_couplings, c.free_iterations,
+                          "free", target, priors=True)
         with torch.no_grad():
             self.template = self.model.unpose(state.free, state.betas, state.pose,
                                               state.transl)
@@ -296,16 +337,17 @@ class SingleMeshAligner:
                                  fix="run fit_first_frame on the A-pose frame first")
         c = self.config
         points = self._subset(scan_points, seed)
-        state = FitState(self.betas, previous.pose.detach().clone(),
-                         previous.transl.detach().clone())
+        state = FitState.from_betas(self.betas, previous.pose.detach().clone(),
+                                    previous.transl.detach().clone())
+        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
         for sigma in c.track_sigmas:
-            self._round(points, state, sigma, c.track_pose_iterations, "track_pose",
-                        lambda: self.cloth(state)[0], [state.pose, state.transl])
+            self._round(points, state, sigma, optimizer, "track_pose",
+                        lambda: self.cloth(state)[0])
         with torch.no_grad():
             state.free = self.cloth(state).clone()
-        self._free_round(points, state, c.track_sigmas[-1], c.track_coupling,
-                         c.track_free_iterations, "track_free", lambda: self.cloth(state),
-                         priors=False)
+        self._free_rounds(points, state, (c.track_sigmas[-1],), (c.track_coupling,),
+                          c.track_free_iterations, "track_free", lambda: self.cloth(state),
+                          priors=False)
         return state
 
 
