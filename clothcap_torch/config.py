@@ -111,6 +111,7 @@ class AlignConfig:
     free_couplings: tuple = (3.0, 1.0, 1.0, 0.5, 0.5, 0.5)  # w_c per round: A leaves the body
     free_iterations: int = 25
     coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head
+    w_laplacian: float = 3.0                    # smoothness of the displacement A - M
     # stage 2 (tracking)
     track_sigmas: tuple = (0.03, 0.01, 0.005)
     track_pose_iterations: int = 20

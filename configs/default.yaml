@@ -36,6 +36,8 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # dimensionless squared strain per edge)
   free_iterations: 25
   coupling_extremity_weight: 10.0     # coupling on hands, feet and head (paper 5.1)
+  w_laplacian: 3.0                    # smoothness of the cloth displacement A - M: keeps
+                                      # folds at the collar and hems from flipping triangles
   track_sigmas: [0.03, 0.01, 0.005]   # stage 2 per frame: pose rounds
   track_pose_iterations: 20
   track_free_iterations: 20

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from clothcap_torch.energies.terms import (data_term, edge_coupling, geman_mcclure,
-                                           point_to_surface)
+from clothcap_torch.energies.terms import (data_term, displacement_laplacian, edge_coupling,
+                                           geman_mcclure, point_to_surface)
 
 
 def _mesh(seed=0):
@@ -67,3 +67,22 @@ def test_gradients_in_float64():
     assert torch.autograd.gradcheck(
         lambda v: edge_coupling(v, model, edges, torch.ones(3, dtype=torch.float64), 0.1),
         (verts,))
+
+
+def test_displacement_laplacian_matches_a_loop_and_ignores_rigid_offsets():
+    g = torch.Generator().manual_seed(3)
+    free, model = torch.randn(2, 6, 3, generator=g, dtype=torch.float64)
+    edges = torch.tensor([[0, 1], [1, 2], [2, 0], [2, 3], [3, 4], [4, 5], [5, 3]])
+    degree = torch.bincount(edges.reshape(-1), minlength=6).double()
+    neighbours = {i: [] for i in range(6)}
+    for i, j in edges.tolist():
+        neighbours[i].append(j)
+        neighbours[j].append(i)
+    d = free - model
+    ref = sum(float(((d[i] - sum(d[j] for j in nb) / len(nb)) ** 2).sum())
+              for i, nb in neighbours.items()) / 6 / 0.5
+    assert abs(float(displacement_laplacian(free, model, edges, degree, 0.5)) - ref) < 1e-12
+    assert float(displacement_laplacian(model + 0.2, model, edges, degree)) < 1e-24
+    free.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda v: displacement_laplacian(v, model, edges, degree, 0.5), (free,))

@@ -66,3 +66,23 @@ def edge_coupling(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
     d_model = model[edges[:, 0]] - model[edges[:, 1]]
     strain = ((d_free - d_model) ** 2).sum(-1) / edge_scale
     return (edge_weights * strain).sum() / edge_weights.sum()
+
+
+def displacement_laplacian(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
+                           degree: torch.Tensor, edge_scale: float | torch.Tensor = 1.0
+                           ) -> torch.Tensor:
+    """Smoothness of the cloth displacement D = A - M: ``mean_i |L(D)_i|^2 / l^2`` with the
+    uniform graph Laplacian ``L(D)_i = D_i - mean_{j ~ i} D_j`` (as the paper's Eq. 19 uses for
+    garments). It lets A leave the body smoothly while high-frequency folds that would invert
+    triangles at the collar and hems cost energy.
+
+    Args:
+        free, model: (V, 3); edges: (E, 2) unique edges; degree: (V,) neighbours per vertex;
+        edge_scale: squared length l^2 making the term dimensionless (m^2; scalar or mean).
+    """
+    disp = free - model
+    neighbours = torch.zeros_like(disp).index_add_(0, edges[:, 0], disp[edges[:, 1]])
+    neighbours = neighbours.index_add_(0, edges[:, 1], disp[edges[:, 0]])
+    lap = disp - neighbours / degree[:, None].clamp(min=1)
+    return (lap ** 2).sum(-1).mean() / (edge_scale.mean() if torch.is_tensor(edge_scale)
+                                        else edge_scale)

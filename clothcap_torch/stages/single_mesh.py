@@ -35,7 +35,8 @@ import torch
 from ..body import BodyModel
 from ..body.parts import PART_INDEX
 from ..config import AlignConfig
-from ..energies.terms import data_term, edge_coupling, point_to_surface
+from ..energies.terms import (data_term, displacement_laplacian, edge_coupling,
+                              point_to_surface)
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
 
@@ -54,6 +55,7 @@ class Topology:
     edges: torch.Tensor           # (E, 2) unique edges
     edge_weights: torch.Tensor    # (E,) coupling weight per edge
     edge_scale: torch.Tensor      # (E,) squared rest edge lengths of the template, m^2
+    degree: torch.Tensor          # (V,) neighbours of each vertex
 
     @classmethod
     def of(cls, model: BodyModel, extremity_weight: float) -> "Topology":
@@ -71,11 +73,13 @@ class Topology:
         ew = 0.5 * (vw[edges[:, 0]] + vw[edges[:, 1]])
         scale = np.linalg.norm(data.v_template[edges[:, 0]]
                                - data.v_template[edges[:, 1]], axis=1) ** 2
+        degree = np.bincount(edges.reshape(-1), minlength=data.num_vertices)
         dtype, device = model.v_template.dtype, model.v_template.device
         return cls(faces.to(device), torch.as_tensor(data.faces[keep]).to(device),
                    torch.as_tensor(edges).to(device),
                    torch.as_tensor(ew, dtype=dtype, device=device),
-                   torch.as_tensor(scale, dtype=dtype, device=device))
+                   torch.as_tensor(scale, dtype=dtype, device=device),
+                   torch.as_tensor(degree, dtype=dtype, device=device))
 
 
 @dataclass
@@ -252,8 +256,11 @@ class SingleMeshAligner:
         for sigma, coupling in zip(sigmas, couplings):
             def extra(free: torch.Tensor, coupling: float = coupling
                       ) -> dict[str, torch.Tensor]:
+                model = target()[0]
                 terms = {"coupling": coupling * edge_coupling(
-                    free, target()[0], topo.edges, topo.edge_weights, topo.edge_scale)}
+                    free, model, topo.edges, topo.edge_weights, topo.edge_scale),
+                    "laplacian": self.config.w_laplacian * displacement_laplacian(
+                        free, model, topo.edges, topo.degree, topo.edge_scale)}
                 if priors:
                     terms.update(self._priors(state))
                 return terms
@@ -370,14 +377,20 @@ def scan_to_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tens
         return (closest - points).norm(dim=1).cpu().numpy()
 
 
-def flipped_faces(vertices: torch.Tensor, reference: torch.Tensor, faces: torch.Tensor) -> int:
-    """Faces whose normal turned by more than 90 degrees from the reference mesh's."""
-    def normals(v: torch.Tensor) -> torch.Tensor:
+def flipped_faces(vertices: torch.Tensor, reference: torch.Tensor, faces: torch.Tensor,
+                  sliver: float = 0.05) -> int:
+    """Faces whose normal turned by more than 90 degrees from the reference mesh's. Slivers
+    (reference area below ``sliver`` times the median face area) are not counted: their normals
+    are numerically undefined."""
+    def cross(v: torch.Tensor) -> torch.Tensor:
         tri = v[faces]
         return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
     with torch.no_grad():
-        return int(((normals(vertices) * normals(reference)).sum(1) < 0).sum())
+        ref = cross(reference)
+        area = ref.norm(dim=1)
+        counted = area > sliver * area.median()
+        return int((((cross(vertices) * ref).sum(1) < 0) & counted).sum())
 
 
 def fit_summary(state: FitState, scan_points: torch.Tensor, topology: Topology,
