@@ -156,7 +156,6 @@ def synth_rows(points: int) -> list[dict]:
 def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
     import tempfile
 
-    import numpy as np
 
     from clothcap_torch.body import load_body_model
     from clothcap_torch.config import SynthConfig, load_config

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from clothcap_torch.energies.terms import (data_term, displacement_laplacian, edge_coupling,

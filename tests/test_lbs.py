@@ -73,8 +73,8 @@ def test_skin_matches_per_vertex_loop_and_unskin_inverts_it():
     posed = lbs.skin(rest, weights, transforms)
     for b in range(B):
         for v in range(V):
-            ref = sum(weights[v, k] * (transforms[b, k, :, :3] @ rest[b, v] + transforms[b, k, :, 3])
-                      for k in range(K))
+            ref = sum(weights[v, k] * (transforms[b, k, :, :3] @ rest[b, v]
+                                       + transforms[b, k, :, 3]) for k in range(K))
             assert torch.allclose(posed[b, v], ref, atol=1e-12)
     assert torch.allclose(lbs.unskin(posed, weights, transforms), rest, atol=1e-10)
 

@@ -266,7 +266,8 @@ class BodyModel(torch.nn.Module):
 
     # ----- the model ----------------------------------------------------------------------
     def shape(self, betas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rest vertices ``T_bar + B_S(beta)`` ``(B, V, 3)`` and joints ``J(beta)`` ``(B, K, 3)``."""
+        """Rest vertices ``T_bar + B_S(beta)`` ``(B, V, 3)`` and joints ``J(beta)``
+        ``(B, K, 3)``."""
         v_shaped = self.v_template + lbs.shape_blend(betas, self.shapedirs[..., :betas.shape[1]])
         return v_shaped, self.joints(betas)
 

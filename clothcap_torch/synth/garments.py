@@ -248,7 +248,9 @@ def cut_surface(faces: np.ndarray, functions: np.ndarray) -> CutMesh:
         key = (i, i)
         if key not in vertex_of:
             vertex_of[key] = len(active)
-            rows.append(len(active)); cols.append(i); vals.append(1.0)
+            rows.append(len(active))
+            cols.append(i)
+            vals.append(1.0)
             active.append(-1)
         return vertex_of[key]
 
@@ -259,7 +261,9 @@ def cut_surface(faces: np.ndarray, functions: np.ndarray) -> CutMesh:
             t = value[a] / (value[a] - value[b])
             new = len(active)
             vertex_of[key] = new
-            rows.extend([new, new]); cols.extend([a, b]); vals.extend([1.0 - t, t])
+            rows.extend([new, new])
+            cols.extend([a, b])
+            vals.extend([1.0 - t, t])
             mix = (1.0 - t) * functions[:, a] + t * functions[:, b]
             active.append(int(np.argmax(mix)))
         return vertex_of[key]

@@ -253,13 +253,13 @@ class Generator:
             have += int(seen.sum())
             if have >= n_surface:
                 break
-        pts, nrm, sid, cam_of, face, bary = [], [], [], [], [], []
-        for cand, seen, cam in kept:
-            pts.append(cand.points[seen]); nrm.append(cand.normals[seen])
-            sid.append(cand.surface[seen]); cam_of.append(cam[seen])
-            face.append(cand.face[seen]); bary.append(cand.bary[seen])
-        pts, nrm, sid = np.concatenate(pts), np.concatenate(nrm), np.concatenate(sid)
-        cam_of, face, bary = np.concatenate(cam_of), np.concatenate(face), np.concatenate(bary)
+        def visible(get) -> np.ndarray:
+            return np.concatenate([get(cand)[seen] for cand, seen, _ in kept])
+
+        pts, nrm = visible(lambda c: c.points), visible(lambda c: c.normals)
+        sid, face, bary = visible(lambda c: c.surface), visible(lambda c: c.face), \
+            visible(lambda c: c.bary)
+        cam_of = np.concatenate([cam[seen] for _, seen, cam in kept])
         n = min(n_surface, len(pts))
         keep = rng.permutation(len(pts))[:n]  # candidates come grouped by surface
         pts, nrm, sid, cam_of, face, bary = (a[keep] for a in (pts, nrm, sid, cam_of, face, bary))
@@ -375,7 +375,8 @@ def synthesize(out: str | Path, settings: SynthConfig | None = None, force: bool
             progress(k)
     manifest = {
         "schema_version": "1.0", "name": out.name, "fps": settings.fps, "units": settings.units,
-        "up_axis": "+y", "source": {"dataset": "generic", "subject": f"synthetic_seed{settings.seed}"},
+        "up_axis": "+y",
+        "source": {"dataset": "generic", "subject": f"synthetic_seed{settings.seed}"},
         "garments": config.name, "label_set": {"names": list(config.label_names),
                                                "ignore_index": -1},
         "ground_truth": "ground_truth", "frames": frames,
