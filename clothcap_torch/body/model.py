@@ -19,7 +19,7 @@ import torch
 from ..errors import BodyModelFileError, ParameterShapeError
 from . import lbs
 from .parts import PART_NAMES
-from .priors import GaussianPrior, a_pose_prior, standard_normal_prior
+from .priors import GaussianPrior, standard_normal_prior
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,11 +147,6 @@ class BodyModelData:
             if arr is not None:
                 digest.update(np.ascontiguousarray(arr).tobytes())
         return digest.hexdigest()
-
-    def with_pose_prior(self, arm_angle_deg: float = 45.0) -> "BodyModelData":
-        """A copy carrying the constructed A-pose prior (see :func:`.priors.a_pose_prior`)."""
-        prior = a_pose_prior(self.joint_names, self.J_template, arm_angle_deg)
-        return BodyModelData(**{**self.__dict__, "pose_prior": prior})
 
 
 @dataclass

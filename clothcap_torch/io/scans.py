@@ -169,16 +169,14 @@ def read_scan_raw(path: str | os.PathLike, fmt: str | None = None,
         raise ScanError(f"scan file {path} does not exist", fix="check the frame list in "
                         "sequence.json, or run `clothcap import` again")
     fmt = fmt or scan_format_of(path)
-    readers = {"ply": _read_ply, "obj": _read_obj, "npz": _read_npz,
-               "pkl-4ddress": _read_4ddress_pkl, "pkl-xhumans": _read_4ddress_pkl}
+    readers = {"ply": _read_ply, "npz": _read_npz, "pkl-4ddress": _read_4ddress_pkl,
+               "pkl-xhumans": _read_4ddress_pkl,
+               "obj": lambda p: _read_obj(p, texture=texture, texture_origin=texture_origin)}
     if fmt not in readers:
         raise ScanError(f"scan {path}: unknown format", expected=f"one of {list(SCAN_FORMATS)}",
                         got=repr(fmt))
     try:
-        if fmt == "obj":
-            scan = _read_obj(path, texture=texture, texture_origin=texture_origin)
-        else:
-            scan = readers[fmt](path)
+        scan = readers[fmt](path)
     except ScanError:
         raise
     except Exception as exc:  # any parser failure of a damaged file

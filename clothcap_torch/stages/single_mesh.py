@@ -35,8 +35,7 @@ import torch
 from ..body import BodyModel
 from ..body.parts import PART_INDEX
 from ..config import AlignConfig
-from ..energies.terms import (data_term, displacement_laplacian, edge_coupling,
-                              point_to_surface)
+from ..energies.terms import data_term, displacement_laplacian, edge_coupling
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
 
@@ -406,4 +405,4 @@ def fit_summary(state: FitState, scan_points: torch.Tensor, topology: Topology,
 
 
 __all__ = ["AlignmentError", "FitState", "SingleMeshAligner", "Topology", "fit_summary",
-           "point_to_surface", "scan_to_mesh"]
+           "scan_to_mesh"]
