@@ -8,7 +8,8 @@ Commands:
   clothcap validate DIR                    list every problem of a scan folder (exit 0 if clean)
   clothcap preview DIR --frame K --out PNG render a frame, front and side
   clothcap align SCAN_DIR --out OUT        single-mesh alignment and tracking (paper 5.1)
-  clothcap evaluate OUT --truth GT_DIR     metrics of an alignment against synthetic truth
+  clothcap segment OUT --garments CONFIG   garment segmentation of an aligned sequence (5.2)
+  clothcap evaluate OUT --truth GT_DIR     alignment and segmentation vs synthetic truth
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -129,7 +130,15 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     scan = seq.read_frame(ids.index(args.frame))
     if args.color == "labels":
         labels = scan.labels
-        if labels is None and seq.ground_truth is not None:
+        if args.segmentation is not None:
+            seg = (Path(args.segmentation) / "segmentation" / "frames"
+                   / f"frame_{args.frame:06d}.npz")
+            if not seg.is_file():
+                raise ClothCapError(f"no segmentation of frame {args.frame} in "
+                                    f"{args.segmentation}", fix="run `clothcap segment` first")
+            with np.load(seg) as data:
+                labels = data["point_labels"].astype(np.int32)
+        elif labels is None and seq.ground_truth is not None:
             gt = seq.ground_truth / "frames" / f"frame_{args.frame:06d}.npz"
             if gt.is_file():
                 with np.load(gt) as data:
@@ -162,17 +171,38 @@ def _cmd_align(args: argparse.Namespace) -> int:
     return 0 if not result["failed"] else 3
 
 
+def _cmd_segment(args: argparse.Namespace) -> int:
+    from .body import load_body_model
+    from .stages.segment import segment_sequence
+
+    config = _config(args)
+    device = config.runtime.apply()
+    model = load_body_model(config.body.model, num_betas=config.body.num_betas,
+                            dtype=config.runtime.torch_dtype, device=device)
+    result = segment_sequence(args.out, args.garments, model, config, force=args.force,
+                              workers=args.workers, fail_fast=args.fail_fast)
+    if result["flagged"]:
+        log.warning("segment: %d frame(s) flagged low-confidence (see %s): %s",
+                    len(result["flagged"]), Path(args.out) / "segmentation" / "run.json",
+                    result["flagged"][:10])
+    print(json.dumps(result))
+    return 0 if not result["failed"] else 3
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .body import load_body_model
     from .eval.alignment import evaluate_alignment
+    from .eval.segmentation import evaluate_segmentation
     from .io.writer import write_json
 
     config = _config(args)
     config.runtime.apply()
     model = load_body_model(config.body.model, num_betas=config.body.num_betas)
-    metrics = evaluate_alignment(args.out, args.truth, model)
+    metrics = {"alignment": evaluate_alignment(args.out, args.truth, model)}
+    if (Path(args.out) / "segmentation" / "run.json").is_file():
+        metrics["segmentation"] = evaluate_segmentation(args.out, args.truth)
     write_json(Path(args.out) / "metrics.json", metrics)
-    print(json.dumps(metrics["summary"], indent=2))
+    print(json.dumps({stage: m["summary"] for stage, m in metrics.items()}, indent=2))
     return 0
 
 
@@ -228,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     prev.add_argument("--out", type=Path, required=True, help="PNG path")
     prev.add_argument("--color", choices=["scan", "labels"], default="scan")
     prev.add_argument("--size", type=int, default=512)
+    prev.add_argument("--segmentation", type=Path, default=None,
+                      help="with --color labels: the output folder of clothcap segment")
     prev.set_defaults(func=_cmd_preview)
 
     align = sub.add_parser("align", help="single-mesh alignment of a scan sequence")
@@ -239,7 +271,17 @@ def build_parser() -> argparse.ArgumentParser:
     _common(align)
     align.set_defaults(func=_cmd_align)
 
-    ev = sub.add_parser("evaluate", help="metrics of an alignment against ground truth")
+    segp = sub.add_parser("segment", help="garment segmentation of an aligned sequence")
+    segp.add_argument("out", type=Path, help="the output folder of clothcap align")
+    segp.add_argument("--garments", required=True,
+                      help="garment configuration name (configs/garments) or YAML file")
+    segp.add_argument("--force", action="store_true", help="start over, ignoring outputs")
+    segp.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
+    segp.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _common(segp)
+    segp.set_defaults(func=_cmd_segment)
+
+    ev = sub.add_parser("evaluate", help="alignment and segmentation against ground truth")
     ev.add_argument("out", type=Path, help="the output folder of clothcap align")
     ev.add_argument("--truth", type=Path, required=True,
                     help="synthetic sequence folder (or its ground_truth/)")

@@ -131,6 +131,42 @@ class AlignConfig:
 
 
 @dataclass(frozen=True)
+class SegmentConfig:
+    """Garment segmentation (paper 5.2). Unary costs are per vertex: the appearance term is the
+    summed -log posterior of the vertex's scan points divided by the mean number of points per
+    vertex, so the weights do not depend on the scan density (see stages/segment.py)."""
+
+    assign_radius: float = 0.05       # m; scan points farther from the alignment get label -1
+    boundary_neighbours: int = 6      # nearest vertices whose labels a boundary point chooses from
+    clusters_per_class: int = 4       # first frame: k-means clusters per class for the voting
+    gmm_components: int = 3           # Gaussians per class
+    gmm_samples: int = 4000           # colour samples per class and frame behind a GMM
+    posterior_floor: float = 0.001    # per-point -log posterior is at most -log(floor)
+    w_appearance: float = 1.0
+    prior_costs: tuple = (0.0, 1.0, 8.0)  # Eq. 13 cost of likely, agnostic, unlikely
+    w_pairwise: float = 1.0           # Potts weight per mesh edge (Eq. 14)
+    first_frame_rounds: int = 2       # refits of the GMMs from the first frame's MRF labels
+    history: int = 5                  # previous frames whose labels update the GMMs
+    drift_tolerance: float = 2.0      # nats/sample the anchor may lose before an update is refused
+    min_class_fraction: float = 0.005  # a class with fewer scan points is not there
+    ring_min_vertices: int = 8        # shorter boundary loops are holes or islands
+    ring_band_hops: int = 3           # the neighbourhood of a loop that names it
+    ring_min_share: float = 0.3       # share of the band in a ring's parts to take its name
+    min_confidence: float = 0.85      # mean posterior of the chosen labels; below is flagged
+    max_prior_violation: float = 0.01  # share of vertices labelled against an "unlikely" prior
+
+    def validate(self) -> None:
+        if len(self.prior_costs) != 3 or not (self.prior_costs[0] <= self.prior_costs[1]
+                                               <= self.prior_costs[2]):
+            raise ConfigError("segment.prior_costs", expected="three increasing costs for "
+                              "likely, agnostic, unlikely", got=str(self.prior_costs))
+        if not 0 < self.posterior_floor < 1 or self.gmm_components < 1 or self.history < 0:
+            raise ConfigError("segment", expected="0 < posterior_floor < 1, gmm_components >= "
+                              "1, history >= 0", got=f"{self.posterior_floor}, "
+                              f"{self.gmm_components}, {self.history}")
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every landed stage."""
 
@@ -150,6 +186,7 @@ class Config:
     body: BodyConfig = field(default_factory=BodyConfig)
     synth: SynthConfig = field(default_factory=SynthConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -242,10 +279,29 @@ def load_config(path: str | os.PathLike | None = None,
 
 
 # ----- garment configurations ---------------------------------------------------------------
+PRIOR_LEVELS = ("likely", "agnostic", "unlikely")
+
+
+@dataclass(frozen=True)
+class ClassPrior:
+    """A class's garment prior (paper 5.2, Eq. 13): the level of every semantic body part."""
+
+    levels: tuple[tuple[str, str], ...]      # (part, level) for every part in PART_NAMES
+
+    def level(self, part: str) -> str:
+        return dict(self.levels)[part]
+
+
 @dataclass(frozen=True)
 class GarmentEntry:
     name: str
     type: str
+    prior: ClassPrior | None = None
+    rings: tuple[tuple[str, tuple[str, ...]], ...] = ()   # (ring name, parts it crosses)
+
+    @property
+    def ring_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.rings)
 
 
 @dataclass(frozen=True)
@@ -254,15 +310,40 @@ class GarmentConfig:
 
     name: str
     garments: tuple[GarmentEntry, ...]
+    skin_prior: ClassPrior | None = None
 
     @property
     def label_names(self) -> tuple[str, ...]:
         return ("skin",) + tuple(g.name for g in self.garments)
 
+    @property
+    def priors(self) -> tuple[ClassPrior, ...]:
+        """One prior per label (skin first)."""
+        return (self.skin_prior,) + tuple(g.prior for g in self.garments)
+
+    @property
+    def ring_table(self) -> tuple[tuple[str, str], ...]:
+        """Every (garment, ring) pair in configuration order; its index is the ring id."""
+        return tuple((g.name, ring) for g in self.garments for ring in g.ring_names)
+
 
 def garment_config_names() -> list[str]:
     folder = importlib.resources.files("clothcap_torch.configs") / "garments"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def _class_prior(spec: dict[str, Any], who: str, path: Path) -> ClassPrior:
+    from .body.parts import PART_NAMES
+
+    level: dict[str, str] = {}
+    for name in PRIOR_LEVELS:
+        for part in spec.get(name, []):
+            if part in level:
+                raise ConfigError(f"garment configuration {path}: the prior of {who} gives "
+                                  f"part {part!r} twice", got=f"{level[part]} and {name}",
+                                  fix="list every body part at most once per class")
+            level[part] = name
+    return ClassPrior(tuple((part, level.get(part, "unlikely")) for part in PART_NAMES))
 
 
 def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
@@ -289,5 +370,7 @@ def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
     if len(set(names)) != len(names):
         raise ConfigError(f"garment configuration {path}: garment names must be unique",
                           got=str(names))
-    return GarmentConfig(data["name"], tuple(GarmentEntry(g["name"], g["type"])
-                                             for g in data["garments"]))
+    garments = tuple(GarmentEntry(g["name"], g["type"], _class_prior(g["prior"], g["name"], path),
+                                  tuple((ring, tuple(parts)) for ring, parts in g["rings"].items()))
+                     for g in data["garments"])
+    return GarmentConfig(data["name"], garments, _class_prior(data["skin"]["prior"], "skin", path))

@@ -43,6 +43,26 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   track_free_iterations: 20
   track_coupling: 0.5
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
+segment:               # garment segmentation (paper 5.2); unary costs are per vertex
+  assign_radius: 0.05  # scan points farther than this (m) from the alignment get label -1
+  boundary_neighbours: 6  # a point chooses by colour among the labels of its k nearest vertices
+  clusters_per_class: 4  # first frame: k-means clusters per class, labelled by prior votes
+  gmm_components: 3    # Gaussians per class in the HSV cone
+  gmm_samples: 4000    # colour samples per class and frame behind a GMM
+  posterior_floor: 0.001  # per-point cost -log p(class | colour) is capped at -log(floor)
+  w_appearance: 1.0    # appearance unary (Eq. 12), normalised by the mean points per vertex
+  prior_costs: [0.0, 1.0, 8.0]  # garment prior (Eq. 13): likely, agnostic, unlikely
+  w_pairwise: 1.0      # Potts weight per mesh edge (Eq. 14)
+  first_frame_rounds: 2  # refits of the first frame's GMMs from its own MRF labels
+  history: 5           # previous frames whose labels update the GMMs (plus the first frame)
+  drift_tolerance: 2.0   # an update that costs the first frame's samples more (nats) is refused
+  min_class_fraction: 0.005  # a class with a smaller share of scan points is missing
+  ring_min_vertices: 8   # shorter boundary loops are holes or islands, never named
+  ring_band_hops: 3      # mesh neighbourhood of a loop whose body parts name it
+  ring_min_share: 0.3    # a loop takes a ring's name only with this share in its parts
+  min_confidence: 0.85   # mean colour posterior of the chosen labels; lower is flagged
+  max_prior_violation: 0.01  # share of vertices whose label the prior calls unlikely; more is
+                             # flagged (the configuration does not fit the subject)
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10
   points: 150000

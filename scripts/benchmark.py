@@ -16,7 +16,11 @@ Rows so far:
   * single-mesh alignment: stage 1 (the A-pose frame) and stage 2 (tracking, per frame) on
     synthetic sequences of 50k, 150k and 500k points, with the time split into BVH
     correspondence queries, energy + gradient evaluations and the rest, and the ratio of the
-    total to its floor (correspondence updates x one query).
+    total to its floor (correspondence updates x one query);
+  * garment segmentation (paper 5.2) at 150k points: the first frame (k-means voting, GMM fits,
+    refits) and later frames (GMM update + MRF), with the parts of a later frame timed alone
+    and the ratio of a later frame to its floor (the nearest-vertex query and the colour
+    posterior of every point, which any per-point labelling needs).
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -197,6 +201,64 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
     return rows
 
 
+def segment_rows(points: int, frames: int = 6) -> list[dict]:
+    import tempfile
+
+    import numpy as np
+
+    from clothcap_torch.config import SynthConfig, load_config, load_garment_config
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.segmentation.appearance import colour_features
+    from clothcap_torch.stages.segment import Segmenter
+    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.synth import synthesize
+
+    model = load_body_model("open")
+    config = load_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        synthesize(Path(tmp) / "seq", SynthConfig(frames=frames, points=points, seed=0))
+        seq = load_sequence(Path(tmp) / "seq")
+        scans = [seq.read_frame(k) for k in range(frames)]
+    aligner = SingleMeshAligner(model, config.align)
+    state = aligner.fit_first_frame(torch.as_tensor(scans[0].points))
+    meshes = [aligner.cloth(state).detach()[0].numpy()]
+    for scan in scans[1:]:
+        state = aligner.track_frame(torch.as_tensor(scan.points), state)
+        meshes.append(aligner.cloth(state).detach()[0].numpy())
+    segmenter = Segmenter(model, load_garment_config("tshirt_longpants"), config.segment)
+    start = time.perf_counter()
+    _, seg_state = segmenter.segment(meshes[0], scans[0].points, scans[0].colors, None, 0)
+    first = time.perf_counter() - start
+    later = []
+    for k in range(1, frames):
+        start = time.perf_counter()
+        _, seg_state = segmenter.segment(meshes[k], scans[k].points, scans[k].colors,
+                                         seg_state, k)
+        later.append(time.perf_counter() - start)
+    per_frame = statistics.median(later)
+    mesh, scan = meshes[-1], scans[-1]
+    features = colour_features(scan.colors)
+    near = segmenter.attach(mesh, scan.points)
+    posterior = seg_state.gmms.posterior(features)
+    labels, _, _ = segmenter.solve(posterior, near, len(mesh), seg_state.vertex_labels)
+    parts = {
+        "attach_s": _median_seconds(lambda: segmenter.attach(mesh, scan.points), 5),
+        "posterior_s": _median_seconds(lambda: seg_state.gmms.posterior(features), 5),
+        "mrf_s": _median_seconds(lambda: segmenter.solve(posterior, near, len(mesh),
+                                                         seg_state.vertex_labels), 5),
+        "point_labels_s": _median_seconds(lambda: segmenter.point_labels(labels, posterior,
+                                                                         near), 5),
+        "rings_s": _median_seconds(lambda: segmenter.rings(labels), 5),
+    }
+    floor = parts["attach_s"] + parts["posterior_s"]
+    return [{"case": f"segment first frame, {points} pts (s)", "seconds": first,
+             "baseline": "a later frame", "ratio": first / per_frame},
+            {"case": f"segment later frame, {points} pts (s/frame)", "seconds": per_frame,
+             "baseline": "floor: nearest vertex + posterior", "ratio": per_frame / floor,
+             **parts, "vertices": int(len(mesh)), "frames": frames - 1,
+             "max_s": float(np.max(later))}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -206,17 +268,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
+    parser.add_argument("--only", choices=["segment"], default=None,
+                        help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    rows = body_model_rows(args.repeats)
-    rows += loader_rows(args.loader_frames, args.points)
-    rows += synth_rows(args.points)
-    rows += align_rows(args.align_points)
+    if args.only == "segment":
+        rows = segment_rows(args.points)
+    else:
+        rows = body_model_rows(args.repeats)
+        rows += loader_rows(args.loader_frames, args.points)
+        rows += synth_rows(args.points)
+        rows += align_rows(args.align_points)
+        rows += segment_rows(args.points)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
         print(f"{r['case']:<{width}}  {r['seconds']:>10.5f}  {r['ratio']:>7.3f}  {r['baseline']}")
     for r in rows:
+        if "mrf_s" in r:
+            print(f"  {r['case']}: " + ", ".join(f"{k[:-2]} {r[k]:.3f} s" for k in (
+                "attach_s", "posterior_s", "mrf_s", "point_labels_s", "rings_s")))
         if "correspondence_s" in r:
             print(f"  {r['case']}: queries {r['correspondence_s']:.3f} s ({r['updates']:.0f} "
                   f"updates), evaluations {r['evaluation_s']:.3f} s ({r['evaluations']:.0f}), "

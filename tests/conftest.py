@@ -1,4 +1,5 @@
-"""Shared fixtures: the open body model (float32 and float64) and a tiny SMPL-layout model."""
+"""Shared fixtures: the open body model (float32 and float64), a tiny SMPL-layout model and
+a small aligned synthetic sequence."""
 
 from __future__ import annotations
 
@@ -14,6 +15,23 @@ torch.set_flush_denormal(True)
 @pytest.fixture(scope="session")
 def open_model():
     return load_body_model("open")
+
+
+@pytest.fixture(scope="session")
+def aligned(tmp_path_factory):
+    """A 4-frame synthetic tshirt_longpants sequence (30k points) and its alignment:
+    ``(sequence folder, alignment output folder, model, align result)``."""
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.synth import synthesize
+
+    root = tmp_path_factory.mktemp("align")
+    seq = root / "seq"
+    synthesize(seq, SynthConfig(garments="tshirt_longpants", frames=4, points=30_000, seed=2))
+    out = root / "out"
+    model = load_body_model("open")
+    result = align_sequence(seq, out, model, load_config(), workers=0)
+    return seq, out, model, result
 
 
 @pytest.fixture(scope="session")

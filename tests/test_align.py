@@ -53,19 +53,8 @@ def test_recovers_known_shape_and_pose_from_a_model_scan():
     assert abs(float(state.pose[0, 1]) - 1.0) < 0.02  # the facing was found
 
 
-@pytest.fixture(scope="module")
-def aligned(tmp_path_factory):
-    root = tmp_path_factory.mktemp("align")
-    seq = root / "seq"
-    synthesize(seq, SynthConfig(garments="tshirt_longpants", frames=4, points=30_000, seed=2))
-    out = root / "out"
-    model = load_body_model("open")
-    result = align_sequence(seq, out, model, load_config(), workers=0)
-    return seq, out, model, result
-
-
 def test_frames_are_aligned_and_written(aligned):
-    seq, out, model, result = aligned
+    _seq, out, model, result = aligned
     assert result["done"] == [0, 1, 2, 3] and result["failed"] == []
     run = json.loads((out / "run.json").read_text())
     validate(run, "run", "run.json")

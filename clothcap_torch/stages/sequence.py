@@ -76,32 +76,44 @@ def _path(out: Path, artifact: str, frame_id: int | None = None) -> Path:
 
 
 class RunManifest:
-    """``run.json``: created or resumed, updated atomically after every frame."""
+    """A stage's ``run.json``: created or resumed, updated atomically after every frame.
 
-    def __init__(self, out: Path, manifest_path: Path, frame_ids: list[int], fps: float,
+    ``inputs`` (the scan manifest's hash, plus what else the stage depends on, e.g. the garment
+    configuration) must equal those of an existing manifest at ``path``, unless ``force``.
+    """
+
+    def __init__(self, path: Path, manifest_path: Path, frame_ids: list[int], fps: float,
                  label_names: tuple[str, ...] | None, model: BodyModel, config: Config,
-                 force: bool) -> None:
-        self.path = out / "run.json"
+                 force: bool, stage: str = "align",
+                 artifacts: dict[str, dict[str, Any]] | None = None,
+                 inputs: dict[str, Any] | None = None) -> None:
+        self.path = path
         sha = _sha256(manifest_path)
+        inputs = {"manifest": str(manifest_path), "sha256": sha, **(inputs or {})}
         existing = json.loads(self.path.read_text()) if self.path.is_file() else None
-        if existing is not None and not force and existing["input"]["sha256"] != sha:
-            raise ClothCapError(f"{self.path} belongs to another input sequence",
-                                expected=f"input sha256 {sha[:12]}...",
-                                got=f"{existing['input']['sha256'][:12]}...",
-                                fix="choose another --out, or pass --force to start over")
+        if existing is not None and not force:
+            changed = [k for k in inputs if k != "manifest"
+                       and existing["input"].get(k) != inputs[k]]
+            if changed:
+                raise ClothCapError(f"{self.path} belongs to another run",
+                                    expected=", ".join(f"{k} {str(inputs[k])[:40]}"
+                                                       for k in changed),
+                                    got=", ".join(f"{k} {str(existing['input'].get(k))[:40]}"
+                                                  for k in changed),
+                                    fix="choose another --out, or pass --force to start over")
         status = {f["frame_id"]: f for f in existing["frames"]} if existing and not force else {}
         self.doc: dict[str, Any] = {
             "schema_version": "1.0",
             "software": {"name": "clothcap_torch", "version": __version__},
-            "input": {"manifest": str(manifest_path), "sha256": sha},
+            "input": inputs,
             "config": config.to_dict(),
             "coordinate_frame": {"units": "m", "up_axis": "+y"},
             "fps": fps,
             "body_model": {"name": model.name, "fingerprint": model.data.fingerprint(),
                            "num_betas": model.num_betas, "joints": model.num_joints},
-            "stages": ["align"],
+            "stages": [stage],
             "frames": [status.get(i, {"frame_id": i, "status": "pending"}) for i in frame_ids],
-            "artifacts": ARTIFACTS,
+            "artifacts": ARTIFACTS if artifacts is None else artifacts,
         }
         if label_names:
             self.doc["label_set"] = {"names": list(label_names)}
@@ -159,7 +171,8 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
     out = Path(out)
     seq = load_sequence(scan_dir)
     ids = [f.frame_id for f in seq.frames]
-    run = RunManifest(out, seq.manifest, ids, seq.fps, seq.label_names, model, config, force)
+    run = RunManifest(out / "run.json", seq.manifest, ids, seq.fps, seq.label_names, model,
+                      config, force)
     aligner = SingleMeshAligner(model, config.align)
     device = model.v_template.device
     start_index = 0

@@ -31,8 +31,8 @@ from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
-from .garments import (Garment, RestBody, garment_offsets, garment_rest_vertices, make_garment,
-                       rest_body, sample_garment_params)
+from .garments import (GARMENT_TYPES, Garment, RestBody, garment_offsets, garment_rest_vertices,
+                       make_garment, rest_body, sample_garment_params)
 from .motion import capture_motion
 from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
 
@@ -151,6 +151,11 @@ class Generator:
             raise ConfigError("synth.skin_like_garment",
                               expected=str([g.name for g in garments.garments]),
                               got=repr(settings.skin_like_garment))
+        unknown = [g.type for g in garments.garments if g.type not in GARMENT_TYPES]
+        if unknown:
+            raise ConfigError(f"garment configuration {garments.name}: the synthetic generator "
+                              f"cannot cut {unknown}", expected=f"types in {GARMENT_TYPES}",
+                              got=str(unknown), fix="choose a configuration of those types")
         self.config = garments
         self.settings = settings
         self.model = model if model is not None else load_body_model("open",

@@ -1,0 +1,135 @@
+"""Segmentation against the synthetic ground truth (``clothcap evaluate``).
+
+Per frame, over the scan points that are not outliers in the ground truth:
+
+- accuracy: the share of points whose label is right (an unlabelled point, -1, is wrong);
+- IoU per class and their mean;
+- rings: for every ring of the garment configuration, whether it was found and correctly
+  named (its vertices on A_k lie closer to the true hem of that name than to any other true hem)
+  and its error ``ring_error_mm_<garment>__<ring>``: the mean of the two directed mean distances
+  (mm) between the ring's vertices on A_k and the true hem curve. At a loose hem this includes
+  the single mesh's bridging of the gap between cloth and body (paper Fig. 5), which the
+  multi-cloth stage removes by fitting the rings to the scan.
+  A true hem hidden under an outer garment (the waist of trousers under a shirt) cannot be seen
+  by any scanner; the visible boundary there is the outer garment's hem, so that is the curve
+  the ring is measured against.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+
+from ..errors import ClothCapError
+from ..io.sequence import load_sequence
+
+
+def _densify(curve: np.ndarray, step: float = 0.001) -> np.ndarray:
+    """A closed polyline ``(n, 3)`` resampled every ``step`` metres."""
+    closed = np.vstack([curve, curve[:1]])
+    out = []
+    for a, b in zip(closed[:-1], closed[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        out.append(a + (b - a) * (np.arange(n)[:, None] / n))
+    return np.vstack(out)
+
+
+def curve_distance_mm(ring: np.ndarray, truth: np.ndarray) -> float:
+    """Symmetric mean distance (mm) between two closed curves given by their vertices."""
+    a, b = _densify(ring), _densify(truth)
+    d_ab, _ = KDTree(b).query(a)
+    d_ba, _ = KDTree(a).query(b)
+    return float(0.5 * (d_ab.mean() + d_ba.mean()) * 1e3)
+
+
+def _visible(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarray) -> bool:
+    """Whether most of a true hem is seen as its own garment: its nearest scan points within
+    1 cm carry the garment's label."""
+    dist, idx = KDTree(points).query(np.ascontiguousarray(curve))
+    near = dist < 0.01
+    return bool(near.mean() > 0.3 and (labels[idx[near]] == label).mean() > 0.5)
+
+
+def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
+    out, truth = Path(out), Path(truth)
+    run_path = out / "segmentation" / "run.json"
+    if not run_path.is_file():
+        raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
+    run = json.loads(run_path.read_text())
+    garments = json.loads((out / "segmentation" / "garments.json").read_text())
+    names = garments["labels"]
+    seq = load_sequence(run["input"]["manifest"])
+    gt_dir = truth if (truth / "subject.npz").is_file() else truth / "ground_truth"
+    gt_info = json.loads((gt_dir / "gt.json").read_text())
+    if list(gt_info["label_names"]) != list(names):
+        raise ClothCapError("segmentation and ground truth label different classes",
+                            expected=str(gt_info["label_names"]), got=str(names),
+                            fix="segment with the configuration the sequence was made with")
+    with np.load(gt_dir / "subject.npz") as subject:
+        true_rings = {(g, r): subject[f"garment_{g}_ring_{r}"] for g, r in garments["ring_table"]
+                      if f"garment_{g}_ring_{r}" in subject}
+    frames = []
+    for index, entry in enumerate(seq.frames):
+        frame_id = entry.frame_id
+        status = next((f for f in run["frames"] if f["frame_id"] == frame_id), None)
+        if status is None or status["status"] != "done":
+            continue
+        with np.load(gt_dir / "frames" / f"frame_{frame_id:06d}.npz") as gt:
+            gt_labels = gt["labels"].astype(np.int64)
+            garment_vertices = {g: gt[f"garment_{g}"] for g in names[1:]}
+        with np.load(out / "segmentation" / "frames" / f"frame_{frame_id:06d}.npz") as seg:
+            labels = seg["point_labels"].astype(np.int64)
+            rings = {k[5:]: seg[k] for k in seg.files if k.startswith("ring_")}
+        with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as fit:
+            aligned = fit["vertices"]
+        points = seq.read_frame(index).points
+        keep = gt_labels >= 0
+        record: dict[str, Any] = {"frame_id": frame_id,
+                                  "accuracy": float((labels[keep] == gt_labels[keep]).mean())}
+        ious = []
+        for c, name in enumerate(names):
+            inter = ((labels == c) & (gt_labels == c) & keep).sum()
+            union = (((labels == c) | (gt_labels == c)) & keep).sum()
+            iou = float(inter / union) if union else 1.0
+            record[f"iou_{name}"] = iou
+            ious.append(iou)
+        record["mean_iou"] = float(np.mean(ious))
+        curves = {}
+        for (g, r), ring_ids in true_rings.items():
+            curve = garment_vertices[g][ring_ids]
+            label = names.index(g)
+            if not _visible(curve, label, points[keep], gt_labels[keep]):
+                outer = [k for k in true_rings if names.index(k[0]) > label]
+                if outer:
+                    nearest = min(outer, key=lambda k: np.linalg.norm(
+                        garment_vertices[k[0]][true_rings[k]].mean(0) - curve.mean(0)))
+                    curve = garment_vertices[nearest[0]][true_rings[nearest]]
+            curves[(g, r)] = curve
+        found, errors = 0, []
+        for (g, r), curve in curves.items():
+            key = f"{g}__{r}"
+            if key not in rings:
+                continue
+            error = curve_distance_mm(aligned[rings[key]], curve)
+            record[f"ring_error_mm_{key}"] = error
+            errors.append(error)
+            others = [curve_distance_mm(aligned[rings[key]], c) for k, c in curves.items()
+                      if k != (g, r) and not np.array_equal(c, curve)]
+            found += error < min(others, default=np.inf)
+        record["rings_expected"] = len(true_rings)
+        record["rings_found_and_named"] = found
+        record["ring_error_mean_mm"] = float(np.mean(errors)) if errors else float("nan")
+        frames.append(record)
+    if not frames:
+        raise ClothCapError(f"no segmented frames in {out}", fix="run `clothcap segment` first")
+    keys = [k for k in frames[0] if k != "frame_id"]
+    summary = {k: {"mean": float(np.nanmean([f.get(k, np.nan) for f in frames])),
+                   "min": float(np.nanmin([f.get(k, np.nan) for f in frames])),
+                   "max": float(np.nanmax([f.get(k, np.nan) for f in frames]))} for k in keys}
+    all_rings = all(f["rings_found_and_named"] == f["rings_expected"] for f in frames)
+    return {"frames": frames, "summary": summary, "frames_evaluated": len(frames),
+            "all_rings_found_every_frame": all_rings}

@@ -1,0 +1,224 @@
+"""Appearance models of the garment MRF (paper 5.2, Eq. 12): one colour GMM per class.
+
+Colours are HSV, embedded in the HSV cone ``(s v cos 2 pi h, s v sin 2 pi h, v)`` so that hue
+is circular and carries no weight where it is undefined (greys and dark colours).
+
+The first frame has no labels: :func:`kmeans_voting` clusters the colours with k-means and lets
+the body-model prior vote, per cluster, for the class it belongs to (no hand-picked seeds).
+Later frames update the GMMs from the labels of previous frames (:class:`AppearancePool`): a
+pool of confident samples of the last ``history`` frames plus the first frame's, so a slow
+drift cannot walk a class away from what it looked like at the start; an update that makes the
+first frame's samples much less likely is refused (the drift guard).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from sklearn.cluster import KMeans
+from sklearn.mixture import GaussianMixture
+
+from ..errors import ClothCapError
+
+
+class SegmentationError(ClothCapError):
+    """The garment configuration does not fit what the scans show, or segmentation failed."""
+
+
+def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 or [0, 1] float sRGB -> ``(N, 3)`` float64 HSV, each in [0, 1]."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    if rgb.size and rgb.max() > 1.0:
+        rgb = rgb / 255.0
+    high = rgb.max(axis=1)
+    low = rgb.min(axis=1)
+    delta = high - low
+    safe = np.where(delta > 0, delta, 1.0)
+    r, g, b = rgb.T
+    hue = np.where(high == r, ((g - b) / safe) % 6.0,
+                   np.where(high == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0)) / 6.0
+    hue = np.where(delta > 0, hue, 0.0)
+    sat = np.where(high > 0, delta / np.where(high > 0, high, 1.0), 0.0)
+    return np.stack([hue, sat, high], axis=1)
+
+
+def colour_features(rgb: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` sRGB -> ``(N, 3)`` float64 points of the HSV cone (see the module docstring)."""
+    hsv = rgb_to_hsv(rgb)
+    radius = hsv[:, 1] * hsv[:, 2]
+    angle = 2.0 * np.pi * hsv[:, 0]
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle), hsv[:, 2]], axis=1)
+
+
+@dataclass
+class ClassGMMs:
+    """One Gaussian mixture per class (label order), K components each, as plain arrays:
+    ``weights (C, K)``, ``means (C, K, 3)``, ``precision_chol (C, K, 3, 3)`` (Cholesky factors
+    of the precisions, as scikit-learn keeps them). Fitting is scikit-learn's EM; evaluation is
+    vectorised here (scikit-learn's score_samples spends most of its time in overhead)."""
+
+    weights: np.ndarray
+    means: np.ndarray
+    precision_chol: np.ndarray
+
+    @classmethod
+    def fit(cls, samples: list[np.ndarray], components: int, seed: int = 0,
+            init: "ClassGMMs | None" = None) -> "ClassGMMs":
+        """EM per class on ``samples[c] (n_c, 3)``; ``init`` warm-starts from earlier GMMs."""
+        weights, means, chol = [], [], []
+        for c, x in enumerate(samples):
+            if len(x) < 2 * components:
+                raise SegmentationError(f"appearance model of class {c}",
+                                        expected=f"at least {2 * components} colour samples",
+                                        got=f"{len(x)}")
+            warm = {} if init is None else {
+                "weights_init": init.weights[c], "means_init": init.means[c],
+                "precisions_init": init.precision_chol[c] @ np.swapaxes(
+                    init.precision_chol[c], -1, -2)}
+            gmm = GaussianMixture(components, covariance_type="full", reg_covar=1e-4,
+                                  random_state=seed, max_iter=100, **warm).fit(x)
+            weights.append(gmm.weights_)
+            means.append(gmm.means_)
+            chol.append(gmm.precisions_cholesky_)
+        return cls(np.stack(weights), np.stack(means), np.stack(chol))
+
+    def log_likelihood(self, features: np.ndarray) -> np.ndarray:
+        """``(N, 3)`` features -> ``(N, C)`` float64 log p(x | class c) (evaluated in float32
+        torch: numpy's reductions over the small axes are ~10x slower)."""
+        c, k, d, _ = self.precision_chol.shape
+        chol = self.precision_chol.transpose(2, 0, 1, 3).reshape(d, -1)       # (3, C K 3)
+        offset = np.einsum("ckd,ckde->cke", self.means, self.precision_chol).reshape(-1)
+        log_norm = (np.log(np.diagonal(self.precision_chol, axis1=-2, axis2=-1)).sum(-1)
+                    + np.log(self.weights) - 0.5 * d * np.log(2 * np.pi))     # (C, K)
+        x = torch.as_tensor(np.asarray(features), dtype=torch.float32)
+        # y = (x - mu) L with precision L L^T, for every class and component at once
+        y = (x @ torch.as_tensor(chol, dtype=torch.float32)
+             - torch.as_tensor(offset, dtype=torch.float32)).view(len(x), c, k, d)
+        log_prob = -0.5 * y.square().sum(-1) + torch.as_tensor(log_norm, dtype=torch.float32)
+        return torch.logsumexp(log_prob, dim=2).double().numpy()
+
+    def score(self, features: np.ndarray) -> np.ndarray:
+        """``(C,)`` mean log-likelihood of ``features`` under each class."""
+        return self.log_likelihood(features).mean(axis=0)
+
+    def posterior(self, features: np.ndarray) -> np.ndarray:
+        """``(N, C)`` p(class c | x) with equal class weights."""
+        logp = self.log_likelihood(features)
+        logp -= logp.max(axis=1, keepdims=True)
+        p = np.exp(logp)
+        return p / p.sum(axis=1, keepdims=True)
+
+    def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}weights": self.weights, f"{prefix}means": self.means,
+                f"{prefix}precision_chol": self.precision_chol}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str) -> "ClassGMMs":
+        return cls(*(np.asarray(arrays[f"{prefix}{k}"], np.float64)
+                     for k in ("weights", "means", "precision_chol")))
+
+
+def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_class: int,
+                  seed: int = 0, max_samples: int = 40_000) -> np.ndarray:
+    """First-frame class of every point from k-means clusters and the prior's votes.
+
+    Args:
+        features: ``(N, 3)`` colour features.
+        prior_weight: ``(N, C)`` how strongly the body-model prior puts each point in each class
+            (1 likely, small agnostic, 0 unlikely); only points with one unique most likely
+            class vote.
+        clusters_per_class: k-means uses ``C * clusters_per_class`` clusters.
+    Returns:
+        ``(N,)`` int64 class per point, or -1 where the point's cluster went to a class the
+        prior calls unlikely for that point (those points train nothing).
+
+    Each cluster goes to the class that has the largest share of its own voters in it (shares,
+    not counts, so that a small class such as skin is not outvoted by a large garment). A class
+    left without a cluster takes the cluster where its share is largest.
+    """
+    n, num_classes = prior_weight.shape
+    rng = np.random.default_rng(seed)
+    subset = rng.choice(n, size=min(n, max_samples), replace=False)
+    k = num_classes * clusters_per_class
+    km = KMeans(n_clusters=k, n_init=3, random_state=seed).fit(features[subset])
+    cluster = km.predict(features)
+    top = prior_weight.max(axis=1, keepdims=True)
+    unique = ((prior_weight == top).sum(axis=1) == 1) & (top[:, 0] > 0)
+    vote = np.argmax(prior_weight, axis=1)
+    votes = np.zeros((k, num_classes))
+    np.add.at(votes, (cluster[unique], vote[unique]), 1.0)
+    share = votes / np.maximum(votes.sum(axis=0, keepdims=True), 1.0)
+    owner = np.argmax(share, axis=1)
+    for c in range(num_classes):
+        if not (owner == c).any() and share[:, c].max() > 0:
+            owner[np.argmax(share[:, c])] = c
+    labels = owner[cluster]
+    labels[prior_weight[np.arange(n), labels] <= 0] = -1
+    return labels
+
+
+def balanced_samples(features: np.ndarray, labels: np.ndarray, num_classes: int,
+                     per_class: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Up to ``per_class`` random feature rows of every class (``labels`` -1 are skipped)."""
+    out = []
+    for c in range(num_classes):
+        rows = np.flatnonzero(labels == c)
+        if len(rows) > per_class:
+            rows = rng.choice(rows, size=per_class, replace=False)
+        out.append(features[rows])
+    return out
+
+
+@dataclass
+class AppearancePool:
+    """Labelled colour samples behind the GMMs: the first frame's (the anchor) and the last
+    ``history`` frames'. The GMMs are refit from the pool, so the pool is the whole state."""
+
+    anchor: list[np.ndarray]
+    recent: list[list[np.ndarray]] = field(default_factory=list)
+    history: int = 5
+
+    def samples(self) -> list[np.ndarray]:
+        """Per class: the anchor plus the recent frames, subsampled to equal size."""
+        out = []
+        for c, anchor in enumerate(self.anchor):
+            recent = [frame[c] for frame in self.recent if len(frame[c])]
+            if not recent:
+                out.append(anchor)
+                continue
+            pooled = np.concatenate(recent)
+            step = max(1, len(pooled) // max(len(anchor), 1))
+            out.append(np.concatenate([anchor, pooled[::step]]))
+        return out
+
+    def add(self, frame_samples: list[np.ndarray]) -> None:
+        self.recent.append(frame_samples)
+        del self.recent[:-self.history]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {f"anchor_{c}": a.astype(np.float64) for c, a in enumerate(self.anchor)}
+        for k, frame in enumerate(self.recent):
+            arrays.update({f"recent_{k}_{c}": a.astype(np.float64) for c, a in enumerate(frame)})
+        arrays["history"] = np.int64(self.history)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "AppearancePool":
+        num_classes = sum(1 for key in arrays if key.startswith("anchor_"))
+        anchor = [np.asarray(arrays[f"anchor_{c}"], np.float64) for c in range(num_classes)]
+        recent = []
+        k = 0
+        while f"recent_{k}_0" in arrays:
+            recent.append([np.asarray(arrays[f"recent_{k}_{c}"], np.float64)
+                           for c in range(num_classes)])
+            k += 1
+        return cls(anchor, recent, int(arrays["history"]))
+
+
+def drift(reference: ClassGMMs, new: ClassGMMs, anchor: list[np.ndarray]) -> np.ndarray:
+    """Per class, how much less likely (nats per sample) the anchor samples are under ``new``
+    than under ``reference`` (the GMMs of the first frame)."""
+    return np.array([reference.score(a)[c] - new.score(a)[c] if len(a) else 0.0
+                     for c, a in enumerate(anchor)])

@@ -1,0 +1,343 @@
+"""Garment segmentation (paper 5.2): MRF solver against the exhaustive reference, appearance
+models against scikit-learn and colorsys, boundary rings on meshes with known loops, garment
+configurations, and the stage end to end against synthetic ground truth."""
+
+from __future__ import annotations
+
+import colorsys
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from sklearn.mixture import GaussianMixture
+
+from clothcap_torch.body.parts import PART_INDEX
+from clothcap_torch.cli import main
+from clothcap_torch.config import garment_config_names, load_config, load_garment_config
+from clothcap_torch.errors import ClothCapError, ConfigError
+from clothcap_torch.eval.segmentation import curve_distance_mm, evaluate_segmentation
+from clothcap_torch.io.schema import check_arrays, validate
+from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError,
+                                                    colour_features, kmeans_voting, rgb_to_hsv)
+from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
+                                             solve_exhaustive)
+from clothcap_torch.segmentation.rings import boundary_loops, name_rings, vertex_adjacency
+from clothcap_torch.stages import segment as segment_stage
+from clothcap_torch.stages.segment import ARTIFACTS, segment_sequence
+
+
+# ----- MRF ---------------------------------------------------------------------------------------
+def _random_mrf(rng, n, labels):
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n)
+                      if rng.random() < 0.4]).reshape(-1, 2)
+    return rng.uniform(0, 3, (n, labels)), edges, rng.uniform(0, 2, len(edges))
+
+
+def test_alpha_expansion_is_exact_for_two_labels_and_within_factor_two_otherwise():
+    rng = np.random.default_rng(0)
+    equal = 0
+    for trial in range(120):
+        labels = 2 if trial < 40 else 3
+        unary, edges, weights = _random_mrf(rng, 8, labels)
+        found, value, _ = alpha_expansion(unary, edges, weights)
+        _, best = solve_exhaustive(unary, edges, weights)
+        assert value == pytest.approx(energy(found, unary, edges, weights))
+        assert best - 1e-9 <= value <= 2 * best + 1e-9
+        if labels == 2:
+            assert value == pytest.approx(best, abs=1e-9)
+        equal += abs(value - best) < 1e-9
+    assert equal >= 110  # in practice the expansion local minimum is nearly always global
+
+
+def test_an_expansion_move_is_the_best_move_of_its_kind():
+    rng = np.random.default_rng(1)
+    unary, edges, weights = _random_mrf(rng, 7, 3)
+    current = rng.integers(0, 3, 7)
+    moved = expansion_move(current, 1, unary, edges, weights)
+    # exhaustive over every subset of nodes switching to label 1
+    best = np.inf
+    for mask in range(1 << 7):
+        take = np.array([(mask >> i) & 1 for i in range(7)], bool)
+        best = min(best, energy(np.where(take, 1, current), unary, edges, weights))
+    assert energy(moved, unary, edges, weights) == pytest.approx(best)
+
+
+def test_mrf_rejects_bad_input():
+    with pytest.raises(ClothCapError, match="finite"):
+        alpha_expansion(np.full((3, 2), np.nan), np.zeros((0, 2), int), np.zeros(0))
+    with pytest.raises(ClothCapError, match="non-negative"):
+        alpha_expansion(np.zeros((3, 2)), np.array([[0, 1]]), np.array([-1.0]))
+
+
+# ----- appearance --------------------------------------------------------------------------------
+def test_hsv_matches_colorsys_and_the_cone_is_circular_in_hue():
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 256, (500, 3)).astype(np.uint8)
+    ref = np.array([colorsys.rgb_to_hsv(*(c / 255.0)) for c in rgb])
+    assert np.allclose(rgb_to_hsv(rgb), ref, atol=1e-12)
+    # hue 0.999 and 0.001 are neighbours in the cone, far apart in raw HSV
+    a = colour_features(np.array([colorsys.hsv_to_rgb(0.999, 1, 1)]))
+    b = colour_features(np.array([colorsys.hsv_to_rgb(0.001, 1, 1)]))
+    assert np.linalg.norm(a - b) < 0.02
+
+
+def test_gmm_likelihood_matches_scikit_learn():
+    rng = np.random.default_rng(3)
+    samples = [rng.normal(size=(400, 3)) * [0.1, 0.2, 0.05] + c for c in range(3)]
+    gmms = ClassGMMs.fit(samples, 2)
+    query = rng.normal(size=(50, 3))
+    for c in range(3):
+        ref = GaussianMixture(2, covariance_type="full", reg_covar=1e-4, random_state=0,
+                              max_iter=100).fit(samples[c]).score_samples(query)
+        assert np.allclose(gmms.log_likelihood(query)[:, c], ref, atol=1e-3)
+    restored = ClassGMMs.from_arrays(gmms.to_arrays("x_"), "x_")
+    assert np.allclose(restored.log_likelihood(query), gmms.log_likelihood(query))
+
+
+def test_kmeans_voting_finds_the_classes_without_seeds():
+    rng = np.random.default_rng(4)
+    centres = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6]])
+    truth = rng.integers(0, 3, 3000)
+    features = centres[truth] + rng.normal(scale=0.03, size=(3000, 3))
+    # the prior is right for most points, wrong (but not unlikely) for 30%
+    weight = np.full((3000, 3), 0.1)
+    voter = np.where(rng.random(3000) < 0.7, truth, rng.integers(0, 3, 3000))
+    weight[np.arange(3000), voter] = 1.0
+    labels = kmeans_voting(features, weight, clusters_per_class=2)
+    assert (labels == truth).mean() > 0.99
+
+
+# ----- rings -------------------------------------------------------------------------------------
+def test_boundary_loops_of_an_open_cylinder():
+    mesh = trimesh.creation.cylinder(radius=0.1, height=0.3, sections=24)
+    keep = np.abs(mesh.face_normals[:, 2]) < 0.5            # drop the caps: a tube
+    loops = boundary_loops(mesh.faces[keep])
+    assert len(loops) == 2 and [len(loop) for loop in loops] == [24, 24]
+    for loop in loops:
+        z = mesh.vertices[loop, 2]
+        assert np.ptp(z) < 1e-9
+        steps = np.linalg.norm(np.diff(mesh.vertices[np.r_[loop, loop[:1]]], axis=0), axis=1)
+        assert steps.max() < 0.03                               # walked in order
+    assert boundary_loops(mesh.faces) == []                     # closed: no boundary
+
+
+def test_rings_are_named_from_the_parts_they_cross():
+    mesh = trimesh.creation.cylinder(radius=0.1, height=0.3, sections=24)
+    keep = np.abs(mesh.face_normals[:, 2]) < 0.5
+    edges = mesh.edges_unique
+    parts = np.where(mesh.vertices[:, 2] > 0, PART_INDEX["neck"], PART_INDEX["hips"])
+    loops = boundary_loops(mesh.faces[keep])
+    rings = (("waist", ("hips",)), ("neck", ("neck", "head")))
+    found = name_rings(loops, rings, parts, vertex_adjacency(edges, len(mesh.vertices)),
+                       band_hops=1, min_vertices=8, min_share=0.3)
+    assert sorted(found.named) == ["neck", "waist"]
+    assert (mesh.vertices[found.named["neck"], 2] > 0).all()
+    assert (mesh.vertices[found.named["waist"], 2] < 0).all()
+    # a loop shorter than min_vertices is never named
+    found = name_rings(loops, rings, parts, vertex_adjacency(edges, len(mesh.vertices)),
+                       band_hops=1, min_vertices=30, min_share=0.3)
+    assert found.named == {} and len(found.unnamed) == 2
+
+
+def test_curve_distance_of_a_shifted_circle():
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    circle = np.stack([np.cos(t), np.zeros_like(t), np.sin(t)], 1) * 0.1
+    assert curve_distance_mm(circle, circle) < 0.1
+    assert curve_distance_mm(circle + [0, 0.01, 0], circle) == pytest.approx(10.0, abs=0.2)
+
+
+# ----- garment configurations --------------------------------------------------------------------
+def test_every_packaged_configuration_loads_with_priors_and_rings():
+    names = garment_config_names()
+    assert {"tshirt_longpants", "tshirt_shorts", "jersey_shortpants", "tshirt_skirt"} <= set(
+        names)
+    for name in names:
+        config = load_garment_config(name)
+        assert config.label_names[0] == "skin" and len(config.priors) == len(config.label_names)
+        for prior in config.priors:
+            assert "likely" in dict(prior.levels).values()
+        for garment in config.garments:
+            assert garment.ring_names
+    pants = load_garment_config("tshirt_longpants").garments[0]
+    assert pants.prior.level("calf_l") == "likely" and pants.prior.level("head") == "unlikely"
+    assert pants.ring_names == ("waist", "ankle_l", "ankle_r")
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "custom.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_a_user_configuration_file_and_its_errors(tmp_path):
+    base = (Path(__file__).parents[1] / "configs" / "garments" / "tshirt_shorts.yaml").read_text()
+    config = load_garment_config(_write(tmp_path, base.replace("name: tshirt_shorts",
+                                                               "name: my_outfit")))
+    assert config.name == "my_outfit"
+    with pytest.raises(ConfigError, match="garments.schema"):
+        load_garment_config(_write(tmp_path, base.replace("likely: [hips, thigh_l",
+                                                          "likely: [belly, thigh_l")))
+    with pytest.raises(ConfigError, match="twice"):
+        load_garment_config(_write(tmp_path, base.replace("agnostic: [torso, calf_l",
+                                                          "agnostic: [hips, calf_l")))
+    with pytest.raises(ConfigError, match="garments.schema"):
+        load_garment_config(_write(tmp_path, base.replace("    rings:\n      waist: [torso, "
+                                                          "hips]\n", "    rinngs:\n      waist:"
+                                                          " [torso, hips]\n", 1)))
+    with pytest.raises(ConfigError, match="unknown garment configuration"):
+        load_garment_config("tshirt_and_kilt")
+
+
+def test_the_generator_refuses_a_type_it_cannot_cut(tmp_path):
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.synth import synthesize
+
+    with pytest.raises(ConfigError, match="cannot cut"):
+        synthesize(tmp_path / "s", SynthConfig(garments="tshirt_skirt", frames=1, points=5000))
+
+
+# ----- the stage, end to end ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def segmented(aligned, tmp_path_factory):
+    seq, out, model, _ = aligned
+    copy = tmp_path_factory.mktemp("seg") / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    assert main(["segment", str(copy), "--garments", "tshirt_longpants"]) == 0
+    return seq, copy, model
+
+
+def test_segmentation_against_ground_truth(segmented):
+    seq, out, _ = segmented
+    metrics = evaluate_segmentation(out, seq)
+    assert metrics["frames_evaluated"] == 4
+    for frame in metrics["frames"]:
+        assert frame["accuracy"] >= 0.98, frame
+        assert frame["mean_iou"] >= 0.95, frame
+    assert metrics["all_rings_found_every_frame"], metrics["frames"]
+    assert metrics["summary"]["ring_error_mean_mm"]["max"] < 30.0
+
+
+def test_outputs_follow_the_schema_and_the_manifest(segmented):
+    _, out, _ = segmented
+    run = json.loads((out / "segmentation" / "run.json").read_text())
+    validate(run, "run", "segmentation/run.json")
+    assert run["stages"] == ["segment"] and all(f["status"] == "done" for f in run["frames"])
+    assert run["input"]["garments"]["name"] == "tshirt_longpants"
+    sizes = {}
+    for frame in run["frames"]:
+        path = out / ARTIFACTS["segmentation"]["path"].format(frame=frame["frame_id"])
+        found = check_arrays(str(path), ARTIFACTS["segmentation"]["arrays"], {"C": 3})
+        sizes.setdefault("V", found["V"])
+        assert found["V"] == sizes["V"]
+        with np.load(path) as data:
+            rings = sorted(k for k in data.files if k.startswith("ring_"))
+            assert rings == sorted(f"ring_{g}__{r}" for g, r in run["input"]["garments"][
+                "ring_table"])
+            table = run["input"]["garments"]["ring_table"]
+            for k, (g, r) in enumerate(table):   # points of a ring sit on its garment
+                on_ring = data["point_ring"] == k
+                assert on_ring.any()
+                labels = data["point_labels"][on_ring]
+                assert (labels == run["label_set"]["names"].index(g)).mean() > 0.8
+            probabilities = data["vertex_probabilities"]
+            assert np.allclose(probabilities.sum(1), 1, atol=1e-4)
+        assert frame["metrics"]["rings_found"] == 7 and "warnings" not in frame
+
+
+def test_rerun_skips_and_an_interrupted_run_resumes_to_the_same_result(segmented, monkeypatch,
+                                                                      tmp_path):
+    _, out, model = segmented
+    again = segment_sequence(out, "tshirt_longpants", model, load_config(), workers=0)
+    assert again["skipped"] == [0, 1, 2, 3] and again["done"] == []
+    # a run killed while writing frame 2 resumes there and ends where the full run ended
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    real = segment_stage._write_frame
+
+    def dies_at_frame_2(out_dir, frame_id, *args, **kwargs):
+        if frame_id == 2:
+            raise KeyboardInterrupt
+        return real(out_dir, frame_id, *args, **kwargs)
+
+    monkeypatch.setattr(segment_stage, "_write_frame", dies_at_frame_2)
+    with pytest.raises(KeyboardInterrupt):
+        segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)
+    monkeypatch.setattr(segment_stage, "_write_frame", real)
+    resumed = segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)
+    assert resumed["skipped"] == [0, 1] and resumed["done"] == [2, 3]
+    for frame_id in range(4):
+        name = f"segmentation/frames/frame_{frame_id:06d}.npz"
+        with np.load(out / name) as a, np.load(copy / name) as b:
+            assert a.files == b.files
+            for key in a.files:
+                assert np.array_equal(a[key], b[key]), (frame_id, key)
+
+
+def test_another_configuration_on_the_same_output_is_refused(segmented):
+    _, out, model = segmented
+    with pytest.raises(ClothCapError, match="another run"):
+        segment_sequence(out, "tshirt_shorts", model, load_config(), workers=0)
+
+
+def test_a_configuration_with_a_garment_that_is_not_there_is_an_error(segmented, tmp_path):
+    _, out, model = segmented
+    base = (Path(__file__).parents[1] / "configs" / "garments" / "tshirt_longpants.yaml"
+            ).read_text()
+    vest = """  - name: vest
+    type: tshirt
+    prior:
+      likely: [torso]
+      agnostic: [neck, hips, upper_arm_l, upper_arm_r]
+    rings:
+      neck: [neck, head, torso]
+      waist: [hips, thigh_l, thigh_r]
+"""
+    config = _write(tmp_path, base.replace("name: tshirt_longpants", "name: three_garments")
+                    + vest)
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    with pytest.raises(SegmentationError, match="vest"):
+        segment_sequence(copy, config, model, load_config(), workers=0)
+
+
+def test_a_prior_the_scan_contradicts_is_flagged(segmented, tmp_path):
+    """Trousers said to be shorts: the calves are trousers in every colour, but the prior
+    says skin or nothing there. The result is flagged, not silent."""
+    _, out, model = segmented
+    base = (Path(__file__).parents[1] / "configs" / "garments" / "tshirt_shorts.yaml").read_text()
+    config = _write(tmp_path, base.replace("name: tshirt_shorts", "name: wrong_legs")
+                    .replace("agnostic: [torso, calf_l, calf_r]", "agnostic: [torso]"))
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    result = segment_sequence(copy, config, model, load_config(), workers=0)
+    assert result["flagged"] == result["done"] == [0, 1, 2, 3]
+    run = json.loads((copy / "segmentation" / "run.json").read_text())
+    assert all(f["metrics"]["low_confidence"] == 1.0 and f["warnings"] for f in run["frames"])
+
+
+def test_segment_without_alignment_or_with_another_body_model(tmp_path, segmented):
+    _, out, model = segmented
+    with pytest.raises(ClothCapError, match="no alignment"):
+        segment_sequence(tmp_path, "tshirt_longpants", model, load_config())
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    run = json.loads((copy / "run.json").read_text())
+    run["body_model"]["fingerprint"] = "0" * 64
+    (copy / "run.json").write_text(json.dumps(run))
+    with pytest.raises(ClothCapError, match="another body model"):
+        segment_sequence(copy, "tshirt_longpants", model, load_config())
+    assert main(["segment", str(tmp_path / "nothing"), "--garments", "tshirt_longpants"]) == 2
+
+
+def test_preview_by_predicted_labels_and_evaluate_cli(segmented, tmp_path):
+    seq, out, _ = segmented
+    png = tmp_path / "labels.png"
+    assert main(["preview", str(seq), "--frame", "1", "--out", str(png), "--color", "labels",
+                 "--segmentation", str(out), "--size", "128"]) == 0
+    assert png.stat().st_size > 1000
+    assert main(["evaluate", str(out), "--truth", str(seq)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["segmentation"]["summary"]["accuracy"]["min"] >= 0.98
