@@ -3,14 +3,17 @@
 The embedded default is a synthetic clothed 4D sequence made from the open body model
 (``clothcap synth`` with the ``demo`` settings). Stages so far: synthesise the sequence (scan
 folder + ground truth), validate it as any input folder is validated, render previews of its
-first frame, align it (single-mesh alignment, paper 5.1) and evaluate the alignment against the
-ground truth. Finished frames are kept, so a killed demo resumes where it stopped.
+first frame, align it (single-mesh alignment, paper 5.1), segment the garments (paper 5.2) and
+evaluate both against the ground truth. Finished frames are kept, so a killed demo resumes where
+it stopped.
 
 Output::
 
     OUT/sequence/          the synthetic scan folder (sequence.json, scans/, ground_truth/)
-    OUT/preview/frame_000000_scan.png, frame_000000_labels.png
-    OUT/align/             the alignment (run.json, alignment/, body/, metrics.json)
+    OUT/preview/frame_000000_scan.png, frame_000000_labels.png (true labels),
+                frame_000000_segmentation.png (the labels found)
+    OUT/align/             the alignment (run.json, alignment/, body/), its segmentation
+                           (segmentation/) and metrics.json
     OUT/body_info.json     the body model used
     OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
@@ -30,8 +33,10 @@ from .body.info import body_info
 from .config import Config
 from .errors import ClothCapError
 from .eval.alignment import evaluate_alignment
+from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
+from .stages.segment import segment_sequence
 from .stages.sequence import align_sequence
 from .synth import synthesize
 from .viz.preview import label_colours, preview_image, save_png
@@ -61,11 +66,17 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
     aligned = align_sequence(seq_dir, out / "align", model, config, force=force)
-    metrics = evaluate_alignment(out / "align", seq_dir, model)
+    segmented = segment_sequence(out / "align", demo.garments, model, config, force=force)
+    with np.load(out / "align" / "segmentation" / "frames" / "frame_000000.npz") as seg:
+        found = seg["point_labels"].astype(np.int32)
+    save_png(out / "preview" / "frame_000000_segmentation.png",
+             preview_image(scan.points, label_colours(found)))
+    metrics = {"alignment": evaluate_alignment(out / "align", seq_dir, model),
+               "segmentation": evaluate_segmentation(out / "align", seq_dir)}
     write_json(out / "align" / "metrics.json", metrics)
     summary = {
         "clothcap_torch": __version__,
-        "stages": ["synth", "validate", "preview", "align", "evaluate"],
+        "stages": ["synth", "validate", "preview", "align", "segment", "evaluate"],
         "body_model": {"name": model.name, "fingerprint": info["fingerprint"]},
         "config": config.to_dict(),
         "sequence": str(seq_dir),
@@ -73,7 +84,9 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         "frames_written": synth["written"],
         "frames_skipped": [k for k in range(demo.frames) if k not in synth["written"]],
         "align": {"done": aligned["done"], "failed": aligned["failed"]},
-        "metrics": metrics["summary"],
+        "segment": {"done": segmented["done"], "failed": segmented["failed"],
+                    "flagged": segmented["flagged"]},
+        "metrics": {stage: m["summary"] for stage, m in metrics.items()},
     }
     write_json(out / "demo.json", summary)
     return summary

@@ -50,6 +50,8 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   gmm_components: 3    # Gaussians per class in the HSV cone
   gmm_samples: 4000    # colour samples per class and frame behind a GMM
   posterior_floor: 0.001  # per-point cost -log p(class | colour) is capped at -log(floor)
+  prior_in_posterior: true  # p(class | colour, body part): where colours are alike (a beige
+                            # shirt on light skin) the body part decides
   w_appearance: 1.0    # appearance unary (Eq. 12), normalised by the mean points per vertex
   prior_costs: [0.0, 1.0, 8.0]  # garment prior (Eq. 13): likely, agnostic, unlikely
   w_pairwise: 1.0      # Potts weight per mesh edge (Eq. 14)

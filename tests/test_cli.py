@@ -58,9 +58,12 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
-    assert summary["stages"] == ["synth", "validate", "preview", "align", "evaluate"]
-    assert summary["metrics"]["scan_to_alignment_mean_mm"]["max"] < 3.0
-    assert (out / "preview" / "frame_000000_labels.png").stat().st_size > 1000
+    assert summary["stages"] == ["synth", "validate", "preview", "align", "segment", "evaluate"]
+    assert summary["metrics"]["alignment"]["scan_to_alignment_mean_mm"]["max"] < 3.0
+    assert summary["metrics"]["segmentation"]["accuracy"]["min"] > 0.97
+    assert summary["segment"]["done"] == [0, 1]
+    for png in ("labels", "segmentation"):
+        assert (out / "preview" / f"frame_000000_{png}.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)
     assert len(scan.vertices) == 20000
     # a rerun skips finished frames and leaves them untouched

@@ -107,7 +107,14 @@ def test_kmeans_voting_finds_the_classes_without_seeds():
     voter = np.where(rng.random(3000) < 0.7, truth, rng.integers(0, 3, 3000))
     weight[np.arange(3000), voter] = 1.0
     labels = kmeans_voting(features, weight, clusters_per_class=2)
-    assert (labels == truth).mean() > 0.99
+    kept = labels >= 0
+    assert kept.mean() > 0.6 and (labels[kept] == truth[kept]).mean() > 0.99
+    assert set(labels[kept]) == {0, 1, 2}
+    # two classes of one colour: each keeps the votes of where it is the likely one
+    same = np.where(truth == 2, 1, truth)
+    labels = kmeans_voting(centres[same] + rng.normal(scale=0.03, size=(3000, 3)), weight, 2)
+    kept = labels >= 0
+    assert set(labels[kept]) == {0, 1, 2} and (labels[kept] == voter[kept]).all()
 
 
 # ----- rings -------------------------------------------------------------------------------------

@@ -103,9 +103,12 @@ class ClassGMMs:
         """``(C,)`` mean log-likelihood of ``features`` under each class."""
         return self.log_likelihood(features).mean(axis=0)
 
-    def posterior(self, features: np.ndarray) -> np.ndarray:
-        """``(N, C)`` p(class c | x) with equal class weights."""
+    def posterior(self, features: np.ndarray, log_prior: np.ndarray | None = None
+                  ) -> np.ndarray:
+        """``(N, C)`` p(class c | x): equal class weights, or ``log_prior (N, C)`` per point."""
         logp = self.log_likelihood(features)
+        if log_prior is not None:
+            logp = logp + log_prior
         logp -= logp.max(axis=1, keepdims=True)
         p = np.exp(logp)
         return p / p.sum(axis=1, keepdims=True)
@@ -121,22 +124,27 @@ class ClassGMMs:
 
 
 def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_class: int,
-                  seed: int = 0, max_samples: int = 40_000) -> np.ndarray:
-    """First-frame class of every point from k-means clusters and the prior's votes.
+                  seed: int = 0, max_samples: int = 40_000, overlap: float = 0.5) -> np.ndarray:
+    """First-frame training labels from k-means clusters and the prior's votes.
 
     Args:
         features: ``(N, 3)`` colour features.
         prior_weight: ``(N, C)`` how strongly the body-model prior puts each point in each class
-            (1 likely, small agnostic, 0 unlikely); only points with one unique most likely
-            class vote.
+            (1 likely, small agnostic, 0 unlikely); a point votes for its class if exactly one
+            class is most likely for it.
         clusters_per_class: k-means uses ``C * clusters_per_class`` clusters.
+        overlap: a cluster belongs to every class whose share in it is at least this fraction
+            of the cluster's largest share.
     Returns:
-        ``(N,)`` int64 class per point, or -1 where the point's cluster went to a class the
-        prior calls unlikely for that point (those points train nothing).
+        ``(N,)`` int64 class per point, or -1 (the point trains nothing).
 
-    Each cluster goes to the class that has the largest share of its own voters in it (shares,
-    not counts, so that a small class such as skin is not outvoted by a large garment). A class
-    left without a cluster takes the cluster where its share is largest.
+    A class's share in a cluster is the fraction of the class's voters that fall in it (shares,
+    not counts, so that a small class such as skin is not outvoted by a large garment). A point
+    keeps its vote if its colour cluster belongs to the class it voted for: a torso point whose
+    colour clusters with the face is not a shirt sample. Where two classes look alike (a beige
+    shirt on light skin) their clusters belong to both, and each class learns from where the
+    prior makes it the likely one. A class left without a cluster takes the cluster where its
+    share is largest.
     """
     n, num_classes = prior_weight.shape
     rng = np.random.default_rng(seed)
@@ -150,13 +158,12 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
     votes = np.zeros((k, num_classes))
     np.add.at(votes, (cluster[unique], vote[unique]), 1.0)
     share = votes / np.maximum(votes.sum(axis=0, keepdims=True), 1.0)
-    owner = np.argmax(share, axis=1)
+    owns = (share >= overlap * share.max(axis=1, keepdims=True)) & (share > 0)
     for c in range(num_classes):
-        if not (owner == c).any() and share[:, c].max() > 0:
-            owner[np.argmax(share[:, c])] = c
-    labels = owner[cluster]
-    labels[prior_weight[np.arange(n), labels] <= 0] = -1
-    return labels
+        if not owns[:, c].any() and share[:, c].max() > 0:
+            owns[np.argmax(share[:, c]), c] = True
+    labels = np.where(unique & owns[cluster, vote], vote, -1)
+    return labels.astype(np.int64)
 
 
 def balanced_samples(features: np.ndarray, labels: np.ndarray, num_classes: int,

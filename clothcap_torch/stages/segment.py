@@ -99,6 +99,7 @@ class Segmenter:
         self.part_labels = data.part_labels
         levels = prior_levels(garments, data.part_labels)
         self.unlikely = levels == 2
+        self.likely = levels == 0
         self.prior = prior_cost(levels, config.prior_costs)
         self.vote_weight = prior_vote_weight(levels)
         faces = data.faces.astype(np.int64)
@@ -120,6 +121,11 @@ class Segmenter:
         query = np.ascontiguousarray(points, dtype=np.float32)
         dist, ids = tree.query(query, k=1)
         return Attachment(ids.astype(np.int64), dist < self.config.assign_radius, tree, query)
+
+    def _log_prior(self, near: "Attachment") -> np.ndarray | None:
+        """``(N, C)`` log class weights of each point from its vertex's prior cost (Eq. 13 read
+        as -log p(class | body part)), or None when ``segment.prior_in_posterior`` is off."""
+        return -self.prior[near.vertex] if self.config.prior_in_posterior else None
 
     def appearance_unary(self, posterior: np.ndarray, near: "Attachment",
                          num_vertices: int) -> np.ndarray:
@@ -173,11 +179,14 @@ class Segmenter:
         return out
 
     def _samples(self, features: np.ndarray, labels: np.ndarray, posterior: np.ndarray,
-                 rng: np.random.Generator) -> list[np.ndarray]:
-        """Confident samples of every class: labelled points whose colour agrees (p > 0.5)."""
+                 near: "Attachment", rng: np.random.Generator) -> list[np.ndarray]:
+        """Confident samples of every class: labelled points whose colour agrees (p > 0.5) on
+        body parts where the prior calls their class likely (so that a class's model is not
+        learnt from where it is only tolerated, which would let two similar colours swap)."""
         confident = labels.copy()
         ok = labels >= 0
-        confident[ok] = np.where(posterior[ok, labels[ok]] > 0.5, labels[ok], -1)
+        keep = (posterior[ok, labels[ok]] > 0.5) & self.likely[near.vertex[ok], labels[ok]]
+        confident[ok] = np.where(keep, labels[ok], -1)
         return balanced_samples(features, confident, self.num_classes, self.config.gmm_samples,
                                 rng)
 
@@ -220,10 +229,10 @@ class Segmenter:
             gmms = self.first_appearance(features, near)
             init = None
             for _ in range(cfg.first_frame_rounds):
-                posterior = gmms.posterior(features)
+                posterior = gmms.posterior(features, self._log_prior(near))
                 labels, _, _ = self.solve(posterior, near, num_vertices, init)
                 plabels = self.point_labels(labels, posterior, near)
-                gmms = ClassGMMs.fit(self._samples(features, plabels, posterior, rng),
+                gmms = ClassGMMs.fit(self._samples(features, plabels, posterior, near, rng),
                                      cfg.gmm_components, self.seed)
                 init = labels
             reference = gmms
@@ -244,7 +253,7 @@ class Segmenter:
                 else:
                     gmms = candidate
                     metrics["appearance_updated"] = 1.0
-        posterior = gmms.posterior(features)
+        posterior = gmms.posterior(features, self._log_prior(near))
         labels, unary, value = self.solve(posterior, near, num_vertices, init)
         plabels = self.point_labels(labels, posterior, near)
         rings = self.rings(labels)
@@ -254,7 +263,7 @@ class Segmenter:
             for name, loop in found.named.items():
                 ring_of_vertex[loop] = table.index((garment.name, name))
         point_ring = np.where(near.attached, ring_of_vertex[near.vertex], -1)
-        samples = self._samples(features, plabels, posterior, rng)
+        samples = self._samples(features, plabels, posterior, near, rng)
         if pool is None:
             pool = AppearancePool(samples, history=cfg.history)
         else:
