@@ -25,7 +25,7 @@ garments:
     type: tshirt
     prior:
       likely: [torso, upper_arm_l, upper_arm_r]
-      agnostic: [neck, hips, forearm_l, forearm_r]
+      agnostic: [neck, hips, forearm_l, forearm_r, thigh_l, thigh_r]
     rings:
       neck: [neck, head, torso]
       waist: [hips, thigh_l, thigh_r]
