@@ -49,15 +49,20 @@ def _config(args: argparse.Namespace, extra: list[str] | None = None):
     return load_config(args.config, overrides)
 
 
-def _cmd_body_info(args: argparse.Namespace) -> int:
+def _body_model(config):
+    """Apply the runtime settings and load the configured body model on their device."""
     from .body import load_body_model
+
+    device = config.runtime.apply()
+    return load_body_model(config.body.model, num_betas=config.body.num_betas,
+                           dtype=config.runtime.torch_dtype, device=device)
+
+
+def _cmd_body_info(args: argparse.Namespace) -> int:
     from .body.info import body_info
 
     extra = [f"body.model={args.model}"] if args.model is not None else []
-    config = _config(args, extra)
-    device = config.runtime.apply()
-    model = load_body_model(config.body.model, num_betas=config.body.num_betas,
-                            dtype=config.runtime.torch_dtype, device=device)
+    model = _body_model(_config(args, extra))
     print(json.dumps(body_info(model), indent=2))
     return 0
 
@@ -158,13 +163,10 @@ def _cmd_preview(args: argparse.Namespace) -> int:
 
 
 def _cmd_align(args: argparse.Namespace) -> int:
-    from .body import load_body_model
     from .stages.sequence import align_sequence
 
     config = _config(args)
-    device = config.runtime.apply()
-    model = load_body_model(config.body.model, num_betas=config.body.num_betas,
-                            dtype=config.runtime.torch_dtype, device=device)
+    model = _body_model(config)
     result = align_sequence(args.scan_dir, args.out, model, config, force=args.force,
                             workers=args.workers, fail_fast=args.fail_fast)
     print(json.dumps(result))
@@ -172,13 +174,10 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
 
 def _cmd_segment(args: argparse.Namespace) -> int:
-    from .body import load_body_model
     from .stages.segment import segment_sequence
 
     config = _config(args)
-    device = config.runtime.apply()
-    model = load_body_model(config.body.model, num_betas=config.body.num_betas,
-                            dtype=config.runtime.torch_dtype, device=device)
+    model = _body_model(config)
     result = segment_sequence(args.out, args.garments, model, config, force=args.force,
                               workers=args.workers, fail_fast=args.fail_fast)
     if result["flagged"]:

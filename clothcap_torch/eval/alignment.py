@@ -18,6 +18,7 @@ import torch
 
 from ..body import BodyModel
 from ..errors import ClothCapError
+from ..geometry.topology import surface_face_mask
 from ..io.sequence import load_sequence
 from ..stages.single_mesh import scan_to_mesh
 
@@ -38,8 +39,7 @@ def evaluate_alignment(out: str | Path, truth: str | Path, model: BodyModel) -> 
     data = model.data
     visible = np.ones(data.num_vertices, bool) if data.interior_mask is None else \
         ~data.interior_mask
-    faces = torch.as_tensor(data.faces[~data.interior_mask[data.faces].all(1)]
-                            if data.interior_mask is not None else data.faces)
+    faces = torch.as_tensor(data.faces[surface_face_mask(data.faces, data.interior_mask)])
     frames = []
     for index, entry in enumerate(seq.frames):
         status = next((f for f in run["frames"] if f["frame_id"] == entry.frame_id), None)

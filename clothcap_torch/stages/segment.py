@@ -35,6 +35,7 @@ from ..body import BodyModel
 from ..body.parts import PART_NAMES
 from ..config import Config, GarmentConfig, SegmentConfig, load_garment_config
 from ..errors import ClothCapError
+from ..geometry.topology import surface_face_mask, unique_edges
 from ..io.dataset import ScanSequence, frame_loader
 from ..io.sequence import load_sequence
 from ..io.writer import write_json, write_npz, write_ply
@@ -103,13 +104,8 @@ class Segmenter:
         self.prior = prior_cost(levels, config.prior_costs)
         self.vote_weight = prior_vote_weight(levels)
         faces = data.faces.astype(np.int64)
-        self.faces = faces
-        keep = np.ones(len(faces), bool)
-        if data.interior_mask is not None:
-            keep = ~data.interior_mask[faces].all(1)
-        self.surface_faces = faces[keep]
-        self.edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
-                                                       faces[:, [2, 0]]]), 1), axis=0)
+        self.surface_faces = faces[surface_face_mask(faces, data.interior_mask)]
+        self.edges = unique_edges(faces)
         self.adjacency = vertex_adjacency(self.edges, data.num_vertices)
         self.pair_weights = np.full(len(self.edges), float(config.w_pairwise))
         self.neighbours = config.boundary_neighbours

@@ -38,6 +38,7 @@ from ..config import AlignConfig
 from ..energies.terms import data_term, displacement_laplacian, edge_coupling
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
+from ..geometry.topology import surface_face_mask, unique_edges
 
 
 class AlignmentError(ClothCapError):
@@ -60,11 +61,8 @@ class Topology:
     def of(cls, model: BodyModel, extremity_weight: float) -> "Topology":
         data = model.data
         faces = torch.as_tensor(data.faces)
-        keep = np.ones(len(data.faces), bool)
-        if data.interior_mask is not None:
-            keep = ~data.interior_mask[data.faces].all(1)
-        edges = np.unique(np.sort(np.concatenate([data.faces[:, [0, 1]], data.faces[:, [1, 2]],
-                                                  data.faces[:, [2, 0]]]), 1), axis=0)
+        keep = surface_face_mask(data.faces, data.interior_mask)
+        edges = unique_edges(data.faces)
         parts = data.part_labels
         extremity = np.isin(parts, [PART_INDEX[p] for p in ("head", "hand_l", "hand_r",
                                                             "foot_l", "foot_r")])

@@ -29,6 +29,7 @@ from .. import __version__
 from ..body import BodyModel, load_body_model, lbs
 from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
+from ..geometry.topology import surface_face_mask
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
 from .garments import (GARMENT_TYPES, Garment, RestBody, garment_offsets, garment_rest_vertices,
@@ -105,9 +106,7 @@ def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
 
     detail = detail_field(model, shaped, vertex_normals(shaped, data.faces), rng)
     rest_vertices = shaped + detail
-    interior = data.interior_mask if data.interior_mask is not None else np.zeros(
-        data.num_vertices, bool)
-    body_faces = ~interior[data.faces].all(1)
+    body_faces = surface_face_mask(data.faces, data.interior_mask)
     rest = rest_body(rest_vertices, data.faces, data.weights, joints, data.joint_names,
                      keep_faces=body_faces)
     garments = [make_garment(g.name, rest, sample_garment_params(g.type, rng), rng)
