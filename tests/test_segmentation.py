@@ -348,3 +348,17 @@ def test_preview_by_predicted_labels_and_evaluate_cli(segmented, tmp_path):
     assert main(["evaluate", str(out), "--truth", str(seq)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["segmentation"]["summary"]["accuracy"]["min"] >= 0.98
+
+
+def test_a_scan_without_colours_is_a_clear_error_and_keeps_earlier_outputs(segmented, open_model):
+    _, out, _ = segmented
+    from clothcap_torch.config import load_garment_config as garments_of
+    from clothcap_torch.stages.segment import Segmenter
+
+    segmenter = Segmenter(open_model, garments_of("tshirt_longpants"), load_config().segment)
+    with np.load(out / "alignment" / "frames" / "frame_000000.npz") as fit:
+        vertices = fit["vertices"]
+    before = (out / "segmentation" / "frames" / "frame_000000.npz").read_bytes()
+    with pytest.raises(SegmentationError, match="no colours"):
+        segmenter.segment(vertices, vertices[:100], None, None)
+    assert (out / "segmentation" / "frames" / "frame_000000.npz").read_bytes() == before
