@@ -9,7 +9,8 @@ Commands:
   clothcap preview DIR --frame K --out PNG render a frame, front and side
   clothcap align SCAN_DIR --out OUT        single-mesh alignment and tracking (paper 5.1)
   clothcap segment OUT --garments CONFIG   garment segmentation of an aligned sequence (5.2)
-  clothcap evaluate OUT --truth GT_DIR     alignment and segmentation vs synthetic truth
+  clothcap track-garments OUT              multi-cloth alignment of a segmented sequence (5.3)
+  clothcap evaluate OUT --truth GT_DIR     every finished stage vs synthetic truth
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -152,6 +153,13 @@ def _cmd_preview(args: argparse.Namespace) -> int:
             raise ClothCapError(f"no labels for frame {args.frame} of {args.dir}",
                                 fix="use --color scan, or a sequence with labels")
         colours = label_colours(labels)
+    elif args.color == "parts":
+        from .viz.preview import parts_over_scan
+
+        points, colours = parts_over_scan(scan.points, args.garments, args.frame)
+        save_png(args.out, preview_image(points, colours, size=args.size))
+        print(json.dumps({"png": str(args.out), "frame": args.frame, "points": len(points)}))
+        return 0
     else:
         if scan.colors is None:
             raise ClothCapError(f"frame {args.frame} of {args.dir} has no colours",
@@ -188,6 +196,17 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     return 0 if not result["failed"] else 3
 
 
+def _cmd_track_garments(args: argparse.Namespace) -> int:
+    from .stages.multi_cloth import track_garments_sequence
+
+    config = _config(args)
+    model = _body_model(config)
+    result = track_garments_sequence(args.out, model, config, force=args.force,
+                                     workers=args.workers, fail_fast=args.fail_fast)
+    print(json.dumps(result))
+    return 0 if not result["failed"] else 3
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .body import load_body_model
     from .eval.alignment import evaluate_alignment
@@ -200,6 +219,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     metrics = {"alignment": evaluate_alignment(args.out, args.truth, model)}
     if (Path(args.out) / "segmentation" / "run.json").is_file():
         metrics["segmentation"] = evaluate_segmentation(args.out, args.truth)
+    if (Path(args.out) / "garments" / "run.json").is_file():
+        from .eval.garments import evaluate_garments
+
+        metrics["garments"] = evaluate_garments(args.out, args.truth, model)
     write_json(Path(args.out) / "metrics.json", metrics)
     print(json.dumps({stage: m["summary"] for stage, m in metrics.items()}, indent=2))
     return 0
@@ -255,10 +278,14 @@ def build_parser() -> argparse.ArgumentParser:
     prev.add_argument("dir", type=Path)
     prev.add_argument("--frame", type=int, required=True, help="frame id")
     prev.add_argument("--out", type=Path, required=True, help="PNG path")
-    prev.add_argument("--color", choices=["scan", "labels"], default="scan")
+    prev.add_argument("--color", choices=["scan", "labels", "parts"], default="scan",
+                      help="scan colours, labels (true, or --segmentation's), or the tracked "
+                           "parts of --garments over the scan in grey")
     prev.add_argument("--size", type=int, default=512)
     prev.add_argument("--segmentation", type=Path, default=None,
                       help="with --color labels: the output folder of clothcap segment")
+    prev.add_argument("--garments", type=Path, default=None,
+                      help="with --color parts: the output folder of clothcap track-garments")
     prev.set_defaults(func=_cmd_preview)
 
     align = sub.add_parser("align", help="single-mesh alignment of a scan sequence")
@@ -279,6 +306,15 @@ def build_parser() -> argparse.ArgumentParser:
     segp.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
     _common(segp)
     segp.set_defaults(func=_cmd_segment)
+
+    track = sub.add_parser("track-garments",
+                           help="multi-cloth alignment of a segmented sequence (paper 5.3)")
+    track.add_argument("out", type=Path, help="the output folder of clothcap align + segment")
+    track.add_argument("--force", action="store_true", help="start over, ignoring outputs")
+    track.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
+    track.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _common(track)
+    track.set_defaults(func=_cmd_track_garments)
 
     ev = sub.add_parser("evaluate", help="alignment and segmentation against ground truth")
     ev.add_argument("out", type=Path, help="the output folder of clothcap align")

@@ -168,6 +168,59 @@ class SegmentConfig:
 
 
 @dataclass(frozen=True)
+class MultiClothConfig:
+    """Multi-cloth alignment (paper 5.3, Eq. 15-21).
+
+    The weights are the paper's, given for scans in millimetres, and the energies keep the
+    paper's forms: the data term is a sum over scan points of the dimensionless
+    Geman-McClure cost (the data sum over the optimiser's random subset is scaled by
+    ``points / subset`` to estimate the sum over the whole segmented scan), and the boundary,
+    coupling, Laplacian and ring-smoothness terms are sums of squared lengths (the boundary's
+    truncated: hem points farther than the round's radius from their ring are left out).
+    Inside the library lengths are metres, so those four sums are multiplied by
+    (1000 mm/m)^2 = 1e6 before the paper's weights apply. The optimiser minimises the total
+    divided by ``w_data`` times the number of scan points (a constant, for conditioning);
+    energies are recorded in the paper's scale.
+    """
+
+    max_points: int = 30_000          # scan points per frame the optimiser uses (random subset)
+    correspondence_radius: float = 0.05   # m; scan points farther from their part are ignored
+    w_data: float = 1000.0            # w_g, Eq. 15 / 21
+    w_boundary: float = 20.0          # w_b
+    w_coupling: float = 1.5           # w_c (per mm^2)
+    coupling_extremity_weight: float = 10.0  # w_c factor on hands, feet and head (as in 5.1)
+    w_laplacian: float = 200.0        # w_s when tracking (per mm^2)
+    w_laplacian_template: float = 2000.0  # w_s on the template frame (per mm^2)
+    w_ring_smoothness: float = 20.0   # w_a (per mm^2)
+    template_sigmas: tuple = (0.01, 0.005, 0.003, 0.003, 0.003)  # stage 1 rounds (m)
+    template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
+    template_iterations: int = 30
+    track_pose_sigmas: tuple = (0.03, 0.01, 0.005)  # stage 2: pose-only rounds per frame
+    track_pose_iterations: int = 20
+    track_sigmas: tuple = (0.003, 0.003)       # stage 2: free rounds per frame
+    track_boundary_radii: tuple = (0.02, 0.015)
+    track_iterations: int = 20
+    boundary_radius: float = 0.03     # m; scan neighbourhood of the hem test
+    boundary_neighbours: int = 32     # neighbours of a point in the hem test
+    boundary_offset: float = 0.5      # neighbours' centroid offset over their mean distance
+    boundary_reach: float = 0.05      # m; skin or inner cloth must be this close past the edge
+    min_island_faces: int = 30        # smaller label islands of the template are merged away
+    max_mean_residual: float = 0.02   # a part with a larger mean scan-to-mesh distance fails
+
+    def validate(self) -> None:
+        for a, b in (("template_sigmas", "template_boundary_radii"),
+                     ("track_sigmas", "track_boundary_radii")):
+            if len(getattr(self, a)) != len(getattr(self, b)):
+                raise ConfigError(f"multi_cloth.{a} / multi_cloth.{b}",
+                                  expected="lists of the same length",
+                                  got=f"{len(getattr(self, a))} and {len(getattr(self, b))}")
+        if self.max_points < 100 or min(self.w_data, self.w_boundary, self.w_coupling,
+                                        self.w_laplacian, self.w_ring_smoothness) < 0:
+            raise ConfigError("multi_cloth", expected="max_points >= 100, weights >= 0",
+                              got=f"{self.max_points}, w_data {self.w_data}")
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every landed stage."""
 
@@ -188,6 +241,7 @@ class Config:
     synth: SynthConfig = field(default_factory=SynthConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
+    multi_cloth: MultiClothConfig = field(default_factory=MultiClothConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:

@@ -3,17 +3,19 @@
 The embedded default is a synthetic clothed 4D sequence made from the open body model
 (``clothcap synth`` with the ``demo`` settings). Stages so far: synthesise the sequence (scan
 folder + ground truth), validate it as any input folder is validated, render previews of its
-first frame, align it (single-mesh alignment, paper 5.1), segment the garments (paper 5.2) and
-evaluate both against the ground truth. Finished frames are kept, so a killed demo resumes where
+first frame, align it (single-mesh alignment, paper 5.1), segment the garments (paper 5.2),
+track one mesh per garment (multi-cloth alignment, paper 5.3) and evaluate all three against the
+ground truth. Finished frames are kept, so a killed demo resumes where
 it stopped.
 
 Output::
 
     OUT/sequence/          the synthetic scan folder (sequence.json, scans/, ground_truth/)
     OUT/preview/frame_000000_scan.png, frame_000000_labels.png (true labels),
-                frame_000000_segmentation.png (the labels found)
+                frame_000000_segmentation.png (the labels found),
+                frame_000000_parts.png (the tracked garment meshes over the scan)
     OUT/align/             the alignment (run.json, alignment/, body/), its segmentation
-                           (segmentation/) and metrics.json
+                           (segmentation/), the garment meshes (garments/), metrics.json
     OUT/body_info.json     the body model used
     OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
@@ -33,13 +35,15 @@ from .body.info import body_info
 from .config import Config
 from .errors import ClothCapError
 from .eval.alignment import evaluate_alignment
+from .eval.garments import evaluate_garments
 from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
+from .stages.multi_cloth import track_garments_sequence
 from .stages.segment import segment_sequence
 from .stages.sequence import align_sequence
 from .synth import synthesize
-from .viz.preview import label_colours, preview_image, save_png
+from .viz.preview import label_colours, parts_over_scan, preview_image, save_png
 
 
 def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
@@ -71,12 +75,17 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
              preview_image(scan.points, label_colours(found)))
+    tracked = track_garments_sequence(out / "align", model, config, force=force)
+    points, colours = parts_over_scan(scan.points, out / "align", 0)
+    save_png(out / "preview" / "frame_000000_parts.png", preview_image(points, colours))
     metrics = {"alignment": evaluate_alignment(out / "align", seq_dir, model),
-               "segmentation": evaluate_segmentation(out / "align", seq_dir)}
+               "segmentation": evaluate_segmentation(out / "align", seq_dir),
+               "garments": evaluate_garments(out / "align", seq_dir, model)}
     write_json(out / "align" / "metrics.json", metrics)
     summary = {
         "clothcap_torch": __version__,
-        "stages": ["synth", "validate", "preview", "align", "segment", "evaluate"],
+        "stages": ["synth", "validate", "preview", "align", "segment", "track_garments",
+                   "evaluate"],
         "body_model": {"name": model.name, "fingerprint": info["fingerprint"]},
         "config": config.to_dict(),
         "sequence": str(seq_dir),
@@ -86,6 +95,7 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         "align": {"done": aligned["done"], "failed": aligned["failed"]},
         "segment": {"done": segmented["done"], "failed": segmented["failed"],
                     "flagged": segmented["flagged"]},
+        "track_garments": {"done": tracked["done"], "failed": tracked["failed"]},
         "metrics": {stage: m["summary"] for stage, m in metrics.items()},
     }
     write_json(out / "demo.json", summary)

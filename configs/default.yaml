@@ -65,6 +65,36 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   min_confidence: 0.85   # mean colour posterior of the chosen labels; lower is flagged
   max_prior_violation: 0.01  # share of vertices whose label the prior calls unlikely; more is
                              # flagged (the configuration does not fit the subject)
+multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights, for scans in mm:
+                       # the data term sums Geman-McClure costs over scan points, boundary,
+                       # coupling, Laplacian and ring terms sum squared lengths in mm^2
+  max_points: 30000    # scan points per frame the optimiser uses (data sum scaled to all)
+  correspondence_radius: 0.05  # m; scan points farther from their part are ignored
+  w_data: 1000.0       # w_g
+  w_boundary: 20.0     # w_b
+  w_coupling: 1.5      # w_c
+  coupling_extremity_weight: 10.0  # w_c factor on hands, feet and head (as in 5.1): their
+                                   # small triangles would follow the scan noise and flip
+  w_laplacian: 200.0   # w_s when tracking
+  w_laplacian_template: 2000.0  # w_s on the template (A-pose) frame
+  w_ring_smoothness: 20.0  # w_a
+  template_sigmas: [0.01, 0.005, 0.003, 0.003, 0.003]  # stage 1 rounds: data bandwidths (m)
+  template_boundary_radii: [0.05, 0.03, 0.02, 0.015, 0.015]  # hem points farther from their
+                                      # ring are left out of E_bound (m)
+  template_iterations: 30
+  track_pose_sigmas: [0.03, 0.01, 0.005]  # stage 2 per frame: pose-only rounds
+  track_pose_iterations: 20
+  track_sigmas: [0.003, 0.003]      # then free rounds
+  track_boundary_radii: [0.02, 0.015]
+  track_iterations: 20
+  boundary_radius: 0.03    # m; neighbourhood of the scan's hem test
+  boundary_neighbours: 32
+  boundary_offset: 0.5     # a point whose neighbours' centroid is off by this share of their
+                           # mean distance is on a cloth edge (a half disc: 0.64, inside: ~0.1)
+  boundary_reach: 0.05     # m; skin or an inner garment must lie this close past the edge (an
+                           # edge where an outer garment starts is an occlusion, not a hem)
+  min_island_faces: 30     # label islands of the template smaller than this are merged away
+  max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10
   points: 150000

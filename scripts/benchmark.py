@@ -20,7 +20,9 @@ Rows so far:
   * garment segmentation (paper 5.2) at 150k points: the first frame (k-means voting, GMM fits,
     refits) and later frames (GMM update + MRF), with the parts of a later frame timed alone
     and the ratio of a later frame to its floor (the nearest-vertex query and the colour
-    posterior of every point, which any per-point labelling needs).
+    posterior of every point, which any per-point labelling needs);
+  * multi-cloth alignment (paper 5.3) at 150k points: the template frame (stage 1) and tracking
+    per later frame, split like the single-mesh rows, ratio against the same floor.
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -259,6 +261,46 @@ def segment_rows(points: int, frames: int = 6) -> list[dict]:
              "max_s": float(np.max(later))}]
 
 
+def multi_cloth_rows(points: int, frames: int = 6) -> list[dict]:
+    """Multi-cloth tracking (paper 5.3) per later frame, from the drivers' own records: total,
+    BVH queries, energy + gradient evaluations; the floor is the correspondence updates x one
+    query, as for the single-mesh rows."""
+    import tempfile
+
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.stages.multi_cloth import track_garments_sequence
+    from clothcap_torch.stages.segment import segment_sequence
+    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.synth import synthesize
+
+    model = load_body_model("open")
+    config = load_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        seq, out = Path(tmp) / "seq", Path(tmp) / "out"
+        synthesize(seq, SynthConfig(frames=frames, points=points, seed=0))
+        align_sequence(seq, out, model, config, workers=0)
+        segment_sequence(out, "tshirt_longpants", model, config, workers=0)
+        track_garments_sequence(out, model, config, workers=0)
+        run = json.loads((out / "garments" / "run.json").read_text())
+        later = [f for f in run["frames"][1:] if f["status"] == "done"]
+        history = [json.loads((out / "garments" / "frames"
+                               / f"frame_{f['frame_id']:06d}_energies.json").read_text())
+                   for f in later]
+    first = run["frames"][0]["seconds"]
+    per_frame = statistics.median(f["seconds"] for f in later)
+    rounds = [r for h in history for r in h]
+    query = sum(r["correspondence_seconds"] for r in rounds) / len(later)
+    evaluating = sum(r["evaluation_seconds"] for r in rounds) / len(later)
+    updates = len(rounds) / len(later)
+    return [{"case": f"multi-cloth template frame, {points} pts (s)", "seconds": first,
+             "baseline": "a later frame", "ratio": first / per_frame},
+            {"case": f"multi-cloth tracking, {points} pts (s/frame)", "seconds": per_frame,
+             "baseline": "floor: updates x one query", "ratio": per_frame / query,
+             "correspondence_s": query, "evaluation_s": evaluating,
+             "other_s": per_frame - query - evaluating, "updates": updates,
+             "evaluations": sum(r["evaluations"] for r in rounds) / len(later)}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -268,18 +310,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
-    parser.add_argument("--only", choices=["segment"], default=None,
+    parser.add_argument("--only", choices=["segment", "multi_cloth"], default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.only == "segment":
         rows = segment_rows(args.points)
+    elif args.only == "multi_cloth":
+        rows = multi_cloth_rows(args.points)
     else:
         rows = body_model_rows(args.repeats)
         rows += loader_rows(args.loader_frames, args.points)
         rows += synth_rows(args.points)
         rows += align_rows(args.align_points)
         rows += segment_rows(args.points)
+        rows += multi_cloth_rows(args.points)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:

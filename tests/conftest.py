@@ -35,6 +35,21 @@ def aligned(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def segmented(aligned, tmp_path_factory):
+    """``aligned``'s sequence segmented (tshirt_longpants), in a copy of its output folder:
+    ``(sequence folder, output folder, model)``."""
+    import shutil
+
+    from clothcap_torch.cli import main
+
+    seq, out, model, _ = aligned
+    copy = tmp_path_factory.mktemp("seg") / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    assert main(["segment", str(copy), "--garments", "tshirt_longpants"]) == 0
+    return seq, copy, model
+
+
+@pytest.fixture(scope="session")
 def open_model64():
     return load_body_model("open", dtype=torch.float64)
 

@@ -198,24 +198,7 @@ def test_a_user_configuration_file_and_its_errors(tmp_path):
         load_garment_config("tshirt_and_kilt")
 
 
-def test_the_generator_refuses_a_type_it_cannot_cut(tmp_path):
-    from clothcap_torch.config import SynthConfig
-    from clothcap_torch.synth import synthesize
-
-    with pytest.raises(ConfigError, match="cannot cut"):
-        synthesize(tmp_path / "s", SynthConfig(garments="tshirt_skirt", frames=1, points=5000))
-
-
 # ----- the stage, end to end ---------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def segmented(aligned, tmp_path_factory):
-    seq, out, model, _ = aligned
-    copy = tmp_path_factory.mktemp("seg") / "out"
-    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
-    assert main(["segment", str(copy), "--garments", "tshirt_longpants"]) == 0
-    return seq, copy, model
-
-
 def test_segmentation_against_ground_truth(segmented):
     seq, out, _ = segmented
     metrics = evaluate_segmentation(out, seq)
@@ -327,7 +310,7 @@ def test_a_prior_the_scan_contradicts_is_flagged(segmented, tmp_path):
 
 def test_segment_without_alignment_or_with_another_body_model(tmp_path, segmented):
     _, out, model = segmented
-    with pytest.raises(ClothCapError, match="no alignment"):
+    with pytest.raises(ClothCapError, match="no run.json"):
         segment_sequence(tmp_path, "tshirt_longpants", model, load_config())
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))

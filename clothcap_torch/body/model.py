@@ -344,6 +344,53 @@ class BodyModel(torch.nn.Module):
         rest = lbs.unskin(posed_vertices - transl[:, None], self.weights, transforms)
         return rest if offsets is None else rest - offsets
 
+    def _part_posing(self, weights: torch.Tensor, vertex_ids: torch.Tensor | None,
+                     betas: torch.Tensor | None, pose: torch.Tensor | None,
+                     transl: torch.Tensor | None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        betas, pose, transl = self._check(betas, pose, transl)
+        if weights.ndim != 2 or weights.shape[1] != self.num_joints:
+            raise ParameterShapeError("skinning weights", expected=f"(P, {self.num_joints})",
+                                      got=str(tuple(weights.shape)))
+        _, transforms, offsets = self._posing(self.joints(betas), pose,
+                                              vertex_ids is not None)
+        if offsets is not None:  # pose correctives of the model vertices the points came from
+            ids = vertex_ids.clamp(min=0)
+            offsets = offsets[:, ids] * (vertex_ids >= 0).to(offsets.dtype)[None, :, None]
+        return betas, transforms, offsets, transl
+
+    def pose_points(self, rest_points: torch.Tensor, weights: torch.Tensor,
+                    vertex_ids: torch.Tensor | None = None, betas: torch.Tensor | None = None,
+                    pose: torch.Tensor | None = None, transl: torch.Tensor | None = None
+                    ) -> torch.Tensor:
+        """Pose rest-pose points of any topology (garment parts, a skirt template) with their
+        own skinning weights: ``C(L_bar, theta)`` of paper 5.3 (Eq. 8 for one mesh per part).
+
+        Args:
+            rest_points: ``(B, P, 3)`` in the model's rest pose, metres.
+            weights: ``(P, K)`` skinning weights (a body vertex's, or one-hot on the root
+                joint for a skirt, paper 6.1).
+            vertex_ids: ``(P,)`` the body model vertex each point was cut from, whose pose
+                correctives it takes (-1: none); None for no correctives.
+        Returns:
+            ``(B, P, 3)`` posed, translated points.
+        """
+        betas, transforms, offsets, transl = self._part_posing(weights, vertex_ids, betas, pose,
+                                                               transl)
+        rest = rest_points if offsets is None else rest_points + offsets
+        return lbs.skin(rest, weights, transforms) + transl[:, None]
+
+    def unpose_points(self, posed_points: torch.Tensor, weights: torch.Tensor,
+                      vertex_ids: torch.Tensor | None = None, betas: torch.Tensor | None = None,
+                      pose: torch.Tensor | None = None, transl: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """The inverse of :meth:`pose_points` (Eq. 8): rest points ``(B, P, 3)`` that pose to
+        ``posed_points`` ``(B, P, 3)`` with the same weights, correctives, betas and pose."""
+        betas, transforms, offsets, transl = self._part_posing(weights, vertex_ids, betas, pose,
+                                                               transl)
+        rest = lbs.unskin(posed_points - transl[:, None], weights, transforms)
+        return rest if offsets is None else rest - offsets
+
     def regress_joints(self, vertices: torch.Tensor) -> torch.Tensor:
         """Joints ``J_regressor v`` of meshes in the model's topology, ``(B, K, 3)``."""
         if self.J_regressor is None:

@@ -54,6 +54,28 @@ def _visible(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarr
     return bool(near.mean() > 0.3 and (labels[idx[near]] == label).mean() > 0.5)
 
 
+def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
+              garment_vertices: dict[str, np.ndarray], points: np.ndarray, labels: np.ndarray
+              ) -> tuple[dict[tuple[str, str], np.ndarray], dict[tuple[str, str], bool]]:
+    """The true hem curve of every (garment, ring) in one frame, and whether it is hidden: a
+    hem no scanner sees (under an outer garment) is replaced by the nearest hem of an outer
+    garment, the boundary the scan shows there. ``points``, ``labels``: the frame's true scan
+    points and classes."""
+    curves, hidden = {}, {}
+    for (g, r), ring_ids in true_rings.items():
+        curve = garment_vertices[g][ring_ids]
+        label = names.index(g)
+        hidden[(g, r)] = not _visible(curve, label, points, labels)
+        if hidden[(g, r)]:
+            outer = [k for k in true_rings if names.index(k[0]) > label]
+            if outer:
+                nearest = min(outer, key=lambda k: np.linalg.norm(
+                    garment_vertices[k[0]][true_rings[k]].mean(0) - curve.mean(0)))
+                curve = garment_vertices[nearest[0]][true_rings[nearest]]
+        curves[(g, r)] = curve
+    return curves, hidden
+
+
 def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
     run_path = out / "segmentation" / "run.json"
@@ -98,17 +120,7 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
             record[f"iou_{name}"] = iou
             ious.append(iou)
         record["mean_iou"] = float(np.mean(ious))
-        curves = {}
-        for (g, r), ring_ids in true_rings.items():
-            curve = garment_vertices[g][ring_ids]
-            label = names.index(g)
-            if not _visible(curve, label, points[keep], gt_labels[keep]):
-                outer = [k for k in true_rings if names.index(k[0]) > label]
-                if outer:
-                    nearest = min(outer, key=lambda k: np.linalg.norm(
-                        garment_vertices[k[0]][true_rings[k]].mean(0) - curve.mean(0)))
-                    curve = garment_vertices[nearest[0]][true_rings[nearest]]
-            curves[(g, r)] = curve
+        curves, _ = true_hems(names, true_rings, garment_vertices, points[keep], gt_labels[keep])
         found, errors = 0, []
         for (g, r), curve in curves.items():
             key = f"{g}__{r}"

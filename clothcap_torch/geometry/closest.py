@@ -106,3 +106,33 @@ def closest_points(index: MeshIndex, vertices: torch.Tensor, faces: torch.Tensor
     tri = vertices[faces[face_ids]]
     closest, bary = closest_point_on_triangles(points, tri)
     return face_ids, closest, bary
+
+
+def closest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest face (N,), barycentrics (N, 3) and distance (N,) of points (N, 3) on a mesh
+    (numpy in, numpy out, float64)."""
+    pts = torch.as_tensor(np.asarray(points, dtype=np.float64))
+    verts = torch.as_tensor(np.asarray(vertices, dtype=np.float64))
+    tri_faces = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+    ids = torch.as_tensor(MeshIndex(verts, tri_faces).nearest_faces(pts))
+    closest, bary = closest_point_on_triangles(pts, verts[tri_faces[ids]])
+    return ids.numpy(), bary.numpy(), (closest - pts).norm(dim=1).numpy()
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit face normals (F, 3) (right-handed vertex order)."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
+
+
+def penetration_depth(points: np.ndarray, body: np.ndarray, faces: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (N,) of points inside a closed, outward-oriented mesh (m; 0 outside) and the
+    outward normal (N, 3) of the nearest face."""
+    face, bary, dist = closest_on_mesh(points, body, faces)
+    closest = np.einsum("nk,nkj->nj", bary, body[faces[face]])
+    normal = face_normals(body, faces)[face]
+    inside = ((points - closest) * normal).sum(1) < 0
+    return np.where(inside, dist, 0.0), normal

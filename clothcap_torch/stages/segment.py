@@ -328,6 +328,27 @@ class Segmenter:
 
 
 # ----- the sequence driver (clothcap segment) -------------------------------------------------
+def segment_run(out: str | Path, model: BodyModel) -> tuple[Any, GarmentConfig, dict[int, str],
+                                                             dict[str, Any]]:
+    """What a later stage needs of ``clothcap segment``'s output in ``out``: the scan sequence,
+    the garment configuration, the status of every frame and the segmentation's run.json."""
+    from .sequence import load_stage_run
+
+    out = Path(out)
+    doc = load_stage_run(out / "segmentation" / "run.json", model,
+                         f"clothcap segment {out} --garments CONFIG")
+    used = json.loads(_path(out, "garments").read_text())
+    garments = load_garment_config(used.get("source", used["name"]))
+    if list(garments.label_names) != used["labels"]:
+        raise ClothCapError(f"the garment configuration {used.get('source')} changed since "
+                            f"{out} was segmented", expected=str(used["labels"]),
+                            got=str(list(garments.label_names)),
+                            fix="segment again (clothcap segment --force)")
+    seq = load_sequence(doc["input"]["manifest"])
+    return seq, garments, {f["frame_id"]: f["status"] for f in doc["frames"]}, doc
+
+
+
 FRAME = "frame_{frame:06d}"
 ARTIFACTS: dict[str, dict[str, Any]] = {
     "garments": {"path": "segmentation/garments.json", "format": "json",
@@ -401,20 +422,11 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     """
     from .sequence import RunManifest
 
+    from .sequence import load_stage_run
+
     out = Path(out)
-    align_run = out / "run.json"
-    if not align_run.is_file():
-        raise ClothCapError(f"{out} holds no alignment (no run.json)",
-                            expected="the output folder of `clothcap align`",
-                            fix=f"run `clothcap align SCAN_DIR --out {out}` first")
-    aligned = json.loads(align_run.read_text())
-    fingerprint = model.data.fingerprint()
-    if aligned["body_model"]["fingerprint"] != fingerprint:
-        raise ClothCapError(f"{out} was aligned with another body model",
-                            expected=f"fingerprint {aligned['body_model']['fingerprint'][:12]}"
-                            f"... ({aligned['body_model']['name']})",
-                            got=f"{fingerprint[:12]}... ({model.name})",
-                            fix="use the body model of the alignment (--set body.model=...)")
+    load_stage_run(out / "run.json", model, f"clothcap align SCAN_DIR --out {out}")
+    aligned = json.loads((out / "run.json").read_text())
     config_garments = load_garment_config(garments)
     seq = load_sequence(aligned["input"]["manifest"])
     ids = [f.frame_id for f in seq.frames]
@@ -426,7 +438,7 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     run = RunManifest(out / "segmentation" / "run.json", seq.manifest, ids, seq.fps,
                       config_garments.label_names, model, config, force, stage="segment",
                       artifacts=ARTIFACTS, inputs={"garments": config_doc})
-    write_json(_path(out, "garments"), config_doc)
+    write_json(_path(out, "garments"), {**config_doc, "source": str(garments)})
     segmenter = Segmenter(model, config_garments, config.segment)
     state: SegmentState | None = None
     start = 0

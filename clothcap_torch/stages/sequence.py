@@ -89,7 +89,7 @@ class RunManifest:
                  inputs: dict[str, Any] | None = None) -> None:
         self.path = path
         sha = _sha256(manifest_path)
-        inputs = {"manifest": str(manifest_path), "sha256": sha, **(inputs or {})}
+        inputs = {"manifest": str(Path(manifest_path).resolve()), "sha256": sha, **(inputs or {})}
         existing = json.loads(self.path.read_text()) if self.path.is_file() else None
         if existing is not None and not force:
             changed = [k for k in inputs if k != "manifest"
@@ -129,6 +129,22 @@ class RunManifest:
     def write(self) -> None:
         validate(self.doc, "run", str(self.path))
         write_json(self.path, self.doc)
+
+
+def load_stage_run(path: Path, model: BodyModel, command: str) -> dict[str, Any]:
+    """The ``run.json`` of an earlier stage, checked: it exists and was made with ``model``."""
+    if not path.is_file():
+        raise ClothCapError(f"no {path.name} in {path.parent}",
+                            expected=f"the output of `{command}`", fix=f"run `{command}` first")
+    doc = json.loads(path.read_text())
+    fingerprint = model.data.fingerprint()
+    if doc["body_model"]["fingerprint"] != fingerprint:
+        raise ClothCapError(f"{path} was made with another body model",
+                            expected=f"fingerprint {doc['body_model']['fingerprint'][:12]}"
+                            f"... ({doc['body_model']['name']})",
+                            got=f"{fingerprint[:12]}... ({model.name})",
+                            fix="use the body model of that run (--set body.model=...)")
+    return doc
 
 
 def _frame_done(out: Path, frame_id: int) -> bool:

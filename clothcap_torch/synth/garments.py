@@ -100,6 +100,7 @@ GARMENT_RINGS = {
     "longpants": ("waist", "ankle_l", "ankle_r"),
     "shorts": ("waist", "thigh_l", "thigh_r"),
     "shortpants": ("waist", "thigh_l", "thigh_r"),
+    "skirt": ("waist", "hem"),
 }
 GARMENT_TYPES = tuple(GARMENT_RINGS)
 
@@ -152,6 +153,13 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                              else u(0.008, 0.014),
                              thickness=0.002 if long else 0.0015,
                              fold_amplitude=u(0.002, 0.005))
+    if garment_type == "skirt":
+        # hem: metres above the knees; hem_ease: distance from the body at the waist and the
+        # extra flare (m) the hem stands away beyond the legs' envelope
+        return GarmentParams(garment_type, {"waist": u(0.0, 0.05), "hem": u(0.0, 0.12)},
+                             {"waist": u(0.004, 0.008), "hem": u(0.03, 0.07)},
+                             {"waist": 0.04, "hem": 0.1}, base_ease=u(0.004, 0.008),
+                             thickness=0.0015, fold_amplitude=u(0.002, 0.005))
     raise ConfigError("garment type", expected=f"one of {list(GARMENT_TYPES)}",
                       got=repr(garment_type), fix="use a type the generator knows")
 
@@ -343,6 +351,11 @@ class Garment:
     functions: dict[str, np.ndarray]    # ring functions on the subdivided body (S,)
     ease: np.ndarray                    # (S,) cloth-to-body distance before folds, metres
     folds: list[dict[str, float | np.ndarray]] = field(default_factory=list)
+    template: np.ndarray | None = None  # (Vg, 3) rest outer sheet of a garment not cut from
+                                        # the body (a skirt: its embedding is then the nearest
+                                        # body point, for fields on the body)
+    template_normals: np.ndarray | None = None
+    attach: str = "body"                # "root": posed rigidly with the pelvis (paper 6.1)
 
     @property
     def num_vertices(self) -> int:
@@ -436,7 +449,13 @@ def garment_offsets(garments: list[Garment], body: RestBody, time: float,
 
 
 def garment_rest_vertices(garment: Garment, body: RestBody, offset: np.ndarray) -> np.ndarray:
-    """(2 Vg, 3) rest positions of the outer then inner sheet for one offset field."""
+    """(2 Vg, 3) rest positions of the outer then inner sheet for one offset field (a template
+    garment moves by the offset's departure from its ease: the folds)."""
+    if garment.template is not None:
+        off = garment.embedding @ (offset - garment.ease)
+        outer = garment.template + off[:, None] * garment.template_normals
+        inner = outer - garment.params.thickness * garment.template_normals
+        return np.concatenate([outer, inner])
     base = garment.embedding @ body.vertices
     normal = garment.embedding @ body.normals
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
@@ -444,3 +463,55 @@ def garment_rest_vertices(garment: Garment, body: RestBody, offset: np.ndarray) 
     outer = base + off[:, None] * normal
     inner = base + (off - garment.params.thickness)[:, None] * normal
     return np.concatenate([outer, inner])
+
+
+def make_skirt(name: str, body: RestBody, params: GarmentParams, rng: np.random.Generator,
+               columns: int = 96, row_step: float = 0.01) -> Garment:
+    """A skirt: a tube from the waist (``hem["waist"]`` above the pelvis) to the hem
+    (``hem["hem"]`` above the knees) around the envelope of the hips and legs, easing out
+    towards the hem, posed rigidly with the root joint (paper 6.1)."""
+    from ..geometry.tube import radial_envelope, tube_mesh
+
+    v = body.vertices
+    legs = body.weight("left_shoulder", "left_elbow", "left_wrist", "left_hand",
+                       "right_shoulder", "right_elbow", "right_wrist", "right_hand") < 0.2
+    top = body.joint("pelvis")[1] + params.hem["waist"]
+    knee_y = 0.5 * (body.joint("left_knee")[1] + body.joint("right_knee")[1])
+    bottom = knee_y + params.hem["hem"]
+    rows = max(8, int(round((top - bottom) / row_step)) + 1)
+    heights = np.linspace(top, bottom, rows)
+    centre = np.median(v[legs & (np.abs(v[:, 1] - top) < 0.02)][:, [0, 2]], axis=0)
+    envelope = radial_envelope(v[legs], centre, heights, columns, band=0.015)
+    if np.isnan(envelope).any():
+        raise ConfigError(f"skirt '{name}': the body has no hips or legs between its waist and "
+                          "hem", fix="try another seed")
+    kernel = np.ones(5) / 5   # smooth around the circle, then never narrower going down
+    envelope = np.stack([np.convolve(np.concatenate([r[-2:], r, r[:2]]), kernel, "valid")
+                         for r in envelope])
+    envelope = np.maximum.accumulate(envelope, axis=0)
+    t = np.linspace(0.0, 1.0, rows)[:, None]
+    radii = envelope + params.hem_ease["waist"] + params.hem_ease["hem"] * t ** 1.5
+    vertices, faces, waist, hem = tube_mesh(centre, heights, radii)
+    # fields on the body: where the skirt covers it, and how far it stands off there
+    functions = {"waist": v[:, 1] - top, "hem": bottom - v[:, 1],
+                 "_no_arms": np.where(legs, -1.0, 1.0) * 0.5}
+    from pykdtree.kdtree import KDTree
+
+    legs_ids = np.flatnonzero(legs)
+    _, nearest = KDTree(v[legs_ids]).query(vertices)
+    embedding = sp.csr_matrix((np.ones(len(vertices)), (np.arange(len(vertices)),
+                                                         legs_ids[nearest])),
+                              shape=(len(vertices), len(v)))
+    dist, _ = KDTree(vertices).query(v)
+    ease = np.maximum(dist, params.base_ease)
+    normals = vertex_normals(vertices, faces)
+    folds = []
+    for _ in range(3):
+        direction = rng.normal(size=3)
+        folds.append({"direction": direction / np.linalg.norm(direction),
+                      "wavelength": rng.uniform(0.08, 0.2), "frequency": rng.uniform(0.3, 1.0),
+                      "phase": rng.uniform(0, 2 * math.pi),
+                      "amplitude": rng.uniform(0.4, 1.0) * params.fold_amplitude})
+    return Garment(name=name, params=params, embedding=embedding, faces=faces,
+                   rings={"waist": waist, "hem": hem}, functions=functions, ease=ease,
+                   folds=folds, template=vertices, template_normals=normals, attach="root")

@@ -29,11 +29,12 @@ from .. import __version__
 from ..body import BodyModel, load_body_model, lbs
 from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
+from ..geometry.closest import closest_on_mesh, penetration_depth
 from ..geometry.topology import surface_face_mask
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
 from .garments import (GARMENT_TYPES, Garment, RestBody, garment_offsets, garment_rest_vertices,
-                       make_garment, rest_body, sample_garment_params)
+                       make_garment, make_skirt, rest_body, sample_garment_params)
 from .motion import capture_motion
 from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
 
@@ -109,8 +110,8 @@ def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
     body_faces = surface_face_mask(data.faces, data.interior_mask)
     rest = rest_body(rest_vertices, data.faces, data.weights, joints, data.joint_names,
                      keep_faces=body_faces)
-    garments = [make_garment(g.name, rest, sample_garment_params(g.type, rng), rng)
-                for g in config.garments]
+    garments = [(make_skirt if g.type == "skirt" else make_garment)(
+        g.name, rest, sample_garment_params(g.type, rng), rng) for g in config.garments]
     skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.95, 1.05, size=3)
     appearance = _appearance(config, settings, skin, rng)
     return Subject(betas, detail, rest_vertices, data.faces[body_faces], rest, garments,
@@ -137,6 +138,20 @@ def _albedo(label: int, coords: np.ndarray, subject: Subject, inner: bool,
         if inner:
             albedo *= 0.85
     return np.clip(albedo * rng.uniform(0.97, 1.03, size=(n, 1)), 0, 1)
+
+
+def push_outside(points: np.ndarray, body: np.ndarray, faces: np.ndarray, margin: float
+                 ) -> np.ndarray:
+    """Points (N, 3) inside or closer than ``margin`` to the body moved out along the nearest
+    face normal to ``margin`` outside it."""
+    depth, normal = penetration_depth(points, body, faces)
+    face, bary, dist = closest_on_mesh(points, body, faces)
+    closest = np.einsum("nk,nkj->nj", bary, body[faces[face]])
+    signed = np.where(depth > 0, -depth, dist)
+    move = signed < margin
+    out = points.copy()
+    out[move] = closest[move] + margin * normal[move]
+    return out
 
 
 class Generator:
@@ -170,11 +185,15 @@ class Generator:
         self.transl = drift + place
         self.light_phase = float(self.rng.uniform(0, 2 * math.pi))
         self.camera_rotation = float(self.rng.uniform(0, 2 * math.pi))
-        weights = [np.asarray(g.embedding @ self.subject.rest.weights) for g in
-                   self.subject.garments]
+        root = np.zeros(self.model.num_joints)
+        root[0] = 1.0
+        weights = [np.tile(root, (g.num_vertices, 1)) if g.attach == "root"
+                   else np.asarray(g.embedding @ self.subject.rest.weights)
+                   for g in self.subject.garments]
         self.garment_weights = [np.concatenate([w, w]) for w in weights]
         self.garment_faces = [g.surface_faces() for g in self.subject.garments]
-        self.garment_base = [g.embedding @ self.subject.rest.vertices
+        self.garment_base = [g.template if g.template is not None
+                             else g.embedding @ self.subject.rest.vertices
                              for g in self.subject.garments]
 
     # ----- geometry of one frame ---------------------------------------------------------
@@ -194,7 +213,11 @@ class Generator:
         for g, off, w in zip(subject.garments, offsets, self.garment_weights):
             rest = torch.as_tensor(garment_rest_vertices(g, subject.rest, off))[None]
             with torch.no_grad():
-                garments.append(lbs.skin(rest, torch.as_tensor(w), transforms)[0].numpy())
+                posed = lbs.skin(rest, torch.as_tensor(w), transforms)[0].numpy()
+            if g.attach == "root":   # a rigid skirt: the legs push it out where they swing
+                posed = push_outside(posed, body, subject.body_faces,
+                                     g.params.thickness + 0.003)
+            garments.append(posed)
         transl = self.transl[k].copy()
         transl[1] = -body[:, 1].min()
         return body + transl, [g + transl for g in garments], transl

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ClothCapError
 from ..io.writer import atomic_path
 
 #: colours of labels 0.. (skin grey, then garments), and of ignored points (-1)
@@ -74,3 +75,25 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
 
     with atomic_path(path) as tmp:
         Image.fromarray(image).save(tmp, format="PNG")
+
+
+def parts_over_scan(scan_points, garments_out, frame_id: int):
+    """Every tenth scan point in grey with the vertices of every tracked part (clothcap track-garments in
+    ``garments_out``) in its class colour on top: ``(points, colours)``."""
+    if garments_out is None:
+        raise ClothCapError("--color parts needs --garments OUT",
+                            fix="pass the output folder of clothcap track-garments")
+    root = Path(garments_out) / "garments"
+    path = root / "frames" / f"frame_{frame_id:06d}.npz"
+    if not path.is_file():
+        raise ClothCapError(f"no multi-cloth alignment of frame {frame_id} in {garments_out}",
+                            fix="run `clothcap track-garments` first")
+    with np.load(root / "template.npz") as template:
+        names = [str(n) for n in template["part_names"]]
+        labels = template["part_labels"]
+    with np.load(path) as data:
+        parts = [data[f"{n}__vertices"] for n in names]
+    scan_points = scan_points[::10]   # a sparse veil of scan points, the parts show through
+    grey = np.tile(np.array([225, 225, 232], dtype=np.uint8), (len(scan_points), 1))
+    colours = [grey] + [label_colours(np.full(len(v), lab)) for v, lab in zip(parts, labels)]
+    return np.concatenate([scan_points] + parts), np.concatenate(colours)

@@ -1,0 +1,108 @@
+"""The energy terms of multi-cloth alignment (paper section 5.3, Eq. 15-21).
+
+Pure functions of tensors, metres, each returning one value: a *sum* over its elements, as in
+the paper (the stage converts the paper's millimetre weights; see ``MultiClothConfig``): the
+per-garment data term (Eq. 16), the boundary (Eq. 17, squared lengths like the coupling), the
+coupling (Eq. 18, 21), the garment Laplacian (Eq. 19) and the ring smoothness (Eq. 20).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .terms import geman_mcclure, point_to_surface
+
+
+def robust_point_to_surface_sum(points: torch.Tensor, vertices: torch.Tensor,
+                                faces: torch.Tensor, face_ids: torch.Tensor, bary: torch.Tensor,
+                                sigma: float, weights: torch.Tensor | None = None
+                                ) -> torch.Tensor:
+    """E'_g of one garment (Eq. 16): ``sum_s w_s rho(|s - L^g(f_s, b_s)|^2)`` over the scan
+    points ``s`` (N, 3) segmented as that garment, with their corresponding faces ``face_ids``
+    (N,) into ``faces`` (F, 3) of the part and barycentrics ``bary`` (N, 3); Geman-McClure
+    ``rho`` with bandwidth ``sigma`` (m). Dimensionless; differentiable in ``vertices``."""
+    rho = geman_mcclure(point_to_surface(points, vertices, faces, face_ids, bary), sigma)
+    return rho.sum() if weights is None else (weights * rho).sum()
+
+
+def ring_points(vertices: torch.Tensor, seg_start: torch.Tensor, seg_end: torch.Tensor,
+                t: torch.Tensor) -> torch.Tensor:
+    """Points ``(1 - t) v_a + t v_b`` (N, 3) on ring segments ``(seg_start, seg_end)`` (N,) of
+    ``vertices`` (V, 3), at fixed parameters ``t`` (N,) in [0, 1]."""
+    return (1 - t)[:, None] * vertices[seg_start] + t[:, None] * vertices[seg_end]
+
+
+def closest_on_segments(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closest point parameter of each of ``points`` (N, 3) on each of the segments
+    ``a, b`` (N, 3): ``t`` (N,) in [0, 1] and the squared distance (N,)."""
+    ab = b - a
+    t = (((points - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-18)).clamp(0.0, 1.0)
+    closest = a + t[:, None] * ab
+    return t, ((points - closest) ** 2).sum(-1)
+
+
+def boundary_term(points: torch.Tensor, vertices: torch.Tensor, seg_start: torch.Tensor,
+                  seg_end: torch.Tensor, t: torch.Tensor,
+                  weights: torch.Tensor | None = None) -> torch.Tensor:
+    """E_bound (Eq. 17): ``sum_b w_b |b - B^g_r(b)|^2`` (m^2), the squared distance of every
+    scan hem point ``b`` (N, 3) of garment g, ring r to its corresponding point on the mesh's
+    ring ``B^g_r``: the point at fixed parameter ``t`` (N,) on the ring segment
+    ``(seg_start, seg_end)`` (N,) of ``vertices`` (V, 3), found under no_grad by
+    :func:`closest_on_segments`. The stage keeps only hem points within a radius of their
+    ring (a truncated quadratic). Differentiable in ``vertices``."""
+    diff = points - ring_points(vertices, seg_start, seg_end, t)
+    sq = (diff ** 2).sum(-1)
+    return sq.sum() if weights is None else (weights * sq).sum()
+
+
+def edge_difference(free: torch.Tensor, target: torch.Tensor, edges: torch.Tensor,
+                    weights: torch.Tensor | None = None) -> torch.Tensor:
+    """E''_c (Eq. 18, and Eq. 21 in tracking): ``sum_(i,j) w_ij |(L_i - L_j) - (T_i - T_j)|^2``
+    (m^2) between the parts ``free`` (V, 3) and their coupling target ``target`` (V, 3) (the
+    posed body M(beta, theta) at the parts' vertices when building the template, the posed
+    template C(L_bar, theta_k) when tracking), over the parts' edges (E, 2) with weights (E,)
+    (None: 1)."""
+    d = (free[edges[:, 0]] - free[edges[:, 1]]) - (target[edges[:, 0]] - target[edges[:, 1]])
+    sq = (d ** 2).sum(-1)
+    return sq.sum() if weights is None else (weights * sq).sum()
+
+
+def uniform_laplacian(values: torch.Tensor, edges: torch.Tensor, degree: torch.Tensor
+                      ) -> torch.Tensor:
+    """The uniform graph Laplacian ``x_i - mean_{j ~ i} x_j`` (V, 3) of per-vertex values
+    (V, 3) over edges (E, 2) with ``degree`` (V,) neighbours per vertex."""
+    neighbours = torch.zeros_like(values).index_add_(0, edges[:, 0], values[edges[:, 1]])
+    neighbours = neighbours.index_add_(0, edges[:, 1], values[edges[:, 0]])
+    return values - neighbours / degree[:, None].clamp(min=1)
+
+
+def garment_laplacian(free: torch.Tensor, target: torch.Tensor, edges: torch.Tensor,
+                      degree: torch.Tensor, vertices: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+    """E_lap (Eq. 19): ``sum_i |Delta(L - T)_i|^2`` (m^2), the uniform graph Laplacian of the
+    garments' displacement from their coupling target ``target`` (V, 3), over the garment edges
+    (E, 2) with ``degree`` (V,) neighbours each, summed over the garment ``vertices`` (ids;
+    None: all). On the displacement rather than on the positions, so that it smooths the cloth
+    without shrinking it (the Laplacian of a curved surface's positions is not zero)."""
+    lap = uniform_laplacian(free - target, edges, degree)
+    if vertices is not None:
+        lap = lap[vertices]
+    return (lap ** 2).sum()
+
+
+def ring_smoothness(vertices: torch.Tensor, prev: torch.Tensor, centre: torch.Tensor,
+                    nxt: torch.Tensor) -> torch.Tensor:
+    """E_smth (Eq. 20): ``sum_i |v_{i-1} - 2 v_i + v_{i+1}|^2`` (m^2), second differences
+    along ordered, closed rings of ``vertices`` (V, 3). ``centre`` (R,) lists every ring's
+    vertices in order, ``prev`` and ``nxt`` (R,) their neighbours on the ring (for one ring
+    ``ids``: ``roll(ids, 1)``, ``ids``, ``roll(ids, -1)``; see :func:`ring_triples`)."""
+    second = vertices[prev] - 2 * vertices[centre] + vertices[nxt]
+    return (second ** 2).sum()
+
+
+def ring_triples(rings: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(prev, centre, nxt)`` index tensors of :func:`ring_smoothness` for closed rings given
+    as ordered vertex ids."""
+    return (torch.cat([torch.roll(r, 1) for r in rings]), torch.cat(list(rings)),
+            torch.cat([torch.roll(r, -1) for r in rings]))

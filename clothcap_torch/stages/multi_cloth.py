@@ -1,0 +1,795 @@
+"""Multi-cloth alignment: one tracked mesh per garment plus the skin (paper section 5.3).
+
+1. The segmented cloth template: the body model's mesh cut with the first frame's vertex
+   labels into the skin and one piece per garment. Each face goes to the label most of its
+   vertices carry; label islands smaller than ``multi_cloth.min_island_faces`` are merged into
+   their surroundings and a garment keeps one connected piece. Vertices on a cut are duplicated,
+   so every piece has its own open boundary; a garment's boundary loops are named after its rings
+   (segmentation/rings.py). A garment of another topology (type ``skirt``) is a template mesh
+   of its own attached to the root joint (paper 6.1), built from the first frame
+   (:func:`skirt_template`).
+2. Stage 1, the multi-cloth template on the A-pose frame (Eq. 15), over every part's vertices
+   L, from the single-mesh alignment A_0 and at its pose theta_0:
+   ``w_g E'_g + w_b E_bound + w_c E''_c + w_s E_lap + w_a E_smth`` with E'_g each part against
+   the scan points segmented as its class (Eq. 16), E_bound each garment ring against the scan's
+   hem points of that garment (Eq. 17), E''_c the edge coupling of every part to the posed body
+   M(beta, theta) (Eq. 18), E_lap the Laplacian of each part's displacement (Eq. 19; on the
+   skin as well as the garments: without it ~20 of the skin's 19k small triangles on hands,
+   feet and face flipped per frame, measured on a 30-frame sequence) and
+   E_smth the second differences along every ordered boundary loop (Eq. 20). The result is
+   unposed (Eq. 8) into the multi-cloth template L_bar, posable with the body model.
+3. Stage 2 tracks every frame: pose and translation from the previous frame with L =
+   C(L_bar, theta), then L free with the coupling to C(L_bar, theta_k) (Eq. 21).
+
+The pose is not optimised together with free vertices (the paper optimises both in Eq. 15):
+E''_c compares edge vectors and E_lap the Laplacian of the displacement, and a rotation of the
+body changes neither much (the Laplacian of a rigid motion is zero), so with L free the pose
+drifts (measured: 0.1 rad at the root in stage 1, growing in tracking) and L_bar comes out
+turned against the body. Stage 1 keeps the single-mesh model fit's theta_0; stage 2 finds theta_k
+with L = C(L_bar, theta) first, then frees L at that pose.
+
+The scan's hem points of garment g (:func:`scan_boundary_points`) are points of g on an edge of
+g's point cloud (their neighbours' centroid lies off to one side) with skin or an inner garment
+just past that edge: where an outer garment begins instead, g is hidden, not ended. Each hem point
+is matched to the nearest segment of g's rings (no_grad; farther than the round's radius: left
+out) and its distance to that point of the ring stays differentiable.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from pykdtree.kdtree import KDTree
+from tqdm import tqdm
+
+from ..body import BodyModel
+from ..body.parts import PART_INDEX
+from ..config import Config, GarmentConfig, MultiClothConfig, SegmentConfig
+from ..energies.cloth import (boundary_term, closest_on_segments, edge_difference,
+                              garment_laplacian, robust_point_to_surface_sum, ring_smoothness)
+from ..errors import ClothCapError
+from ..geometry.topology import surface_face_mask, unique_edges
+from ..geometry.tube import radial_envelope, tube_mesh
+from ..io.dataset import ScanSequence, frame_loader
+from ..io.writer import write_json, write_npz, write_ply
+from ..segmentation.rings import boundary_loops, name_rings, vertex_adjacency
+from .single_mesh import (RoundRecord, _lbfgs, find_correspondences, flipped_faces, make_lbfgs,
+                          scan_to_mesh)
+
+MM2 = 1e6   # (1000 mm / m)^2: the paper's weights of squared lengths are per mm^2
+
+
+class MultiClothError(ClothCapError):
+    """The multi-cloth template or a tracked frame could not be built."""
+
+
+# ----- the segmented cloth template ------------------------------------------------------
+@dataclass
+class Part:
+    """One piece of the multi-cloth template: the skin or a garment.
+
+    Attributes (Vp part vertices):
+        name, label: the class (0 skin, i the i-th garment of the configuration);
+        source: (Vp,) the body model vertex each part vertex was cut from (-1 for a garment
+            template of its own topology);
+        faces: (Fp, 3) into the part's vertices;
+        rings: ring name -> ordered part vertex ids (a garment's named boundary loops);
+        loops: the part's other boundary loops (the skin's, unnamed ones);
+        weights: (Vp, K) skinning weights;
+        rest: (Vp, 3) rest-pose vertices: the coupling target of stage 1 (the shaped body at
+            ``source``, or the garment template), then L_bar after stage 1;
+        attach: "body" (cut from the body model) or "root" (a template on the root joint).
+    """
+
+    name: str
+    label: int
+    source: np.ndarray
+    faces: np.ndarray
+    rings: dict[str, np.ndarray]
+    loops: list[np.ndarray]
+    weights: np.ndarray
+    rest: np.ndarray
+    attach: str = "body"
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.source)
+
+    def all_loops(self) -> list[np.ndarray]:
+        return list(self.rings.values()) + self.loops
+
+
+def face_adjacency(faces: np.ndarray) -> sp.csr_matrix:
+    """``(F, F)`` 0/1 adjacency of faces sharing an edge."""
+    pairs = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    _, edge_id = np.unique(pairs, axis=0, return_inverse=True)
+    edge_id = edge_id.reshape(-1)
+    face_id = np.tile(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(len(face_id)), (face_id, edge_id)))
+    adj = (incidence @ incidence.T).tocsr()
+    adj.setdiag(0)
+    adj.eliminate_zeros()
+    return (adj > 0).astype(np.float64).tocsr()
+
+
+def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
+                min_island_faces: int, max_rounds: int = 10) -> np.ndarray:
+    """``(F,)`` label of every face: the label most of its vertices carry (three different
+    labels: the outermost, the largest). Islands smaller than ``min_island_faces`` take the
+    label most of their neighbouring faces carry, and every garment keeps only its largest
+    connected piece; the skin may have several pieces (head, hands, feet)."""
+    lab = vertex_labels[faces]
+    a, b, c = lab.T
+    out = np.where(a == b, a, np.where(b == c, b, np.where(a == c, a, lab.max(1))))
+    adj = face_adjacency(faces)
+    for _ in range(max_rounds):
+        changed = False
+        for label in range(num_classes):
+            mine = np.flatnonzero(out == label)
+            if len(mine) == 0:
+                continue
+            sub = adj[mine][:, mine]
+            count, comp = sp.csgraph.connected_components(sub, directed=False)
+            sizes = np.bincount(comp, minlength=count)
+            largest = sizes.argmax()
+            for k in range(count):
+                if k == largest or (label == 0 and sizes[k] >= min_island_faces):
+                    continue
+                island = mine[comp == k]
+                around = adj[island].indices
+                around = around[out[around] != label]
+                if len(around) == 0:
+                    continue
+                out[island] = np.bincount(out[around], minlength=num_classes).argmax()
+                changed = True
+        if not changed:
+            break
+    return out
+
+
+#: garment types whose topology is not the body's: a template mesh on the root joint (6.1)
+TEMPLATE_TYPES = ("skirt",)
+
+
+def skirt_template(cloth_rest: np.ndarray, vertex_labels: np.ndarray, label: int,
+                   num_joints: int, name: str = "skirt", columns: int = 64,
+                   row_step: float = 0.015) -> Part:
+    """A skirt's template (paper 6.1) from the first frame: a tube around the vertical axis
+    between the top and bottom of the vertices labelled ``label`` on the cloth template A_bar
+    ``cloth_rest`` (V, 3), as wide in every direction as those vertices reach (the single mesh
+    spans the skirt with the legs), never narrower going down; rings ``waist`` and ``hem``;
+    skinned to the root joint alone."""
+    pts = cloth_rest[vertex_labels == label]
+    if len(pts) < 50:
+        raise MultiClothError(f"the {name} covers too little of the first frame for its "
+                              "template", expected="at least 50 labelled vertices",
+                              got=str(len(pts)), fix="check the segmentation")
+    top, bottom = np.quantile(pts[:, 1], [0.98, 0.02])
+    rows = max(6, int(round((top - bottom) / row_step)) + 1)
+    heights = np.linspace(top, bottom, rows)
+    centre = np.median(pts[:, [0, 2]], axis=0)
+    envelope = radial_envelope(pts, centre, heights, columns, band=row_step)
+    envelope = np.where(np.isnan(envelope), np.nanmax(envelope), envelope)
+    envelope = np.maximum.accumulate(envelope, axis=0)
+    vertices, faces, waist, hem = tube_mesh(centre, heights, envelope)
+    weights = np.zeros((len(vertices), num_joints))
+    weights[:, 0] = 1.0
+    return Part(name, label, -np.ones(len(vertices), dtype=np.int64), faces,
+                {"waist": waist, "hem": hem}, [], weights, vertices, attach="root")
+
+
+def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
+                 garments: GarmentConfig, config: MultiClothConfig, segment: SegmentConfig,
+                 cloth_rest: np.ndarray | None = None) -> list[Part]:
+    """Cut the body model's mesh into the skin and one part per garment (see the module
+    docstring). ``rest`` (V, 3) is the coupling target of stage 1 in the rest pose (the
+    subject's shaped body); ``vertex_labels`` (V,) the first frame's segmentation;
+    ``cloth_rest`` (V, 3) the single-mesh cloth template A_bar, which a skirt's template is
+    built from."""
+    data = model.data
+    faces = data.faces[surface_face_mask(data.faces, data.interior_mask)].astype(np.int64)
+    names = garments.label_names
+    labels = face_labels(faces, vertex_labels, len(names), config.min_island_faces)
+    adjacency = vertex_adjacency(unique_edges(data.faces), data.num_vertices)
+    parts = []
+    for label, name in enumerate(names):
+        if label > 0 and garments.garments[label - 1].type in TEMPLATE_TYPES:
+            if cloth_rest is None:
+                raise MultiClothError(f"garment {name} needs a template",
+                                      expected="the cloth template A_bar (cloth_rest)")
+            vertex_of_face = np.zeros(data.num_vertices, dtype=np.int64)
+            vertex_of_face[faces[labels == label].reshape(-1)] = 1
+            parts.append(skirt_template(cloth_rest, np.where(vertex_of_face > 0, label, -1),
+                                        label, model.num_joints, name))
+            continue
+        piece = faces[labels == label]
+        if len(piece) == 0:
+            raise MultiClothError(f"the segmented template has no {name} part",
+                                  expected=f"faces labelled {name} in the first frame",
+                                  fix="check the segmentation of the first frame")
+        loops = boundary_loops(piece)
+        if label == 0:
+            rings: dict[str, np.ndarray] = {}
+            other = [lp for lp in loops if len(lp) >= 3]
+        else:
+            entry = garments.garments[label - 1]
+            found = name_rings(loops, entry.rings, data.part_labels, adjacency,
+                               segment.ring_band_hops, segment.ring_min_vertices,
+                               segment.ring_min_share)
+            rings, other = found.named, [lp for lp in found.unnamed if len(lp) >= 3]
+        used = np.unique(piece)
+        local = -np.ones(data.num_vertices, dtype=np.int64)
+        local[used] = np.arange(len(used))
+        parts.append(Part(name, label, used, local[piece], {r: local[lp] for r, lp in
+                                                            rings.items()},
+                          [local[lp] for lp in other], data.weights[used].astype(np.float64),
+                          rest[used].astype(np.float64)))
+    return parts
+
+
+# ----- hem points of the scan --------------------------------------------------------------
+def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
+                         config: MultiClothConfig) -> np.ndarray:
+    """Indices of the scan points on a hem of class ``label`` (see the module docstring).
+
+    Args:
+        points: (N, 3) the scan, metres; labels: (N,) its segmentation (-1 unlabelled).
+    """
+    own = np.flatnonzero(labels == label)
+    lower = np.flatnonzero((labels >= 0) & (labels < label))
+    k = config.boundary_neighbours
+    if len(own) <= k or len(lower) == 0:
+        return np.zeros(0, dtype=np.int64)
+    p = np.ascontiguousarray(points[own], dtype=np.float32)
+    dist, idx = KDTree(p).query(p, k=k, distance_upper_bound=config.boundary_radius)
+    valid = np.isfinite(dist)
+    count = valid.sum(1)
+    neighbours = p[np.where(valid, idx, 0)]
+    centroid = (neighbours * valid[..., None]).sum(1) / np.maximum(count, 1)[:, None]
+    offset = centroid - p
+    size = np.linalg.norm(offset, axis=1)
+    spread = np.where(valid, dist, 0.0).sum(1) / np.maximum(count - 1, 1)  # self at distance 0
+    edge = (size > config.boundary_offset * spread) & (count >= k // 2)
+    if not edge.any():
+        return np.zeros(0, dtype=np.int64)
+    candidates, outward = own[edge], -offset[edge] / size[edge, None]
+    q = np.ascontiguousarray(points[lower], dtype=np.float32)
+    d_low, i_low = KDTree(q).query(np.ascontiguousarray(points[candidates], dtype=np.float32),
+                                   k=4, distance_upper_bound=config.boundary_reach)
+    ok = np.isfinite(d_low)
+    past = ((q[np.where(ok, i_low, 0)] - points[candidates][:, None]) * outward[:, None]
+            ).sum(-1) > 0
+    return candidates[(ok & past).any(1)]
+
+
+# ----- the packed template and its energies ------------------------------------------------
+@dataclass
+class _Packed:
+    """All parts' vertices in one (P, 3) array: per-part index ranges, faces and edges in
+    packed ids, the garment Laplacian's graph and the loops' second-difference triples."""
+
+    offsets: list[int]
+    source: torch.Tensor          # (P,) body vertex or -1
+    weights: torch.Tensor         # (P, K)
+    faces: list[torch.Tensor]     # per part (Fp, 3), packed ids
+    edges: torch.Tensor           # (E, 2) every part's edges, packed ids
+    edge_weights: torch.Tensor    # (E,) coupling weight (larger on hands, feet and head)
+    garment_edges: torch.Tensor   # edges of garment parts
+    garment_vertices: torch.Tensor  # packed ids of garment vertices
+    garment_degree: torch.Tensor  # (P,) neighbours in garment_edges
+    ring_prev: torch.Tensor       # second differences along every loop
+    ring_centre: torch.Tensor
+    ring_next: torch.Tensor
+    rings: list[list[tuple[str, torch.Tensor]]]   # per part: (ring name, packed ids)
+
+    @classmethod
+    def of(cls, parts: list[Part], extremity: np.ndarray, extremity_weight: float,
+           dtype: torch.dtype, device: torch.device) -> "_Packed":
+        """``extremity`` (V,) bool marks the body model's hand, foot and head vertices, whose
+        part edges couple ``extremity_weight`` times more firmly (as in paper 5.1)."""
+        offsets = np.cumsum([0] + [p.num_vertices for p in parts]).tolist()
+        as_long = lambda a: torch.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa
+        edges, g_edges, g_verts, prev, centre, nxt, rings = [], [], [], [], [], [], []
+        faces, weights = [], []
+        for part, start in zip(parts, offsets):
+            faces.append(as_long(part.faces + start))
+            local = unique_edges(part.faces)
+            firm = np.zeros(len(local), dtype=bool) if part.attach != "body" else \
+                extremity[part.source[local]].any(1)
+            weights.append(np.where(firm, extremity_weight, 1.0))
+            e = local + start
+            edges.append(e)
+            g_edges.append(e)   # E_lap on every part: see MultiClothAligner
+            g_verts.append(np.arange(part.num_vertices) + start)
+            for loop in part.all_loops():
+                loop = loop + start
+                prev.append(np.roll(loop, 1))
+                centre.append(loop)
+                nxt.append(np.roll(loop, -1))
+            rings.append([(name, as_long(loop + start)) for name, loop in part.rings.items()])
+        cat = lambda xs, w=2: np.concatenate(xs) if xs else np.zeros((0, w)[:1] if w == 1  # noqa
+                                                                   else (0, w), np.int64)
+        garment_edges = cat(g_edges)
+        degree = np.bincount(garment_edges.reshape(-1), minlength=offsets[-1])
+        return cls(offsets, as_long(np.concatenate([p.source for p in parts])),
+                   torch.as_tensor(np.concatenate([p.weights for p in parts]), dtype=dtype,
+                                   device=device),
+                   faces, as_long(cat(edges)),
+                   torch.as_tensor(np.concatenate(weights), dtype=dtype, device=device),
+                   as_long(garment_edges),
+                   as_long(np.concatenate(g_verts) if g_verts else np.zeros(0, np.int64)),
+                   torch.as_tensor(degree, dtype=dtype, device=device),
+                   as_long(np.concatenate(prev)), as_long(np.concatenate(centre)),
+                   as_long(np.concatenate(nxt)), rings)
+
+    def split(self, vertices: torch.Tensor) -> list[torch.Tensor]:
+        return [vertices[a:b] for a, b in zip(self.offsets[:-1], self.offsets[1:])]
+
+
+@dataclass
+class FrameData:
+    """One frame's scan as the stage sees it: the optimiser's subset per part (with the factor
+    that scales its data sum to the whole segmented scan) and the hem points per garment."""
+
+    points: list[torch.Tensor]            # per part (n_p, 3)
+    scale: float                          # labelled points / subset size
+    boundary: list[torch.Tensor | None]   # per part (b_p, 3) hem points (None for the skin)
+    all_points: list[torch.Tensor]        # per part, every labelled point (for statistics)
+
+
+@dataclass
+class ClothState:
+    """Parameters of one frame: pose, translation and the packed part vertices L (1, P, 3)."""
+
+    pose: torch.Tensor
+    transl: torch.Tensor
+    vertices: torch.Tensor
+    history: list[RoundRecord] = field(default_factory=list)
+
+
+class MultiClothAligner:
+    """Both stages of paper 5.3 for one sequence (state between frames kept explicitly)."""
+
+    def __init__(self, model: BodyModel, parts: list[Part], betas: torch.Tensor,
+                 config: MultiClothConfig) -> None:
+        config.validate()
+        self.model = model
+        self.config = config
+        self.parts = parts
+        ref = model.v_template
+        self.betas = betas.to(dtype=ref.dtype, device=ref.device)
+        extremity = np.isin(model.data.part_labels, [PART_INDEX[p] for p in (
+            "head", "hand_l", "hand_r", "foot_l", "foot_r")])
+        self.packed = _Packed.of(parts, extremity, config.coupling_extremity_weight, ref.dtype,
+                                 ref.device)
+        self.rest = self._rest_of(parts)          # coupling target in the rest pose
+        self.templated = False                    # True once rest is L_bar
+
+    def _rest_of(self, parts: list[Part]) -> torch.Tensor:
+        ref = self.model.v_template
+        return torch.as_tensor(np.concatenate([p.rest for p in parts]), dtype=ref.dtype,
+                               device=ref.device)[None]
+
+    # ----- posing --------------------------------------------------------------------------
+    def pose(self, rest: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor
+             ) -> torch.Tensor:
+        """C(rest, theta) + transl of every part (1, P, 3)."""
+        return self.model.pose_points(rest, self.packed.weights, self.packed.source,
+                                      self.betas, pose, transl)
+
+    def unpose(self, posed: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor
+               ) -> torch.Tensor:
+        return self.model.unpose_points(posed, self.packed.weights, self.packed.source,
+                                        self.betas, pose, transl)
+
+    # ----- data of a frame -----------------------------------------------------------------
+    def frame_data(self, points: np.ndarray, labels: np.ndarray, seed: int = 0) -> FrameData:
+        """Split a segmented scan (N, 3), labels (N,) by part; hem points per garment."""
+        ref = self.model.v_template
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=ref.dtype,  # noqa
+                                      device=ref.device)
+        labelled = np.flatnonzero(labels >= 0)
+        rng = np.random.default_rng(seed)
+        subset = labelled if len(labelled) <= self.config.max_points else np.sort(
+            rng.choice(labelled, self.config.max_points, replace=False))
+        scale = len(labelled) / max(len(subset), 1)
+        per_part, every, hems = [], [], []
+        for part in self.parts:
+            mine = subset[labels[subset] == part.label]
+            per_part.append(t(points[mine]))
+            every.append(t(points[labels == part.label]))
+            if part.label == 0 or not part.rings:
+                hems.append(None)
+            else:
+                hems.append(t(points[scan_boundary_points(points, labels, part.label,
+                                                          self.config)]))
+        return FrameData(per_part, scale, hems, every)
+
+    # ----- energies ------------------------------------------------------------------------
+    def _boundary_match(self, vertices: torch.Tensor, hems: torch.Tensor | None,
+                        part_index: int, radius: float) -> tuple[torch.Tensor, ...] | None:
+        """Each hem point's nearest segment of the part's rings (no_grad): the hem points
+        within ``radius`` of it, segment ends and parameters; None when there are none."""
+        rings = self.packed.rings[part_index]
+        if hems is None or len(hems) == 0 or not rings:
+            return None
+        with torch.no_grad():
+            start = torch.cat([ids for _, ids in rings])
+            end = torch.cat([torch.roll(ids, -1) for _, ids in rings])
+            a, b = vertices[start], vertices[end]
+            best = torch.full((len(hems),), math.inf, dtype=hems.dtype, device=hems.device)
+            seg = torch.zeros(len(hems), dtype=torch.long, device=hems.device)
+            tpar = torch.zeros(len(hems), dtype=hems.dtype, device=hems.device)
+            for chunk in torch.split(torch.arange(len(a), device=hems.device), 256):
+                n, m = len(hems), len(chunk)
+                p = hems[:, None].expand(n, m, 3).reshape(-1, 3)
+                tt, d2 = closest_on_segments(p, a[chunk].repeat(n, 1), b[chunk].repeat(n, 1))
+                d2, tt = d2.view(n, m), tt.view(n, m)
+                value, arg = d2.min(1)
+                better = value < best
+                best = torch.where(better, value, best)
+                seg = torch.where(better, chunk[arg], seg)
+                tpar = torch.where(better, tt.gather(1, arg[:, None])[:, 0], tpar)
+            keep = best < radius ** 2
+            if not keep.any():
+                return None
+            return hems[keep], start[seg[keep]], end[seg[keep]], tpar[keep]
+
+    def _energy(self, vertices: torch.Tensor, target: torch.Tensor, frame: FrameData,
+                correspondences: list, matches: list, sigma: float, w_laplacian: float
+                ) -> dict[str, torch.Tensor]:
+        """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
+        C(L_bar, theta_k)) in the paper's scale; ``vertices``, ``target`` (P, 3)."""
+        c, pk = self.config, self.packed
+        data = vertices.new_zeros(())
+        for faces, pts, corr in zip(pk.faces, frame.points, correspondences):
+            if corr is not None:
+                data = data + robust_point_to_surface_sum(pts, vertices, faces, corr.face_ids,
+                                                          corr.bary, sigma, corr.valid)
+        bound = vertices.new_zeros(())
+        for match in matches:
+            if match is not None:
+                pts, a, b, tt = match
+                bound = bound + boundary_term(pts, vertices, a, b, tt)
+        lap = vertices.new_zeros(())
+        if len(pk.garment_vertices):
+            lap = garment_laplacian(vertices, target, pk.garment_edges, pk.garment_degree,
+                                    pk.garment_vertices)
+        return {"data": c.w_data * frame.scale * data,
+                "boundary": c.w_boundary * MM2 * bound,
+                "coupling": c.w_coupling * MM2 * edge_difference(vertices, target, pk.edges,
+                                                                 pk.edge_weights),
+                "laplacian": w_laplacian * MM2 * lap,
+                "ring_smoothness": c.w_ring_smoothness * MM2 * ring_smoothness(
+                    vertices, pk.ring_prev, pk.ring_centre, pk.ring_next)}
+
+    def _normaliser(self, frame: FrameData) -> float:
+        return self.config.w_data * max(1.0, frame.scale * sum(len(p) for p in frame.points))
+
+    def _round(self, frame: FrameData, state: ClothState, optimizer: torch.optim.LBFGS,
+               phase: str, surface: Callable[[], torch.Tensor],
+               target: Callable[[], torch.Tensor], sigma: float, boundary_radius: float,
+               w_laplacian: float) -> None:
+        """One round: correspondences of every part's points and of the hem points on the
+        current surface (no_grad), then LBFGS on Eq. 15/21."""
+        params = optimizer.param_groups[0]["params"]
+        start = time.perf_counter()
+        with torch.no_grad():
+            current = surface()[0]
+            correspondences = [find_correspondences(pts, current, faces,
+                                                    self.config.correspondence_radius)
+                               if len(pts) else None
+                               for pts, faces in zip(frame.points, self.packed.faces)]
+            matches = [self._boundary_match(current, hems, i, boundary_radius)
+                       for i, hems in enumerate(frame.boundary)]
+        query = time.perf_counter() - start
+        norm = self._normaliser(frame)
+        for p in params:
+            p.requires_grad_(True)
+
+        def energy() -> dict[str, torch.Tensor]:
+            terms = self._energy(surface()[0], target()[0], frame, correspondences, matches,
+                                 sigma, w_laplacian)
+            return {k: v / norm for k, v in terms.items()}
+
+        terms, evaluating, evaluations = _lbfgs(optimizer, energy)
+        for p in params:
+            p.requires_grad_(False)
+        state.history.append(RoundRecord(phase, sigma, optimizer.defaults["max_iter"],
+                                         {k: v * norm for k, v in terms.items()},
+                                         time.perf_counter() - start, query, evaluating,
+                                         evaluations))
+
+    # ----- stage 1 -------------------------------------------------------------------------
+    def initial_vertices(self, aligned: torch.Tensor, pose: torch.Tensor,
+                         transl: torch.Tensor) -> torch.Tensor:
+        """L at the start of stage 1 (1, P, 3): the single-mesh alignment A_0 at the parts
+        cut from the body, the posed template for template garments."""
+        with torch.no_grad():
+            posed = self.pose(self.rest, pose, transl)
+            src = self.packed.source
+            from_body = aligned[:, src.clamp(min=0)]
+            return torch.where((src >= 0)[None, :, None], from_body, posed)
+
+    def fit_template(self, frame: FrameData, aligned: torch.Tensor, pose: torch.Tensor,
+                     transl: torch.Tensor) -> ClothState:
+        """Stage 1 on the A-pose frame (Eq. 15); sets L_bar (``self.rest``)."""
+        c = self.config
+        state = ClothState(pose.detach().clone(), transl.detach().clone(),
+                           self.initial_vertices(aligned, pose, transl).clone())
+        rest = self.rest
+        optimizer = make_lbfgs([state.vertices], c.template_iterations)
+        for sigma, radius in zip(c.template_sigmas, c.template_boundary_radii):
+            self._round(frame, state, optimizer, "template", lambda: state.vertices,
+                        lambda: self.pose(rest, state.pose, state.transl), sigma, radius,
+                        c.w_laplacian_template)
+        with torch.no_grad():
+            self.rest = self.unpose(state.vertices, state.pose, state.transl)
+        for part, r in zip(self.parts, self.packed.split(self.rest[0])):
+            part.rest = r.detach().cpu().numpy().astype(np.float64)
+        self.templated = True
+        return state
+
+    # ----- stage 2 -------------------------------------------------------------------------
+    def track_frame(self, frame: FrameData, previous: ClothState) -> ClothState:
+        """Stage 2 for one frame (Eq. 21), warm-started from ``previous``."""
+        if not self.templated:
+            raise MultiClothError("tracking needs the multi-cloth template of stage 1",
+                                  fix="run fit_template on the A-pose frame first")
+        c = self.config
+        state = ClothState(previous.pose.detach().clone(), previous.transl.detach().clone(),
+                           previous.vertices.detach().clone())
+        rest = self.rest
+
+        def cloth() -> torch.Tensor:
+            return self.pose(rest, state.pose, state.transl)
+
+        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
+        for sigma in c.track_pose_sigmas:   # the parts' data only (L = C(L_bar, theta))
+            self._round(frame, state, optimizer, "track_pose", cloth, cloth, sigma, 0.0,
+                        c.w_laplacian)
+        with torch.no_grad():
+            state.vertices = cloth().clone()
+        optimizer = make_lbfgs([state.vertices], c.track_iterations)
+        for sigma, radius in zip(c.track_sigmas, c.track_boundary_radii):
+            self._round(frame, state, optimizer, "track", lambda: state.vertices, cloth,
+                        sigma, radius, c.w_laplacian)
+        return state
+
+    # ----- measurements --------------------------------------------------------------------
+    def summary(self, state: ClothState, frame: FrameData) -> dict[str, Any]:
+        """Per part: mean / p95 scan-to-mesh distance of its segmented points (mm) and the
+        triangles flipped against the posed template; energies of the last round."""
+        vertices = state.vertices[0].detach()
+        with torch.no_grad():
+            reference = self.pose(self.rest, state.pose, state.transl)[0]
+        parts: dict[str, Any] = {}
+        for part, faces, pts in zip(self.parts, self.packed.faces, frame.all_points):
+            entry: dict[str, float] = {"points": float(len(pts))}
+            if len(pts):
+                dist = scan_to_mesh(pts, vertices, faces) * 1e3
+                entry.update(scan_to_mesh_mean_mm=float(dist.mean()),
+                             scan_to_mesh_p95_mm=float(np.quantile(dist, 0.95)))
+            entry["flipped_faces"] = float(flipped_faces(vertices, reference, faces))
+            parts[part.name] = entry
+        return {"parts": parts, "energies": state.history[-1].energies,
+                "seconds": float(sum(r.seconds for r in state.history))}
+
+
+# ----- the template on disk ----------------------------------------------------------------
+def template_arrays(parts: list[Part], betas: np.ndarray, frame_id: int) -> dict[str, np.ndarray]:
+    """The multi-cloth template as npz arrays ``<part>__rest``, ``__faces``, ``__source``,
+    ``__weights``, ``__ring__<name>``, ``__loop_<i>`` plus ``part_names``, ``part_labels``,
+    ``part_attach``, ``betas`` and ``frame_id``."""
+    arrays: dict[str, np.ndarray] = {
+        "part_names": np.array([p.name for p in parts]),
+        "part_labels": np.array([p.label for p in parts], dtype=np.int64),
+        "part_attach": np.array([p.attach for p in parts]),
+        "betas": np.asarray(betas, dtype=np.float32), "frame_id": np.int64(frame_id)}
+    for p in parts:
+        arrays[f"{p.name}__rest"] = p.rest.astype(np.float32)
+        arrays[f"{p.name}__faces"] = p.faces.astype(np.int32)
+        arrays[f"{p.name}__source"] = p.source.astype(np.int32)
+        arrays[f"{p.name}__weights"] = p.weights.astype(np.float32)
+        for name, ring in p.rings.items():
+            arrays[f"{p.name}__ring__{name}"] = ring.astype(np.int32)
+        for i, loop in enumerate(p.loops):
+            arrays[f"{p.name}__loop_{i}"] = loop.astype(np.int32)
+    return arrays
+
+
+def parts_from_arrays(arrays: dict[str, np.ndarray]) -> list[Part]:
+    """The inverse of :func:`template_arrays`."""
+    parts = []
+    for name, label, attach in zip(arrays["part_names"], arrays["part_labels"],
+                                   arrays["part_attach"]):
+        name = str(name)
+        rings = {k.split("__ring__", 1)[1]: arrays[k].astype(np.int64) for k in arrays
+                 if k.startswith(f"{name}__ring__")}
+        loops = [arrays[f"{name}__loop_{i}"].astype(np.int64) for i in range(
+            sum(k.startswith(f"{name}__loop_") for k in arrays))]
+        parts.append(Part(name, int(label), arrays[f"{name}__source"].astype(np.int64),
+                          arrays[f"{name}__faces"].astype(np.int64), rings, loops,
+                          arrays[f"{name}__weights"].astype(np.float64),
+                          arrays[f"{name}__rest"].astype(np.float64), str(attach)))
+    return parts
+
+
+# ----- the sequence driver (clothcap track-garments) -------------------------------------------
+FRAME = "frame_{frame:06d}"
+ARTIFACTS: dict[str, dict[str, Any]] = {
+    "template": {"path": "garments/template.npz", "format": "npz",
+                 "description": "the multi-cloth template L_bar in the rest pose: per part "
+                                "<part>__rest, __faces, __source (body vertex it was cut from, "
+                                "-1 none), __weights (skinning), __ring__<ring> ordered vertex "
+                                "ids; part_names, part_labels, betas, frame_id",
+                 "arrays": {"part_labels": {"dtype": "int64", "shape": ["P"]},
+                            "betas": {"dtype": "float32", "shape": ["S"]}}},
+    "template_mesh": {"path": "garments/template_{part}.ply", "format": "ply",
+                      "description": "one part of the multi-cloth template (rest pose)"},
+    "part_mesh": {"path": f"garments/frames/{FRAME}" + "_{part}.ply", "format": "ply",
+                  "description": "one tracked part; vertex i is vertex i of its template"},
+    "garments": {"path": f"garments/frames/{FRAME}.npz", "format": "npz",
+                 "description": "pose, transl, <part>__vertices of every part and "
+                                "<part>__ring__<ring> ordered vertex ids (template order)",
+                 "arrays": {"pose": {"dtype": "float32", "shape": ["P"]},
+                            "transl": {"dtype": "float32", "shape": [3]}}},
+    "energies": {"path": f"garments/frames/{FRAME}_energies.json", "format": "json",
+                 "description": "per-round energies (paper scale) of the frame's fit"},
+}
+
+
+def _path(out: Path, artifact: str, frame_id: int | None = None, part: str | None = None
+          ) -> Path:
+    pattern = ARTIFACTS[artifact]["path"]
+    return out / pattern.format(frame=frame_id, part=part)
+
+
+def _write_frame(out: Path, frame_id: int, aligner: MultiClothAligner, state: ClothState
+                 ) -> None:
+    arrays: dict[str, np.ndarray] = {
+        "pose": state.pose[0].detach().cpu().numpy().reshape(-1).astype(np.float32),
+        "transl": state.transl[0].detach().cpu().numpy().astype(np.float32)}
+    for part, verts in zip(aligner.parts, aligner.packed.split(state.vertices[0].detach())):
+        v = verts.cpu().numpy()
+        write_ply(_path(out, "part_mesh", frame_id, part.name), v, part.faces)
+        arrays[f"{part.name}__vertices"] = v.astype(np.float32)
+        for name, ring in part.rings.items():
+            arrays[f"{part.name}__ring__{name}"] = ring.astype(np.int32)
+    write_json(_path(out, "energies", frame_id), history_records(state))
+    write_npz(_path(out, "garments", frame_id), **arrays)   # last: marks the frame finished
+
+
+def _load_state(out: Path, frame_id: int, aligner: MultiClothAligner) -> ClothState:
+    ref = aligner.model.v_template
+    with np.load(_path(out, "garments", frame_id)) as data:
+        t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa
+        verts = np.concatenate([data[f"{p.name}__vertices"] for p in aligner.parts])
+        return ClothState(t(data["pose"]), t(data["transl"]), t(verts))
+
+
+def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
+                            force: bool = False, workers: int = 1, fail_fast: bool = False
+                            ) -> dict[str, Any]:
+    """Multi-cloth alignment of every segmented frame of ``out`` (the folder of ``clothcap
+    align`` and ``clothcap segment``): stage 1 on the first frame, stage 2 on the others.
+
+    Writes ``OUT/garments/`` (see :data:`ARTIFACTS`) and its manifest ``OUT/garments/run.json``;
+    a rerun resumes after the last finished frame. A frame without segmentation, whose scan
+    cannot be read, or where a part's mean scan-to-mesh distance exceeds
+    ``multi_cloth.max_mean_residual`` fails; tracking goes on from the last good frame.
+    """
+    from .segment import segment_run
+    from .sequence import RunManifest
+
+    out = Path(out)
+    seq, garments, seg_status, aligned = segment_run(out, model)
+    ids = [f.frame_id for f in seq.frames]
+    run = RunManifest(out / "garments" / "run.json", seq.manifest, ids, seq.fps,
+                      garments.label_names, model, config, force, stage="track_garments",
+                      artifacts=ARTIFACTS, inputs={"garments": garments.name})
+    ref = model.v_template
+    device = ref.device
+    first_id = ids[0]
+    template_path = _path(out, "template")
+    aligner: MultiClothAligner | None = None
+    previous: ClothState | None = None
+    start = 0
+    if not force and template_path.is_file():
+        with np.load(template_path) as data:
+            arrays = dict(data)
+        aligner = MultiClothAligner(model, parts_from_arrays(arrays),
+                                    torch.as_tensor(arrays["betas"])[None], config.multi_cloth)
+        aligner.templated = True
+        for i in ids:
+            entry = run.frame(i)
+            if entry["status"] == "done" and _path(out, "garments", i).is_file():
+                previous = _load_state(out, i, aligner)
+            elif entry["status"] != "failed":
+                break
+            start += 1
+    run.write()
+    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
+    bar = tqdm(total=len(ids), initial=start, desc="track-garments", unit="frame")
+    loader = frame_loader(ScanSequence(seq), workers=workers, start=start) if start < len(
+        ids) else []
+    for item in loader:
+        frame_id = item["frame_id"]
+        began = time.perf_counter()
+        try:
+            if seg_status.get(frame_id) != "done":
+                raise MultiClothError(f"frame {frame_id} has no segmentation",
+                                      got=f"segmentation status {seg_status.get(frame_id)}",
+                                      fix="rerun `clothcap segment` for it")
+            with np.load(out / "segmentation" / "frames" / f"frame_{frame_id:06d}.npz") as seg:
+                labels = seg["point_labels"].astype(np.int64)
+                vertex_labels = seg["vertex_labels"].astype(np.int64)
+            points = item["points"].numpy()
+            if aligner is None:
+                if frame_id != first_id:
+                    raise MultiClothError("the multi-cloth template needs the first frame",
+                                          got=f"frame {frame_id}",
+                                          fix="rerun from the first frame (--force)")
+                fit = np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz")
+                t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=device)[None]  # noqa
+                betas, pose, transl = t(fit["betas"]), t(fit["pose"]), t(fit["transl"])
+                with torch.no_grad():
+                    shaped = model.shape(betas)[0][0].cpu().numpy()
+                with np.load(out / "alignment" / "template.npz") as single:
+                    cloth_rest = single["vertices"].astype(np.float64)
+                parts = cut_template(model, shaped, vertex_labels, garments,
+                                     config.multi_cloth, config.segment, cloth_rest)
+                aligner = MultiClothAligner(model, parts, betas, config.multi_cloth)
+                frame = aligner.frame_data(points, labels, seed=frame_id)
+                state = aligner.fit_template(frame, t(fit["vertices"]), pose, transl)
+            else:
+                frame = aligner.frame_data(points, labels, seed=frame_id)
+                state = aligner.track_frame(frame, previous)
+            stats = aligner.summary(state, frame)
+            worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
+            if worst > 1e3 * config.multi_cloth.max_mean_residual:
+                raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit",
+                                      expected="every part's mean scan-to-mesh distance below "
+                                      f"{1e3 * config.multi_cloth.max_mean_residual:.0f} mm",
+                                      got=f"{worst:.1f} mm", fix="check the segmentation")
+            if frame_id == first_id:
+                write_npz(template_path, **template_arrays(
+                    aligner.parts, aligner.betas[0].cpu().numpy(), frame_id))
+                for part in aligner.parts:
+                    write_ply(_path(out, "template_mesh", part=part.name), part.rest,
+                              part.faces)
+            _write_frame(out, frame_id, aligner, state)
+            metrics: dict[str, float] = {}
+            for name, entry in stats["parts"].items():
+                for key, value in entry.items():
+                    metrics[f"{name}__{key}"] = float(value)
+            run.set(frame_id, status="done", stage="track_garments",
+                    seconds=round(time.perf_counter() - began, 3), metrics=metrics)
+            previous = state
+            results["done"].append(frame_id)
+            bar.set_postfix(worst_mm=f"{worst:.2f}")
+        except ClothCapError as exc:
+            run.set(frame_id, status="failed", stage="track_garments", error=str(exc))
+            results["failed"].append(frame_id)
+            if fail_fast or aligner is None or not aligner.templated:
+                bar.close()
+                raise
+        bar.update(1)
+    bar.close()
+    return results
+
+
+def history_records(state: ClothState) -> list[dict[str, Any]]:
+    return [asdict(r) for r in state.history]
+
+
+__all__ = ["ClothState", "FrameData", "MultiClothAligner", "MultiClothError", "Part",
+           "cut_template", "face_labels", "parts_from_arrays", "scan_boundary_points",
+           "template_arrays", "track_garments_sequence"]

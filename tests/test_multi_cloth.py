@@ -1,0 +1,217 @@
+"""Multi-cloth alignment (paper 5.3): energy terms against analytic answers and gradcheck, the
+template cut, the scan's hem points, posing of parts, and the stage end to end against the
+synthetic ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from clothcap_torch.cli import main
+from clothcap_torch.config import load_config, load_garment_config
+from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, edge_difference,
+                                           garment_laplacian, ring_smoothness, ring_triples)
+from clothcap_torch.errors import ClothCapError
+from clothcap_torch.eval.garments import evaluate_garments
+from clothcap_torch.geometry.tube import tube_mesh
+from clothcap_torch.io.schema import validate
+from clothcap_torch.stages.multi_cloth import (ARTIFACTS, face_labels, parts_from_arrays,
+                                               scan_boundary_points, skirt_template,
+                                               template_arrays, track_garments_sequence)
+
+f64 = torch.float64
+
+
+# ----- energy terms ------------------------------------------------------------------------
+def test_ring_smoothness_of_a_regular_polygon_and_its_gradient():
+    n, r = 12, 0.1
+    phi = torch.arange(n, dtype=f64) * 2 * math.pi / n
+    ring = torch.stack([r * torch.cos(phi), torch.zeros(n, dtype=f64), r * torch.sin(phi)], 1)
+    ids = [torch.arange(n)]
+    prev, centre, nxt = ring_triples(ids)
+    # each second difference points to the centre with length 2 r (1 - cos(2 pi / n))
+    expected = n * (2 * r * (1 - math.cos(2 * math.pi / n))) ** 2
+    assert float(ring_smoothness(ring, prev, centre, nxt)) == pytest.approx(expected, rel=1e-12)
+    x = (ring + 0.01 * torch.randn(n, 3, dtype=f64)).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: ring_smoothness(v, prev, centre, nxt), (x,))
+    grad, = torch.autograd.grad(ring_smoothness(x, prev, centre, nxt), x)
+    assert grad.abs().max() > 0
+
+
+def test_boundary_term_distance_gradient_and_closest_segment_parameter():
+    gen = torch.Generator().manual_seed(0)
+    verts = torch.randn(6, 3, dtype=f64, generator=gen)
+    points = torch.randn(40, 3, dtype=f64, generator=gen)
+    a_ids = torch.randint(0, 6, (40,), generator=gen)
+    b_ids = (a_ids + 1) % 6
+    t, sq = closest_on_segments(points, verts[a_ids], verts[b_ids])
+    # brute force along each segment
+    grid = torch.linspace(0, 1, 2001, dtype=f64)
+    seg = verts[a_ids][:, None] + grid[None, :, None] * (verts[b_ids] - verts[a_ids])[:, None]
+    brute = ((seg - points[:, None]) ** 2).sum(-1).min(1).values
+    assert torch.allclose(sq, brute, atol=1e-6)
+    value = boundary_term(points, verts, a_ids, b_ids, t)
+    assert float(value) == pytest.approx(float(sq.sum()), rel=1e-10)
+    x = verts.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: boundary_term(points, v, a_ids, b_ids, t), (x,))
+    grad, = torch.autograd.grad(boundary_term(points, x, a_ids, b_ids, t), x)
+    assert (grad.norm(dim=1) > 0).sum() >= 4
+
+
+def test_coupling_and_laplacian_vanish_for_a_translated_copy_and_pass_gradcheck():
+    vertices, faces, _, _ = tube_mesh(np.zeros(2), np.linspace(0.5, 0.0, 6),
+                                      np.full((6, 10), 0.2))
+    from clothcap_torch.geometry.topology import unique_edges
+
+    edges = torch.as_tensor(unique_edges(faces))
+    degree = torch.bincount(edges.reshape(-1), minlength=len(vertices)).to(f64)
+    target = torch.as_tensor(vertices)
+    moved = target + torch.tensor([0.1, -0.2, 0.05], dtype=f64)
+    assert float(edge_difference(moved, target, edges)) == pytest.approx(0.0, abs=1e-20)
+    assert float(garment_laplacian(moved, target, edges, degree)) == pytest.approx(0, abs=1e-20)
+    x = (target + 0.01 * torch.randn(len(vertices), 3, dtype=f64)).requires_grad_(True)
+    weights = torch.rand(len(edges), dtype=f64)
+    assert torch.autograd.gradcheck(lambda v: edge_difference(v, target, edges, weights), (x,))
+    assert torch.autograd.gradcheck(lambda v: garment_laplacian(v, target, edges, degree), (x,))
+
+
+# ----- the template -------------------------------------------------------------------------
+def test_face_labels_merge_islands_and_keep_one_piece_per_garment():
+    vertices, faces, _, _ = tube_mesh(np.zeros(2), np.linspace(1.0, 0.0, 21),
+                                      np.full((21, 16), 0.2))
+    rows = np.repeat(np.arange(21), 16)
+    labels = np.where(rows < 10, 1, 0)          # garment on top, skin below
+    labels[rows == 15] = 1                      # a stray garment band inside the skin
+    labels[(rows == 4) & (np.arange(len(rows)) % 16 < 3)] = 0   # a skin hole in the garment
+    out = face_labels(faces, labels, 2, min_island_faces=40)
+    face_row = rows[faces].min(1)
+    assert (out[face_row < 9] == 1).all()       # the hole is filled
+    assert (out[face_row > 11] == 0).all()      # the stray band is gone
+
+
+def test_skirt_template_is_an_open_tube_on_the_root_joint():
+    rng = np.random.default_rng(0)
+    n = 4000
+    phi = rng.uniform(-np.pi, np.pi, n)
+    y = rng.uniform(0.5, 0.9, n)
+    radius = 0.15 + 0.1 * (0.9 - y)
+    pts = np.stack([radius * np.cos(phi), y, radius * np.sin(phi)], 1)
+    part = skirt_template(pts, np.ones(n, dtype=np.int64), 1, 24)
+    assert part.attach == "root" and (part.source == -1).all()
+    assert np.allclose(part.weights[:, 0], 1) and np.allclose(part.weights[:, 1:], 0)
+    assert set(part.rings) == {"waist", "hem"}
+    assert part.rest[part.rings["waist"], 1].mean() > part.rest[part.rings["hem"], 1].mean()
+    r_hem = np.linalg.norm(part.rest[part.rings["hem"]][:, [0, 2]], axis=1)
+    assert np.allclose(r_hem, 0.15 + 0.1 * (0.9 - part.rest[part.rings["hem"], 1]), atol=0.01)
+    again = parts_from_arrays(template_arrays([part], np.zeros(3), 0))[0]
+    assert np.array_equal(again.faces, part.faces) and again.attach == "root"
+
+
+def test_scan_hem_points_lie_on_the_garment_edge_and_not_where_it_is_hidden():
+    rng = np.random.default_rng(1)
+    # a flat sheet: garment (1) for x < 0, skin (0) for x > 0.01, an outer garment (2) for
+    # y > 0.3 on top of the garment: its edge there is hidden, not a hem
+    pts = rng.uniform([-0.3, 0, 0], [0.3, 0.5, 0], (40000, 3))
+    labels = np.where(pts[:, 0] < 0, 1, 0)
+    labels[(pts[:, 0] > 0) & (pts[:, 0] < 0.01)] = -1
+    labels[pts[:, 1] > 0.3] = 2
+    cfg = load_config().multi_cloth
+    hem = scan_boundary_points(pts, labels, 1, cfg)
+    assert len(hem) > 50
+    x, y = pts[hem, 0], pts[hem, 1]
+    inner = (y > 0.05) & (y < 0.25)             # away from the sheet's own borders
+    assert np.abs(x[inner]).max() < 0.02        # on the hem at x = 0, all along it
+    assert np.histogram(y[inner], bins=10, range=(0.05, 0.25))[0].min() > 0
+    assert not ((x < -0.05) & (y > 0.27)).any()  # not where the outer garment hides it
+
+
+def test_posing_parts_matches_the_body_model_and_unposes_back(open_model):
+    model = open_model
+    gen = torch.Generator().manual_seed(3)
+    betas = 0.5 * torch.randn(1, model.num_betas, generator=gen)
+    pose = 0.2 * torch.randn(1, 3 * model.num_joints, generator=gen)
+    transl = torch.tensor([[0.1, 0.0, -0.2]])
+    ids = torch.arange(0, model.num_vertices, 7)
+    shaped, _ = model.shape(betas)
+    weights = model.weights[ids]
+    posed = model.pose_points(shaped[:, ids], weights, ids, betas, pose, transl)
+    full = model(betas, pose, transl).vertices[:, ids]
+    assert torch.allclose(posed, full, atol=1e-5)
+    back = model.unpose_points(posed, weights, ids, betas, pose, transl)
+    assert torch.allclose(back, shaped[:, ids], atol=1e-4)
+
+
+# ----- the stage, end to end ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tracked(segmented, tmp_path_factory):
+    seq, out, model = segmented
+    copy = tmp_path_factory.mktemp("mc") / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    assert main(["track-garments", str(copy)]) == 0
+    return seq, copy, model
+
+
+def test_multi_cloth_against_ground_truth(tracked):
+    seq, out, model = tracked
+    metrics = evaluate_garments(out, seq, model)
+    assert metrics["frames_evaluated"] == 4
+    assert metrics["hidden_rings"] == ["longpants__waist"]
+    for frame in metrics["frames"]:
+        for part in ("skin", "tshirt", "longpants"):
+            assert frame[f"scan_to_mesh_mm_{part}"] <= 2.5, frame
+        for key, value in frame.items():
+            if key.startswith("ring_error_mm_") and key != "ring_error_mm_longpants__waist":
+                assert value <= 8.0, (key, frame)
+        for garment in ("tshirt", "longpants"):
+            assert frame[f"flipped_faces_{garment}"] == 0
+            assert frame[f"penetration_ok_{garment}"] >= 0.99
+            assert frame[f"drift_mm_{garment}"] <= 10.0
+
+
+def test_outputs_follow_the_schema_resume_and_round_trip(tracked):
+    seq, out, model = tracked
+    run = json.loads((out / "garments" / "run.json").read_text())
+    validate(run, "run", "garments/run.json")
+    assert run["stages"] == ["track_garments"]
+    with np.load(out / ARTIFACTS["template"]["path"]) as data:
+        parts = parts_from_arrays(dict(data))
+    assert [p.name for p in parts] == ["skin", "longpants", "tshirt"]
+    assert set(parts[2].rings) == {"neck", "waist", "sleeve_l", "sleeve_r"}
+    for frame in run["frames"]:
+        with np.load(out / ARTIFACTS["garments"]["path"].format(frame=frame["frame_id"])) as d:
+            for p in parts:
+                assert d[f"{p.name}__vertices"].shape == p.rest.shape
+        for p in parts:   # one PLY per part, in template vertex order
+            path = out / ARTIFACTS["part_mesh"]["path"].format(frame=frame["frame_id"],
+                                                              part=p.name)
+            assert path.is_file()
+    before = (out / "garments" / "frames" / "frame_000003.npz").read_bytes()
+    again = track_garments_sequence(out, model, load_config(), workers=0)
+    assert again["done"] == [] and again["skipped"] == [0, 1, 2, 3]
+    assert (out / "garments" / "frames" / "frame_000003.npz").read_bytes() == before
+
+
+def test_track_garments_needs_a_segmentation(aligned, tmp_path):
+    _, out, model, _ = aligned
+    with pytest.raises(ClothCapError, match="no run.json"):
+        track_garments_sequence(tmp_path, model, load_config())
+    assert main(["track-garments", str(tmp_path / "nothing")]) == 2
+
+
+def test_the_generator_makes_a_skirt_on_the_root_joint(tmp_path):
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.synth import synthesize
+
+    synthesize(tmp_path / "s", SynthConfig(garments="tshirt_skirt", frames=1, points=20000))
+    gt = json.loads((tmp_path / "s" / "ground_truth" / "gt.json").read_text())
+    skirt = next(g for g in gt["garments"] if g["name"] == "skirt")
+    assert skirt["type"] == "skirt" and skirt["rings"] == ["hem", "waist"]
+    with np.load(tmp_path / "s" / "ground_truth" / "frames" / "frame_000000.npz") as frame:
+        labels = frame["labels"]
+        assert (labels == load_garment_config("tshirt_skirt").label_names.index("skirt")
+                ).mean() > 0.1
