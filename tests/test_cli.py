@@ -58,7 +58,8 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
-    assert summary["stages"] == ["synth", "validate", "preview", "align", "segment", "evaluate"]
+    assert summary["stages"] == ["synth", "validate", "preview", "align", "segment",
+                                 "track_garments", "evaluate"]
     assert summary["metrics"]["alignment"]["scan_to_alignment_mean_mm"]["max"] < 3.0
     assert summary["metrics"]["segmentation"]["accuracy"]["min"] > 0.97
     assert summary["segment"]["done"] == [0, 1]
