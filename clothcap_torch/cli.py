@@ -38,6 +38,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
+def _frame_flags(parser: argparse.ArgumentParser) -> None:
+    """The options of every stage that walks a sequence's frames."""
+    parser.add_argument("--force", action="store_true", help="start over, ignoring outputs")
+    parser.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
+    parser.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+
+
 def _config(args: argparse.Namespace, extra: list[str] | None = None):
     from .config import load_config
 
@@ -291,9 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     align = sub.add_parser("align", help="single-mesh alignment of a scan sequence")
     align.add_argument("scan_dir", type=Path)
     align.add_argument("--out", type=Path, required=True)
-    align.add_argument("--force", action="store_true", help="start over, ignoring outputs")
-    align.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
-    align.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _frame_flags(align)
     _common(align)
     align.set_defaults(func=_cmd_align)
 
@@ -301,18 +306,14 @@ def build_parser() -> argparse.ArgumentParser:
     segp.add_argument("out", type=Path, help="the output folder of clothcap align")
     segp.add_argument("--garments", required=True,
                       help="garment configuration name (configs/garments) or YAML file")
-    segp.add_argument("--force", action="store_true", help="start over, ignoring outputs")
-    segp.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
-    segp.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _frame_flags(segp)
     _common(segp)
     segp.set_defaults(func=_cmd_segment)
 
     track = sub.add_parser("track-garments",
                            help="multi-cloth alignment of a segmented sequence (paper 5.3)")
     track.add_argument("out", type=Path, help="the output folder of clothcap align + segment")
-    track.add_argument("--force", action="store_true", help="start over, ignoring outputs")
-    track.add_argument("--workers", type=int, default=1, help="frame prefetch processes")
-    track.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
+    _frame_flags(track)
     _common(track)
     track.set_defaults(func=_cmd_track_garments)
 

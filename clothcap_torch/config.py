@@ -171,26 +171,39 @@ class SegmentConfig:
 class MultiClothConfig:
     """Multi-cloth alignment (paper 5.3, Eq. 15-21).
 
-    The weights are the paper's, given for scans in millimetres, and the energies keep the
-    paper's forms: the data term is a sum over scan points of the dimensionless
-    Geman-McClure cost (the data sum over the optimiser's random subset is scaled by
-    ``points / subset`` to estimate the sum over the whole segmented scan), and the boundary,
-    coupling, Laplacian and ring-smoothness terms are sums of squared lengths (the boundary's
-    truncated: hem points farther than the round's radius from their ring are left out).
-    Inside the library lengths are metres, so those four sums are multiplied by
-    (1000 mm/m)^2 = 1e6 before the paper's weights apply. The optimiser minimises the total
-    divided by ``w_data`` times the number of scan points (a constant, for conditioning);
-    energies are recorded in the paper's scale.
+    The energies keep the paper's forms and, but for two, its weights (given for scans in
+    millimetres):
+
+    - the data term is a sum over scan points of the dimensionless Geman-McClure cost; the sum
+      over the optimiser's random subset is scaled to the whole segmented scan, and then to a
+      scan of ``reference_points`` points, so the balance of the weights does not depend on
+      the scanner's density (the boundary sum is scaled alike);
+    - the boundary, coupling, Laplacian and ring-smoothness terms are sums of squared lengths
+      (the boundary's truncated: hem points farther than the round's radius from their ring are
+      left out). Lengths are metres inside the library, so these sums are multiplied by
+      (1000 mm/m)^2 = 1e6 before the paper's weights apply;
+    - the optimiser minimises the total divided by ``w_data`` times the number of scan points
+      (a constant, for conditioning); energies are recorded in the paper's scale.
+
+    Two weights differ from the paper's, measured on three synthetic subjects (stage 1, ring
+    error of the loose hems): with w_s = 2000 on the template frame and w_b = 20 the rings
+    stayed near the single mesh's boundary on the bridge between cloth and body (sleeves 7-20
+    mm off); w_s = 200 (the paper's tracking value) and w_b = 200 brought every visible ring
+    within 3-9 mm at the same scan-to-mesh distance. Our mesh has twice SMPL's vertices and
+    our E_bound is one reading of Eq. 17, so the paper's values do not transfer exactly.
     """
 
     max_points: int = 30_000          # scan points per frame the optimiser uses (random subset)
+    reference_points: int = 150_000   # data and boundary sums are scaled to a scan of this many
+                                      # points (0: the scan's own count)
     correspondence_radius: float = 0.05   # m; scan points farther from their part are ignored
     w_data: float = 1000.0            # w_g, Eq. 15 / 21
-    w_boundary: float = 20.0          # w_b
+    w_boundary: float = 20.0          # w_b when tracking
+    w_boundary_template: float = 200.0  # w_b on the template frame (the paper: 20; see below)
     w_coupling: float = 1.5           # w_c (per mm^2)
-    coupling_extremity_weight: float = 10.0  # w_c factor on hands, feet and head (as in 5.1)
+    extremity_weight: float = 50.0    # w_c and w_s factor on hands, feet and head (cf. 5.1)
     w_laplacian: float = 200.0        # w_s when tracking (per mm^2)
-    w_laplacian_template: float = 2000.0  # w_s on the template frame (per mm^2)
+    w_laplacian_template: float = 200.0   # w_s on the template frame (the paper: 2000)
     w_ring_smoothness: float = 20.0   # w_a (per mm^2)
     template_sigmas: tuple = (0.01, 0.005, 0.003, 0.003, 0.003)  # stage 1 rounds (m)
     template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
@@ -203,8 +216,13 @@ class MultiClothConfig:
     boundary_radius: float = 0.03     # m; scan neighbourhood of the hem test
     boundary_neighbours: int = 32     # neighbours of a point in the hem test
     boundary_offset: float = 0.5      # neighbours' centroid offset over their mean distance
-    boundary_reach: float = 0.05      # m; skin or inner cloth must be this close past the edge
+    boundary_reach: float = 0.03      # m; skin or inner cloth must be this close past the edge
+    min_colour_agreement: float = 0.5  # points whose colour posterior of their own label is
+                                      # lower are relabelled (skin labelled as a loose sleeve)
+    relabel_confidence: float = 0.9   # ... to the label their colour gives this posterior,
+                                      # else left out; so are unlabelled points
     min_island_faces: int = 30        # smaller label islands of the template are merged away
+    rebind_rounds: int = 2            # L_bar's skinning weights from the body beneath it
     max_mean_residual: float = 0.02   # a part with a larger mean scan-to-mesh distance fails
 
     def validate(self) -> None:
@@ -215,7 +233,9 @@ class MultiClothConfig:
                                   expected="lists of the same length",
                                   got=f"{len(getattr(self, a))} and {len(getattr(self, b))}")
         if self.max_points < 100 or min(self.w_data, self.w_boundary, self.w_coupling,
-                                        self.w_laplacian, self.w_ring_smoothness) < 0:
+                                        self.w_laplacian, self.w_ring_smoothness,
+                                        self.w_boundary_template,
+                                        self.w_laplacian_template) < 0:
             raise ConfigError("multi_cloth", expected="max_points >= 100, weights >= 0",
                               got=f"{self.max_points}, w_data {self.w_data}")
 

@@ -69,14 +69,20 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                        # the data term sums Geman-McClure costs over scan points, boundary,
                        # coupling, Laplacian and ring terms sum squared lengths in mm^2
   max_points: 30000    # scan points per frame the optimiser uses (data sum scaled to all)
+  reference_points: 150000  # data and boundary sums are scaled to a scan of this many points,
+                            # so the paper's weights balance alike on sparse and dense scans
+                            # (0: the scan's own count)
   correspondence_radius: 0.05  # m; scan points farther from their part are ignored
   w_data: 1000.0       # w_g
-  w_boundary: 20.0     # w_b
+  w_boundary: 20.0     # w_b when tracking
+  w_boundary_template: 200.0  # w_b on the template (A-pose) frame (the paper: 20, which left
+                              # loose hems 7-20 mm off the scan's, measured)
   w_coupling: 1.5      # w_c
-  coupling_extremity_weight: 10.0  # w_c factor on hands, feet and head (as in 5.1): their
-                                   # small triangles would follow the scan noise and flip
+  extremity_weight: 50.0  # w_c and w_s factor on hands, feet and head (as the coupling of
+                          # 5.1): their small triangles would follow the scan noise and flip
   w_laplacian: 200.0   # w_s when tracking
-  w_laplacian_template: 2000.0  # w_s on the template (A-pose) frame
+  w_laplacian_template: 200.0  # w_s on the template (A-pose) frame (the paper: 2000, which
+                               # held the rings on the single mesh's bridge, measured)
   w_ring_smoothness: 20.0  # w_a
   template_sigmas: [0.01, 0.005, 0.003, 0.003, 0.003]  # stage 1 rounds: data bandwidths (m)
   template_boundary_radii: [0.05, 0.03, 0.02, 0.015, 0.015]  # hem points farther from their
@@ -91,8 +97,16 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   boundary_neighbours: 32
   boundary_offset: 0.5     # a point whose neighbours' centroid is off by this share of their
                            # mean distance is on a cloth edge (a half disc: 0.64, inside: ~0.1)
-  boundary_reach: 0.05     # m; skin or an inner garment must lie this close past the edge (an
+  boundary_reach: 0.03     # m; skin or an inner garment must lie this close past the edge (an
                            # edge where an outer garment starts is an occlusion, not a hem)
+  min_colour_agreement: 0.5  # points whose colour posterior (segmentation) of their own label
+                             # is lower are relabelled: arm skin under a loose sleeve, labelled
+                             # as the sleeve by its nearest vertex, would pull the sleeve in
+  relabel_confidence: 0.9    # ... to the label their colour gives at least this posterior, or
+                             # left out; unlabelled points too (a skirt's cloth, too far from
+                             # the single mesh)
+  rebind_rounds: 2         # L_bar takes the skinning weights of the body surface beneath it
+                           # (0: those of the body vertex each part vertex was cut from)
   min_island_faces: 30     # label islands of the template smaller than this are merged away
   max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
 demo:                  # clothcap demo: a synthetic sequence through every landed stage

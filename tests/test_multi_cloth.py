@@ -20,7 +20,8 @@ from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
-from clothcap_torch.stages.multi_cloth import (ARTIFACTS, face_labels, parts_from_arrays,
+from clothcap_torch.stages.multi_cloth import (ARTIFACTS, cloth_labels, face_labels,
+                                               parts_from_arrays,
                                                scan_boundary_points, skirt_template,
                                                template_arrays, track_garments_sequence)
 
@@ -101,7 +102,7 @@ def test_skirt_template_is_an_open_tube_on_the_root_joint():
     y = rng.uniform(0.5, 0.9, n)
     radius = 0.15 + 0.1 * (0.9 - y)
     pts = np.stack([radius * np.cos(phi), y, radius * np.sin(phi)], 1)
-    part = skirt_template(pts, np.ones(n, dtype=np.int64), 1, 24)
+    part = skirt_template(pts, 1, 24)
     assert part.attach == "root" and (part.source == -1).all()
     assert np.allclose(part.weights[:, 0], 1) and np.allclose(part.weights[:, 1:], 0)
     assert set(part.rings) == {"waist", "hem"}
@@ -128,6 +129,20 @@ def test_scan_hem_points_lie_on_the_garment_edge_and_not_where_it_is_hidden():
     assert np.abs(x[inner]).max() < 0.02        # on the hem at x = 0, all along it
     assert np.histogram(y[inner], bins=10, range=(0.05, 0.25))[0].min() > 0
     assert not ((x < -0.05) & (y > 0.27)).any()  # not where the outer garment hides it
+
+
+def test_cloth_labels_follow_a_confident_colour_and_drop_a_doubtful_one():
+    cfg = load_config().multi_cloth
+    labels = np.array([0, 1, 1, -1, -1, 2])
+    probabilities = np.array([[0.9, 0.1, 0.0],    # agrees: kept
+                              [0.95, 0.05, 0.0],  # skin labelled 1, colour sure: skin
+                              [0.6, 0.3, 0.1],    # disagrees, colour unsure: dropped
+                              [0.0, 0.97, 0.03],  # unlabelled, colour sure: 1
+                              [0.4, 0.4, 0.2],    # unlabelled, unsure: stays -1
+                              [0.1, 0.3, 0.6]])   # agrees (0.6 >= 0.5): kept
+    out = cloth_labels(labels, probabilities, cfg)
+    assert out.tolist() == [0, 0, -1, 1, -1, 2]
+    assert cloth_labels(labels, None, cfg) is labels
 
 
 def test_posing_parts_matches_the_body_model_and_unposes_back(open_model):
@@ -197,6 +212,21 @@ def test_outputs_follow_the_schema_resume_and_round_trip(tracked):
     again = track_garments_sequence(out, model, load_config(), workers=0)
     assert again["done"] == [] and again["skipped"] == [0, 1, 2, 3]
     assert (out / "garments" / "frames" / "frame_000003.npz").read_bytes() == before
+
+
+def test_a_corrupt_segmentation_fails_its_frame_only(segmented, tmp_path):
+    _, out, model = segmented
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    broken = copy / "segmentation" / "frames" / "frame_000002.npz"
+    broken.write_bytes(broken.read_bytes()[:100])
+    result = track_garments_sequence(copy, model, load_config(), workers=0)
+    assert result["failed"] == [2] and result["done"] == [0, 1, 3]
+    run = json.loads((copy / "garments" / "run.json").read_text())
+    assert "cannot be read" in run["frames"][2]["error"]
+    assert "clothcap segment" in run["frames"][2]["error"]
+    assert not (copy / "garments" / "frames" / "frame_000002.npz").exists()
+    assert (copy / "garments" / "frames" / "frame_000003.npz").is_file()
 
 
 def test_track_garments_needs_a_segmentation(aligned, tmp_path):

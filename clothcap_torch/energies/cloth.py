@@ -78,17 +78,15 @@ def uniform_laplacian(values: torch.Tensor, edges: torch.Tensor, degree: torch.T
 
 
 def garment_laplacian(free: torch.Tensor, target: torch.Tensor, edges: torch.Tensor,
-                      degree: torch.Tensor, vertices: torch.Tensor | None = None
+                      degree: torch.Tensor, weights: torch.Tensor | None = None
                       ) -> torch.Tensor:
-    """E_lap (Eq. 19): ``sum_i |Delta(L - T)_i|^2`` (m^2), the uniform graph Laplacian of the
-    garments' displacement from their coupling target ``target`` (V, 3), over the garment edges
-    (E, 2) with ``degree`` (V,) neighbours each, summed over the garment ``vertices`` (ids;
-    None: all). On the displacement rather than on the positions, so that it smooths the cloth
-    without shrinking it (the Laplacian of a curved surface's positions is not zero)."""
-    lap = uniform_laplacian(free - target, edges, degree)
-    if vertices is not None:
-        lap = lap[vertices]
-    return (lap ** 2).sum()
+    """E_lap (Eq. 19): ``sum_i w_i |Delta(L - T)_i|^2`` (m^2), the uniform graph Laplacian of
+    the parts' displacement from their coupling target ``target`` (V, 3), over the edges (E, 2)
+    with ``degree`` (V,) neighbours each and per-vertex weights (V,) (None: 1). On the
+    displacement rather than on the positions, so that it smooths the cloth without shrinking
+    it (the Laplacian of a curved surface's positions is not zero)."""
+    sq = (uniform_laplacian(free - target, edges, degree) ** 2).sum(-1)
+    return sq.sum() if weights is None else (weights * sq).sum()
 
 
 def ring_smoothness(vertices: torch.Tensor, prev: torch.Tensor, centre: torch.Tensor,

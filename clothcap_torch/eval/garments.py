@@ -13,7 +13,9 @@ Per frame and part (the skin and every garment):
   vertex should be, and the drift is the mean of the difference's component tangent to the true
   surface. ``single_mesh_drift_mm_<garment>`` measures the single-mesh alignment A_k the same
   way (its vertices labelled as the garment in the first frame): the paper's claim (Fig. 5) is
-  that the multi-cloth alignment slides less;
+  that the multi-cloth alignment slides less. The single mesh has no vertex within 1 cm of a
+  loose hem (it bridges the gap there), so ``drift_common_mm_<garment>`` and
+  ``single_mesh_drift_common_mm_<garment>`` compare both on the true faces both are tied to;
 - ``penetration_ok_<garment>``: the share of the garment's vertices that are not deeper than
   5 mm inside the true body, and ``penetration_p99_mm_<garment>``;
 - ``flipped_faces_<part>``: from the run's own record (against the posed template).
@@ -132,6 +134,15 @@ def evaluate_garments(out: str | Path, truth: str | Path, model: BodyModel) -> d
                                                           true_outer, true_faces[g])
             record[f"single_mesh_drift_mm_{g}"] = tangential_drift_mm(
                 single[s_ids], s_face, s_bary, true_outer, true_faces[g])
+            # like for like: only the cloth both alignments are tied to (the single mesh has
+            # no vertices within 1 cm of a loose hem, where cloth moves most)
+            common = np.intersect1d(face, s_face)
+            mine, theirs = np.isin(face, common), np.isin(s_face, common)
+            record[f"drift_common_mm_{g}"] = tangential_drift_mm(
+                parts[g][ids[mine]], face[mine], bary[mine], true_outer, true_faces[g])
+            record[f"single_mesh_drift_common_mm_{g}"] = tangential_drift_mm(
+                single[s_ids[theirs]], s_face[theirs], s_bary[theirs], true_outer,
+                true_faces[g])
             depth, _ = penetration_depth(parts[g], true_body, body_faces)
             record[f"penetration_ok_{g}"] = float((depth <= PENETRATION_LIMIT).mean())
             record[f"penetration_p99_mm_{g}"] = float(np.quantile(depth, 0.99) * 1e3)

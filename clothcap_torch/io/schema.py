@@ -78,3 +78,23 @@ def check_arrays(path: str, contract: dict[str, Any], sizes: dict[str, int] | No
     if problems:
         raise SchemaError(f"{path} does not follow its array contract", got="; ".join(problems))
     return sizes
+
+
+def read_arrays(path, keys: tuple[str, ...], rerun: str) -> dict[str, Any]:
+    """Arrays ``keys`` of an earlier stage's npz output, or a :class:`SchemaError` naming the
+    file, what is wrong with it (missing, unreadable, lacking a key) and the command
+    ``rerun`` that writes it again."""
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path) as data:
+            missing = [k for k in keys if k not in data.files]
+            if missing:
+                raise SchemaError(f"{path} lacks arrays {missing}", expected=str(list(keys)),
+                                  fix=f"rerun `{rerun}`")
+            return {k: data[k] for k in keys}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise SchemaError(f"{path} cannot be read", got=f"{type(exc).__name__}: {exc}",
+                          fix=f"rerun `{rerun}` (with --force if the file is corrupt)") from exc

@@ -47,7 +47,6 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 from pykdtree.kdtree import KDTree
-from tqdm import tqdm
 
 from ..body import BodyModel
 from ..body.parts import PART_INDEX
@@ -55,9 +54,10 @@ from ..config import Config, GarmentConfig, MultiClothConfig, SegmentConfig
 from ..energies.cloth import (boundary_term, closest_on_segments, edge_difference,
                               garment_laplacian, robust_point_to_surface_sum, ring_smoothness)
 from ..errors import ClothCapError
+from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
 from ..geometry.tube import radial_envelope, tube_mesh
-from ..io.dataset import ScanSequence, frame_loader
+from ..io.schema import read_arrays
 from ..io.writer import write_json, write_npz, write_ply
 from ..segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 from .single_mesh import (RoundRecord, _lbfgs, find_correspondences, flipped_faces, make_lbfgs,
@@ -158,24 +158,21 @@ def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
 TEMPLATE_TYPES = ("skirt",)
 
 
-def skirt_template(cloth_rest: np.ndarray, vertex_labels: np.ndarray, label: int,
-                   num_joints: int, name: str = "skirt", columns: int = 64,
-                   row_step: float = 0.015) -> Part:
-    """A skirt's template (paper 6.1) from the first frame: a tube around the vertical axis
-    between the top and bottom of the vertices labelled ``label`` on the cloth template A_bar
-    ``cloth_rest`` (V, 3), as wide in every direction as those vertices reach (the single mesh
-    spans the skirt with the legs), never narrower going down; rings ``waist`` and ``hem``;
-    skinned to the root joint alone."""
-    pts = cloth_rest[vertex_labels == label]
-    if len(pts) < 50:
+def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = "skirt",
+                   columns: int = 64, row_step: float = 0.015) -> Part:
+    """A skirt's template (paper 6.1): a tube around the vertical axis between the top and the
+    bottom of ``points`` (M, 3), the garment's scan points of the first frame brought into the
+    rest pose by the root joint, as wide in every direction as they reach and never narrower
+    going down; rings ``waist`` and ``hem``; skinned to the root joint alone."""
+    if len(points) < 50:
         raise MultiClothError(f"the {name} covers too little of the first frame for its "
-                              "template", expected="at least 50 labelled vertices",
-                              got=str(len(pts)), fix="check the segmentation")
-    top, bottom = np.quantile(pts[:, 1], [0.98, 0.02])
+                              "template", expected="at least 50 of its scan points",
+                              got=str(len(points)), fix="check the segmentation")
+    top, bottom = np.quantile(points[:, 1], [0.99, 0.01])
     rows = max(6, int(round((top - bottom) / row_step)) + 1)
     heights = np.linspace(top, bottom, rows)
-    centre = np.median(pts[:, [0, 2]], axis=0)
-    envelope = radial_envelope(pts, centre, heights, columns, band=row_step)
+    centre = np.median(points[:, [0, 2]], axis=0)
+    envelope = radial_envelope(points, centre, heights, columns, band=row_step)
     envelope = np.where(np.isnan(envelope), np.nanmax(envelope), envelope)
     envelope = np.maximum.accumulate(envelope, axis=0)
     vertices, faces, waist, hem = tube_mesh(centre, heights, envelope)
@@ -187,12 +184,12 @@ def skirt_template(cloth_rest: np.ndarray, vertex_labels: np.ndarray, label: int
 
 def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
                  garments: GarmentConfig, config: MultiClothConfig, segment: SegmentConfig,
-                 cloth_rest: np.ndarray | None = None) -> list[Part]:
+                 template_points: dict[int, np.ndarray] | None = None) -> list[Part]:
     """Cut the body model's mesh into the skin and one part per garment (see the module
     docstring). ``rest`` (V, 3) is the coupling target of stage 1 in the rest pose (the
     subject's shaped body); ``vertex_labels`` (V,) the first frame's segmentation;
-    ``cloth_rest`` (V, 3) the single-mesh cloth template A_bar, which a skirt's template is
-    built from."""
+    ``template_points`` the rest-pose scan points of each garment of a template type (label ->
+    (M, 3)), which its template is built from."""
     data = model.data
     faces = data.faces[surface_face_mask(data.faces, data.interior_mask)].astype(np.int64)
     names = garments.label_names
@@ -201,13 +198,11 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
     parts = []
     for label, name in enumerate(names):
         if label > 0 and garments.garments[label - 1].type in TEMPLATE_TYPES:
-            if cloth_rest is None:
-                raise MultiClothError(f"garment {name} needs a template",
-                                      expected="the cloth template A_bar (cloth_rest)")
-            vertex_of_face = np.zeros(data.num_vertices, dtype=np.int64)
-            vertex_of_face[faces[labels == label].reshape(-1)] = 1
-            parts.append(skirt_template(cloth_rest, np.where(vertex_of_face > 0, label, -1),
-                                        label, model.num_joints, name))
+            if not template_points or label not in template_points:
+                raise MultiClothError(f"garment {name} needs its template's points",
+                                      expected="its rest-pose scan points (template_points)")
+            parts.append(skirt_template(template_points[label], label, model.num_joints,
+                                        name))
             continue
         piece = faces[labels == label]
         if len(piece) == 0:
@@ -234,16 +229,46 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
     return parts
 
 
+def cloth_labels(labels: np.ndarray, probabilities: np.ndarray | None,
+                 config: MultiClothConfig) -> np.ndarray:
+    """The labels the stage fits to (N,), from the segmentation's point labels (N,) and colour
+    posteriors (N, C): a point whose colour gives its own label less than
+    ``min_colour_agreement`` (arm skin under a loose sleeve, labelled as the sleeve by its
+    nearest vertex, would pull the sleeve in and look like a hem) takes the label its colour
+    gives at least ``relabel_confidence``, or none (-1). The same holds for points the
+    segmentation left unlabelled, too far from the single mesh: the cloth of a skirt, which the
+    single mesh cannot span."""
+    if probabilities is None:
+        return labels
+    own = probabilities[np.arange(len(labels)), np.maximum(labels, 0)]
+    agree = (labels >= 0) & (own >= config.min_colour_agreement)
+    best = probabilities.argmax(1)
+    sure = probabilities[np.arange(len(labels)), best] >= config.relabel_confidence
+    return np.where(agree, labels, np.where(sure, best, -1))
+
+
 # ----- hem points of the scan --------------------------------------------------------------
 def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
-                         config: MultiClothConfig) -> np.ndarray:
+                         config: MultiClothConfig, rings: np.ndarray | None = None,
+                         band: float = 0.08) -> np.ndarray:
     """Indices of the scan points on a hem of class ``label`` (see the module docstring).
 
     Args:
         points: (N, 3) the scan, metres; labels: (N,) its segmentation (-1 unlabelled).
+        rings: (M, 3) where the garment's rings are expected (the previous frame's), or None:
+            then only points within ``band`` m of them are tested (the test's neighbourhoods
+            reach ``boundary_radius`` further), which is what makes tracking frames cheap.
     """
     own = np.flatnonzero(labels == label)
     lower = np.flatnonzero((labels >= 0) & (labels < label))
+    candidate = None
+    if rings is not None and len(own) and len(lower):
+        near = KDTree(np.ascontiguousarray(rings, dtype=np.float32))
+        d_own, _ = near.query(np.ascontiguousarray(points[own], dtype=np.float32))
+        d_low, _ = near.query(np.ascontiguousarray(points[lower], dtype=np.float32))
+        keep = d_own < band + config.boundary_radius
+        own, candidate = own[keep], d_own[keep] < band
+        lower = lower[d_low < band + config.boundary_reach]
     k = config.boundary_neighbours
     if len(own) <= k or len(lower) == 0:
         return np.zeros(0, dtype=np.int64)
@@ -257,6 +282,8 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     size = np.linalg.norm(offset, axis=1)
     spread = np.where(valid, dist, 0.0).sum(1) / np.maximum(count - 1, 1)  # self at distance 0
     edge = (size > config.boundary_offset * spread) & (count >= k // 2)
+    if candidate is not None:
+        edge &= candidate
     if not edge.any():
         return np.zeros(0, dtype=np.int64)
     candidates, outward = own[edge], -offset[edge] / size[edge, None]
@@ -273,17 +300,16 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
 @dataclass
 class _Packed:
     """All parts' vertices in one (P, 3) array: per-part index ranges, faces and edges in
-    packed ids, the garment Laplacian's graph and the loops' second-difference triples."""
+    packed ids, per-edge and per-vertex weights and the loops' second-difference triples."""
 
     offsets: list[int]
     source: torch.Tensor          # (P,) body vertex or -1
-    weights: torch.Tensor         # (P, K)
+    weights: torch.Tensor         # (P, K) skinning weights
     faces: list[torch.Tensor]     # per part (Fp, 3), packed ids
     edges: torch.Tensor           # (E, 2) every part's edges, packed ids
     edge_weights: torch.Tensor    # (E,) coupling weight (larger on hands, feet and head)
-    garment_edges: torch.Tensor   # edges of garment parts
-    garment_vertices: torch.Tensor  # packed ids of garment vertices
-    garment_degree: torch.Tensor  # (P,) neighbours in garment_edges
+    degree: torch.Tensor          # (P,) neighbours of every vertex in its part
+    vertex_weights: torch.Tensor  # (P,) Laplacian weight (larger on hands, feet and head)
     ring_prev: torch.Tensor       # second differences along every loop
     ring_centre: torch.Tensor
     ring_next: torch.Tensor
@@ -293,39 +319,33 @@ class _Packed:
     def of(cls, parts: list[Part], extremity: np.ndarray, extremity_weight: float,
            dtype: torch.dtype, device: torch.device) -> "_Packed":
         """``extremity`` (V,) bool marks the body model's hand, foot and head vertices, whose
-        part edges couple ``extremity_weight`` times more firmly (as in paper 5.1)."""
+        part vertices are held ``extremity_weight`` times more firmly by the coupling and the
+        Laplacian (as the coupling of paper 5.1)."""
         offsets = np.cumsum([0] + [p.num_vertices for p in parts]).tolist()
         as_long = lambda a: torch.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa
-        edges, g_edges, g_verts, prev, centre, nxt, rings = [], [], [], [], [], [], []
-        faces, weights = [], []
+        as_float = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa
+        edges, edge_weights, vertex_weights, prev, centre, nxt, rings, faces = \
+            [], [], [], [], [], [], [], []
         for part, start in zip(parts, offsets):
             faces.append(as_long(part.faces + start))
             local = unique_edges(part.faces)
-            firm = np.zeros(len(local), dtype=bool) if part.attach != "body" else \
-                extremity[part.source[local]].any(1)
-            weights.append(np.where(firm, extremity_weight, 1.0))
-            e = local + start
-            edges.append(e)
-            g_edges.append(e)   # E_lap on every part: see MultiClothAligner
-            g_verts.append(np.arange(part.num_vertices) + start)
+            firm = np.zeros(part.num_vertices, dtype=bool) if part.attach != "body" else \
+                extremity[part.source]
+            vertex_weights.append(np.where(firm, extremity_weight, 1.0))
+            edge_weights.append(np.where(firm[local].any(1), extremity_weight, 1.0))
+            edges.append(local + start)
             for loop in part.all_loops():
                 loop = loop + start
                 prev.append(np.roll(loop, 1))
                 centre.append(loop)
                 nxt.append(np.roll(loop, -1))
             rings.append([(name, as_long(loop + start)) for name, loop in part.rings.items()])
-        cat = lambda xs, w=2: np.concatenate(xs) if xs else np.zeros((0, w)[:1] if w == 1  # noqa
-                                                                   else (0, w), np.int64)
-        garment_edges = cat(g_edges)
-        degree = np.bincount(garment_edges.reshape(-1), minlength=offsets[-1])
+        all_edges = np.concatenate(edges)
+        degree = np.bincount(all_edges.reshape(-1), minlength=offsets[-1])
         return cls(offsets, as_long(np.concatenate([p.source for p in parts])),
-                   torch.as_tensor(np.concatenate([p.weights for p in parts]), dtype=dtype,
-                                   device=device),
-                   faces, as_long(cat(edges)),
-                   torch.as_tensor(np.concatenate(weights), dtype=dtype, device=device),
-                   as_long(garment_edges),
-                   as_long(np.concatenate(g_verts) if g_verts else np.zeros(0, np.int64)),
-                   torch.as_tensor(degree, dtype=dtype, device=device),
+                   as_float(np.concatenate([p.weights for p in parts])), faces,
+                   as_long(all_edges), as_float(np.concatenate(edge_weights)),
+                   as_float(degree), as_float(np.concatenate(vertex_weights)),
                    as_long(np.concatenate(prev)), as_long(np.concatenate(centre)),
                    as_long(np.concatenate(nxt)), rings)
 
@@ -339,7 +359,8 @@ class FrameData:
     that scales its data sum to the whole segmented scan) and the hem points per garment."""
 
     points: list[torch.Tensor]            # per part (n_p, 3)
-    scale: float                          # labelled points / subset size
+    scale: float                          # (reference) points / subset size
+    boundary_scale: float                 # reference points / labelled points (or 1)
     boundary: list[torch.Tensor | None]   # per part (b_p, 3) hem points (None for the skin)
     all_points: list[torch.Tensor]        # per part, every labelled point (for statistics)
 
@@ -367,7 +388,7 @@ class MultiClothAligner:
         self.betas = betas.to(dtype=ref.dtype, device=ref.device)
         extremity = np.isin(model.data.part_labels, [PART_INDEX[p] for p in (
             "head", "hand_l", "hand_r", "foot_l", "foot_r")])
-        self.packed = _Packed.of(parts, extremity, config.coupling_extremity_weight, ref.dtype,
+        self.packed = _Packed.of(parts, extremity, config.extremity_weight, ref.dtype,
                                  ref.device)
         self.rest = self._rest_of(parts)          # coupling target in the rest pose
         self.templated = False                    # True once rest is L_bar
@@ -390,8 +411,13 @@ class MultiClothAligner:
                                         self.betas, pose, transl)
 
     # ----- data of a frame -----------------------------------------------------------------
-    def frame_data(self, points: np.ndarray, labels: np.ndarray, seed: int = 0) -> FrameData:
-        """Split a segmented scan (N, 3), labels (N,) by part; hem points per garment."""
+    def frame_data(self, points: np.ndarray, labels: np.ndarray,
+                   probabilities: np.ndarray | None = None, seed: int = 0,
+                   previous: "ClothState | None" = None) -> FrameData:
+        """Split a segmented scan (N, 3), labels (N,) by part (relabelled by their colour
+        posteriors ``probabilities`` (N, C), see :func:`cloth_labels`); hem points per garment
+        (near the rings of ``previous``, the last frame's fit, when given)."""
+        labels = cloth_labels(labels, probabilities, self.config)
         ref = self.model.v_template
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=ref.dtype,  # noqa
                                       device=ref.device)
@@ -399,18 +425,24 @@ class MultiClothAligner:
         rng = np.random.default_rng(seed)
         subset = labelled if len(labelled) <= self.config.max_points else np.sort(
             rng.choice(labelled, self.config.max_points, replace=False))
-        scale = len(labelled) / max(len(subset), 1)
+        reference = self.config.reference_points
+        density = reference / max(len(labelled), 1) if reference else 1.0
+        scale = density * len(labelled) / max(len(subset), 1)
         per_part, every, hems = [], [], []
-        for part in self.parts:
+        placed = None if previous is None else self.packed.split(
+            previous.vertices[0].detach().cpu())
+        for index, part in enumerate(self.parts):
             mine = subset[labels[subset] == part.label]
             per_part.append(t(points[mine]))
             every.append(t(points[labels == part.label]))
             if part.label == 0 or not part.rings:
                 hems.append(None)
-            else:
-                hems.append(t(points[scan_boundary_points(points, labels, part.label,
-                                                          self.config)]))
-        return FrameData(per_part, scale, hems, every)
+                continue
+            rings = None if placed is None else placed[index][
+                np.concatenate(list(part.rings.values()))].numpy()
+            hems.append(t(points[scan_boundary_points(points, labels, part.label, self.config,
+                                                      rings)]))
+        return FrameData(per_part, scale, density, hems, every)
 
     # ----- energies ------------------------------------------------------------------------
     def _boundary_match(self, vertices: torch.Tensor, hems: torch.Tensor | None,
@@ -442,31 +474,34 @@ class MultiClothAligner:
                 return None
             return hems[keep], start[seg[keep]], end[seg[keep]], tpar[keep]
 
-    def _energy(self, vertices: torch.Tensor, target: torch.Tensor, frame: FrameData,
-                correspondences: list, matches: list, sigma: float, w_laplacian: float
+    def _energy(self, vertices: torch.Tensor, target: torch.Tensor | None, frame: FrameData,
+                correspondences: list, matches: list, sigma: float, template: bool
                 ) -> dict[str, torch.Tensor]:
         """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
-        C(L_bar, theta_k)) in the paper's scale; ``vertices``, ``target`` (P, 3)."""
+        C(L_bar, theta_k)) in the paper's scale; ``vertices``, ``target`` (P, 3). Without a
+        target (L = C(L_bar, theta) itself, the pose rounds) only the data term: coupling and
+        Laplacian vanish there."""
         c, pk = self.config, self.packed
         data = vertices.new_zeros(())
         for faces, pts, corr in zip(pk.faces, frame.points, correspondences):
             if corr is not None:
                 data = data + robust_point_to_surface_sum(pts, vertices, faces, corr.face_ids,
                                                           corr.bary, sigma, corr.valid)
+        if target is None:
+            return {"data": c.w_data * frame.scale * data}
         bound = vertices.new_zeros(())
         for match in matches:
             if match is not None:
                 pts, a, b, tt = match
                 bound = bound + boundary_term(pts, vertices, a, b, tt)
-        lap = vertices.new_zeros(())
-        if len(pk.garment_vertices):
-            lap = garment_laplacian(vertices, target, pk.garment_edges, pk.garment_degree,
-                                    pk.garment_vertices)
+        lap = garment_laplacian(vertices, target, pk.edges, pk.degree, pk.vertex_weights)
         return {"data": c.w_data * frame.scale * data,
-                "boundary": c.w_boundary * MM2 * bound,
+                "boundary": (c.w_boundary_template if template else c.w_boundary) * MM2
+                * frame.boundary_scale * bound,
                 "coupling": c.w_coupling * MM2 * edge_difference(vertices, target, pk.edges,
                                                                  pk.edge_weights),
-                "laplacian": w_laplacian * MM2 * lap,
+                "laplacian": (c.w_laplacian_template if template else c.w_laplacian) * MM2
+                * lap,
                 "ring_smoothness": c.w_ring_smoothness * MM2 * ring_smoothness(
                     vertices, pk.ring_prev, pk.ring_centre, pk.ring_next)}
 
@@ -475,10 +510,10 @@ class MultiClothAligner:
 
     def _round(self, frame: FrameData, state: ClothState, optimizer: torch.optim.LBFGS,
                phase: str, surface: Callable[[], torch.Tensor],
-               target: Callable[[], torch.Tensor], sigma: float, boundary_radius: float,
-               w_laplacian: float) -> None:
+               target: torch.Tensor | None, sigma: float, boundary_radius: float,
+               template: bool) -> None:
         """One round: correspondences of every part's points and of the hem points on the
-        current surface (no_grad), then LBFGS on Eq. 15/21."""
+        current surface (no_grad), then LBFGS on Eq. 15 (``template``) or Eq. 21."""
         params = optimizer.param_groups[0]["params"]
         start = time.perf_counter()
         with torch.no_grad():
@@ -495,8 +530,8 @@ class MultiClothAligner:
             p.requires_grad_(True)
 
         def energy() -> dict[str, torch.Tensor]:
-            terms = self._energy(surface()[0], target()[0], frame, correspondences, matches,
-                                 sigma, w_laplacian)
+            terms = self._energy(surface()[0], None if target is None else target[0], frame,
+                                 correspondences, matches, sigma, template)
             return {k: v / norm for k, v in terms.items()}
 
         terms, evaluating, evaluations = _lbfgs(optimizer, energy)
@@ -524,22 +559,49 @@ class MultiClothAligner:
         c = self.config
         state = ClothState(pose.detach().clone(), transl.detach().clone(),
                            self.initial_vertices(aligned, pose, transl).clone())
-        rest = self.rest
+        with torch.no_grad():   # the pose stays theta_0 (see the module docstring)
+            target = self.pose(self.rest, state.pose, state.transl)
         optimizer = make_lbfgs([state.vertices], c.template_iterations)
         for sigma, radius in zip(c.template_sigmas, c.template_boundary_radii):
-            self._round(frame, state, optimizer, "template", lambda: state.vertices,
-                        lambda: self.pose(rest, state.pose, state.transl), sigma, radius,
-                        c.w_laplacian_template)
+            self._round(frame, state, optimizer, "template", lambda: state.vertices, target,
+                        sigma, radius, template=True)
         with torch.no_grad():
             self.rest = self.unpose(state.vertices, state.pose, state.transl)
-        for part, r in zip(self.parts, self.packed.split(self.rest[0])):
+            for _ in range(self.config.rebind_rounds):
+                self._rebind_weights()
+                self.rest = self.unpose(state.vertices, state.pose, state.transl)
+        for part, r, w in zip(self.parts, self.packed.split(self.rest[0]),
+                              self.packed.split(self.packed.weights)):
             part.rest = r.detach().cpu().numpy().astype(np.float64)
+            part.weights = w.detach().cpu().numpy().astype(np.float64)
         self.templated = True
         return state
 
+    def _rebind_weights(self) -> None:
+        """Skin every part vertex cut from the body with the weights of the body surface point
+        beneath it in the rest pose (barycentric on the subject's shaped body), instead of those
+        of the vertex it was cut from: stage 1 moves garment vertices centimetres along the
+        body (a hem slides onto the scan's hem), and the cut vertex's weights then belong to
+        another place (measured: tangential drift of the shirt 2.9 -> see the closing note)."""
+        model = self.model
+        data = model.data
+        faces = data.faces[surface_face_mask(data.faces, data.interior_mask)]
+        shaped = model.shape(self.betas)[0][0].cpu().numpy().astype(np.float64)
+        from_body = (self.packed.source >= 0).cpu().numpy()
+        rest = self.rest[0].cpu().numpy().astype(np.float64)[from_body]
+        face, bary, _ = closest_on_mesh(rest, shaped, faces)
+        body_weights = model.weights.cpu().numpy().astype(np.float64)
+        blended = np.einsum("nk,nkj->nj", bary, body_weights[faces[face]])
+        weights = self.packed.weights.clone()
+        weights[torch.as_tensor(from_body, device=weights.device)] = torch.as_tensor(
+            blended, dtype=weights.dtype, device=weights.device)
+        self.packed.weights = weights
+
     # ----- stage 2 -------------------------------------------------------------------------
     def track_frame(self, frame: FrameData, previous: ClothState) -> ClothState:
-        """Stage 2 for one frame (Eq. 21), warm-started from ``previous``."""
+        """Stage 2 for one frame (Eq. 21), warm-started from ``previous`` (its pose and
+        translation; a start extrapolated at the last frames' speed was measured worse: it
+        turns the poorly determined directions of the pose into a steady drift)."""
         if not self.templated:
             raise MultiClothError("tracking needs the multi-cloth template of stage 1",
                                   fix="run fit_template on the A-pose frame first")
@@ -553,14 +615,15 @@ class MultiClothAligner:
 
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
         for sigma in c.track_pose_sigmas:   # the parts' data only (L = C(L_bar, theta))
-            self._round(frame, state, optimizer, "track_pose", cloth, cloth, sigma, 0.0,
-                        c.w_laplacian)
+            self._round(frame, state, optimizer, "track_pose", cloth, None, sigma, 0.0,
+                        template=False)
         with torch.no_grad():
-            state.vertices = cloth().clone()
+            target = cloth()
+            state.vertices = target.clone()
         optimizer = make_lbfgs([state.vertices], c.track_iterations)
         for sigma, radius in zip(c.track_sigmas, c.track_boundary_radii):
-            self._round(frame, state, optimizer, "track", lambda: state.vertices, cloth,
-                        sigma, radius, c.w_laplacian)
+            self._round(frame, state, optimizer, "track", lambda: state.vertices, target,
+                        sigma, radius, template=False)
         return state
 
     # ----- measurements --------------------------------------------------------------------
@@ -687,20 +750,18 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     ``multi_cloth.max_mean_residual`` fails; tracking goes on from the last good frame.
     """
     from .segment import segment_run
-    from .sequence import RunManifest
+    from .sequence import RunManifest, drive_frames
 
     out = Path(out)
-    seq, garments, seg_status, aligned = segment_run(out, model)
+    seq, garments, seg_status, _ = segment_run(out, model)
     ids = [f.frame_id for f in seq.frames]
     run = RunManifest(out / "garments" / "run.json", seq.manifest, ids, seq.fps,
                       garments.label_names, model, config, force, stage="track_garments",
                       artifacts=ARTIFACTS, inputs={"garments": garments.name})
-    ref = model.v_template
-    device = ref.device
     first_id = ids[0]
     template_path = _path(out, "template")
     aligner: MultiClothAligner | None = None
-    previous: ClothState | None = None
+    previous: ClothState | None = None   # the last good frame's fit
     start = 0
     if not force and template_path.is_file():
         with np.load(template_path) as data:
@@ -716,74 +777,92 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
                 break
             start += 1
     run.write()
-    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
-    bar = tqdm(total=len(ids), initial=start, desc="track-garments", unit="frame")
-    loader = frame_loader(ScanSequence(seq), workers=workers, start=start) if start < len(
-        ids) else []
-    for item in loader:
+
+    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        nonlocal aligner, previous
         frame_id = item["frame_id"]
-        began = time.perf_counter()
-        try:
-            if seg_status.get(frame_id) != "done":
-                raise MultiClothError(f"frame {frame_id} has no segmentation",
-                                      got=f"segmentation status {seg_status.get(frame_id)}",
-                                      fix="rerun `clothcap segment` for it")
-            with np.load(out / "segmentation" / "frames" / f"frame_{frame_id:06d}.npz") as seg:
-                labels = seg["point_labels"].astype(np.int64)
-                vertex_labels = seg["vertex_labels"].astype(np.int64)
-            points = item["points"].numpy()
-            if aligner is None:
-                if frame_id != first_id:
-                    raise MultiClothError("the multi-cloth template needs the first frame",
-                                          got=f"frame {frame_id}",
-                                          fix="rerun from the first frame (--force)")
-                fit = np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz")
-                t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=device)[None]  # noqa
-                betas, pose, transl = t(fit["betas"]), t(fit["pose"]), t(fit["transl"])
-                with torch.no_grad():
-                    shaped = model.shape(betas)[0][0].cpu().numpy()
-                with np.load(out / "alignment" / "template.npz") as single:
-                    cloth_rest = single["vertices"].astype(np.float64)
-                parts = cut_template(model, shaped, vertex_labels, garments,
-                                     config.multi_cloth, config.segment, cloth_rest)
-                aligner = MultiClothAligner(model, parts, betas, config.multi_cloth)
-                frame = aligner.frame_data(points, labels, seed=frame_id)
-                state = aligner.fit_template(frame, t(fit["vertices"]), pose, transl)
-            else:
-                frame = aligner.frame_data(points, labels, seed=frame_id)
-                state = aligner.track_frame(frame, previous)
-            stats = aligner.summary(state, frame)
-            worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
-            if worst > 1e3 * config.multi_cloth.max_mean_residual:
-                raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit",
-                                      expected="every part's mean scan-to-mesh distance below "
-                                      f"{1e3 * config.multi_cloth.max_mean_residual:.0f} mm",
-                                      got=f"{worst:.1f} mm", fix="check the segmentation")
-            if frame_id == first_id:
-                write_npz(template_path, **template_arrays(
-                    aligner.parts, aligner.betas[0].cpu().numpy(), frame_id))
-                for part in aligner.parts:
-                    write_ply(_path(out, "template_mesh", part=part.name), part.rest,
-                              part.faces)
-            _write_frame(out, frame_id, aligner, state)
-            metrics: dict[str, float] = {}
-            for name, entry in stats["parts"].items():
-                for key, value in entry.items():
-                    metrics[f"{name}__{key}"] = float(value)
-            run.set(frame_id, status="done", stage="track_garments",
-                    seconds=round(time.perf_counter() - began, 3), metrics=metrics)
-            previous = state
-            results["done"].append(frame_id)
-            bar.set_postfix(worst_mm=f"{worst:.2f}")
-        except ClothCapError as exc:
-            run.set(frame_id, status="failed", stage="track_garments", error=str(exc))
-            results["failed"].append(frame_id)
-            if fail_fast or aligner is None or not aligner.templated:
-                bar.close()
-                raise
-        bar.update(1)
-    bar.close()
-    return results
+        if seg_status.get(frame_id) != "done":
+            raise MultiClothError(f"frame {frame_id} has no segmentation",
+                                  got=f"segmentation status {seg_status.get(frame_id)}",
+                                  fix="rerun `clothcap segment` for it")
+        seg = read_arrays(out / "segmentation" / "frames" / f"frame_{frame_id:06d}.npz",
+                          ("point_labels", "vertex_labels", "point_probabilities"),
+                          f"clothcap segment {out} --garments {garments.name}")
+        labels = seg["point_labels"].astype(np.int64)
+        vertex_labels = seg["vertex_labels"].astype(np.int64)
+        probabilities = seg["point_probabilities"].astype(np.float32)
+        points = item["points"].numpy()
+        if aligner is None:
+            if frame_id != first_id:
+                raise MultiClothError("the multi-cloth template needs the first frame",
+                                      got=f"frame {frame_id}",
+                                      fix="rerun from the first frame (--force)")
+            aligner = _template_aligner(out, frame_id, vertex_labels, model, garments, config,
+                                        points, cloth_labels(labels, probabilities,
+                                                             config.multi_cloth))
+            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id)
+            state = aligner.fit_template(frame, *_first_fit(out, frame_id, model))
+        else:
+            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
+                                       previous=previous)
+            state = aligner.track_frame(frame, previous)
+        stats = aligner.summary(state, frame)
+        worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
+        if worst > 1e3 * config.multi_cloth.max_mean_residual:
+            raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit",
+                                  expected="every part's mean scan-to-mesh distance below "
+                                  f"{1e3 * config.multi_cloth.max_mean_residual:.0f} mm",
+                                  got=f"{worst:.1f} mm", fix="check the segmentation")
+        if frame_id == first_id:
+            write_npz(template_path, **template_arrays(
+                aligner.parts, aligner.betas[0].cpu().numpy(), frame_id))
+            for part in aligner.parts:
+                write_ply(_path(out, "template_mesh", part=part.name), part.rest, part.faces)
+        _write_frame(out, frame_id, aligner, state)
+        metrics = {f"{name}__{key}": float(value) for name, entry in stats["parts"].items()
+                   for key, value in entry.items()}
+        previous = state
+        return {"metrics": metrics}, {"worst_mm": f"{worst:.2f}"}
+
+    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
+    return drive_frames(run, seq, start, "track_garments", process, results, workers,
+                        fail_fast, lambda: aligner is None or not aligner.templated)
+
+
+def _first_fit(out: Path, frame_id: int, model: BodyModel
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The single-mesh alignment of the template frame: A_0, theta_0, transl_0 (1, ...)."""
+    ref = model.v_template
+    with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as fit:
+        t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa
+        return t(fit["vertices"]), t(fit["pose"]), t(fit["transl"])
+
+
+def _template_aligner(out: Path, frame_id: int, vertex_labels: np.ndarray, model: BodyModel,
+                      garments: GarmentConfig, config: Config, points: np.ndarray,
+                      labels: np.ndarray) -> MultiClothAligner:
+    """The aligner of a new multi-cloth template: the body cut with the first frame's labels,
+    coupled to the subject's shaped body (betas of the single-mesh fit); a template garment
+    from its scan points ``points[labels == label]``, unposed by the root joint."""
+    ref = model.v_template
+    with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as fit:
+        t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa
+        betas, pose, transl = t(fit["betas"]), t(fit["pose"]), t(fit["transl"])
+    with torch.no_grad():
+        shaped = model.shape(betas)[0][0].cpu().numpy()
+    root = torch.zeros(1, model.num_joints, dtype=ref.dtype, device=ref.device)
+    root[0, 0] = 1.0
+    template_points = {}
+    for label, entry in enumerate(garments.garments, start=1):
+        if entry.type in TEMPLATE_TYPES:
+            mine = t(points[labels == label])
+            with torch.no_grad():
+                rest = model.unpose_points(mine, root.expand(mine.shape[1], -1), None, betas,
+                                           pose, transl)
+            template_points[label] = rest[0].cpu().numpy().astype(np.float64)
+    parts = cut_template(model, shaped, vertex_labels, garments, config.multi_cloth,
+                         config.segment, template_points)
+    return MultiClothAligner(model, parts, betas, config.multi_cloth)
 
 
 def history_records(state: ClothState) -> list[dict[str, Any]]:
@@ -791,5 +870,6 @@ def history_records(state: ClothState) -> list[dict[str, Any]]:
 
 
 __all__ = ["ClothState", "FrameData", "MultiClothAligner", "MultiClothError", "Part",
-           "cut_template", "face_labels", "parts_from_arrays", "scan_boundary_points",
-           "template_arrays", "track_garments_sequence"]
+           "cloth_labels", "cut_template", "face_labels", "parts_from_arrays",
+           "scan_boundary_points", "skirt_template", "template_arrays",
+           "track_garments_sequence"]

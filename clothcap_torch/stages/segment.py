@@ -22,21 +22,19 @@ the previous ``segment.history`` frames plus the first frame (segmentation/appea
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pykdtree.kdtree import KDTree
-from tqdm import tqdm
 
 from ..body import BodyModel
 from ..body.parts import PART_NAMES
 from ..config import Config, GarmentConfig, SegmentConfig, load_garment_config
 from ..errors import ClothCapError
 from ..geometry.topology import surface_face_mask, unique_edges
-from ..io.dataset import ScanSequence, frame_loader
+from ..io.schema import read_arrays
 from ..io.sequence import load_sequence
 from ..io.writer import write_json, write_npz, write_ply
 from ..viz.preview import label_colours
@@ -420,9 +418,7 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     result is doubtful (a ring not found, a class almost absent, low colour confidence) is done
     but carries ``warnings``; a frame that was not aligned, or whose scan cannot be read, fails.
     """
-    from .sequence import RunManifest
-
-    from .sequence import load_stage_run
+    from .sequence import RunManifest, drive_frames, load_stage_run
 
     out = Path(out)
     load_stage_run(out / "run.json", model, f"clothcap align SCAN_DIR --out {out}")
@@ -449,42 +445,29 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                                for i in ids[:ids.index(last) + 1]):
             state, start = loaded, ids.index(last) + 1
     run.write()
-    results: dict[str, Any] = {"done": [], "failed": [], "flagged": [], "skipped": ids[:start]}
-    dataset = ScanSequence(seq)
-    bar = tqdm(total=len(ids), initial=start, desc="segment", unit="frame")
-    loader = frame_loader(dataset, workers=workers, start=start) if start < len(ids) else []
     faces = model.data.faces
-    for item in loader:
+
+    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        nonlocal state
         frame_id = item["frame_id"]
-        began = time.perf_counter()
-        try:
-            if status.get(frame_id) != "done":
-                raise ClothCapError(f"frame {frame_id} has no alignment",
-                                    got=f"alignment status {status.get(frame_id)}",
-                                    fix="rerun `clothcap align` for it")
-            with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as fit:
-                vertices = fit["vertices"].astype(np.float64)
-            colors = item["colors"].numpy() if "colors" in item else None
-            result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
-                                                  state, frame_id)
-            _write_frame(out, frame_id, result, vertices, faces, config_garments)
-            write_npz(state_path, **_state_arrays(new_state, frame_id))
-            entry: dict[str, Any] = {"status": "done", "stage": "segment",
-                                     "seconds": round(time.perf_counter() - began, 3),
-                                     "metrics": result.metrics}
-            if result.warnings:
-                entry["warnings"] = result.warnings
-                results["flagged"].append(frame_id)
-            run.set(frame_id, **entry)
-            state = new_state
-            results["done"].append(frame_id)
-            bar.set_postfix(confidence=f"{result.metrics['confidence']:.3f}")
-        except ClothCapError as exc:
-            run.set(frame_id, status="failed", stage="segment", error=str(exc))
-            results["failed"].append(frame_id)
-            if fail_fast or state is None:
-                bar.close()
-                raise
-        bar.update(1)
-    bar.close()
-    return results
+        if status.get(frame_id) != "done":
+            raise ClothCapError(f"frame {frame_id} has no alignment",
+                                got=f"alignment status {status.get(frame_id)}",
+                                fix="rerun `clothcap align` for it")
+        vertices = read_arrays(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz",
+                               ("vertices",), f"clothcap align SCAN_DIR --out {out}"
+                               )["vertices"].astype(np.float64)
+        colors = item["colors"].numpy() if "colors" in item else None
+        result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
+                                              state, frame_id)
+        _write_frame(out, frame_id, result, vertices, faces, config_garments)
+        write_npz(state_path, **_state_arrays(new_state, frame_id))
+        entry: dict[str, Any] = {"metrics": result.metrics}
+        if result.warnings:
+            entry["warnings"] = result.warnings
+        state = new_state
+        return entry, {"confidence": f"{result.metrics['confidence']:.3f}"}
+
+    results: dict[str, Any] = {"done": [], "failed": [], "flagged": [], "skipped": ids[:start]}
+    return drive_frames(run, seq, start, "segment", process, results, workers, fail_fast,
+                        lambda: state is None)

@@ -24,7 +24,7 @@ import json
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -131,6 +131,45 @@ class RunManifest:
         write_json(self.path, self.doc)
 
 
+def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
+                 process: Callable[[dict[str, Any]], tuple[dict[str, Any], dict[str, str]]],
+                 results: dict[str, Any], workers: int = 1, fail_fast: bool = False,
+                 cannot_go_on: Callable[[], bool] = lambda: False) -> dict[str, Any]:
+    """The frame loop every stage shares: frames from index ``start`` through the prefetching
+    loader, one progress bar, ``process(item) -> (entry, postfix)`` per frame recorded in
+    ``run`` as done (with its seconds and ``entry``: metrics, warnings) or, on a
+    ``ClothCapError``, as failed with the reason. A failure is raised on when ``fail_fast`` or
+    ``cannot_go_on()`` (no template to track from yet); otherwise the loop goes on. Frame ids
+    are appended to ``results["done"]`` / ``["failed"]`` (and ``["flagged"]``, if the stage
+    keeps one, for entries with warnings)."""
+    total = len(sequence.frames)
+    bar = tqdm(total=total, initial=start, desc=stage.replace("_", "-"), unit="frame")
+    loader = frame_loader(ScanSequence(sequence), workers=workers, start=start) \
+        if start < total else []
+    try:
+        for item in loader:
+            frame_id = item["frame_id"]
+            began = time.perf_counter()
+            try:
+                entry, postfix = process(item)
+            except ClothCapError as exc:
+                run.set(frame_id, status="failed", stage=stage, error=str(exc))
+                results["failed"].append(frame_id)
+                if fail_fast or cannot_go_on():
+                    raise
+            else:
+                run.set(frame_id, status="done", stage=stage,
+                        seconds=round(time.perf_counter() - began, 3), **entry)
+                results["done"].append(frame_id)
+                if "warnings" in entry and "flagged" in results:
+                    results["flagged"].append(frame_id)
+                bar.set_postfix(**postfix)
+            bar.update(1)
+    finally:
+        bar.close()
+    return results
+
+
 def load_stage_run(path: Path, model: BodyModel, command: str) -> dict[str, Any]:
     """The ``run.json`` of an earlier stage, checked: it exists and was made with ``model``."""
     if not path.is_file():
@@ -210,52 +249,39 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         if good:
             previous = _load_state(out, good[-1], model)
     run.write()
-    dataset = ScanSequence(seq)
-    results = {"done": [], "failed": [], "skipped": ids[:start_index]}
-    bar = tqdm(total=len(ids), initial=start_index, desc="align", unit="frame")
-    loader = frame_loader(dataset, workers=workers, start=start_index) if start_index < len(
-        ids) else []
-    for item in loader:
+
+    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        nonlocal previous
         frame_id = item["frame_id"]
-        began = time.perf_counter()
-        try:
-            points = item["points"].to(device=device, dtype=model.v_template.dtype)
-            first = aligner.template is None
-            if first:
-                state = aligner.fit_first_frame(points)
-            else:
-                state = aligner.track_frame(points, previous, seed=frame_id)
-            stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
-            if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
-                if first:  # no cloth template from an implausible fit
-                    aligner.template = aligner.betas = None
-                raise AlignmentError(
-                    f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
-                    f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
-                    got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
-                    "frame is an A-pose of one person and that units and up axis are right")
-            if first:
-                write_npz(template, vertices=aligner.template[0].cpu().numpy().astype(
-                    np.float32), faces=model.data.faces.astype(np.int32),
-                    betas=aligner.betas[0].cpu().numpy().astype(np.float32),
-                    frame_id=np.int64(frame_id))
-                write_ply(out / "alignment" / "template.ply",
-                          aligner.template[0].cpu().numpy(), model.data.faces)
-            _write_frame(out, frame_id, model, aligner, state, stats)
-            metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
-                                                    "scan_to_mesh_median_mm",
-                                                    "scan_to_mesh_p95_mm", "flipped_faces")}
-            run.set(frame_id, status="done", stage="align",
-                    seconds=round(time.perf_counter() - began, 3), metrics=metrics)
-            previous = state
-            results["done"].append(frame_id)
-            bar.set_postfix(mean_mm=f"{metrics['scan_to_mesh_mean_mm']:.2f}")
-        except ClothCapError as exc:
-            run.set(frame_id, status="failed", stage="align", error=str(exc))
-            results["failed"].append(frame_id)
-            if fail_fast or aligner.template is None:
-                bar.close()
-                raise
-        bar.update(1)
-    bar.close()
-    return results
+        points = item["points"].to(device=device, dtype=model.v_template.dtype)
+        first = aligner.template is None
+        if first:
+            state = aligner.fit_first_frame(points)
+        else:
+            state = aligner.track_frame(points, previous, seed=frame_id)
+        stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
+        if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
+            if first:  # no cloth template from an implausible fit
+                aligner.template = aligner.betas = None
+            raise AlignmentError(
+                f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
+                f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
+                got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
+                "frame is an A-pose of one person and that units and up axis are right")
+        if first:
+            write_npz(template, vertices=aligner.template[0].cpu().numpy().astype(
+                np.float32), faces=model.data.faces.astype(np.int32),
+                betas=aligner.betas[0].cpu().numpy().astype(np.float32),
+                frame_id=np.int64(frame_id))
+            write_ply(out / "alignment" / "template.ply",
+                      aligner.template[0].cpu().numpy(), model.data.faces)
+        _write_frame(out, frame_id, model, aligner, state, stats)
+        metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
+                                                "scan_to_mesh_median_mm",
+                                                "scan_to_mesh_p95_mm", "flipped_faces")}
+        previous = state
+        return {"metrics": metrics}, {"mean_mm": f"{metrics['scan_to_mesh_mean_mm']:.2f}"}
+
+    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start_index]}
+    return drive_frames(run, seq, start_index, "align", process, results, workers, fail_fast,
+                        lambda: aligner.template is None)

@@ -381,6 +381,20 @@ class Garment:
         return faces, sheet
 
 
+def random_folds(rng: np.random.Generator, count: int, wavelength: tuple[float, float],
+                 amplitude: float) -> list[dict[str, float | np.ndarray]]:
+    """``count`` travelling sine folds: a random direction, wavelength in ``wavelength`` (m),
+    frequency (Hz), phase and an amplitude up to ``amplitude`` (m)."""
+    folds = []
+    for _ in range(count):
+        direction = rng.normal(size=3)
+        folds.append({"direction": direction / np.linalg.norm(direction),
+                      "wavelength": rng.uniform(*wavelength), "frequency": rng.uniform(0.3, 1.0),
+                      "phase": rng.uniform(0, 2 * math.pi),
+                      "amplitude": rng.uniform(0.4, 1.0) * amplitude})
+    return folds
+
+
 def make_garment(name: str, body: RestBody, params: GarmentParams,
                  rng: np.random.Generator) -> Garment:
     functions = boundary_functions(body, params)
@@ -413,13 +427,7 @@ def make_garment(name: str, body: RestBody, params: GarmentParams,
         d2 = ((body.vertices - c) ** 2).sum(1)
         ease += rng.uniform(-0.002, 0.003) * np.exp(-d2 / (2 * 0.08 ** 2))
     ease = np.maximum(ease, params.thickness + 0.0015)
-    folds = []
-    for _ in range(4):
-        direction = rng.normal(size=3)
-        folds.append({"direction": direction / np.linalg.norm(direction),
-                      "wavelength": rng.uniform(0.06, 0.15), "frequency": rng.uniform(0.3, 1.0),
-                      "phase": rng.uniform(0, 2 * math.pi),
-                      "amplitude": rng.uniform(0.4, 1.0) * params.fold_amplitude})
+    folds = random_folds(rng, 4, (0.06, 0.15), params.fold_amplitude)
     return Garment(name=name, params=params, embedding=cut.embedding, faces=cut.faces,
                    rings={r: rings[r] for r in expected},
                    functions={k: v for k, v in functions.items()}, ease=ease, folds=folds)
@@ -505,13 +513,7 @@ def make_skirt(name: str, body: RestBody, params: GarmentParams, rng: np.random.
     dist, _ = KDTree(vertices).query(v)
     ease = np.maximum(dist, params.base_ease)
     normals = vertex_normals(vertices, faces)
-    folds = []
-    for _ in range(3):
-        direction = rng.normal(size=3)
-        folds.append({"direction": direction / np.linalg.norm(direction),
-                      "wavelength": rng.uniform(0.08, 0.2), "frequency": rng.uniform(0.3, 1.0),
-                      "phase": rng.uniform(0, 2 * math.pi),
-                      "amplitude": rng.uniform(0.4, 1.0) * params.fold_amplitude})
+    folds = random_folds(rng, 3, (0.08, 0.2), params.fold_amplitude)
     return Garment(name=name, params=params, embedding=embedding, faces=faces,
                    rings={"waist": waist, "hem": hem}, functions=functions, ease=ease,
                    folds=folds, template=vertices, template_normals=normals, attach="root")

@@ -29,7 +29,7 @@ from .. import __version__
 from ..body import BodyModel, load_body_model, lbs
 from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
-from ..geometry.closest import closest_on_mesh, penetration_depth
+from ..geometry.closest import closest_on_mesh, face_normals
 from ..geometry.topology import surface_face_mask
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
@@ -144,10 +144,10 @@ def push_outside(points: np.ndarray, body: np.ndarray, faces: np.ndarray, margin
                  ) -> np.ndarray:
     """Points (N, 3) inside or closer than ``margin`` to the body moved out along the nearest
     face normal to ``margin`` outside it."""
-    depth, normal = penetration_depth(points, body, faces)
-    face, bary, dist = closest_on_mesh(points, body, faces)
+    face, bary, _ = closest_on_mesh(points, body, faces)
     closest = np.einsum("nk,nkj->nj", bary, body[faces[face]])
-    signed = np.where(depth > 0, -depth, dist)
+    normal = face_normals(body, faces)[face]
+    signed = ((points - closest) * normal).sum(1)   # < 0 inside
     move = signed < margin
     out = points.copy()
     out[move] = closest[move] + margin * normal[move]

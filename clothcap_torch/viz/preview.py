@@ -78,8 +78,8 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def parts_over_scan(scan_points, garments_out, frame_id: int):
-    """Every tenth scan point in grey with the vertices of every tracked part (clothcap track-garments in
-    ``garments_out``) in its class colour on top: ``(points, colours)``."""
+    """Every tenth scan point in grey with the vertices of every tracked part (clothcap
+    track-garments in ``garments_out``) in its class colour on top: ``(points, colours)``."""
     if garments_out is None:
         raise ClothCapError("--color parts needs --garments OUT",
                             fix="pass the output folder of clothcap track-garments")
