@@ -210,6 +210,7 @@ class MultiClothConfig:
     template_iterations: int = 30
     track_pose_sigmas: tuple = (0.03, 0.01, 0.005)  # stage 2: pose-only rounds per frame
     track_pose_iterations: int = 20
+    track_velocity: float = 0.8       # share of the last frame's pose change in the warm start
     track_sigmas: tuple = (0.003, 0.003)       # stage 2: free rounds per frame
     track_boundary_radii: tuple = (0.02, 0.015)
     track_iterations: int = 20
@@ -232,6 +233,9 @@ class MultiClothConfig:
                 raise ConfigError(f"multi_cloth.{a} / multi_cloth.{b}",
                                   expected="lists of the same length",
                                   got=f"{len(getattr(self, a))} and {len(getattr(self, b))}")
+        if not 0.0 <= self.track_velocity <= 1.0:
+            raise ConfigError("multi_cloth.track_velocity", expected="a share in [0, 1]",
+                              got=str(self.track_velocity))
         if self.max_points < 100 or min(self.w_data, self.w_boundary, self.w_coupling,
                                         self.w_laplacian, self.w_ring_smoothness,
                                         self.w_boundary_template,

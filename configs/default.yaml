@@ -90,6 +90,11 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   template_iterations: 30
   track_pose_sigmas: [0.03, 0.01, 0.005]  # stage 2 per frame: pose-only rounds
   track_pose_iterations: 20
+  track_velocity: 0.8  # the warm start adds this share of the last frame's pose change: a fast
+                       # knee bend outran the pose rounds without it (measured, 150 frames:
+                       # drift 33 mm at 0, 16 at 0.5, 9 at 0.8); on slow motion it carries the
+                       # pose's poorly determined directions along a little (30 frames: 2.6 mm
+                       # at 0.5, 2.8 at 0.8)
   track_sigmas: [0.003, 0.003]      # then free rounds
   track_boundary_radii: [0.02, 0.015]
   track_iterations: 20

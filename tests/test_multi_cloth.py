@@ -213,6 +213,25 @@ def test_outputs_follow_the_schema_resume_and_round_trip(tracked):
     assert (out / "garments" / "frames" / "frame_000003.npz").read_bytes() == before
 
 
+def test_an_interrupted_run_resumes_to_the_same_result(tracked, tmp_path):
+    _, out, model = tracked
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    frames = copy / "garments" / "frames"
+    before = {k: (frames / f"frame_{k:06d}.npz").read_bytes() for k in (2, 3)}
+    for k in (2, 3):   # as if killed during frame 2
+        for path in frames.glob(f"frame_{k:06d}*"):
+            path.unlink()
+    run_path = copy / "garments" / "run.json"
+    run = json.loads(run_path.read_text())
+    run["frames"][2:] = [{"frame_id": k, "status": "pending"} for k in (2, 3)]
+    run_path.write_text(json.dumps(run))
+    result = track_garments_sequence(copy, model, load_config(), workers=0)
+    assert result["skipped"] == [0, 1] and result["done"] == [2, 3]
+    for k in (2, 3):   # the warm start (pose and its change) comes back from disk exactly
+        assert (frames / f"frame_{k:06d}.npz").read_bytes() == before[k]
+
+
 def test_a_corrupt_segmentation_fails_its_frame_only(segmented, tmp_path):
     _, out, model = segmented
     copy = tmp_path / "out"

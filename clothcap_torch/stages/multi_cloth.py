@@ -598,16 +598,22 @@ class MultiClothAligner:
         self.packed.weights = weights
 
     # ----- stage 2 -------------------------------------------------------------------------
-    def track_frame(self, frame: FrameData, previous: ClothState) -> ClothState:
-        """Stage 2 for one frame (Eq. 21), warm-started from ``previous`` (its pose and
-        translation; a start extrapolated at the last frames' speed was measured worse: it
-        turns the poorly determined directions of the pose into a steady drift)."""
+    def track_frame(self, frame: FrameData, previous: ClothState,
+                    before: ClothState | None = None) -> ClothState:
+        """Stage 2 for one frame (Eq. 21), warm-started from ``previous``: its pose and
+        translation, moved on by ``multi_cloth.track_velocity`` times their change since
+        ``before`` (the frame before it, when given). A fast motion (a knee bend) otherwise
+        outruns the pose rounds; the full change (1.0) also carries the pose's poorly
+        determined directions along (measured drift on a slow sequence)."""
         if not self.templated:
             raise MultiClothError("tracking needs the multi-cloth template of stage 1",
                                   fix="run fit_template on the A-pose frame first")
         c = self.config
-        state = ClothState(previous.pose.detach().clone(), previous.transl.detach().clone(),
-                           previous.vertices.detach().clone())
+        pose, transl = previous.pose.detach().clone(), previous.transl.detach().clone()
+        if before is not None and c.track_velocity > 0:
+            pose = pose + c.track_velocity * (previous.pose - before.pose).detach()
+            transl = transl + c.track_velocity * (previous.transl - before.transl).detach()
+        state = ClothState(pose, transl, previous.vertices.detach().clone())
         rest = self.rest
 
         def cloth() -> torch.Tensor:
@@ -762,6 +768,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     template_path = _path(out, "template")
     aligner: MultiClothAligner | None = None
     previous: ClothState | None = None   # the last good frame's fit
+    before: ClothState | None = None     # and the one before it (failed frames skipped)
     start = 0
     if not force and template_path.is_file():
         with np.load(template_path) as data:
@@ -772,14 +779,14 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         for i in ids:
             entry = run.frame(i)
             if entry["status"] == "done" and _path(out, "garments", i).is_file():
-                previous = _load_state(out, i, aligner)
+                before, previous = previous, _load_state(out, i, aligner)
             elif entry["status"] != "failed":
                 break
             start += 1
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        nonlocal aligner, previous
+        nonlocal aligner, previous, before
         frame_id = item["frame_id"]
         if seg_status.get(frame_id) != "done":
             raise MultiClothError(f"frame {frame_id} has no segmentation",
@@ -805,7 +812,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         else:
             frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
                                        previous=previous)
-            state = aligner.track_frame(frame, previous)
+            state = aligner.track_frame(frame, previous, before)
         stats = aligner.summary(state, frame)
         worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
         if worst > 1e3 * config.multi_cloth.max_mean_residual:
@@ -821,7 +828,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         _write_frame(out, frame_id, aligner, state)
         metrics = {f"{name}__{key}": float(value) for name, entry in stats["parts"].items()
                    for key, value in entry.items()}
-        previous = state
+        before, previous = previous, state
         return {"metrics": metrics}, {"worst_mm": f"{worst:.2f}"}
 
     results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
