@@ -104,6 +104,8 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                            # mean distance is on a cloth edge (a half disc: 0.64, inside: ~0.1)
   boundary_reach: 0.03     # m; skin or an inner garment must lie this close past the edge (an
                            # edge where an outer garment starts is an occlusion, not a hem)
+  hem_confidence: 0.9      # ... and be sure of its label by colour: a patch of the garment
+                           # mislabelled as the garment beneath makes an edge that is no hem
   min_colour_agreement: 0.5  # points whose colour posterior (segmentation) of their own label
                              # is lower are relabelled: arm skin under a loose sleeve, labelled
                              # as the sleeve by its nearest vertex, would pull the sleeve in

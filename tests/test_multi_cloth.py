@@ -20,7 +20,8 @@ from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
-from clothcap_torch.stages.multi_cloth import (ARTIFACTS, cloth_labels, face_labels,
+from clothcap_torch.stages.multi_cloth import (ARTIFACTS, cloth_labels, colour_sure,
+                                               face_labels,
                                                parts_from_arrays,
                                                scan_boundary_points, skirt_template,
                                                template_arrays, track_garments_sequence)
@@ -129,6 +130,17 @@ def test_scan_hem_points_lie_on_the_garment_edge_and_not_where_it_is_hidden():
     assert np.abs(x[inner]).max() < 0.02        # on the hem at x = 0, all along it
     assert np.histogram(y[inner], bins=10, range=(0.05, 0.25))[0].min() > 0
     assert not ((x < -0.05) & (y > 0.27)).any()  # not where the outer garment hides it
+    # the same edge where the colour is unsure of the skin past it (a patch of the garment
+    # given to the class beneath): no hem there, the rest of the hem unchanged
+    probabilities = np.zeros((len(pts), 3))
+    probabilities[np.arange(len(pts)), np.maximum(labels, 0)] = 1.0
+    doubtful = (labels == 0) & (pts[:, 1] < 0.15)
+    probabilities[doubtful] = [0.7, 0.3, 0.0]
+    sure = colour_sure(labels, probabilities, cfg)
+    assert sure.sum() == (labels >= 0).sum() - doubtful.sum()
+    kept = scan_boundary_points(pts, labels, 1, cfg, sure=sure)
+    assert not (pts[kept, 1] < 0.12).any()
+    assert set(hem[pts[hem, 1] > 0.18]) <= set(kept)
 
 
 def test_cloth_labels_follow_a_confident_colour_and_drop_a_doubtful_one():

@@ -30,7 +30,9 @@ with L = C(L_bar, theta) first, then frees L at that pose.
 
 The scan's hem points of garment g (:func:`scan_boundary_points`) are points of g on an edge of
 g's point cloud (their neighbours' centroid lies off to one side) with skin or an inner garment
-just past that edge: where an outer garment begins instead, g is hidden, not ended. Each hem point
+just past that edge: where an outer garment begins instead, g is hidden, not ended. The point past
+the edge must be sure of its label by colour: a patch of g's cloth that the segmentation gave to
+the garment beneath (similar colours) has an edge too, and it is no hem. Each hem point
 is matched to the nearest segment of g's rings (no_grad; farther than the round's radius: left
 out) and its distance to that point of the ring stays differentiable.
 """
@@ -247,10 +249,20 @@ def cloth_labels(labels: np.ndarray, probabilities: np.ndarray | None,
     return np.where(agree, labels, np.where(sure, best, -1))
 
 
+def colour_sure(labels: np.ndarray, probabilities: np.ndarray | None,
+                config: MultiClothConfig) -> np.ndarray | None:
+    """(N,) bool: labelled points whose colour posterior of their label (N,) is at least
+    ``hem_confidence``; None without posteriors."""
+    if probabilities is None:
+        return None
+    own = probabilities[np.arange(len(labels)), np.maximum(labels, 0)]
+    return (labels >= 0) & (own >= config.hem_confidence)
+
+
 # ----- hem points of the scan --------------------------------------------------------------
 def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
                          config: MultiClothConfig, rings: np.ndarray | None = None,
-                         band: float = 0.08) -> np.ndarray:
+                         band: float = 0.08, sure: np.ndarray | None = None) -> np.ndarray:
     """Indices of the scan points on a hem of class ``label`` (see the module docstring).
 
     Args:
@@ -258,9 +270,12 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
         rings: (M, 3) where the garment's rings are expected (the previous frame's), or None:
             then only points within ``band`` m of them are tested (the test's neighbourhoods
             reach ``boundary_radius`` further), which is what makes tracking frames cheap.
+        sure: (N,) bool, the points whose colour is sure of their label (see
+            :func:`colour_sure`), or None (all): only those count as skin or inner cloth past
+            an edge.
     """
     own = np.flatnonzero(labels == label)
-    lower = np.flatnonzero((labels >= 0) & (labels < label))
+    lower = np.flatnonzero((labels >= 0) & (labels < label) & (True if sure is None else sure))
     candidate = None
     if rings is not None and len(own) and len(lower):
         near = KDTree(np.ascontiguousarray(rings, dtype=np.float32))
@@ -418,6 +433,7 @@ class MultiClothAligner:
         posteriors ``probabilities`` (N, C), see :func:`cloth_labels`); hem points per garment
         (near the rings of ``previous``, the last frame's fit, when given)."""
         labels = cloth_labels(labels, probabilities, self.config)
+        sure = colour_sure(labels, probabilities, self.config)
         ref = self.model.v_template
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=ref.dtype,  # noqa
                                       device=ref.device)
@@ -441,7 +457,7 @@ class MultiClothAligner:
             rings = None if placed is None else placed[index][
                 np.concatenate(list(part.rings.values()))].numpy()
             hems.append(t(points[scan_boundary_points(points, labels, part.label, self.config,
-                                                      rings)]))
+                                                      rings, sure=sure)]))
         return FrameData(per_part, scale, density, hems, every)
 
     # ----- energies ------------------------------------------------------------------------
@@ -877,6 +893,6 @@ def history_records(state: ClothState) -> list[dict[str, Any]]:
 
 
 __all__ = ["ClothState", "FrameData", "MultiClothAligner", "MultiClothError", "Part",
-           "cloth_labels", "cut_template", "face_labels", "parts_from_arrays",
+           "cloth_labels", "colour_sure", "cut_template", "face_labels", "parts_from_arrays",
            "scan_boundary_points", "skirt_template", "template_arrays",
            "track_garments_sequence"]
