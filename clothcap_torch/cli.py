@@ -190,6 +190,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
 def _cmd_segment(args: argparse.Namespace) -> int:
     from .stages.segment import segment_sequence
+    from .stages.sequence import stage_manifest
 
     config = _config(args)
     model = _body_model(config)
@@ -197,7 +198,7 @@ def _cmd_segment(args: argparse.Namespace) -> int:
                               workers=args.workers, fail_fast=args.fail_fast)
     if result["flagged"]:
         log.warning("segment: %d frame(s) flagged low-confidence (see %s): %s",
-                    len(result["flagged"]), Path(args.out) / "segmentation" / "run.json",
+                    len(result["flagged"]), stage_manifest(args.out, "segment"),
                     result["flagged"][:10])
     print(json.dumps(result))
     return 0 if not result["failed"] else 3
@@ -219,14 +220,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .eval.alignment import evaluate_alignment
     from .eval.segmentation import evaluate_segmentation
     from .io.writer import write_json
+    from .stages.sequence import stage_manifest
 
     config = _config(args)
     config.runtime.apply()
     model = load_body_model(config.body.model, num_betas=config.body.num_betas)
     metrics = {"alignment": evaluate_alignment(args.out, args.truth, model)}
-    if (Path(args.out) / "segmentation" / "run.json").is_file():
+    if stage_manifest(args.out, "segment").is_file():
         metrics["segmentation"] = evaluate_segmentation(args.out, args.truth)
-    if (Path(args.out) / "garments" / "run.json").is_file():
+    if stage_manifest(args.out, "track_garments").is_file():
         from .eval.garments import evaluate_garments
 
         metrics["garments"] = evaluate_garments(args.out, args.truth, model)

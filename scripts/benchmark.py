@@ -40,6 +40,7 @@ import torch
 
 from clothcap_torch import __version__
 from clothcap_torch.body import load_body_model
+from clothcap_torch.stages.sequence import stage_manifest
 
 
 def _median_seconds(fn, repeats: int) -> float:
@@ -281,7 +282,7 @@ def multi_cloth_rows(points: int, frames: int = 6) -> list[dict]:
         align_sequence(seq, out, model, config, workers=0)
         segment_sequence(out, "tshirt_longpants", model, config, workers=0)
         track_garments_sequence(out, model, config, workers=0)
-        run = json.loads((out / "garments" / "run.json").read_text())
+        run = json.loads(stage_manifest(out, "track_garments").read_text())
         later = [f for f in run["frames"][1:] if f["status"] == "done"]
         history = [json.loads((out / "garments" / "frames"
                                / f"frame_{f['frame_id']:06d}_energies.json").read_text())

@@ -30,6 +30,7 @@ from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import colour_features
 from clothcap_torch.stages.segment import Segmenter
+from clothcap_torch.stages.sequence import stage_manifest
 
 
 def _scores(labels: np.ndarray, truth: np.ndarray, classes: int) -> tuple[float, float]:
@@ -43,7 +44,7 @@ def _scores(labels: np.ndarray, truth: np.ndarray, classes: int) -> tuple[float,
 
 
 def ablate(out: Path, garments: str) -> dict[str, dict[str, float]]:
-    run = json.loads((out / "run.json").read_text())
+    run = json.loads(stage_manifest(out, "align").read_text())
     seq = load_sequence(run["input"]["manifest"])
     model = load_body_model("open")
     config = load_garment_config(garments)

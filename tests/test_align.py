@@ -15,7 +15,7 @@ from clothcap_torch.eval.alignment import evaluate_alignment
 from clothcap_torch.io.scans import Scan, write_scan_ply
 from clothcap_torch.io.schema import check_arrays, validate
 from clothcap_torch.io.sequence import import_folder
-from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence
+from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence, stage_manifest
 from clothcap_torch.stages.single_mesh import AlignmentError, SingleMeshAligner
 from clothcap_torch.synth import synthesize
 from clothcap_torch.synth.scanner import Surface, sample_surfaces
@@ -56,8 +56,8 @@ def test_recovers_known_shape_and_pose_from_a_model_scan():
 def test_frames_are_aligned_and_written(aligned):
     _seq, out, model, result = aligned
     assert result["done"] == [0, 1, 2, 3] and result["failed"] == []
-    run = json.loads((out / "run.json").read_text())
-    validate(run, "run", "run.json")
+    run = json.loads(stage_manifest(out, "align").read_text())
+    validate(run, "run", "alignment/run.json")
     sizes = check_arrays(str(out / "alignment" / "template.npz"),
                          ARTIFACTS["template"]["arrays"], {"V": model.num_vertices})
     for frame in run["frames"]:
@@ -120,12 +120,12 @@ def test_far_from_origin_is_handled_and_upside_down_is_refused(tmp_path):
     far.mkdir()
     _single_frame(far, points.numpy() + [40.0, 0.0, -25.0])
     result = align_sequence(far, far / "out", model, load_config(), workers=0)
-    run = json.loads((far / "out" / "run.json").read_text())
+    run = json.loads(stage_manifest(far / "out", "align").read_text())
     assert result["done"] == [0] and run["frames"][0]["metrics"]["scan_to_mesh_mean_mm"] < 3
     flipped = tmp_path / "flipped"
     flipped.mkdir()
     _single_frame(flipped, points.numpy() * [1.0, -1.0, 1.0] + [0.0, 1.7, 0.0])
     with pytest.raises(AlignmentError, match="implausible"):
         align_sequence(flipped, flipped / "out", model, load_config(), workers=0)
-    run = json.loads((flipped / "out" / "run.json").read_text())
+    run = json.loads(stage_manifest(flipped / "out", "align").read_text())
     assert run["frames"][0]["status"] == "failed" and "implausible" in run["frames"][0]["error"]

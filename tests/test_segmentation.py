@@ -27,6 +27,7 @@ from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_
 from clothcap_torch.segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 from clothcap_torch.stages import segment as segment_stage
 from clothcap_torch.stages.segment import ARTIFACTS, segment_sequence
+from clothcap_torch.stages.sequence import stage_manifest
 
 
 # ----- MRF ---------------------------------------------------------------------------------------
@@ -314,9 +315,9 @@ def test_segment_without_alignment_or_with_another_body_model(tmp_path, segmente
         segment_sequence(tmp_path, "tshirt_longpants", model, load_config())
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
-    run = json.loads((copy / "run.json").read_text())
+    run = json.loads(stage_manifest(copy, "align").read_text())
     run["body_model"]["fingerprint"] = "0" * 64
-    (copy / "run.json").write_text(json.dumps(run))
+    stage_manifest(copy, "align").write_text(json.dumps(run))
     with pytest.raises(ClothCapError, match="another body model"):
         segment_sequence(copy, "tshirt_longpants", model, load_config())
     assert main(["segment", str(tmp_path / "nothing"), "--garments", "tshirt_longpants"]) == 2

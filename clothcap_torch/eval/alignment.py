@@ -20,14 +20,16 @@ from ..body import BodyModel
 from ..errors import ClothCapError
 from ..geometry.topology import surface_face_mask
 from ..io.sequence import load_sequence
+from ..stages.sequence import stage_manifest
 from ..stages.single_mesh import scan_to_mesh
 
 
 def evaluate_alignment(out: str | Path, truth: str | Path, model: BodyModel) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
-    run_path = out / "run.json"
+    run_path = stage_manifest(out, "align")
     if not run_path.is_file():
-        raise ClothCapError(f"no run.json in {out}", fix="run `clothcap align` first")
+        raise ClothCapError(f"no alignment in {out} ({run_path} is missing)",
+                            fix="run `clothcap align` first")
     run = json.loads(run_path.read_text())
     seq = load_sequence(run["input"]["manifest"])
     gt_dir = truth if (truth / "subject.npz").is_file() else truth / "ground_truth"

@@ -35,6 +35,7 @@ from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh, face_normals, penetration_depth
 from ..geometry.topology import surface_face_mask
 from ..io.sequence import load_sequence
+from ..stages.sequence import stage_manifest
 from ..stages.single_mesh import scan_to_mesh
 from .segmentation import curve_distance_mm, true_hems
 
@@ -55,7 +56,7 @@ def tangential_drift_mm(tracked: np.ndarray, face: np.ndarray, bary: np.ndarray,
 
 def evaluate_garments(out: str | Path, truth: str | Path, model: BodyModel) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
-    run_path = out / "garments" / "run.json"
+    run_path = stage_manifest(out, "track_garments")
     if not run_path.is_file():
         raise ClothCapError(f"no multi-cloth alignment in {out}",
                             fix="run `clothcap track-garments` first")

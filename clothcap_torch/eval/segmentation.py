@@ -26,6 +26,7 @@ from pykdtree.kdtree import KDTree
 
 from ..errors import ClothCapError
 from ..io.sequence import load_sequence
+from ..stages.sequence import stage_manifest
 
 
 def _densify(curve: np.ndarray, step: float = 0.001) -> np.ndarray:
@@ -78,7 +79,7 @@ def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
 
 def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
-    run_path = out / "segmentation" / "run.json"
+    run_path = stage_manifest(out, "segment")
     if not run_path.is_file():
         raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
     run = json.loads(run_path.read_text())

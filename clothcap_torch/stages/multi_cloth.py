@@ -772,12 +772,12 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     ``multi_cloth.max_mean_residual`` fails; tracking goes on from the last good frame.
     """
     from .segment import segment_run
-    from .sequence import RunManifest, drive_frames
+    from .sequence import RunManifest, drive_frames, stage_manifest
 
     out = Path(out)
     seq, garments, seg_status, _ = segment_run(out, model)
     ids = [f.frame_id for f in seq.frames]
-    run = RunManifest(out / "garments" / "run.json", seq.manifest, ids, seq.fps,
+    run = RunManifest(stage_manifest(out, "track_garments"), seq.manifest, ids, seq.fps,
                       garments.label_names, model, config, force, stage="track_garments",
                       artifacts=ARTIFACTS, inputs={"garments": garments.name})
     first_id = ids[0]

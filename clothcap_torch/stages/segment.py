@@ -330,10 +330,10 @@ def segment_run(out: str | Path, model: BodyModel) -> tuple[Any, GarmentConfig, 
                                                              dict[str, Any]]:
     """What a later stage needs of ``clothcap segment``'s output in ``out``: the scan sequence,
     the garment configuration, the status of every frame and the segmentation's run.json."""
-    from .sequence import load_stage_run
+    from .sequence import load_stage_run, stage_manifest
 
     out = Path(out)
-    doc = load_stage_run(out / "segmentation" / "run.json", model,
+    doc = load_stage_run(stage_manifest(out, "segment"), model,
                          f"clothcap segment {out} --garments CONFIG")
     used = json.loads(_path(out, "garments").read_text())
     garments = load_garment_config(used.get("source", used["name"]))
@@ -418,11 +418,11 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     result is doubtful (a ring not found, a class almost absent, low colour confidence) is done
     but carries ``warnings``; a frame that was not aligned, or whose scan cannot be read, fails.
     """
-    from .sequence import RunManifest, drive_frames, load_stage_run
+    from .sequence import RunManifest, drive_frames, load_stage_run, stage_manifest
 
     out = Path(out)
-    load_stage_run(out / "run.json", model, f"clothcap align SCAN_DIR --out {out}")
-    aligned = json.loads((out / "run.json").read_text())
+    aligned = load_stage_run(stage_manifest(out, "align"), model,
+                             f"clothcap align SCAN_DIR --out {out}")
     config_garments = load_garment_config(garments)
     seq = load_sequence(aligned["input"]["manifest"])
     ids = [f.frame_id for f in seq.frames]
@@ -431,7 +431,7 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                   "ring_table": [list(r) for r in config_garments.ring_table],
                   "priors": {name: dict(prior.levels) for name, prior in
                              zip(config_garments.label_names, config_garments.priors)}}
-    run = RunManifest(out / "segmentation" / "run.json", seq.manifest, ids, seq.fps,
+    run = RunManifest(stage_manifest(out, "segment"), seq.manifest, ids, seq.fps,
                       config_garments.label_names, model, config, force, stage="segment",
                       artifacts=ARTIFACTS, inputs={"garments": config_doc})
     write_json(_path(out, "garments"), {**config_doc, "source": str(garments)})

@@ -9,7 +9,7 @@ frame it writes (``data_schema/run.schema.json``, artifacts listed in ``run.json
     OUT/alignment/frames/frame_<id:06d>.npz          betas, pose, transl, vertices, statistics
     OUT/alignment/frames/frame_<id:06d>_energies.json  per-round energies
     OUT/body/frames/frame_<id:06d>.ply               the posed body M(beta, theta_k)
-    OUT/run.json                                     manifest with per-frame status and metrics
+    OUT/alignment/run.json                           manifest with per-frame status and metrics
 
 Every file is written atomically and ``run.json`` after each frame, so a killed run resumes at
 the first unfinished frame. A frame whose scan cannot be read, or whose fit is implausible (mean
@@ -64,6 +64,17 @@ ARTIFACTS: dict[str, dict[str, Any]] = {
     "body_mesh": {"path": f"body/frames/{FRAME}.ply", "format": "ply",
                   "description": "the posed body model M(beta, theta_k)"},
 }
+
+
+#: Where each stage keeps its manifest, relative to the output folder (``clothcap run`` writes
+#: the whole pipeline's into ``OUT/run.json``).
+STAGE_MANIFESTS = {"align": "alignment/run.json", "segment": "segmentation/run.json",
+                   "track_garments": "garments/run.json"}
+
+
+def stage_manifest(out: str | Path, stage: str) -> Path:
+    """The ``run.json`` of ``stage`` (a key of :data:`STAGE_MANIFESTS`) under ``out``."""
+    return Path(out) / STAGE_MANIFESTS[stage]
 
 
 def _sha256(path: Path) -> str:
@@ -226,8 +237,8 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
     out = Path(out)
     seq = load_sequence(scan_dir)
     ids = [f.frame_id for f in seq.frames]
-    run = RunManifest(out / "run.json", seq.manifest, ids, seq.fps, seq.label_names, model,
-                      config, force)
+    run = RunManifest(stage_manifest(out, "align"), seq.manifest, ids, seq.fps,
+                      seq.label_names, model, config, force)
     aligner = SingleMeshAligner(model, config.align)
     device = model.v_template.device
     start_index = 0
