@@ -1,13 +1,26 @@
-"""clothcap_torch: ClothCap (Pons-Moll et al., SIGGRAPH 2017) in PyTorch."""
+"""clothcap_torch: ClothCap (Pons-Moll et al., SIGGRAPH 2017) in PyTorch.
+
+The steps of the pipeline as functions (see the README's Python section)::
+
+    import clothcap_torch as cc
+    result = cc.run("scans/", "tshirt_longpants", "out/")   # align, segment, track_garments
+    result.stages[0].frames_per_second, result.failed
+"""
 
 from importlib.metadata import PackageNotFoundError, version
-
-from .body import BodyModel, BodyParams, load_body_model
-from .errors import ClothCapError
 
 try:
     __version__ = version("clothcap_torch")
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0+source"
 
-__all__ = ["BodyModel", "BodyParams", "ClothCapError", "load_body_model", "__version__"]
+from .body import BodyModel, BodyParams, load_body_model  # noqa: E402
+from .config import Config, load_config, load_garment_config  # noqa: E402
+from .errors import ClothCapError  # noqa: E402
+from .io.sequence import load_sequence  # noqa: E402
+from .pipeline import RunResult, StageResult, align, run, segment, track_garments  # noqa: E402
+from .synth import synthesize  # noqa: E402
+
+__all__ = ["BodyModel", "BodyParams", "ClothCapError", "Config", "RunResult", "StageResult",
+           "__version__", "align", "load_body_model", "load_config", "load_garment_config",
+           "load_sequence", "run", "segment", "synthesize", "track_garments"]

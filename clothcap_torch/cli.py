@@ -11,6 +11,10 @@ Commands:
   clothcap segment OUT --garments CONFIG   garment segmentation of an aligned sequence (5.2)
   clothcap track-garments OUT              multi-cloth alignment of a segmented sequence (5.3)
   clothcap evaluate OUT --truth GT_DIR     every finished stage vs synthetic truth
+  clothcap run SCAN_DIR --garments C --out OUT   every landed stage, resumable (OUT/run.json)
+  clothcap run --plan ROOT/plan.json [--array-index I]   one entry of a batch plan
+  clothcap plan MANIFEST.txt --out ROOT    a job table of many sequences (ROOT/plan.json)
+  clothcap slurm MANIFEST.txt --out ROOT   the plan plus an sbatch array script [--submit]
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -237,6 +241,90 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_table(stages) -> str:
+    rows = [f"{'stage':<16}{'done':>6}{'skipped':>9}{'failed':>8}{'seconds':>10}{'frames/s':>10}"]
+    for s in stages:
+        fps = s.frames_per_second
+        rows.append(f"{s.stage:<16}{len(s.done):>6}{len(s.skipped):>9}{len(s.failed):>8}"
+                    f"{s.seconds:>10.1f}{'-' if fps is None else f'{fps:.3f}':>10}")
+    return "\n".join(rows)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .batch import array_index, plan_entry
+    from .pipeline import run
+
+    if args.plan is not None:
+        if args.scan_dir is not None or args.garments is not None or args.out is not None:
+            raise ClothCapError("clothcap run takes either --plan or SCAN_DIR --garments --out",
+                                got="both", fix="drop SCAN_DIR, --garments and --out")
+        entry = plan_entry(args.plan, array_index(args.array_index))
+        scan_dir, garments, out = entry.scan_dir, entry.garments, entry.out
+        log.info("run: plan entry %d (%s) -> %s", entry.index, entry.name, out)
+    else:
+        missing = [name for name, value in (("SCAN_DIR", args.scan_dir),
+                                            ("--garments", args.garments),
+                                            ("--out", args.out)) if value is None]
+        if missing:
+            raise ClothCapError("clothcap run needs SCAN_DIR, --garments and --out",
+                                got=f"no {', '.join(missing)}",
+                                fix="pass them, or --plan ROOT/plan.json [--array-index I]")
+        if args.array_index is not None:
+            raise ClothCapError("--array-index needs --plan", fix="pass --plan ROOT/plan.json")
+        scan_dir, garments, out = args.scan_dir, args.garments, args.out
+    config = _config(args)
+    model = _body_model(config)
+    result = run(scan_dir, garments, out, config, model, force=args.force,
+                 workers=args.workers, fail_fast=args.fail_fast)
+    print(_stage_table(result.stages), file=sys.stderr)
+    for frame in result.frames:
+        if frame["status"] == "failed":
+            log.warning("frame %d failed in %s: %s", frame["frame_id"], frame["stage"],
+                        frame.get("error", ""))
+    print(json.dumps({"out": str(out), "run": str(result.manifest),
+                      "frames": len(result.frames), "failed": result.failed,
+                      "stages": [s.record() for s in result.stages]}))
+    return 0 if result.ok else 3
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from .batch import load_plan, make_plan
+
+    plan = make_plan(args.manifest, args.out, args.garments)
+    entries = load_plan(plan)
+    print(json.dumps({"plan": str(plan), "entries": len(entries),
+                      "run": f"clothcap run --plan {plan} --array-index I  "
+                             f"(I in 0..{len(entries) - 1})"}))
+    return 0
+
+
+def _cmd_slurm(args: argparse.Namespace) -> int:
+    from .batch import plan_status, submit, wait, write_sbatch
+
+    extra = [] if args.config is None else ["--config", str(args.config.resolve())]
+    for override in args.overrides:
+        extra += ["--set", override]
+    if args.device is not None:
+        extra += ["--device", args.device]
+    script, count = write_sbatch(args.manifest, args.out, args.garments, args.partition,
+                                 args.time, args.cpus, args.mem, args.max_parallel, extra)
+    report: dict[str, object] = {"script": str(script), "tasks": count}
+    code = 0
+    if args.submit or args.wait:
+        job = submit(script)
+        report["job_id"] = job
+        log.info("slurm: submitted array job %s (%d tasks)", job, count)
+        if args.wait:
+            wait(job, timeout=args.timeout)
+            rows = plan_status(script.parent)
+            report["entries"] = rows
+            code = 0 if all(r["status"] == "done" for r in rows) else 3
+    else:
+        report["submit"] = f"sbatch {script}"
+    print(json.dumps(report))
+    return code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clothcap", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -318,6 +406,49 @@ def build_parser() -> argparse.ArgumentParser:
     _frame_flags(track)
     _common(track)
     track.set_defaults(func=_cmd_track_garments)
+
+    runp = sub.add_parser("run", help="every landed stage over a scan sequence, resumable")
+    runp.add_argument("scan_dir", type=Path, nargs="?", help="the scan folder")
+    runp.add_argument("--garments", default=None,
+                      help="garment configuration name (configs/garments) or YAML file")
+    runp.add_argument("--out", type=Path, default=None, help="the output folder")
+    runp.add_argument("--plan", type=Path, default=None,
+                      help="a plan.json of clothcap plan / slurm: run one of its entries")
+    runp.add_argument("--array-index", type=int, default=None,
+                      help="the plan entry to run (default: $SLURM_ARRAY_TASK_ID)")
+    _frame_flags(runp)
+    _common(runp)
+    runp.set_defaults(func=_cmd_run)
+
+    planp = sub.add_parser("plan", help="a job table (ROOT/plan.json) of many sequences")
+    planp.add_argument("manifest", type=Path,
+                       help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
+    planp.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
+    planp.add_argument("--garments", default=None, help="for lines that name none")
+    planp.set_defaults(func=_cmd_plan)
+
+    slurm = sub.add_parser("slurm", help="plan + sbatch array script, optionally submitted")
+    slurm.add_argument("manifest", type=Path,
+                       help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
+    slurm.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
+    slurm.add_argument("--garments", default=None, help="for lines that name none")
+    slurm.add_argument("--partition", default=None)
+    slurm.add_argument("--time", default="04:00:00", help="time limit per task (HH:MM:SS)")
+    slurm.add_argument("--cpus", type=int, default=2, help="CPUs per task (torch threads)")
+    slurm.add_argument("--mem", default=None, help="memory per task, e.g. 8G")
+    slurm.add_argument("--max-parallel", type=int, default=None,
+                       help="at most this many tasks at once (--array=0-N%%M)")
+    slurm.add_argument("--submit", action="store_true", help="sbatch the script")
+    slurm.add_argument("--wait", action="store_true",
+                       help="submit, wait for every task, report each entry (exit 3 if any "
+                       "is incomplete)")
+    slurm.add_argument("--timeout", type=float, default=None, help="seconds to --wait at most")
+    slurm.add_argument("--config", type=Path, default=None,
+                       help="YAML file overriding configs/default.yaml, for every task")
+    slurm.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="SECTION.KEY=VALUE", help="override one config value")
+    slurm.add_argument("--device", default=None, help="torch device of the tasks")
+    slurm.set_defaults(func=_cmd_slurm)
 
     ev = sub.add_parser("evaluate", help="alignment and segmentation against ground truth")
     ev.add_argument("out", type=Path, help="the output folder of clothcap align")

@@ -10,11 +10,17 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
+import functools
+import inspect
 import json
 import os
+import socket
+import sys
 import tempfile
+import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import numpy as np
 import trimesh
@@ -24,6 +30,75 @@ from ..errors import ClothCapError
 
 class OutputError(ClothCapError, OSError):
     """An output could not be written (read-only folder, disk full, ...)."""
+
+
+class OutputLockedError(ClothCapError):
+    """Another process is writing the same output folder."""
+
+
+LOCK_NAME = ".clothcap.lock"
+_held: dict[Path, int] = {}   # lock files this process holds, with their nesting depth
+
+
+@contextlib.contextmanager
+def output_lock(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold the exclusive lock of output folder ``out`` (``OUT/.clothcap.lock``) for the block.
+
+    A second process (another array task, a second ``clothcap run``) pointed at the same folder
+    gets :class:`OutputLockedError` naming the holder instead of writing over its outputs. The
+    lock is an ``flock`` on the file, so the kernel frees it when the holder exits, even by
+    SIGKILL: a killed run never leaves a stale lock behind. Nested use in one process (the
+    pipeline holding it while each stage takes it again) is allowed.
+    """
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        path = (out / LOCK_NAME).resolve()
+        if path in _held:
+            _held[path] += 1
+            fd = None
+        else:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise _output_error(out / LOCK_NAME, exc) from exc
+    if fd is not None:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise OutputLockedError(f"{out} is being written by another process",
+                                    got=f"the lock {path} held by {holder}",
+                                    fix="wait for that run to end, or give this one another "
+                                    "--out (array tasks each need their own output folder)"
+                                    ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                  "since": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                  "command": " ".join(sys.argv)[:300]}).encode(), 0)
+        _held[path] = 1
+    try:
+        yield path
+    finally:
+        _held[path] -= 1
+        if _held[path] == 0:
+            del _held[path]
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def locks_output(func: F) -> F:
+    """Run ``func`` holding :func:`output_lock` of its ``out`` argument."""
+    signature = inspect.signature(func)
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with output_lock(signature.bind(*args, **kwargs).arguments["out"]):
+            return func(*args, **kwargs)
+    return wrapper  # type: ignore[return-value]
 
 
 @contextlib.contextmanager

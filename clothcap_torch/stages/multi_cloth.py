@@ -60,7 +60,7 @@ from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
 from ..geometry.tube import radial_envelope, tube_mesh
 from ..io.schema import read_arrays
-from ..io.writer import write_json, write_npz, write_ply
+from ..io.writer import locks_output, write_json, write_npz, write_ply
 from ..segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 from .single_mesh import (RoundRecord, _lbfgs, find_correspondences, flipped_faces, make_lbfgs,
                           scan_to_mesh)
@@ -760,6 +760,7 @@ def _load_state(out: Path, frame_id: int, aligner: MultiClothAligner) -> ClothSt
         return ClothState(t(data["pose"]), t(data["transl"]), t(verts))
 
 
+@locks_output
 def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
                             force: bool = False, workers: int = 1, fail_fast: bool = False
                             ) -> dict[str, Any]:

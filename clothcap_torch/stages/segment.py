@@ -36,7 +36,7 @@ from ..errors import ClothCapError
 from ..geometry.topology import surface_face_mask, unique_edges
 from ..io.schema import read_arrays
 from ..io.sequence import load_sequence
-from ..io.writer import write_json, write_npz, write_ply
+from ..io.writer import locks_output, write_json, write_npz, write_ply
 from ..viz.preview import label_colours
 from ..segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
@@ -407,6 +407,7 @@ def _write_frame(out: Path, frame_id: int, result: FrameSegmentation, vertices: 
               point_ring=result.point_ring.astype(np.int16), **rings)
 
 
+@locks_output
 def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, config: Config,
                      force: bool = False, workers: int = 1, fail_fast: bool = False
                      ) -> dict[str, Any]:

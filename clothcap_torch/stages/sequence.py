@@ -37,7 +37,7 @@ from ..errors import ClothCapError
 from ..io.dataset import ScanSequence, frame_loader
 from ..io.schema import validate
 from ..io.sequence import load_sequence
-from ..io.writer import write_json, write_npz, write_ply
+from ..io.writer import locks_output, write_json, write_npz, write_ply
 from .single_mesh import AlignmentError, FitState, SingleMeshAligner, fit_summary
 
 FRAME = "frame_{frame:06d}"
@@ -77,7 +77,43 @@ def stage_manifest(out: str | Path, stage: str) -> Path:
     return Path(out) / STAGE_MANIFESTS[stage]
 
 
-def _sha256(path: Path) -> str:
+#: The configuration sections whose values each stage's outputs depend on: resuming a stage
+#: with other values would mix two configurations in one output, so it is refused.
+STAGE_CONFIG = {"align": ("body", "align"), "segment": ("segment",),
+                "track_garments": ("multi_cloth",)}
+
+
+def config_changes(old: dict[str, Any], new: dict[str, Any], sections: tuple[str, ...]
+                   ) -> list[str]:
+    """``section.key: old -> new`` for every value of ``sections`` that differs."""
+    changes = []
+    for section in sections:
+        a, b = old.get(section, {}), new.get(section, {})
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                changes.append(f"{section}.{key}: {a.get(key)!r} -> {b.get(key)!r}")
+    return changes
+
+
+def refuse_other_run(path: Path, existing: dict[str, Any], inputs: dict[str, Any],
+                     model: BodyModel, config: dict[str, Any], sections: tuple[str, ...]
+                     ) -> None:
+    """Raise unless the manifest ``existing`` at ``path`` was written for the same ``inputs``
+    (bar the manifest's location), body model and ``sections`` of the configuration."""
+    changed = [f"{k} {str(existing['input'].get(k))[:40]} -> {str(inputs[k])[:40]}"
+               for k in inputs if k != "manifest" and existing["input"].get(k) != inputs[k]]
+    if existing["body_model"]["fingerprint"] != model.data.fingerprint():
+        changed.append(f"body model {existing['body_model']['name']} -> {model.name}")
+    as_saved = json.loads(json.dumps(config))      # tuples as the manifest holds them: lists
+    changed += config_changes(existing.get("config", {}), as_saved, sections)
+    if changed:
+        raise ClothCapError(f"{path} belongs to another run",
+                            expected="the inputs, body model and configuration it was made with",
+                            got="; ".join(changed[:6]) + (" ..." if len(changed) > 6 else ""),
+                            fix="choose another --out, or pass --force to start over")
+
+
+def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -97,21 +133,15 @@ class RunManifest:
                  label_names: tuple[str, ...] | None, model: BodyModel, config: Config,
                  force: bool, stage: str = "align",
                  artifacts: dict[str, dict[str, Any]] | None = None,
-                 inputs: dict[str, Any] | None = None) -> None:
+                 inputs: dict[str, Any] | None = None,
+                 config_sections: tuple[str, ...] | None = None) -> None:
         self.path = path
-        sha = _sha256(manifest_path)
+        sha = file_sha256(manifest_path)
         inputs = {"manifest": str(Path(manifest_path).resolve()), "sha256": sha, **(inputs or {})}
         existing = json.loads(self.path.read_text()) if self.path.is_file() else None
         if existing is not None and not force:
-            changed = [k for k in inputs if k != "manifest"
-                       and existing["input"].get(k) != inputs[k]]
-            if changed:
-                raise ClothCapError(f"{self.path} belongs to another run",
-                                    expected=", ".join(f"{k} {str(inputs[k])[:40]}"
-                                                       for k in changed),
-                                    got=", ".join(f"{k} {str(existing['input'].get(k))[:40]}"
-                                                  for k in changed),
-                                    fix="choose another --out, or pass --force to start over")
+            refuse_other_run(self.path, existing, inputs, model, config.to_dict(),
+                             config_sections or STAGE_CONFIG[stage])
         status = {f["frame_id"]: f for f in existing["frames"]} if existing and not force else {}
         self.doc: dict[str, Any] = {
             "schema_version": "1.0",
@@ -230,6 +260,7 @@ def _load_state(out: Path, frame_id: int, model: BodyModel) -> FitState:
         return FitState.from_betas(t("betas"), t("pose"), t("transl"), free=t("vertices"))
 
 
+@locks_output
 def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, config: Config,
                    force: bool = False, workers: int = 1, fail_fast: bool = False
                    ) -> dict[str, Any]:

@@ -1,0 +1,235 @@
+"""Many sequences as a job table: ``clothcap plan``, ``clothcap run --plan``, ``clothcap slurm``.
+
+A manifest is a text file with one sequence per line, ``SCAN_DIR [GARMENTS [NAME]]``
+(whitespace separated; ``#`` starts a comment; a relative SCAN_DIR is relative to the manifest's
+folder; GARMENTS defaults to ``--garments``; NAME, the output folder under ROOT, to the scan
+folder's name). :func:`make_plan` checks every line (the folder is a scan sequence, the garment
+configuration exists, names are unique) and writes ``ROOT/plan.json``
+(``data_schema/plan.schema.json``). Entry ``I`` of the plan runs the whole pipeline of one
+sequence into ``ROOT/NAME``; entries are independent, so they run in parallel as the tasks of a
+Slurm array (``SLURM_ARRAY_TASK_ID`` picks the entry), while the frames of one sequence stay in
+order within its task. Each output folder is locked by the task writing it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import load_garment_config
+from .errors import ClothCapError
+from .io.schema import validate
+from .io.sequence import load_sequence
+from .io.writer import atomic_path, write_json
+
+PLAN_NAME = "plan.json"
+SCRIPT_NAME = "clothcap_array.sbatch"
+
+
+class PlanError(ClothCapError):
+    """A manifest line, a plan file or an array index that cannot be used."""
+
+
+@dataclass(frozen=True)
+class PlanEntry:
+    index: int
+    name: str
+    scan_dir: Path
+    garments: str
+    out: Path
+
+    def record(self) -> dict[str, Any]:
+        return {"index": self.index, "name": self.name, "scan_dir": str(self.scan_dir),
+                "garments": self.garments, "out": str(self.out)}
+
+
+def read_manifest(path: str | Path, root: str | Path, garments: str | None = None
+                  ) -> list[PlanEntry]:
+    """The entries of the manifest at ``path``, checked, with outputs under ``root``."""
+    path, root = Path(path), Path(root).resolve()
+    if not path.is_file():
+        raise PlanError(f"no manifest {path}", expected="a text file with one "
+                        "'SCAN_DIR [GARMENTS [NAME]]' per line", fix="check the path")
+    entries: list[PlanEntry] = []
+    names: dict[str, int] = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        where = f"{path}:{number}"
+        if len(fields) > 3:
+            raise PlanError(f"{where}: too many fields", expected="SCAN_DIR [GARMENTS [NAME]]",
+                            got=line.strip())
+        scan_dir = Path(fields[0])
+        scan_dir = (scan_dir if scan_dir.is_absolute() else path.parent / scan_dir).resolve()
+        config = fields[1] if len(fields) > 1 else garments
+        if config is None:
+            raise PlanError(f"{where}: no garment configuration for {scan_dir}",
+                            fix="add it as the second field, or pass --garments")
+        try:
+            load_garment_config(config)
+            load_sequence(scan_dir)
+        except ClothCapError as exc:
+            raise PlanError(f"{where}: {exc}") from None
+        name = fields[2] if len(fields) > 2 else scan_dir.name
+        if name in names:
+            raise PlanError(f"{where}: the output name {name!r} is also that of line "
+                            f"{names[name]}", fix="give one of them a NAME (third field)")
+        names[name] = number
+        entries.append(PlanEntry(len(entries), name, scan_dir, config, root / name))
+    if not entries:
+        raise PlanError(f"the manifest {path} lists no sequence",
+                        expected="one 'SCAN_DIR [GARMENTS [NAME]]' per line")
+    return entries
+
+
+def make_plan(manifest: str | Path, root: str | Path, garments: str | None = None
+              ) -> Path:
+    """Write ``root/plan.json`` for ``manifest`` and return its path."""
+    entries = read_manifest(manifest, root, garments)
+    doc = {"schema_version": "1.0", "manifest": str(Path(manifest).resolve()),
+           "root": str(Path(root).resolve()), "entries": [e.record() for e in entries]}
+    validate(doc, "plan", str(Path(root) / PLAN_NAME))
+    path = Path(root) / PLAN_NAME
+    write_json(path, doc)
+    return path
+
+
+def load_plan(path: str | Path) -> list[PlanEntry]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / PLAN_NAME
+    if not path.is_file():
+        raise PlanError(f"no plan {path}", fix="write it with `clothcap plan MANIFEST --out ROOT`")
+    doc = json.loads(path.read_text())
+    validate(doc, "plan", str(path))
+    return [PlanEntry(e["index"], e["name"], Path(e["scan_dir"]), e["garments"], Path(e["out"]))
+            for e in doc["entries"]]
+
+
+def array_index(given: int | None) -> int:
+    """``given``, else ``SLURM_ARRAY_TASK_ID``; an error when neither is set."""
+    if given is not None:
+        return given
+    value = os.environ.get("SLURM_ARRAY_TASK_ID")
+    if value is None:
+        raise PlanError("no array index", expected="--array-index I or SLURM_ARRAY_TASK_ID "
+                        "in the environment", fix="pass --array-index")
+    try:
+        return int(value)
+    except ValueError:
+        raise PlanError("SLURM_ARRAY_TASK_ID is not an integer", got=repr(value)) from None
+
+
+def plan_entry(plan: str | Path, index: int) -> PlanEntry:
+    entries = load_plan(plan)
+    if not 0 <= index < len(entries):
+        raise PlanError(f"array index {index} is out of range",
+                        expected=f"0..{len(entries) - 1} (the plan {plan} has {len(entries)} "
+                        "entries)", fix="submit the array as --array=0-"
+                        f"{len(entries) - 1}")
+    return entries[index]
+
+
+# ----- Slurm -------------------------------------------------------------------------------
+def sbatch_script(plan: Path, count: int, partition: str | None, time_limit: str, cpus: int,
+                  mem: str | None, max_parallel: int | None, extra: list[str]) -> str:
+    """The sbatch array script that runs entry ``$SLURM_ARRAY_TASK_ID`` of ``plan`` with this
+    very Python (its virtual environment), one task per sequence."""
+    root = plan.parent
+    throttle = f"%{max_parallel}" if max_parallel else ""
+    lines = ["#!/bin/bash",
+             "#SBATCH --job-name=clothcap",
+             f"#SBATCH --array=0-{count - 1}{throttle}",
+             "#SBATCH --ntasks=1",
+             f"#SBATCH --cpus-per-task={cpus}",
+             f"#SBATCH --time={time_limit}",
+             f"#SBATCH --output={root / 'logs' / '%A_%a.out'}"]
+    if partition:
+        lines.append(f"#SBATCH --partition={partition}")
+    if mem:
+        lines.append(f"#SBATCH --mem={mem}")
+    command = [sys.executable, "-m", "clothcap_torch.cli", "run", "--plan", str(plan),
+               "--threads", "${SLURM_CPUS_PER_TASK:-1}"] + extra
+    quoted = " ".join(c if c.startswith("${") else shlex.quote(c) for c in command)
+    lines += ["set -euo pipefail", f"exec {quoted}", ""]
+    return "\n".join(lines)
+
+
+def write_sbatch(manifest: str | Path, root: str | Path, garments: str | None = None,
+                 partition: str | None = None, time_limit: str = "04:00:00", cpus: int = 2,
+                 mem: str | None = None, max_parallel: int | None = None,
+                 extra: list[str] | None = None) -> tuple[Path, int]:
+    """Plan ``manifest`` into ``root`` and write the array script beside the plan; returns the
+    script's path and the number of tasks."""
+    plan = make_plan(manifest, root, garments)
+    count = len(load_plan(plan))
+    (Path(root) / "logs").mkdir(parents=True, exist_ok=True)
+    script = Path(root) / SCRIPT_NAME
+    with atomic_path(script) as tmp:
+        tmp.write_text(sbatch_script(plan.resolve(), count, partition, time_limit, cpus, mem,
+                                     max_parallel, extra or []))
+        tmp.chmod(0o755)
+    return script, count
+
+
+def _slurm_command(name: str) -> str:
+    found = shutil.which(name)
+    if found is None:
+        raise PlanError(f"`{name}` is not on PATH", expected="a machine with a Slurm client",
+                        fix="run on a login node, or submit the script yourself later")
+    return found
+
+
+def submit(script: Path) -> str:
+    """``sbatch --parsable script``: the array job's id."""
+    done = subprocess.run([_slurm_command("sbatch"), "--parsable", str(script)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise PlanError(f"sbatch refused {script}", got=done.stderr.strip()[:300],
+                        fix="check the partition, time and resources flags")
+    return done.stdout.strip().split(";")[0]
+
+
+def wait(job_id: str, poll: float = 1.0, timeout: float | None = None) -> None:
+    """Until the job leaves the queue (``squeue``; faster than ``sbatch --wait``, whose poll
+    interval doubles)."""
+    squeue = _slurm_command("squeue")
+    end = None if timeout is None else time.monotonic() + timeout
+    while True:
+        listed = subprocess.run([squeue, "-h", "-j", job_id, "-o", "%i"], capture_output=True,
+                                text=True)
+        if listed.returncode == 0 and not listed.stdout.strip():
+            return
+        if end is not None and time.monotonic() > end:
+            raise PlanError(f"Slurm job {job_id} still runs after {timeout:.0f} s",
+                            fix="look at squeue, or wait longer (--timeout)")
+        time.sleep(poll)
+
+
+def plan_status(plan: str | Path) -> list[dict[str, Any]]:
+    """Per entry: its output folder's ``run.json`` outcome (missing when it never ran)."""
+    rows = []
+    for entry in load_plan(plan):
+        manifest = entry.out / "run.json"
+        if not manifest.is_file():
+            rows.append({**entry.record(), "status": "missing"})
+            continue
+        frames = json.loads(manifest.read_text())["frames"]
+        states = [f["status"] for f in frames]
+        rows.append({**entry.record(), "frames": len(frames), "done": states.count("done"),
+                     "failed": states.count("failed"), "pending": states.count("pending"),
+                     "status": "done" if states.count("done") == len(frames) else "incomplete"})
+    return rows
+
+
+__all__ = ["PlanEntry", "PlanError", "array_index", "load_plan", "make_plan", "plan_entry",
+           "plan_status", "read_manifest", "submit", "wait", "write_sbatch"]

@@ -1,0 +1,230 @@
+"""The whole pipeline over one sequence (``clothcap run``) and the Python API of its steps.
+
+``run(scan_dir, garments, out)`` chains every landed stage, each resumable on its own:
+
+1. ``align``: single-mesh alignment and tracking (paper 5.1), ``OUT/alignment/run.json``;
+2. ``segment``: garment segmentation (5.2), ``OUT/segmentation/run.json``;
+3. ``track_garments``: multi-cloth alignment (5.3), ``OUT/garments/run.json``.
+
+After every stage it writes ``OUT/run.json`` (``data_schema/run.schema.json``): the resolved
+configuration, package and body model versions and hashes, the stages' artifacts (as
+``<stage>.<name>``) and, per frame, the pipeline's status (done when every stage finished it; failed with the stage
+and the reason otherwise) with every stage's metrics as ``<stage>.<metric>``; its ``pipeline``
+entry has the time, frames per second and outcome of each stage. The folder is locked while the
+run writes it (:func:`clothcap_torch.io.writer.output_lock`), and a folder made with other
+inputs or another configuration is refused unless ``force``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .body import BodyModel, load_body_model
+from .config import Config, load_config, load_garment_config
+from .io.schema import validate
+from .io.sequence import load_sequence
+from .io.writer import locks_output, write_json
+from .stages.sequence import (STAGE_CONFIG, STAGE_MANIFESTS, align_sequence, file_sha256,
+                              refuse_other_run, stage_manifest)
+
+#: The stages ``run`` chains, in order.
+STAGES = ("align", "segment", "track_garments")
+
+
+@dataclass
+class StageResult:
+    """What one stage did to a sequence: frame ids finished now, failed, skipped (finished by
+    an earlier run) and flagged (finished with warnings), its wall time and its manifest."""
+
+    stage: str
+    out: Path
+    done: list[int] = field(default_factory=list)
+    failed: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    flagged: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def manifest(self) -> Path:
+        return stage_manifest(self.out, self.stage)
+
+    @property
+    def frames_per_second(self) -> float | None:
+        return len(self.done) / self.seconds if self.done and self.seconds > 0 else None
+
+    def record(self) -> dict[str, Any]:
+        fps = self.frames_per_second
+        return {"stage": self.stage, "done": len(self.done), "failed": self.failed,
+                "skipped": len(self.skipped), "flagged": self.flagged,
+                "seconds": round(self.seconds, 3),
+                "frames_per_second": None if fps is None else round(fps, 4),
+                "manifest": STAGE_MANIFESTS[self.stage]}
+
+
+@dataclass
+class RunResult:
+    """The pipeline's outcome: per-stage results and the per-frame status of ``OUT/run.json``."""
+
+    out: Path
+    stages: list[StageResult]
+    frames: list[dict[str, Any]]
+
+    @property
+    def manifest(self) -> Path:
+        return self.out / "run.json"
+
+    @property
+    def failed(self) -> list[int]:
+        return [f["frame_id"] for f in self.frames if f["status"] == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+
+def _setup(config: Config | None, model: BodyModel | None) -> tuple[Config, BodyModel]:
+    config = load_config() if config is None else config
+    if model is None:
+        device = config.runtime.apply()
+        model = load_body_model(config.body.model, num_betas=config.body.num_betas,
+                                dtype=config.runtime.torch_dtype, device=device)
+    return config, model
+
+
+def _stage(stage: str, out: Path, call: Callable[[], dict[str, Any]]) -> StageResult:
+    began = time.perf_counter()
+    result = call()
+    return StageResult(stage, out, list(result["done"]), list(result["failed"]),
+                       list(result.get("skipped", [])), list(result.get("flagged", [])),
+                       time.perf_counter() - began)
+
+
+def align(scan_dir: str | Path, out: str | Path, config: Config | None = None,
+          model: BodyModel | None = None, force: bool = False, workers: int = 1,
+          fail_fast: bool = False) -> StageResult:
+    """Single-mesh alignment and tracking of the scan folder ``scan_dir`` (paper 5.1)."""
+    config, model = _setup(config, model)
+    out = Path(out)
+    return _stage("align", out, lambda: align_sequence(scan_dir, out, model, config, force,
+                                                       workers, fail_fast))
+
+
+def segment(out: str | Path, garments: str | Path, config: Config | None = None,
+            model: BodyModel | None = None, force: bool = False, workers: int = 1,
+            fail_fast: bool = False) -> StageResult:
+    """Garment segmentation of the aligned sequence in ``out`` (paper 5.2); ``garments`` is a
+    packaged configuration name or a YAML file."""
+    from .stages.segment import segment_sequence
+
+    config, model = _setup(config, model)
+    out = Path(out)
+    return _stage("segment", out, lambda: segment_sequence(out, garments, model, config, force,
+                                                           workers, fail_fast))
+
+
+def track_garments(out: str | Path, config: Config | None = None,
+                   model: BodyModel | None = None, force: bool = False, workers: int = 1,
+                   fail_fast: bool = False) -> StageResult:
+    """Multi-cloth alignment of the segmented sequence in ``out`` (paper 5.3)."""
+    from .stages.multi_cloth import track_garments_sequence
+
+    config, model = _setup(config, model)
+    out = Path(out)
+    return _stage("track_garments", out, lambda: track_garments_sequence(
+        out, model, config, force, workers, fail_fast))
+
+
+def _frame_status(out: Path, stages: list[str]) -> list[dict[str, Any]]:
+    """Per frame: done when every stage in ``stages`` finished it, else failed (the first
+    stage that failed it and why) or pending; the seconds summed and the metrics prefixed."""
+    docs = {s: json.loads(stage_manifest(out, s).read_text()) for s in stages
+            if stage_manifest(out, s).is_file()}
+    frames = []
+    for entry in docs["align"]["frames"]:
+        frame_id = entry["frame_id"]
+        record: dict[str, Any] = {"frame_id": frame_id, "status": "done", "seconds": 0.0,
+                                  "metrics": {}}
+        for stage in stages:
+            own = next((f for f in docs[stage]["frames"] if f["frame_id"] == frame_id),
+                       None) if stage in docs else None
+            if own is None or own["status"] == "pending":
+                record["status"] = "pending"
+                break
+            if own["status"] == "failed":
+                record.update(status="failed", stage=stage, error=own.get("error", ""))
+                break
+            record["stage"] = stage
+            record["seconds"] += own.get("seconds", 0.0)
+            record["metrics"].update({f"{stage}.{k}": v
+                                      for k, v in own.get("metrics", {}).items()})
+            if own.get("warnings"):
+                record.setdefault("warnings", []).extend(f"{stage}: {w}"
+                                                         for w in own["warnings"])
+        record["seconds"] = round(record["seconds"], 3)
+        frames.append(record)
+    return frames
+
+
+def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
+                    config: Config, stages: list[StageResult], began: float) -> RunResult:
+    names = [s.stage for s in stages]
+    docs = {s: json.loads(stage_manifest(out, s).read_text()) for s in names}
+    base = docs["align"]
+    artifacts: dict[str, Any] = {}
+    for stage in names:
+        artifacts.update({f"{stage}.{k}": v for k, v in docs[stage]["artifacts"].items()})
+    frames = _frame_status(out, names)
+    doc = {"schema_version": "1.0", "software": base["software"],
+           "input": {**base["input"], "scan_dir": str(scan_dir.resolve()),
+                     "garments": garments},
+           "config": config.to_dict(), "coordinate_frame": base["coordinate_frame"],
+           "fps": base["fps"], "body_model": base["body_model"], "stages": names,
+           "frames": frames, "artifacts": artifacts,
+           "pipeline": {"seconds": round(time.perf_counter() - began, 3),
+                        "stages": [s.record() for s in stages]}}
+    if "label_set" in docs[names[-1]]:
+        doc["label_set"] = docs[names[-1]]["label_set"]
+    validate(doc, "run", str(out / "run.json"))
+    write_json(out / "run.json", doc)
+    return RunResult(out, stages, frames)
+
+
+@locks_output
+def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
+        config: Config | None = None, model: BodyModel | None = None, force: bool = False,
+        workers: int = 1, fail_fast: bool = False,
+        progress: Callable[[StageResult], None] | None = None) -> RunResult:
+    """Every landed stage over the scan folder ``scan_dir`` into ``out`` (see the module
+    docstring); ``progress`` is called with each stage's result as it ends."""
+    config, model = _setup(config, model)
+    scan_dir, out = Path(scan_dir), Path(out)
+    load_garment_config(garments)          # an unknown configuration fails before any work
+    seq = load_sequence(scan_dir)
+    manifest = out / "run.json"
+    if manifest.is_file() and not force:
+        existing = json.loads(manifest.read_text())
+        refuse_other_run(manifest, existing, {"sha256": file_sha256(seq.manifest),
+                                              "garments": str(garments)}, model,
+                         config.to_dict(), tuple(s for st in STAGES for s in STAGE_CONFIG[st]))
+    began = time.perf_counter()
+    steps: list[Callable[[], StageResult]] = [
+        lambda: align(scan_dir, out, config, model, force, workers, fail_fast),
+        lambda: segment(out, garments, config, model, force, workers, fail_fast),
+        lambda: track_garments(out, config, model, force, workers, fail_fast)]
+    results: list[StageResult] = []
+    for step in steps:
+        try:
+            results.append(step())
+        finally:
+            if results:
+                _write_manifest(out, scan_dir, str(garments), model, config, results, began)
+        if progress is not None:
+            progress(results[-1])
+    return _write_manifest(out, scan_dir, str(garments), model, config, results, began)
+
+
+__all__ = ["RunResult", "STAGES", "StageResult", "align", "run", "segment", "track_garments"]
