@@ -15,7 +15,7 @@ except PackageNotFoundError:  # running from a source tree that was not installe
     __version__ = "0.0.0+source"
 
 from .body import BodyModel, BodyParams, load_body_model  # noqa: E402
-from .config import Config, load_config, load_garment_config  # noqa: E402
+from .config import Config, SynthConfig, load_config, load_garment_config  # noqa: E402
 from .errors import ClothCapError  # noqa: E402
 from .io.sequence import load_sequence  # noqa: E402
 from .pipeline import RunResult, StageResult, align, run, segment, track_garments  # noqa: E402
@@ -23,4 +23,4 @@ from .synth import synthesize  # noqa: E402
 
 __all__ = ["BodyModel", "BodyParams", "ClothCapError", "Config", "RunResult", "StageResult",
            "__version__", "align", "load_body_model", "load_config", "load_garment_config",
-           "load_sequence", "run", "segment", "synthesize", "track_garments"]
+           "load_sequence", "run", "segment", "synthesize", "track_garments", "SynthConfig"]

@@ -129,8 +129,10 @@ def array_index(given: int | None) -> int:
         raise PlanError("SLURM_ARRAY_TASK_ID is not an integer", got=repr(value)) from None
 
 
-def plan_entry(plan: str | Path, index: int) -> PlanEntry:
+def plan_entry(plan: str | Path, index: int | None) -> PlanEntry:
+    """Entry ``index`` of the plan (None: ``SLURM_ARRAY_TASK_ID``, see :func:`array_index`)."""
     entries = load_plan(plan)
+    index = array_index(index)
     if not 0 <= index < len(entries):
         raise PlanError(f"array index {index} is out of range",
                         expected=f"0..{len(entries) - 1} (the plan {plan} has {len(entries)} "

@@ -251,14 +251,14 @@ def _stage_table(stages) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .batch import array_index, plan_entry
+    from .batch import plan_entry
     from .pipeline import run
 
     if args.plan is not None:
         if args.scan_dir is not None or args.garments is not None or args.out is not None:
             raise ClothCapError("clothcap run takes either --plan or SCAN_DIR --garments --out",
                                 got="both", fix="drop SCAN_DIR, --garments and --out")
-        entry = plan_entry(args.plan, array_index(args.array_index))
+        entry = plan_entry(args.plan, args.array_index)
         scan_dir, garments, out = entry.scan_dir, entry.garments, entry.out
         log.info("run: plan entry %d (%s) -> %s", entry.index, entry.name, out)
     else:

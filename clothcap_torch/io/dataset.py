@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from ..errors import ClothCapError
 from .sequence import Sequence, load_sequence
 
 
@@ -20,19 +21,30 @@ class ScanSequence(Dataset):
 
     Keys: ``index``, ``frame_id``, ``time`` (s), ``points`` (N, 3) float32, and when present
     ``colors`` (N, 3) uint8, ``normals`` (N, 3) float32, ``faces`` (F, 3) int64, ``labels``
-    (N,) int32; ``path`` (str).
+    (N,) int32; ``path`` (str). With ``keep_going``, a frame that cannot be read (a typed
+    :class:`~clothcap_torch.errors.ClothCapError`: truncated file, NaN points, ...) comes as
+    ``index``, ``frame_id``, ``time`` and ``error`` (the message) instead of raising, so that a
+    run over many frames can record it as failed and go on.
     """
 
-    def __init__(self, sequence: Sequence | str | os.PathLike, check: bool = True) -> None:
+    def __init__(self, sequence: Sequence | str | os.PathLike, check: bool = True,
+                 keep_going: bool = False) -> None:
         self.sequence = sequence if isinstance(sequence, Sequence) else load_sequence(sequence)
         self.check = check
+        self.keep_going = keep_going
 
     def __len__(self) -> int:
         return len(self.sequence.frames)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         entry = self.sequence.frames[index]
-        scan = self.sequence.read_frame(index, check=self.check)
+        try:
+            scan = self.sequence.read_frame(index, check=self.check)
+        except ClothCapError as exc:
+            if not self.keep_going:
+                raise
+            return {"index": index, "frame_id": entry.frame_id, "time": entry.time,
+                    "error": str(exc)}
         item: dict[str, Any] = {"index": index, "frame_id": entry.frame_id, "time": entry.time,
                                 "path": scan.path, "points": torch.from_numpy(scan.points)}
         for key in ("colors", "normals", "faces", "labels"):

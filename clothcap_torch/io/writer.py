@@ -46,9 +46,11 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
 
     A second process (another array task, a second ``clothcap run``) pointed at the same folder
     gets :class:`OutputLockedError` naming the holder instead of writing over its outputs. The
-    lock is an ``flock`` on the file, so the kernel frees it when the holder exits, even by
-    SIGKILL: a killed run never leaves a stale lock behind. Nested use in one process (the
-    pipeline holding it while each stage takes it again) is allowed.
+    lock is a POSIX record lock (``fcntl.lockf``, which also works on NFS): the kernel frees it
+    when the holder exits, even by SIGKILL, so a killed run never leaves a stale lock, and the
+    holder's frame-loading worker processes do not inherit it (an ``flock`` would outlive a
+    killed run in its orphaned workers). Nested use in one process (the pipeline holding it
+    while each stage takes it again) is allowed.
     """
     out = Path(out)
     try:
@@ -63,8 +65,11 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
         raise _output_error(out / LOCK_NAME, exc) from exc
     if fd is not None:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EACCES, errno.EAGAIN):
+                os.close(fd)
+                raise _output_error(path, exc) from exc
             holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
             raise OutputLockedError(f"{out} is being written by another process",
@@ -83,7 +88,7 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
         _held[path] -= 1
         if _held[path] == 0:
             del _held[path]
-            fcntl.flock(fd, fcntl.LOCK_UN)
+            fcntl.lockf(fd, fcntl.LOCK_UN)
             os.close(fd)
 
 

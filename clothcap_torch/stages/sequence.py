@@ -185,13 +185,16 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     keeps one, for entries with warnings)."""
     total = len(sequence.frames)
     bar = tqdm(total=total, initial=start, desc=stage.replace("_", "-"), unit="frame")
-    loader = frame_loader(ScanSequence(sequence), workers=workers, start=start) \
+    loader = frame_loader(ScanSequence(sequence, keep_going=True), workers=workers,
+                          start=start) \
         if start < total else []
     try:
         for item in loader:
             frame_id = item["frame_id"]
             began = time.perf_counter()
             try:
+                if "error" in item:         # the scan could not be read
+                    raise ClothCapError(item["error"])
                 entry, postfix = process(item)
             except ClothCapError as exc:
                 run.set(frame_id, status="failed", stage=stage, error=str(exc))

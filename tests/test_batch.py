@@ -1,0 +1,313 @@
+"""The pipeline as a batch job: ``clothcap run``, its manifest, resume after SIGKILL, a corrupt
+frame, the output lock, bad input, plans and a real Slurm array, and the README's Python
+example."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clothcap_torch import batch
+from clothcap_torch.cli import main
+from clothcap_torch.config import SynthConfig
+from clothcap_torch.errors import ClothCapError
+from clothcap_torch.io import writer
+from clothcap_torch.io.schema import validate
+from clothcap_torch.io.writer import OutputError, OutputLockedError, output_lock, write_json
+from clothcap_torch.pipeline import run
+from clothcap_torch.synth import synthesize
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "clothcap_torch.cli"]
+
+
+@pytest.fixture(scope="module")
+def sequences(tmp_path_factory):
+    """Three tiny synthetic sequences: ``{name: (folder, garment configuration)}``."""
+    root = tmp_path_factory.mktemp("batch")
+    specs = {"a": ("tshirt_longpants", 3, 1), "b": ("tshirt_shorts", 2, 2),
+             "c": ("tshirt_longpants", 2, 3)}
+    out = {}
+    for name, (garments, frames, seed) in specs.items():
+        synthesize(root / name, SynthConfig(garments=garments, frames=frames, points=6000,
+                                            seed=seed))
+        out[name] = (root / name, garments)
+    return out
+
+
+def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+def _outputs(out: Path) -> dict[str, object]:
+    """Every output file of a run but the manifests and energy logs (they hold timings) and the
+    lock: npz files as their arrays, the rest as bytes."""
+    files = {}
+    for path in sorted(out.rglob("*")):
+        rel = path.relative_to(out).as_posix()
+        if path.is_dir() or path.name in ("run.json", writer.LOCK_NAME) \
+                or rel.endswith("_energies.json"):
+            continue
+        if path.suffix == ".npz":
+            with np.load(path) as data:
+                files[rel] = {k: data[k] for k in data}
+        else:
+            files[rel] = path.read_bytes()
+    return files
+
+
+def _same(a: dict[str, object], b: dict[str, object]) -> list[str]:
+    differ = sorted(set(a) ^ set(b))
+    for key in set(a) & set(b):
+        x, y = a[key], b[key]
+        if isinstance(x, dict):
+            if x.keys() != y.keys() or any(not np.array_equal(x[k], y[k]) for k in x):
+                differ.append(key)
+        elif x != y:
+            differ.append(key)
+    return differ
+
+
+def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, tmp_path,
+                                                                     capsys):
+    seq, garments = sequences["b"]
+    out = tmp_path / "out"
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+                 "--threads", "1"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["failed"] == [] and [s["stage"] for s in printed["stages"]] == \
+        ["align", "segment", "track_garments"]
+    doc = json.loads((out / "run.json").read_text())
+    validate(doc, "run", "run.json")
+    assert doc["stages"] == ["align", "segment", "track_garments"]
+    assert doc["input"]["garments"] == garments
+    assert [f["status"] for f in doc["frames"]] == ["done", "done"]
+    for frame in doc["frames"]:
+        assert frame["stage"] == "track_garments" and frame["seconds"] > 0
+        assert frame["metrics"]["align.scan_to_mesh_mean_mm"] < 5
+        assert frame["metrics"]["track_garments.tshirt__scan_to_mesh_mean_mm"] < 5
+        assert "segment.confidence" in frame["metrics"]
+    for stage in doc["pipeline"]["stages"]:
+        assert stage["done"] == 2 and stage["frames_per_second"] > 0
+        assert (out / stage["manifest"]).is_file()
+    assert "track_garments.part_mesh" in doc["artifacts"]
+    assert (out / "garments" / "frames" / "frame_000001_tshirt.ply").is_file()
+    before = _outputs(out)
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+                 "--threads", "1"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert all(s["done"] == 0 and s["skipped"] == 2 for s in again["stages"])
+    assert _same(before, _outputs(out)) == []
+
+
+def test_a_run_killed_mid_frame_resumes_to_the_outputs_of_an_uninterrupted_run(sequences,
+                                                                                tmp_path):
+    seq, garments = sequences["a"]
+    args = [str(seq), "--garments", garments, "--threads", "1"]
+    whole = tmp_path / "whole"
+    done = _cli("run", *args, "--out", str(whole))
+    assert done.returncode == 0, done.stderr[-2000:]
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(CLI + ["run", *args, "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = killed / "garments" / "frames" / "frame_000000.npz"   # in the last stage
+    end = time.monotonic() + 300
+    while not marker.exists() and proc.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    doc = json.loads((killed / "garments" / "run.json").read_text())
+    assert [f["status"] for f in doc["frames"]].count("done") < 3     # it did stop mid-stage
+    assert not list(killed.rglob("*.tmp"))                           # no half-written file
+
+    resumed = _cli("run", *args, "--out", str(killed))
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    record = json.loads(resumed.stdout.strip().splitlines()[-1])
+    assert record["stages"][0]["skipped"] == 3                        # align was not redone
+    assert _same(_outputs(whole), _outputs(killed)) == []
+
+
+def test_a_corrupt_frame_is_recorded_as_failed_and_the_run_goes_on(sequences, tmp_path,
+                                                                    capsys, caplog):
+    seq, garments = sequences["a"]
+    copy = tmp_path / "seq"
+    shutil.copytree(seq, copy)
+    frames = json.loads((copy / "sequence.json").read_text())["frames"]
+    broken = copy / frames[1]["scan"]["path"]
+    broken.write_bytes(broken.read_bytes()[:200])
+    out = tmp_path / "out"
+    assert main(["run", str(copy), "--garments", garments, "--out", str(out),
+                 "--threads", "1"]) == 3
+    doc = json.loads((out / "run.json").read_text())
+    status = {f["frame_id"]: f for f in doc["frames"]}
+    assert status[1]["status"] == "failed" and status[1]["stage"] == "align"
+    assert broken.name in status[1]["error"]
+    assert status[0]["status"] == status[2]["status"] == "done"
+    assert (out / "garments" / "frames" / "frame_000002.npz").is_file()
+    assert "frame 1 failed in align" in caplog.text
+    capsys.readouterr()
+
+    assert main(["run", str(copy), "--garments", garments, "--out", str(out),
+                 "--fail-fast", "--force"]) == 2
+    assert "frame_000001" in capsys.readouterr().err
+
+
+def test_a_second_writer_of_the_same_output_is_refused(sequences, tmp_path):
+    seq, garments = sequences["b"]
+    out = tmp_path / "out"
+    write_json(out / "earlier.json", {"kept": True})
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom clothcap_torch.io.writer import "
+         "output_lock\nwith output_lock(sys.argv[1]):\n    print('held', flush=True)\n"
+         "    time.sleep(60)\n", str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(OutputLockedError, match=f"held by .*{holder.pid}"):
+            run(seq, garments, out)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert json.loads((out / "earlier.json").read_text()) == {"kept": True}
+    assert not (out / "alignment").exists()
+    with output_lock(out):                 # freed by the kernel when its holder died
+        with output_lock(out):             # and nested use in one process is fine
+            pass
+
+
+def test_bad_input_gets_one_clear_line(sequences, tmp_path, capsys):
+    seq, garments = sequences["c"]
+    out = tmp_path / "out"
+    cases = [
+        (["run", str(seq), "--garments", "ballgown", "--out", str(out)],
+         "unknown garment configuration 'ballgown'"),
+        (["run", str(tmp_path / "nowhere"), "--garments", garments, "--out", str(out)],
+         "nowhere"),
+        (["run", str(seq), "--out", str(out)], "no --garments"),
+        (["run", "--plan", str(tmp_path / "plan.json")], "no plan"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Fix:" in err and err.count("\n") == 1, err
+    assert not out.exists() or not any(out.rglob("*.npz"))
+
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+                 "--threads", "1"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+                 "--set", "multi_cloth.w_data=500"]) == 2
+    err = capsys.readouterr().err
+    assert "belongs to another run" in err and "multi_cloth.w_data: 1000" in err
+    assert "--force" in err
+    assert main(["run", str(seq), "--garments", "tshirt_shorts", "--out", str(out)]) == 2
+    assert "garments tshirt_longpants -> tshirt_shorts" in capsys.readouterr().err
+    assert main(["track-garments", str(out), "--set", "multi_cloth.w_boundary=1"]) == 2
+    assert "multi_cloth.w_boundary" in capsys.readouterr().err
+
+
+def test_output_errors_name_the_cause_and_keep_the_earlier_file(tmp_path, monkeypatch):
+    target = tmp_path / "run.json"
+    write_json(target, {"frames": 1})
+    for code, reason in ((errno.ENOSPC, "the disk is full"),
+                         (errno.EROFS, "the file system is read-only")):
+        def refuse(src, dst, code=code):
+            raise OSError(code, os.strerror(code))
+        monkeypatch.setattr(writer.os, "replace", refuse)
+        with pytest.raises(OutputError, match=reason):
+            write_json(target, {"frames": 2})
+        monkeypatch.undo()
+        assert json.loads(target.read_text()) == {"frames": 1}
+        assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_plan_reads_a_manifest_and_the_array_index_picks_an_entry(sequences, tmp_path,
+                                                                   monkeypatch, capsys):
+    (tmp_path / "list").mkdir()
+    manifest = tmp_path / "list" / "manifest.txt"
+    rel = os.path.relpath(sequences["b"][0], manifest.parent)
+    manifest.write_text(f"# sequences\n{sequences['a'][0]} tshirt_longpants\n\n"
+                        f"{rel}   # default garments\n{sequences['c'][0]} tshirt_longpants c2\n")
+    root = tmp_path / "root"
+    assert main(["plan", str(manifest), "--out", str(root), "--garments", "tshirt_shorts"]) == 0
+    capsys.readouterr()
+    entries = batch.load_plan(root / "plan.json")
+    assert [(e.name, e.garments) for e in entries] == [
+        ("a", "tshirt_longpants"), ("b", "tshirt_shorts"), ("c2", "tshirt_longpants")]
+    assert entries[1].scan_dir == sequences["b"][0].resolve()
+    assert entries[2].out == (root / "c2").resolve()
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "2")
+    assert batch.plan_entry(root / "plan.json", None).name == "c2"
+    assert main(["run", "--plan", str(root / "plan.json"), "--array-index", "3"]) == 2
+    assert "array index 3 is out of range; expected 0..2" in capsys.readouterr().err
+
+    manifest.write_text(f"{sequences['a'][0]} tshirt_longpants\n{sequences['a'][0]}\n")
+    with pytest.raises(batch.PlanError, match="also that of line 1"):
+        batch.read_manifest(manifest, root, "tshirt_shorts")
+    manifest.write_text(f"{sequences['a'][0]}\n")
+    with pytest.raises(batch.PlanError, match="no garment configuration"):
+        batch.read_manifest(manifest, root)
+    manifest.write_text(f"{tmp_path / 'missing'} tshirt_shorts\n")
+    with pytest.raises(ClothCapError, match="manifest.txt:1: no sequence.json"):
+        batch.read_manifest(manifest, root)
+
+    (tmp_path / "list" / "ok.txt").write_text(f"{sequences['b'][0]} tshirt_shorts\n")
+    script, count = batch.write_sbatch(tmp_path / "list" / "ok.txt", root, partition="gpu",
+                                       cpus=4, mem="8G", max_parallel=2,
+                                       extra=["--set", "align.max_points=5000"])
+    text = script.read_text()
+    assert count == 1 and "#SBATCH --array=0-0%2" in text and "--partition=gpu" in text
+    assert "--cpus-per-task=4" in text and "--mem=8G" in text
+    assert f"{sys.executable} -m clothcap_torch.cli run --plan" in text
+    assert "--set align.max_points=5000" in text
+
+
+_SLURM = shutil.which("sbatch") is not None and "SLURM_CONF" in os.environ
+
+
+@pytest.mark.skipif(not _SLURM and os.environ.get("CLOTHCAP_REQUIRE_SLURM") != "1",
+                    reason="no Slurm cluster (scripts/slurm_local.sh start; CI requires one)")
+def test_a_slurm_array_runs_every_sequence(sequences, tmp_path, capsys):
+    assert _SLURM, "CLOTHCAP_REQUIRE_SLURM=1 but no sbatch / SLURM_CONF"
+    manifest = tmp_path / "manifest.txt"
+    manifest.write_text("".join(f"{folder} {garments}\n"
+                                for folder, garments in sequences.values()))
+    root = tmp_path / "root"
+    assert main(["slurm", str(manifest), "--out", str(root), "--cpus", "1", "--wait",
+                 "--timeout", "900", "--set", "segment.history=4"]) == 0, \
+        capsys.readouterr().err
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["tasks"] == 3 and report["job_id"].isdigit()
+    for entry, (name, (folder, _)) in zip(report["entries"], sequences.items()):
+        assert entry["name"] == name and entry["status"] == "done"
+        out = Path(entry["out"])
+        doc = json.loads((out / "run.json").read_text())
+        frames = json.loads((folder / "sequence.json").read_text())["frames"]
+        assert [f["status"] for f in doc["frames"]] == ["done"] * len(frames)
+        for frame in frames:
+            assert (out / "garments" / "frames" / f"frame_{frame['frame_id']:06d}.npz").is_file()
+        assert doc["config"]["segment"]["history"] == 4
+    logs = sorted((root / "logs").glob(f"{report['job_id']}_*.out"))
+    assert len(logs) == 3
+
+
+def test_the_readme_python_example_runs(tmp_path, monkeypatch):
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"<!-- tested by tests/test_batch.py -->\s*```python\n(.*?)```", text,
+                      re.S)
+    assert block, "the README's tested Python example is missing"
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block.group(1), "README.md", "exec"), {})
+    assert (tmp_path / "demo_run" / "run.json").is_file()
