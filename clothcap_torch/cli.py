@@ -15,6 +15,7 @@ Commands:
   clothcap run --plan ROOT/plan.json [--array-index I]   one entry of a batch plan
   clothcap plan MANIFEST.txt --out ROOT    a job table of many sequences (ROOT/plan.json)
   clothcap slurm MANIFEST.txt --out ROOT   the plan plus an sbatch array script [--submit]
+  clothcap report OUT                      an HTML page of a run: metrics, previews, 3D view
 
 Every command takes ``--config FILE``, ``--set section.key=value`` (repeatable), ``--device`` and
 ``--threads``. Errors of bad input print one line and exit with status 2.
@@ -325,6 +326,15 @@ def _cmd_slurm(args: argparse.Namespace) -> int:
     return code
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .viz.report import write_report
+
+    config = _config(args)
+    model = _body_model(config)
+    print(json.dumps(write_report(args.out, model, args.frame, args.gif_frames)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clothcap", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -449,6 +459,15 @@ def build_parser() -> argparse.ArgumentParser:
                        metavar="SECTION.KEY=VALUE", help="override one config value")
     slurm.add_argument("--device", default=None, help="torch device of the tasks")
     slurm.set_defaults(func=_cmd_slurm)
+
+    rep = sub.add_parser("report", help="an HTML page of a run (OUT/report/index.html)")
+    rep.add_argument("out", type=Path, help="the output folder of clothcap run (or align)")
+    rep.add_argument("--frame", type=int, default=None,
+                     help="the frame shown in 3D (default: the last finished one)")
+    rep.add_argument("--gif-frames", type=int, default=40,
+                     help="frames of the animation, evenly spaced over the sequence")
+    _common(rep)
+    rep.set_defaults(func=_cmd_report)
 
     ev = sub.add_parser("evaluate", help="alignment and segmentation against ground truth")
     ev.add_argument("out", type=Path, help="the output folder of clothcap align")

@@ -3,10 +3,10 @@
 The embedded default is a synthetic clothed 4D sequence made from the open body model
 (``clothcap synth`` with the ``demo`` settings). Stages so far: synthesise the sequence (scan
 folder + ground truth), validate it as any input folder is validated, render previews of its
-first frame, align it (single-mesh alignment, paper 5.1), segment the garments (paper 5.2),
-track one mesh per garment (multi-cloth alignment, paper 5.3) and evaluate all three against the
-ground truth. Finished frames are kept, so a killed demo resumes where
-it stopped.
+first frame, run the pipeline on it (``clothcap run``: single-mesh alignment, paper 5.1; garment
+segmentation, 5.2; one tracked mesh per garment, 5.3), evaluate all three against the ground
+truth and write the report page. Finished frames are kept, so a killed demo resumes where it
+stopped.
 
 Output::
 
@@ -14,8 +14,9 @@ Output::
     OUT/preview/frame_000000_scan.png, frame_000000_labels.png (true labels),
                 frame_000000_segmentation.png (the labels found),
                 frame_000000_parts.png (the tracked garment meshes over the scan)
-    OUT/align/             the alignment (run.json, alignment/, body/), its segmentation
-                           (segmentation/), the garment meshes (garments/), metrics.json
+    OUT/align/             the run (run.json): the alignment (alignment/, body/), its
+                           segmentation (segmentation/), the garment meshes (garments/),
+                           metrics.json and the report (report/index.html)
     OUT/body_info.json     the body model used
     OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
@@ -39,11 +40,10 @@ from .eval.garments import evaluate_garments
 from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
-from .stages.multi_cloth import track_garments_sequence
-from .stages.segment import segment_sequence
-from .stages.sequence import align_sequence
+from .pipeline import run
 from .synth import synthesize
 from .viz.preview import label_colours, parts_over_scan, preview_image, save_png
+from .viz.report import write_report
 
 
 def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
@@ -69,33 +69,32 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_scan.png", preview_image(scan.points, scan.colors))
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
-    aligned = align_sequence(seq_dir, out / "align", model, config, force=force)
-    segmented = segment_sequence(out / "align", demo.garments, model, config, force=force)
+    result = run(seq_dir, demo.garments, out / "align", config, model, force=force)
+    aligned, segmented, tracked = result.stages
     with np.load(out / "align" / "segmentation" / "frames" / "frame_000000.npz") as seg:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
              preview_image(scan.points, label_colours(found)))
-    tracked = track_garments_sequence(out / "align", model, config, force=force)
     points, colours = parts_over_scan(scan.points, out / "align", 0)
     save_png(out / "preview" / "frame_000000_parts.png", preview_image(points, colours))
     metrics = {"alignment": evaluate_alignment(out / "align", seq_dir, model),
                "segmentation": evaluate_segmentation(out / "align", seq_dir),
                "garments": evaluate_garments(out / "align", seq_dir, model)}
     write_json(out / "align" / "metrics.json", metrics)
+    report = write_report(out / "align", model)
     summary = {
         "clothcap_torch": __version__,
         "stages": ["synth", "validate", "preview", "align", "segment", "track_garments",
-                   "evaluate"],
+                   "evaluate", "report"],
         "body_model": {"name": model.name, "fingerprint": info["fingerprint"]},
         "config": config.to_dict(),
         "sequence": str(seq_dir),
         "frames": demo.frames,
         "frames_written": synth["written"],
         "frames_skipped": [k for k in range(demo.frames) if k not in synth["written"]],
-        "align": {"done": aligned["done"], "failed": aligned["failed"]},
-        "segment": {"done": segmented["done"], "failed": segmented["failed"],
-                    "flagged": segmented["flagged"]},
-        "track_garments": {"done": tracked["done"], "failed": tracked["failed"]},
+        "run": str(result.manifest),
+        **{s.stage: s.record() for s in (aligned, segmented, tracked)},
+        "report": report["html"],
         "metrics": {stage: m["summary"] for stage, m in metrics.items()},
     }
     write_json(out / "demo.json", summary)

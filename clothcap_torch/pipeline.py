@@ -8,8 +8,9 @@
 
 After every stage it writes ``OUT/run.json`` (``data_schema/run.schema.json``): the resolved
 configuration, package and body model versions and hashes, the stages' artifacts (as
-``<stage>.<name>``) and, per frame, the pipeline's status (done when every stage finished it; failed with the stage
-and the reason otherwise) with every stage's metrics as ``<stage>.<metric>``; its ``pipeline``
+``<stage>.<name>``) and, per frame, the pipeline's status (done when every stage finished it;
+failed with the stage and the reason otherwise) with every stage's metrics as
+``<stage>.<metric>``; its ``pipeline``
 entry has the time, frames per second and outcome of each stage. The folder is locked while the
 run writes it (:func:`clothcap_torch.io.writer.output_lock`), and a folder made with other
 inputs or another configuration is refused unless ``force``.

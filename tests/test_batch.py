@@ -1,6 +1,6 @@
 """The pipeline as a batch job: ``clothcap run``, its manifest, resume after SIGKILL, a corrupt
-frame, the output lock, bad input, plans and a real Slurm array, and the README's Python
-example."""
+frame, the output lock, bad input, plans and a real Slurm array, and ``clothcap report`` in
+headless Chromium."""
 
 from __future__ import annotations
 
@@ -303,11 +303,62 @@ def test_a_slurm_array_runs_every_sequence(sequences, tmp_path, capsys):
     assert len(logs) == 3
 
 
-def test_the_readme_python_example_runs(tmp_path, monkeypatch):
-    text = (ROOT / "README.md").read_text()
-    block = re.search(r"<!-- tested by tests/test_batch.py -->\s*```python\n(.*?)```", text,
-                      re.S)
-    assert block, "the README's tested Python example is missing"
-    monkeypatch.chdir(tmp_path)
-    exec(compile(block.group(1), "README.md", "exec"), {})
-    assert (tmp_path / "demo_run" / "run.json").is_file()
+_CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _chromium(*args: str) -> subprocess.CompletedProcess:
+    # software WebGL (SwiftShader): CI machines have no GPU
+    return subprocess.run([_CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu",
+                           "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
+                           "--virtual-time-budget=20000", *args],
+                          capture_output=True, text=True, timeout=180)
+
+
+def test_the_report_shows_metrics_previews_and_the_garments_in_3d(sequences, tmp_path,
+                                                                   capsys):
+    import trimesh
+    from PIL import Image
+
+    seq, garments = sequences["b"]
+    out = tmp_path / "out"
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+                 "--threads", "1"]) == 0
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    report = out / "report"
+    assert made["frame"] == 1 and made["garments"] and made["gif_frames"] == 2
+    page = (report / "index.html").read_text()
+    assert "<td>track_garments</td><td>2</td><td>0</td>" in page
+    scene = trimesh.load(report / "garments_000001.glb", force="scene")
+    with np.load(out / "garments" / "frames" / "frame_000001.npz") as frame, \
+            np.load(out / "garments" / "template.npz") as template:
+        names = [str(n) for n in template["part_names"]]
+        sizes = {n: len(frame[f"{n}__vertices"]) for n in names}
+    assert sorted(scene.geometry) == sorted(names)
+    assert {n: len(g.vertices) for n, g in scene.geometry.items()} == sizes
+    assert Image.open(report / "sequence.gif").n_frames == 2
+    for name in ("metrics.png", "preview_000000.png", "preview_000001.png"):
+        assert Image.open(report / name).size[0] > 300
+    assert oct((report / "index.html").stat().st_mode & 0o777) != oct(0o600)
+    assert main(["report", str(out), "--frame", "7"]) == 2
+    assert "frame 7 is not finished" in capsys.readouterr().err
+
+    if not _CHROMIUM:
+        if os.environ.get("CLOTHCAP_REQUIRE_CHROMIUM") == "1":
+            pytest.fail("CLOTHCAP_REQUIRE_CHROMIUM=1 but no chromium on PATH")
+        pytest.skip("no chromium (apt-get install chromium; CI requires it)")
+    url = (report / "index.html").as_uri()
+    dom = _chromium("--dump-dom", url)
+    body = re.search(r"<body[^>]*>", dom.stdout)
+    assert body, dom.stderr[-2000:]
+    assert 'data-viewer="loaded"' in body.group(0) and 'data-errors="0"' in body.group(0), \
+        body.group(0)
+    shot = tmp_path / "shot.png"
+    _chromium("--window-size=900,700", f"--screenshot={shot}", url)
+    view = np.asarray(Image.open(shot).convert("RGB"), dtype=float)[20:570, 20:650]
+    background = np.array([0xF2, 0xF2, 0xF5], dtype=float)
+    drawn = np.abs(view - background).sum(-1) > 30
+    assert drawn.mean() > 0.05, f"the 3D view is empty ({drawn.mean():.3f} of it drawn)"
+    coloured = (view.max(-1) - view.min(-1)) > 60     # garments in their part colours
+    assert coloured.mean() > 0.01

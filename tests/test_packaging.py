@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 
@@ -33,11 +34,26 @@ def test_ci_runs_the_readme_test_command():
     assert blocks[1] in ci, "the README's test command must be what .ci/run runs"
 
 
+def _readme_example(name: str) -> str:
+    """The README's Python block under ``<!-- tested: NAME (...) -->``."""
+    found = re.search(rf"<!-- tested: {name} \(tests/test_packaging.py\) -->\s*```python\n"
+                      r"(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert found, f"the README's tested example '{name}' is missing"
+    return found.group(1)
+
+
 def test_readme_python_example_runs():
-    readme = (ROOT / "README.md").read_text()
-    code = readme.split("```python")[1].split("```")[0]
+    code = _readme_example("body model")
     namespace: dict = {}
     exec(compile(code, "README.md", "exec"), namespace)
     out, rest = namespace["out"], namespace["rest"]
     assert out.vertices.shape == (1, 13348, 3)
     assert (rest - out.v_shaped).abs().max() < 1e-4
+
+
+def test_readme_pipeline_example_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(_readme_example("pipeline"), "README.md", "exec"), namespace)
+    assert namespace["result"].ok and namespace["shirt"].shape[1] == 3
+    assert (tmp_path / "demo_run" / "run.json").is_file()

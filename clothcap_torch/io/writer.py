@@ -36,6 +36,9 @@ class OutputLockedError(ClothCapError):
     """Another process is writing the same output folder."""
 
 
+_UMASK = os.umask(0o022)   # read once (os.umask can only be read by setting it) ...
+os.umask(_UMASK)           # ... and put back: outputs get the usual 0o666 & ~umask mode
+
 LOCK_NAME = ".clothcap.lock"
 _held: dict[Path, int] = {}   # lock files this process holds, with their nesting depth
 
@@ -117,6 +120,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.close(fd)
+        os.chmod(tmp_name, 0o666 & ~_UMASK)   # mkstemp makes 0o600: others could not read
     except OSError as exc:
         raise _output_error(path, exc) from exc
     tmp = Path(tmp_name)

@@ -1,0 +1,325 @@
+"""``clothcap report OUT``: one HTML page to see at a glance what a run produced.
+
+``OUT/report/`` holds, written atomically::
+
+    index.html                 the page (opens from disk: no server, no network)
+    garments_<id:06d>.glb      the tracked garments of one frame (or the single mesh, when no
+                               garments were tracked), vertex-coloured by part
+    model-viewer-umd.min.js    Google's <model-viewer> (Apache-2.0, with three.js), bundled
+                               with the package, which shows the GLB interactively
+    metrics.png                per-frame residuals, final energies, segmentation confidence
+    preview_<id:06d>.png       scan | single mesh | garments, each front and side, for the
+                               first and the viewed frame
+    sequence.gif               the garments (or the scan) over the sequence, front and side
+
+The page reports the status of every stage (frames done, failed with the reason, seconds) from
+the stage manifests, so it also shows a run that is still going or that failed half way. Its
+script counts script errors and the viewer's load state into ``body[data-errors]`` and
+``body[data-viewer]`` (``loaded`` / ``error``), which the headless-browser test reads.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import importlib.resources
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..body import BodyModel
+from ..errors import ClothCapError
+from ..io.sequence import load_sequence
+from ..io.writer import atomic_path
+from ..stages.sequence import STAGE_MANIFESTS, stage_manifest
+from .preview import label_colours, parts_over_scan, preview_image, save_png
+
+VIEWER_JS = "model-viewer-umd.min.js"
+GREY = np.array([200, 200, 208], dtype=np.uint8)
+
+
+def _manifests(out: Path) -> dict[str, dict[str, Any]]:
+    docs = {stage: json.loads(stage_manifest(out, stage).read_text())
+            for stage in STAGE_MANIFESTS if stage_manifest(out, stage).is_file()}
+    if "align" not in docs:
+        raise ClothCapError(f"{out} holds no alignment to report on",
+                            expected=f"{stage_manifest(out, 'align')}",
+                            fix="run `clothcap run` (or `clothcap align`) into it first")
+    return docs
+
+
+def _done(doc: dict[str, Any]) -> list[int]:
+    return [f["frame_id"] for f in doc["frames"] if f["status"] == "done"]
+
+
+def _facing(pose: np.ndarray) -> float:
+    """The yaw (rad about +Y) the body faces, from the root's axis-angle (3,)."""
+    angle = float(np.linalg.norm(pose))
+    if angle < 1e-9:
+        return 0.0
+    k = pose / angle
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    rot = np.eye(3) + math.sin(angle) * cross + (1 - math.cos(angle)) * cross @ cross
+    forward = rot @ np.array([0.0, 0.0, 1.0])
+    return math.atan2(forward[0], forward[2])
+
+
+def _final_energy(path: Path) -> float | None:
+    if not path.is_file():
+        return None
+    rounds = json.loads(path.read_text())
+    return float(sum(rounds[-1]["energies"].values())) if rounds else None
+
+
+def _series(out: Path, docs: dict[str, dict[str, Any]]) -> dict[str, dict[str, list]]:
+    """Per plot, per line: (frame ids, values) of every finished frame."""
+    plots: dict[str, dict[str, list]] = {"residual": {}, "energy": {}, "confidence": {}}
+    for stage, doc in docs.items():
+        folder = Path(STAGE_MANIFESTS[stage]).parent
+        for f in doc["frames"]:
+            if f["status"] != "done":
+                continue
+            metrics = f.get("metrics", {})
+            for key, value in metrics.items():
+                if key.endswith("scan_to_mesh_mean_mm"):
+                    name = "single mesh" if stage == "align" else key.split("__")[0]
+                    plots["residual"].setdefault(name, [[], []])
+                    plots["residual"][name][0].append(f["frame_id"])
+                    plots["residual"][name][1].append(value)
+            if "confidence" in metrics:
+                plots["confidence"].setdefault("segmentation", [[], []])
+                plots["confidence"]["segmentation"][0].append(f["frame_id"])
+                plots["confidence"]["segmentation"][1].append(metrics["confidence"])
+            if stage != "segment":
+                energy = _final_energy(out / folder / "frames"
+                                       / f"frame_{f['frame_id']:06d}_energies.json")
+                if energy is not None:
+                    name = {"align": "single mesh", "track_garments": "multi-cloth"}[stage]
+                    plots["energy"].setdefault(name, [[], []])
+                    plots["energy"][name][0].append(f["frame_id"])
+                    plots["energy"][name][1].append(energy)
+    return plots
+
+
+def _metrics_png(path: Path, plots: dict[str, dict[str, list]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    titles = {"residual": "mean scan-to-mesh distance (mm)",
+              "energy": "final energy of the frame's fit", "confidence":
+              "segmentation: mean colour posterior"}
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.6))
+    for ax, (key, lines) in zip(axes, plots.items()):
+        for name, (x, y) in lines.items():
+            ax.plot(x, y, marker="o", markersize=3, label=name)
+        ax.set_title(titles[key], fontsize=10)
+        ax.set_xlabel("frame")
+        if key == "energy" and lines:
+            ax.set_yscale("log")
+        if lines:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "not run", ha="center", va="center", transform=ax.transAxes)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+
+
+def _mesh_points(vertices: np.ndarray, faces: np.ndarray, count: int = 60_000) -> np.ndarray:
+    import trimesh
+
+    points, _ = trimesh.sample.sample_surface_even(
+        trimesh.Trimesh(vertices, faces, process=False), count, seed=0)
+    return np.asarray(points)
+
+
+def _parts(out: Path, frame_id: int) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
+    """(name, label, vertices, faces) of every tracked part of a frame."""
+    root = out / "garments"
+    with np.load(root / "template.npz") as template, \
+            np.load(root / "frames" / f"frame_{frame_id:06d}.npz") as frame:
+        return [(str(n), int(lab), frame[f"{n}__vertices"], template[f"{n}__faces"])
+                for n, lab in zip(template["part_names"], template["part_labels"])]
+
+
+def _glb(out: Path, frame_id: int, faces: np.ndarray, garments: bool) -> bytes:
+    import trimesh
+
+    scene = trimesh.Scene()
+    if garments:
+        for name, label, vertices, part_faces in _parts(out, frame_id):
+            colours = np.c_[label_colours(np.full(len(vertices), label)),
+                            np.full(len(vertices), 255)].astype(np.uint8)
+            mesh = trimesh.Trimesh(vertices, part_faces, vertex_colors=colours, process=False)
+            scene.add_geometry(mesh, node_name=name, geom_name=name)
+    else:
+        with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as data:
+            vertices = data["vertices"]
+        colours = np.tile(np.r_[GREY, 255].astype(np.uint8), (len(vertices), 1))
+        scene.add_geometry(trimesh.Trimesh(vertices, faces, vertex_colors=colours,
+                                           process=False), node_name="alignment")
+    return scene.export(file_type="glb")
+
+
+def _previews(out: Path, seq, frame_id: int, faces: np.ndarray, garments: bool
+              ) -> np.ndarray:
+    """scan | single mesh | garments (front and side each) of one frame, one image."""
+    index = [f.frame_id for f in seq.frames].index(frame_id)
+    scan = seq.read_frame(index)
+    with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as data:
+        vertices, yaw = data["vertices"], _facing(data["pose"][:3])
+    colours = scan.colors if scan.colors is not None else np.tile(GREY, (scan.num_points, 1))
+    panels = [preview_image(scan.points, colours, yaw, size=320)]
+    mesh = _mesh_points(vertices, faces)
+    panels.append(preview_image(mesh, np.tile(GREY, (len(mesh), 1)), yaw, size=320))
+    if garments:
+        points, colours = parts_over_scan(scan.points, out, frame_id)
+        panels.append(preview_image(points, colours, yaw, size=320))
+    return np.concatenate(panels, axis=1)
+
+
+def _gif(path: Path, out: Path, seq, frame_ids: list[int], garments: bool,
+         max_frames: int, fps: float) -> int:
+    from PIL import Image
+
+    picked = [frame_ids[i] for i in np.unique(np.linspace(
+        0, len(frame_ids) - 1, min(max_frames, len(frame_ids))).round().astype(int))]
+    ids = [f.frame_id for f in seq.frames]
+    with np.load(out / "alignment" / "frames" / f"frame_{picked[0]:06d}.npz") as data:
+        yaw = _facing(data["pose"][:3])
+    images = []
+    for frame_id in picked:
+        scan = seq.read_frame(ids.index(frame_id))
+        if garments:
+            points, colours = parts_over_scan(scan.points, out, frame_id)
+        else:
+            points = scan.points
+            colours = scan.colors if scan.colors is not None else \
+                np.tile(GREY, (scan.num_points, 1))
+        images.append(Image.fromarray(preview_image(points, colours, yaw, size=256)))
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=int(1000 / fps), loop=0)
+    return len(images)
+
+
+def _status_table(docs: dict[str, dict[str, Any]]) -> str:
+    rows = []
+    for stage, doc in docs.items():
+        states = [f["status"] for f in doc["frames"]]
+        seconds = [f["seconds"] for f in doc["frames"] if "seconds" in f]
+        rows.append(f"<tr><td>{stage}</td><td>{states.count('done')}</td>"
+                    f"<td>{states.count('failed')}</td><td>{states.count('pending')}</td>"
+                    f"<td>{np.median(seconds) if seconds else float('nan'):.2f}</td></tr>")
+    failures = [f"<li>frame {f['frame_id']} ({stage}): {html.escape(f.get('error', ''))}</li>"
+                for stage, doc in docs.items() for f in doc["frames"]
+                if f["status"] == "failed"]
+    table = ("<table><tr><th>stage</th><th>done</th><th>failed</th><th>pending</th>"
+             "<th>median s/frame</th></tr>" + "".join(rows) + "</table>")
+    return table + (f"<h3>Failed frames</h3><ul>{''.join(failures)}</ul>" if failures else "")
+
+
+PAGE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>clothcap report: {title}</title>
+<script>
+  window.reportErrors = 0;
+  function reportError() {{
+    window.reportErrors += 1;
+    if (document.body) document.body.dataset.errors = String(window.reportErrors);
+  }}
+  window.addEventListener("error", reportError, true);   // script errors, failed resources
+  window.addEventListener("unhandledrejection", reportError);
+  const consoleError = console.error;
+  console.error = function () {{ reportError(); consoleError.apply(console, arguments); }};
+</script>
+<script src="{viewer_js}"></script>
+<style>
+  body {{ font-family: sans-serif; margin: 16px; color: #222; }}
+  model-viewer {{ width: 640px; height: 560px; background: #f2f2f5; display: block; }}
+  table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; }}
+  img {{ max-width: 100%; }}
+</style></head>
+<body data-errors="0" data-viewer="pending">
+<model-viewer id="viewer" src="{glb_uri}" camera-controls auto-rotate
+  alt="{view_what} of frame {frame_id}" shadow-intensity="0"></model-viewer>
+<p>{view_what} of frame {frame_id}, interactive (drag to turn, scroll to zoom);
+  <a href="{glb_name}">download the GLB</a>.</p>
+<h1>clothcap report: {title}</h1>
+<p>{summary}</p>
+{status}
+<h2>Per-frame metrics</h2><img src="metrics.png" alt="per-frame metrics">
+<h2>Previews</h2><p>scan | single mesh | garments, each front and side</p>
+{previews}
+<h2>Sequence</h2><img src="sequence.gif" alt="the sequence">
+<script>
+  const viewer = document.getElementById("viewer");
+  document.body.dataset.errors = String(window.reportErrors);
+  viewer.addEventListener("load", function () {{ document.body.dataset.viewer = "loaded"; }});
+  viewer.addEventListener("error", function () {{
+    document.body.dataset.viewer = "error";
+    reportError();
+  }});
+</script>
+</body></html>
+"""
+
+
+def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
+                 gif_frames: int = 40, gif_fps: float = 8.0) -> dict[str, Any]:
+    """Write ``OUT/report/`` (see the module docstring) and describe it; ``model`` is the run's
+    body model, ``frame_id`` the frame shown in 3D (default: the last one with garments, else
+    the last aligned one)."""
+    from ..stages.sequence import load_stage_run
+
+    out = Path(out)
+    docs = _manifests(out)
+    load_stage_run(stage_manifest(out, "align"), model, f"clothcap align SCAN_DIR --out {out}")
+    seq = load_sequence(docs["align"]["input"]["manifest"])
+    garments = "track_garments" in docs and bool(_done(docs["track_garments"]))
+    shown = _done(docs["track_garments"]) if garments else _done(docs["align"])
+    if not shown:
+        raise ClothCapError(f"no frame of {out} was aligned", fix="see its run.json for why")
+    if frame_id is None:
+        frame_id = shown[-1]
+    elif frame_id not in shown:
+        raise ClothCapError(f"frame {frame_id} is not finished in {out}",
+                            expected=f"one of {shown[:10]}{' ...' if len(shown) > 10 else ''}")
+    faces = model.data.faces
+    report = out / "report"
+    glb = _glb(out, frame_id, faces, garments)
+    glb_name = f"garments_{frame_id:06d}.glb"
+    with atomic_path(report / glb_name) as tmp:
+        tmp.write_bytes(glb)
+    source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
+    with atomic_path(report / VIEWER_JS) as tmp:
+        tmp.write_bytes(source.read_bytes())
+    _metrics_png(report / "metrics.png", _series(out, docs))
+    preview_ids = sorted({shown[0], frame_id})
+    for k in preview_ids:
+        save_png(report / f"preview_{k:06d}.png", _previews(out, seq, k, faces, garments))
+    gif_count = _gif(report / "sequence.gif", out, seq, shown, garments, gif_frames, gif_fps)
+    frames = len(docs["align"]["frames"])
+    summary = (f"{html.escape(str(seq.root))}: {frames} frames at {docs['align']['fps']:g} fps; "
+               f"body model {html.escape(model.name)}; stages {', '.join(docs)}.")
+    page = PAGE.format(
+        title=html.escape(out.name), viewer_js=VIEWER_JS, glb_name=glb_name,
+        glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
+        view_what="the tracked garments" if garments else "the single-mesh alignment",
+        frame_id=frame_id, summary=summary, status=_status_table(docs),
+        previews="".join(f"<h3>frame {k}</h3><img src=\"preview_{k:06d}.png\" "
+                         f"alt=\"frame {k}\">" for k in preview_ids))
+    with atomic_path(report / "index.html") as tmp:
+        tmp.write_text(page)
+    return {"html": str(report / "index.html"), "glb": str(report / glb_name),
+            "frame": frame_id, "garments": garments, "gif_frames": gif_count,
+            "previews": [str(report / f"preview_{k:06d}.png") for k in preview_ids]}
+
+
+__all__ = ["write_report"]
