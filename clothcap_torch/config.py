@@ -205,6 +205,7 @@ class MultiClothConfig:
     w_laplacian: float = 200.0        # w_s when tracking (per mm^2)
     w_laplacian_template: float = 200.0   # w_s on the template frame (the paper: 2000)
     w_ring_smoothness: float = 20.0   # w_a (per mm^2)
+    w_flip: float = 0.0               # triangle flip barrier (not in the paper)
     template_sigmas: tuple = (0.01, 0.005, 0.003, 0.003, 0.003)  # stage 1 rounds (m)
     template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
     template_iterations: int = 30

@@ -59,10 +59,12 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
     assert summary["stages"] == ["synth", "validate", "preview", "align", "segment",
-                                 "track_garments", "evaluate"]
+                                 "track_garments", "evaluate", "report"]
     assert summary["metrics"]["alignment"]["scan_to_alignment_mean_mm"]["max"] < 3.0
     assert summary["metrics"]["segmentation"]["accuracy"]["min"] > 0.97
-    assert summary["segment"]["done"] == [0, 1]
+    assert summary["segment"]["done"] == 2 and summary["track_garments"]["failed"] == []
+    assert (out / "align" / "report" / "index.html").is_file()
+    assert json.loads((out / "align" / "run.json").read_text())["stages"][-1] == "track_garments"
     for png in ("labels", "segmentation"):
         assert (out / "preview" / f"frame_000000_{png}.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)

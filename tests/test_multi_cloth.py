@@ -15,6 +15,7 @@ import torch
 from clothcap_torch.cli import main
 from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, edge_difference,
+                                           flip_barrier,
                                            garment_laplacian, ring_smoothness, ring_triples)
 from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
@@ -43,6 +44,23 @@ def test_ring_smoothness_of_a_regular_polygon_and_its_gradient():
     assert torch.autograd.gradcheck(lambda v: ring_smoothness(v, prev, centre, nxt), (x,))
     grad, = torch.autograd.grad(ring_smoothness(x, prev, centre, nxt), x)
     assert grad.abs().max() > 0
+
+
+def test_flip_barrier_is_zero_for_the_target_and_pushes_a_turned_face_back():
+    gen = torch.Generator().manual_seed(3)
+    target = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=f64)
+    faces = torch.tensor([[0, 1, 2], [1, 3, 2]])
+    assert float(flip_barrier(target, target, faces)) == 0.0
+    assert float(flip_barrier(target * 1.5, target, faces)) == 0.0     # larger: fine
+    turned = target.clone()
+    turned[3, 2] = 0.0
+    turned[3, :2] = torch.tensor([0.2, 0.2], dtype=f64)               # folded over edge 1-2
+    # face 1 now has normal (0, 0, -0.6): c = -0.6 against its target's +1
+    assert float(flip_barrier(turned, target, faces)) == pytest.approx((0.2 + 0.6) ** 2)
+    x = (turned + 0.01 * torch.randn(4, 3, dtype=f64, generator=gen)).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: flip_barrier(v, target, faces), (x,))
+    grad, = torch.autograd.grad(flip_barrier(x, target, faces), x)
+    assert grad[3].norm() > 0 and grad[0].norm() == 0   # only the turned face pushes
 
 
 def test_boundary_term_distance_gradient_and_closest_segment_parameter():

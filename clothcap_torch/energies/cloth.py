@@ -99,6 +99,28 @@ def ring_smoothness(vertices: torch.Tensor, prev: torch.Tensor, centre: torch.Te
     return (second ** 2).sum()
 
 
+def flip_barrier(free: torch.Tensor, target: torch.Tensor, faces: torch.Tensor,
+                 margin: float = 0.2, sliver: float = 0.05) -> torch.Tensor:
+    """E_flip (not in the paper; it keeps triangles from turning over where the data and
+    boundary terms pull harder than coupling and Laplacian hold):
+    ``sum_f relu(margin - c_f)^2`` with ``c_f = (n_f . m_f) / |m_f|^2``, ``n_f`` and ``m_f``
+    the (area-weighted) normals of face f of ``free`` (V, 3) and of its coupling target
+    ``target`` (V, 3), faces (F, 3). ``c_f`` is 1 for a face as the target has it, the area
+    ratio times the cosine of the turn otherwise, so the barrier starts where a face turned by
+    more than about 78 degrees or shrank below ``margin`` of its area; dimensionless. Faces
+    whose target area is below ``sliver`` times the median (normals undefined) are left out."""
+    def normals(v: torch.Tensor) -> torch.Tensor:
+        tri = v[faces]
+        return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+    n, m = normals(free), normals(target)
+    sq = (m * m).sum(-1)
+    with torch.no_grad():
+        counted = sq.sqrt() > sliver * sq.sqrt().median()
+    c = (n * m).sum(-1)[counted] / sq[counted]
+    return torch.relu(margin - c).pow(2).sum()
+
+
 def ring_triples(rings: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(prev, centre, nxt)`` index tensors of :func:`ring_smoothness` for closed rings given
     as ordered vertex ids."""

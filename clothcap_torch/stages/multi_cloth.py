@@ -54,7 +54,8 @@ from ..body import BodyModel
 from ..body.parts import PART_INDEX
 from ..config import Config, GarmentConfig, MultiClothConfig, SegmentConfig
 from ..energies.cloth import (boundary_term, closest_on_segments, edge_difference,
-                              garment_laplacian, robust_point_to_surface_sum, ring_smoothness)
+                              flip_barrier, garment_laplacian, robust_point_to_surface_sum,
+                              ring_smoothness)
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
@@ -511,7 +512,9 @@ class MultiClothAligner:
                 pts, a, b, tt = match
                 bound = bound + boundary_term(pts, vertices, a, b, tt)
         lap = garment_laplacian(vertices, target, pk.edges, pk.degree, pk.vertex_weights)
-        return {"data": c.w_data * frame.scale * data,
+        flip = {} if not c.w_flip else {"flip": c.w_flip * sum(
+            flip_barrier(vertices, target, faces) for faces in pk.faces)}
+        return {**flip, "data": c.w_data * frame.scale * data,
                 "boundary": (c.w_boundary_template if template else c.w_boundary) * MM2
                 * frame.boundary_scale * bound,
                 "coupling": c.w_coupling * MM2 * edge_difference(vertices, target, pk.edges,
