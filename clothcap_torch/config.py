@@ -205,7 +205,9 @@ class MultiClothConfig:
     w_laplacian: float = 200.0        # w_s when tracking (per mm^2)
     w_laplacian_template: float = 200.0   # w_s on the template frame (the paper: 2000)
     w_ring_smoothness: float = 20.0   # w_a (per mm^2)
-    w_flip: float = 0.0               # triangle flip barrier (not in the paper)
+    w_flip: float = 1e5               # triangle flip barrier (not in the paper)
+    single_mesh_start_tolerance: float = 1.08  # stage 2 starts from the single mesh's pose
+                                      # unless its data term is this many times the warm start's
     template_sigmas: tuple = (0.01, 0.005, 0.003, 0.003, 0.003)  # stage 1 rounds (m)
     template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
     template_iterations: int = 30
@@ -332,6 +334,11 @@ def _build(values: dict[str, Any]) -> Config:
             if isinstance(default, float) and isinstance(value, int) and not isinstance(
                     value, bool):
                 values[section.name][f.name] = value = float(value)
+            if isinstance(default, float) and isinstance(value, str):
+                try:   # YAML 1.1 reads 1e5 (no dot) as a string
+                    values[section.name][f.name] = value = float(value)
+                except ValueError:
+                    pass
             if isinstance(default, tuple) and isinstance(value, list):
                 values[section.name][f.name] = value = tuple(float(x) for x in value)
             wrong_type = (value is not None and default is not None

@@ -84,7 +84,10 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   w_laplacian_template: 200.0  # w_s on the template (A-pose) frame (the paper: 2000, which
                                # held the rings on the single mesh's bridge, measured)
   w_ring_smoothness: 20.0  # w_a
-  w_flip: 0.0          # barrier on triangles turning over against C(L_bar, theta) (not in the
+  single_mesh_start_tolerance: 1.08  # stage 2's pose rounds start from the frame's single-mesh
+                       # pose unless its data term is this many times that of the warm start
+                       # from the previous frame (the single mesh lost the body)
+  w_flip: 100000.0     # barrier on triangles turning over against C(L_bar, theta) (not in the
                        # paper; energies/cloth.flip_barrier)
   template_sigmas: [0.01, 0.005, 0.003, 0.003, 0.003]  # stage 1 rounds: data bandwidths (m)
   template_boundary_radii: [0.05, 0.03, 0.02, 0.015, 0.015]  # hem points farther from their

@@ -243,6 +243,30 @@ def test_outputs_follow_the_schema_resume_and_round_trip(tracked):
     assert (out / "garments" / "frames" / "frame_000003.npz").read_bytes() == before
 
 
+def test_tracking_starts_from_the_single_mesh_pose_unless_it_lost_the_body(tracked, tmp_path):
+    _, out, model = tracked
+    run = json.loads((out / "garments" / "run.json").read_text())
+    for frame in run["frames"][1:]:      # a slow sequence: the single mesh's pose is as good
+        assert frame["metrics"]["pose_start_single_mesh"] == 1.0
+        assert 0.8 < frame["metrics"]["pose_start_cost_ratio"] <= 1.08
+    # the single mesh "loses" the body in frame 2: its root turned by 0.6 rad
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    fit = copy / "alignment" / "frames" / "frame_000002.npz"
+    with np.load(fit) as data:
+        arrays = dict(data)
+    arrays["pose"] = arrays["pose"].copy()
+    arrays["pose"][1] += 0.6
+    np.savez(fit, **arrays)
+    assert main(["track-garments", str(copy)]) == 0
+    frames = json.loads((copy / "garments" / "run.json").read_text())["frames"]
+    assert frames[2]["metrics"]["pose_start_single_mesh"] == 0.0
+    assert frames[2]["metrics"]["pose_start_cost_ratio"] > 1.08
+    assert frames[3]["metrics"]["pose_start_single_mesh"] == 1.0
+    for part in ("tshirt", "longpants"):
+        assert frames[2]["metrics"][f"{part}__scan_to_mesh_mean_mm"] < 2.5
+
+
 def test_an_interrupted_run_resumes_to_the_same_result(tracked, tmp_path):
     _, out, model = tracked
     copy = tmp_path / "out"

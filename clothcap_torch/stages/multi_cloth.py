@@ -389,6 +389,8 @@ class ClothState:
     transl: torch.Tensor
     vertices: torch.Tensor
     history: list[RoundRecord] = field(default_factory=list)
+    start: str = "previous"    # where stage 2's pose rounds began: previous or single_mesh
+    start_cost_ratio: float = float("nan")   # single-mesh start's data term / warm start's
 
 
 class MultiClothAligner:
@@ -617,13 +619,32 @@ class MultiClothAligner:
         self.packed.weights = weights
 
     # ----- stage 2 -------------------------------------------------------------------------
+    def _data_cost(self, frame: FrameData, pose: torch.Tensor, transl: torch.Tensor,
+                   sigma: float) -> float:
+        """The data term of L = C(L_bar, theta) at ``pose``, ``transl`` (no_grad)."""
+        with torch.no_grad():
+            posed = self.pose(self.rest, pose, transl)[0]
+            correspondences = [find_correspondences(pts, posed, faces,
+                                                    self.config.correspondence_radius)
+                               if len(pts) else None
+                               for pts, faces in zip(frame.points, self.packed.faces)]
+            return float(self._energy(posed, None, frame, correspondences, [], sigma,
+                                      False)["data"])
+
     def track_frame(self, frame: FrameData, previous: ClothState,
-                    before: ClothState | None = None) -> ClothState:
+                    before: ClothState | None = None,
+                    proposal: tuple[torch.Tensor, torch.Tensor] | None = None) -> ClothState:
         """Stage 2 for one frame (Eq. 21), warm-started from ``previous``: its pose and
         translation, moved on by ``multi_cloth.track_velocity`` times their change since
         ``before`` (the frame before it, when given). A fast motion (a knee bend) otherwise
         outruns the pose rounds; the full change (1.0) also carries the pose's poorly
-        determined directions along (measured drift on a slow sequence)."""
+        determined directions along (measured drift on a slow sequence). ``proposal``, the
+        single-mesh fit's (pose, transl) of this frame, is the preferred start: the pose rounds
+        begin there unless its data term exceeds the warm start's by more than the factor
+        ``multi_cloth.single_mesh_start_tolerance`` (where the single mesh lost the body). The
+        parts' data hardly determine the pose directions along which the cloth drifts (a
+        limb's twist), and the single mesh's pose, fitted with its prior to the whole scan,
+        holds them better (measured)."""
         if not self.templated:
             raise MultiClothError("tracking needs the multi-cloth template of stage 1",
                                   fix="run fit_template on the A-pose frame first")
@@ -632,7 +653,17 @@ class MultiClothAligner:
         if before is not None and c.track_velocity > 0:
             pose = pose + c.track_velocity * (previous.pose - before.pose).detach()
             transl = transl + c.track_velocity * (previous.transl - before.transl).detach()
-        state = ClothState(pose, transl, previous.vertices.detach().clone())
+        start, ratio = "previous", float("nan")
+        if proposal is not None and c.track_pose_sigmas:
+            sigma = c.track_pose_sigmas[0]
+            other = proposal[0].detach().clone(), proposal[1].detach().clone()
+            ratio = self._data_cost(frame, *other, sigma) / max(
+                self._data_cost(frame, pose, transl, sigma), 1e-12)
+            if ratio <= c.single_mesh_start_tolerance:
+                pose, transl = other
+                start = "single_mesh"
+        state = ClothState(pose, transl, previous.vertices.detach().clone(), start=start,
+                           start_cost_ratio=ratio)
         rest = self.rest
 
         def cloth() -> torch.Tensor:
@@ -832,7 +863,8 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         else:
             frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
                                        previous=previous)
-            state = aligner.track_frame(frame, previous, before)
+            _, pose, transl = _first_fit(out, frame_id, model)
+            state = aligner.track_frame(frame, previous, before, proposal=(pose, transl))
         stats = aligner.summary(state, frame)
         worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
         if worst > 1e3 * config.multi_cloth.max_mean_residual:
@@ -848,6 +880,9 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         _write_frame(out, frame_id, aligner, state)
         metrics = {f"{name}__{key}": float(value) for name, entry in stats["parts"].items()
                    for key, value in entry.items()}
+        metrics["pose_start_single_mesh"] = float(state.start == "single_mesh")
+        if math.isfinite(state.start_cost_ratio):
+            metrics["pose_start_cost_ratio"] = state.start_cost_ratio
         before, previous = previous, state
         return {"metrics": metrics}, {"worst_mm": f"{worst:.2f}"}
 
