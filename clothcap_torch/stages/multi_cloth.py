@@ -619,15 +619,17 @@ class MultiClothAligner:
         self.packed.weights = weights
 
     # ----- stage 2 -------------------------------------------------------------------------
-    def _data_cost(self, frame: FrameData, pose: torch.Tensor, transl: torch.Tensor,
-                   sigma: float) -> float:
-        """The data term of L = C(L_bar, theta) at ``pose``, ``transl`` (no_grad)."""
+    def _body_data_cost(self, frame: FrameData, pose: torch.Tensor, transl: torch.Tensor,
+                        sigma: float) -> float:
+        """The data term of L = C(L_bar, theta) at ``pose``, ``transl`` over the parts that
+        follow the body (a template garment on the root joint left out), no_grad."""
         with torch.no_grad():
             posed = self.pose(self.rest, pose, transl)[0]
             correspondences = [find_correspondences(pts, posed, faces,
                                                     self.config.correspondence_radius)
-                               if len(pts) else None
-                               for pts, faces in zip(frame.points, self.packed.faces)]
+                               if len(pts) and part.attach == "body" else None
+                               for pts, faces, part in zip(frame.points, self.packed.faces,
+                                                           self.parts)]
             return float(self._energy(posed, None, frame, correspondences, [], sigma,
                                       False)["data"])
 
@@ -640,8 +642,10 @@ class MultiClothAligner:
         outruns the pose rounds; the full change (1.0) also carries the pose's poorly
         determined directions along (measured drift on a slow sequence). ``proposal``, the
         single-mesh fit's (pose, transl) of this frame, is the preferred start: the pose rounds
-        begin there unless its data term exceeds the warm start's by more than the factor
-        ``multi_cloth.single_mesh_start_tolerance`` (where the single mesh lost the body). The
+        begin there unless its data term over the parts that follow the body exceeds the warm
+        start's by more than the factor ``multi_cloth.single_mesh_start_tolerance`` (where the
+        single mesh lost the body; a skirt on the root joint is left out of the comparison:
+        the single mesh's bridge across the legs says little about where it hangs). The
         parts' data hardly determine the pose directions along which the cloth drifts (a
         limb's twist), and the single mesh's pose, fitted with its prior to the whole scan,
         holds them better (measured)."""
@@ -657,8 +661,8 @@ class MultiClothAligner:
         if proposal is not None and c.track_pose_sigmas:
             sigma = c.track_pose_sigmas[0]
             other = proposal[0].detach().clone(), proposal[1].detach().clone()
-            ratio = self._data_cost(frame, *other, sigma) / max(
-                self._data_cost(frame, pose, transl, sigma), 1e-12)
+            ratio = self._body_data_cost(frame, *other, sigma) / max(
+                self._body_data_cost(frame, pose, transl, sigma), 1e-12)
             if ratio <= c.single_mesh_start_tolerance:
                 pose, transl = other
                 start = "single_mesh"
