@@ -222,6 +222,7 @@ class MultiClothConfig:
     boundary_offset: float = 0.5      # neighbours' centroid offset over their mean distance
     boundary_reach: float = 0.03      # m; skin or inner cloth must be this close past the edge
     hem_confidence: float = 0.9       # ... and its colour posterior of its label at least this
+    hem_opening_cosine: float = 0.0   # a hem edge faces out of the garment through its ring
     min_colour_agreement: float = 0.5  # points whose colour posterior of their own label is
                                       # lower are relabelled (skin labelled as a loose sleeve)
     relabel_confidence: float = 0.9   # ... to the label their colour gives this posterior,

@@ -111,6 +111,9 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                            # edge where an outer garment starts is an occlusion, not a hem)
   hem_confidence: 0.9      # ... and be sure of its label by colour: a patch of the garment
                            # mislabelled as the garment beneath makes an edge that is no hem
+  hem_opening_cosine: 0.0  # a hem point's edge faces out of the garment through its nearest
+                           # ring (cosine above this): inside a loose sleeve the cameras see
+                           # the inner sheet, whose edge faces back in (measured: jersey)
   min_colour_agreement: 0.5  # points whose colour posterior (segmentation) of their own label
                              # is lower are relabelled: arm skin under a loose sleeve, labelled
                              # as the sleeve by its nearest vertex, would pull the sleeve in

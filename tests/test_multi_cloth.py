@@ -22,7 +22,7 @@ from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
 from clothcap_torch.stages.multi_cloth import (ARTIFACTS, cloth_labels, colour_sure,
-                                               face_labels,
+                                               face_labels, ring_openings,
                                                parts_from_arrays,
                                                scan_boundary_points, skirt_template,
                                                template_arrays, track_garments_sequence)
@@ -159,6 +159,21 @@ def test_scan_hem_points_lie_on_the_garment_edge_and_not_where_it_is_hidden():
     kept = scan_boundary_points(pts, labels, 1, cfg, sure=sure)
     assert not (pts[kept, 1] < 0.12).any()
     assert set(hem[pts[hem, 1] > 0.18]) <= set(kept)
+    # a hem faces out of its garment through the ring: the sheet's ring runs along x = 0 and
+    # the garment lies at x < 0, so it opens towards +x; the same edge facing back in (the
+    # inner sheet seen through a sleeve's opening) is no hem
+    ring = np.c_[np.zeros(20), np.linspace(0, 0.3, 20), np.zeros(20)]
+    facing = scan_boundary_points(pts, labels, 1, cfg, openings=[(ring, np.array([1., 0, 0]))])
+    along = hem[(pts[hem, 1] > 0.05) & (pts[hem, 1] < 0.25)]   # away from the sheet's corners
+    assert set(along) <= set(facing) <= set(hem)
+    back = scan_boundary_points(pts, labels, 1, cfg, openings=[(ring, np.array([-1., 0, 0]))])
+    assert not np.isin(along, back).any() and len(back) < 0.05 * len(hem)
+    # the opening of a ring: from the garment beside it out through its centre
+    theta = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    tube = np.concatenate([np.c_[0.05 * np.cos(theta), np.full(24, y), 0.05 * np.sin(theta)]
+                           for y in np.linspace(0, 0.2, 11)])      # a sleeve along +y
+    (_, out), = ring_openings(tube, {"hem": np.arange(24)})        # its ring at y = 0
+    assert np.allclose(out, [0, -1, 0], atol=1e-9)
 
 
 def test_cloth_labels_follow_a_confident_colour_and_drop_a_doubtful_one():

@@ -32,7 +32,9 @@ The scan's hem points of garment g (:func:`scan_boundary_points`) are points of 
 g's point cloud (their neighbours' centroid lies off to one side) with skin or an inner garment
 just past that edge: where an outer garment begins instead, g is hidden, not ended. The point past
 the edge must be sure of its label by colour: a patch of g's cloth that the segmentation gave to
-the garment beneath (similar colours) has an edge too, and it is no hem. Each hem point
+the garment beneath (similar colours) has an edge too, and it is no hem. And the edge must face
+out of the garment through its nearest ring: inside a loose sleeve the cameras see the inner
+sheet, whose edge (where the arm hides it) faces back into the sleeve. Each hem point
 is matched to the nearest segment of g's rings (no_grad; farther than the round's radius: left
 out) and its distance to that point of the ring stays differentiable.
 """
@@ -261,9 +263,27 @@ def colour_sure(labels: np.ndarray, probabilities: np.ndarray | None,
 
 
 # ----- hem points of the scan --------------------------------------------------------------
+def ring_openings(vertices: np.ndarray, rings: dict[str, np.ndarray]
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per ring of a garment mesh (vertices (V, 3), rings name -> ordered vertex ids): its
+    vertices (n, 3) and the unit direction out of the garment through it (from the centroid of
+    the garment's vertices around the ring's centre to that centre)."""
+    openings = []
+    for ids in rings.values():
+        ring = vertices[ids]
+        centre = ring.mean(0)
+        radius = np.linalg.norm(ring - centre, axis=1).mean()
+        around = vertices[np.linalg.norm(vertices - centre, axis=1) < 1.5 * radius]
+        out = centre - around.mean(0)
+        openings.append((ring, out / max(np.linalg.norm(out), 1e-12)))
+    return openings
+
+
 def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
                          config: MultiClothConfig, rings: np.ndarray | None = None,
-                         band: float = 0.08, sure: np.ndarray | None = None) -> np.ndarray:
+                         band: float = 0.08, sure: np.ndarray | None = None,
+                         openings: list[tuple[np.ndarray, np.ndarray]] | None = None
+                         ) -> np.ndarray:
     """Indices of the scan points on a hem of class ``label`` (see the module docstring).
 
     Args:
@@ -274,6 +294,11 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
         sure: (N,) bool, the points whose colour is sure of their label (see
             :func:`colour_sure`), or None (all): only those count as skin or inner cloth past
             an edge.
+        openings: the garment's rings near this frame with the direction out of the garment
+            through each (:func:`ring_openings`), or None: an edge must face out of the
+            garment through its nearest ring (cosine above ``hem_opening_cosine``). Inside a
+            loose sleeve the cameras see the inner sheet, whose edge, where the arm hides it,
+            faces back into the sleeve.
     """
     own = np.flatnonzero(labels == label)
     lower = np.flatnonzero((labels >= 0) & (labels < label) & (True if sure is None else sure))
@@ -303,6 +328,15 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     if not edge.any():
         return np.zeros(0, dtype=np.int64)
     candidates, outward = own[edge], -offset[edge] / size[edge, None]
+    if openings:
+        near = np.stack([KDTree(np.ascontiguousarray(ring, dtype=np.float32)).query(
+            np.ascontiguousarray(points[candidates], dtype=np.float32))[0]
+            for ring, _ in openings])
+        direction = np.stack([out for _, out in openings])[near.argmin(0)]
+        facing = (outward * direction).sum(1) > config.hem_opening_cosine
+        candidates, outward = candidates[facing], outward[facing]
+        if not len(candidates):
+            return np.zeros(0, dtype=np.int64)
     q = np.ascontiguousarray(points[lower], dtype=np.float32)
     d_low, i_low = KDTree(q).query(np.ascontiguousarray(points[candidates], dtype=np.float32),
                                    k=4, distance_upper_bound=config.boundary_reach)
@@ -431,10 +465,13 @@ class MultiClothAligner:
     # ----- data of a frame -----------------------------------------------------------------
     def frame_data(self, points: np.ndarray, labels: np.ndarray,
                    probabilities: np.ndarray | None = None, seed: int = 0,
-                   previous: "ClothState | None" = None) -> FrameData:
+                   previous: "ClothState | None" = None,
+                   surface: torch.Tensor | None = None) -> FrameData:
         """Split a segmented scan (N, 3), labels (N,) by part (relabelled by their colour
         posteriors ``probabilities`` (N, C), see :func:`cloth_labels`); hem points per garment
-        (near the rings of ``previous``, the last frame's fit, when given)."""
+        (near the rings of ``previous``, the last frame's fit, when given). The rings' opening
+        directions for the hem test come from ``surface`` (1, P, 3), default ``previous``'s
+        vertices."""
         labels = cloth_labels(labels, probabilities, self.config)
         sure = colour_sure(labels, probabilities, self.config)
         ref = self.model.v_template
@@ -450,6 +487,9 @@ class MultiClothAligner:
         per_part, every, hems = [], [], []
         placed = None if previous is None else self.packed.split(
             previous.vertices[0].detach().cpu())
+        if surface is None and previous is not None:
+            surface = previous.vertices
+        shapes = None if surface is None else self.packed.split(surface[0].detach().cpu())
         for index, part in enumerate(self.parts):
             mine = subset[labels[subset] == part.label]
             per_part.append(t(points[mine]))
@@ -459,8 +499,10 @@ class MultiClothAligner:
                 continue
             rings = None if placed is None else placed[index][
                 np.concatenate(list(part.rings.values()))].numpy()
+            openings = None if shapes is None else ring_openings(
+                shapes[index].numpy().astype(np.float64), part.rings)
             hems.append(t(points[scan_boundary_points(points, labels, part.label, self.config,
-                                                      rings, sure=sure)]))
+                                                      rings, sure=sure, openings=openings)]))
         return FrameData(per_part, scale, density, hems, every)
 
     # ----- energies ------------------------------------------------------------------------
@@ -862,8 +904,10 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
             aligner = _template_aligner(out, frame_id, vertex_labels, model, garments, config,
                                         points, cloth_labels(labels, probabilities,
                                                              config.multi_cloth))
-            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id)
-            state = aligner.fit_template(frame, *_first_fit(out, frame_id, model))
+            fit = _first_fit(out, frame_id, model)
+            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
+                                       surface=aligner.initial_vertices(*fit))
+            state = aligner.fit_template(frame, *fit)
         else:
             frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
                                        previous=previous)
