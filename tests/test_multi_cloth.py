@@ -216,8 +216,6 @@ def tracked(segmented, tmp_path_factory):
     return seq, copy, model
 
 
-@pytest.mark.xfail(reason="issue 6 open: on this sparse (30k-point) sequence the left ankle ring "
-                          "is 8.2 mm off in frame 0, over the 8 mm bound", strict=False)
 def test_multi_cloth_against_ground_truth(tracked):
     seq, out, model = tracked
     metrics = evaluate_garments(out, seq, model)
