@@ -50,6 +50,14 @@ def _frame_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fail-fast", action="store_true", help="stop at the first failure")
 
 
+def _manifest_args(parser: argparse.ArgumentParser) -> None:
+    """The arguments of the commands that read a manifest of sequences."""
+    parser.add_argument("manifest", type=Path,
+                        help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
+    parser.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
+    parser.add_argument("--garments", default=None, help="for lines that name none")
+
+
 def _config(args: argparse.Namespace, extra: list[str] | None = None):
     from .config import load_config
 
@@ -431,17 +439,11 @@ def build_parser() -> argparse.ArgumentParser:
     runp.set_defaults(func=_cmd_run)
 
     planp = sub.add_parser("plan", help="a job table (ROOT/plan.json) of many sequences")
-    planp.add_argument("manifest", type=Path,
-                       help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
-    planp.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
-    planp.add_argument("--garments", default=None, help="for lines that name none")
+    _manifest_args(planp)
     planp.set_defaults(func=_cmd_plan)
 
     slurm = sub.add_parser("slurm", help="plan + sbatch array script, optionally submitted")
-    slurm.add_argument("manifest", type=Path,
-                       help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
-    slurm.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
-    slurm.add_argument("--garments", default=None, help="for lines that name none")
+    _manifest_args(slurm)
     slurm.add_argument("--partition", default=None)
     slurm.add_argument("--time", default="04:00:00", help="time limit per task (HH:MM:SS)")
     slurm.add_argument("--cpus", type=int, default=2, help="CPUs per task (torch threads)")

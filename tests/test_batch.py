@@ -67,6 +67,12 @@ def _outputs(out: Path) -> dict[str, object]:
     return files
 
 
+def _run(seq: Path, garments: str, out: Path, *extra: str) -> int:
+    """``clothcap run`` in this process, one thread."""
+    return main(["run", str(seq), "--garments", garments, "--out", str(out), "--threads", "1",
+                 *extra])
+
+
 def _same(a: dict[str, object], b: dict[str, object]) -> list[str]:
     differ = sorted(set(a) ^ set(b))
     for key in set(a) & set(b):
@@ -83,8 +89,7 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, t
                                                                      capsys):
     seq, garments = sequences["b"]
     out = tmp_path / "out"
-    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
-                 "--threads", "1"]) == 0
+    assert _run(seq, garments, out) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["failed"] == [] and [s["stage"] for s in printed["stages"]] == \
         ["align", "segment", "track_garments"]
@@ -104,8 +109,7 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, t
     assert "track_garments.part_mesh" in doc["artifacts"]
     assert (out / "garments" / "frames" / "frame_000001_tshirt.ply").is_file()
     before = _outputs(out)
-    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
-                 "--threads", "1"]) == 0
+    assert _run(seq, garments, out) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(s["done"] == 0 and s["skipped"] == 2 for s in again["stages"])
     assert _same(before, _outputs(out)) == []
@@ -149,8 +153,7 @@ def test_a_corrupt_frame_is_recorded_as_failed_and_the_run_goes_on(sequences, tm
     broken = copy / frames[1]["scan"]["path"]
     broken.write_bytes(broken.read_bytes()[:200])
     out = tmp_path / "out"
-    assert main(["run", str(copy), "--garments", garments, "--out", str(out),
-                 "--threads", "1"]) == 3
+    assert _run(copy, garments, out) == 3
     doc = json.loads((out / "run.json").read_text())
     status = {f["frame_id"]: f for f in doc["frames"]}
     assert status[1]["status"] == "failed" and status[1]["stage"] == "align"
@@ -204,8 +207,7 @@ def test_bad_input_gets_one_clear_line(sequences, tmp_path, capsys):
         assert message in err and "Fix:" in err and err.count("\n") == 1, err
     assert not out.exists() or not any(out.rglob("*.npz"))
 
-    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
-                 "--threads", "1"]) == 0
+    assert _run(seq, garments, out) == 0
     capsys.readouterr()
     assert main(["run", str(seq), "--garments", garments, "--out", str(out),
                  "--set", "multi_cloth.w_data=500"]) == 2
@@ -321,8 +323,7 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(sequences, tmp
 
     seq, garments = sequences["b"]
     out = tmp_path / "out"
-    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
-                 "--threads", "1"]) == 0
+    assert _run(seq, garments, out) == 0
     capsys.readouterr()
     assert main(["report", str(out)]) == 0
     made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
