@@ -139,19 +139,18 @@ def track_garments(out: str | Path, config: Config | None = None,
         out, model, config, force, workers, fail_fast))
 
 
-def _frame_status(out: Path, stages: list[str]) -> list[dict[str, Any]]:
-    """Per frame: done when every stage in ``stages`` finished it, else failed (the first
-    stage that failed it and why) or pending; the seconds summed and the metrics prefixed."""
-    docs = {s: json.loads(stage_manifest(out, s).read_text()) for s in stages
-            if stage_manifest(out, s).is_file()}
+def _frame_status(docs: dict[str, dict[str, Any]], stages: list[str]) -> list[dict[str, Any]]:
+    """Per frame of the stages' manifests ``docs``: done when every stage in ``stages``
+    finished it, else failed (the first stage that failed it and why) or pending; the seconds
+    summed and the metrics prefixed."""
+    by_id = {stage: {f["frame_id"]: f for f in docs[stage]["frames"]} for stage in stages}
     frames = []
     for entry in docs["align"]["frames"]:
         frame_id = entry["frame_id"]
         record: dict[str, Any] = {"frame_id": frame_id, "status": "done", "seconds": 0.0,
                                   "metrics": {}}
         for stage in stages:
-            own = next((f for f in docs[stage]["frames"] if f["frame_id"] == frame_id),
-                       None) if stage in docs else None
+            own = by_id[stage].get(frame_id)
             if own is None or own["status"] == "pending":
                 record["status"] = "pending"
                 break
@@ -178,7 +177,7 @@ def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
     artifacts: dict[str, Any] = {}
     for stage in names:
         artifacts.update({f"{stage}.{k}": v for k, v in docs[stage]["artifacts"].items()})
-    frames = _frame_status(out, names)
+    frames = _frame_status(docs, names)
     doc = {"schema_version": "1.0", "software": base["software"],
            "input": {**base["input"], "scan_dir": str(scan_dir.resolve()),
                      "garments": garments},
@@ -217,15 +216,17 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         lambda: segment(out, garments, config, model, force, workers, fail_fast),
         lambda: track_garments(out, config, model, force, workers, fail_fast)]
     results: list[StageResult] = []
+    written: RunResult | None = None
     for step in steps:
         try:
             results.append(step())
-        finally:
+        finally:   # also when a stage raises (--fail-fast): the stages that finished count
             if results:
-                _write_manifest(out, scan_dir, str(garments), model, config, results, began)
+                written = _write_manifest(out, scan_dir, str(garments), model, config,
+                                          results, began)
         if progress is not None:
             progress(results[-1])
-    return _write_manifest(out, scan_dir, str(garments), model, config, results, began)
+    return written   # set: align either returned or raised
 
 
 __all__ = ["RunResult", "STAGES", "StageResult", "align", "run", "segment", "track_garments"]
