@@ -135,12 +135,15 @@ def test_a_run_killed_mid_frame_resumes_to_the_outputs_of_an_uninterrupted_run(s
     proc.wait()
     doc = json.loads((killed / "garments" / "run.json").read_text())
     assert [f["status"] for f in doc["frames"]].count("done") < 3     # it did stop mid-stage
-    assert not list(killed.rglob("*.tmp"))                           # no half-written file
+    for name in ("run.json",):     # what is there under its final name is complete
+        for path in killed.rglob(name):
+            json.loads(path.read_text())
 
     resumed = _cli("run", *args, "--out", str(killed))
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     record = json.loads(resumed.stdout.strip().splitlines()[-1])
     assert record["stages"][0]["skipped"] == 3                        # align was not redone
+    assert not list(killed.rglob("*.tmp"))       # the killed run's temporaries are gone
     assert _same(_outputs(whole), _outputs(killed)) == []
 
 

@@ -53,7 +53,8 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
     when the holder exits, even by SIGKILL, so a killed run never leaves a stale lock, and the
     holder's frame-loading worker processes do not inherit it (an ``flock`` would outlive a
     killed run in its orphaned workers). Nested use in one process (the pipeline holding it
-    while each stage takes it again) is allowed.
+    while each stage takes it again) is allowed. Taking the lock removes the temporary files
+    (``.*.tmp``, see :func:`atomic_path`) that a writer killed mid-write left in the folder.
     """
     out = Path(out)
     try:
@@ -80,6 +81,8 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
                                     fix="wait for that run to end, or give this one another "
                                     "--out (array tasks each need their own output folder)"
                                     ) from None
+        for stale in out.rglob(".*.tmp"):    # temporaries of a writer killed mid-write
+            stale.unlink(missing_ok=True)       # (the lock says no writer is at work now)
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
                                   "since": time.strftime("%Y-%m-%dT%H:%M:%S"),
