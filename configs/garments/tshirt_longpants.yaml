@@ -25,8 +25,8 @@ garments:
   - name: tshirt
     type: tshirt
     prior:
-      likely: [torso, upper_arm_l, upper_arm_r]
-      agnostic: [neck, hips, forearm_l, forearm_r, thigh_l, thigh_r]
+      likely: [torso, hips, upper_arm_l, upper_arm_r]
+      agnostic: [neck, forearm_l, forearm_r, thigh_l, thigh_r]
     rings:
       neck: [neck, head, torso]
       waist: [hips, thigh_l, thigh_r]
