@@ -10,6 +10,11 @@ Commands:
   clothcap align SCAN_DIR --out OUT        single-mesh alignment and tracking (paper 5.1)
   clothcap segment OUT --garments CONFIG   garment segmentation of an aligned sequence (5.2)
   clothcap track-garments OUT              multi-cloth alignment of a segmented sequence (5.3)
+  clothcap undress OUT [--mcs-scan SCAN]   minimally clothed and undressed shapes,
+                                           D_dyna and D_cloth (paper 5.4, Eq. 22-23)
+  clothcap retarget OUT --target T         dress other bodies (Eq. 24-25) [--poses FILE]
+  clothcap dress-population OUT --n 50     dress sampled body shapes, with a contact sheet
+  clothcap reshape OUT --beta K=+2         the subject made fatter or thinner
   clothcap evaluate OUT --truth GT_DIR     every finished stage vs synthetic truth
   clothcap run SCAN_DIR --garments C --out OUT   every landed stage, resumable (OUT/run.json)
   clothcap run --plan ROOT/plan.json [--array-index I]   one entry of a batch plan
@@ -228,6 +233,80 @@ def _cmd_track_garments(args: argparse.Namespace) -> int:
     return 0 if not result["failed"] else 3
 
 
+def _cmd_undress(args: argparse.Namespace) -> int:
+    from .stages.retarget import undress_sequence
+
+    config = _config(args)
+    model = _body_model(config)
+    result = undress_sequence(args.out, model, config, mcs_scan=args.mcs_scan,
+                              from_sequence=args.mcs_from_sequence, force=args.force,
+                              workers=args.workers, fail_fast=args.fail_fast)
+    print(json.dumps(result))
+    return 0 if not result["failed"] else 3
+
+
+def _frames_arg(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise ClothCapError(f"--frames {text!r}", expected="comma-separated frame ids",
+                            fix="e.g. --frames 0,5,10") from exc
+
+
+def _cmd_retarget(args: argparse.Namespace) -> int:
+    from .stages.retarget import retarget
+
+    config = _config(args)
+    model = _body_model(config)
+    result = retarget(args.out, model, config, target=args.target, poses=args.poses,
+                      name=args.name, seed=args.seed, force=args.force,
+                      frames=_frames_arg(args.frames))
+    print(json.dumps(result))
+    return 0
+
+
+def _cmd_dress_population(args: argparse.Namespace) -> int:
+    from .stages.retarget import Dresser, contact_sheet, retarget
+    from .viz.preview import save_png
+
+    config = _config(args)
+    model = _body_model(config)
+    frames = _frames_arg(args.frames)
+    if frames is None:
+        frames = Dresser(args.out, model, config).frame_ids[:1]
+    name = args.name or f"population_{args.n}"
+    result = retarget(args.out, model, config, target=f"random:{args.n}", poses="captured",
+                      name=name, seed=args.seed, force=args.force, frames=frames)
+    root = Path(result["out"])
+    doc = json.loads((root / "retarget.json").read_text())
+    sheet = contact_sheet(root, result["targets"], frames[0], doc["garments"])
+    save_png(root / "contact_sheet.png", sheet)
+    result["contact_sheet"] = str(root / "contact_sheet.png")
+    print(json.dumps(result))
+    return 0
+
+
+def _cmd_reshape(args: argparse.Namespace) -> int:
+    from .stages.retarget import retarget
+
+    changes = {}
+    for item in args.beta:
+        key, _, value = item.partition("=")
+        try:
+            changes[int(key)] = float(value)
+        except ValueError as exc:
+            raise ClothCapError(f"--beta {item!r}", expected="INDEX=CHANGE",
+                                fix="e.g. --beta 0=+2") from exc
+    config = _config(args)
+    model = _body_model(config)
+    result = retarget(args.out, model, config, poses=args.poses, name=args.name,
+                      force=args.force, frames=_frames_arg(args.frames), reshape=changes)
+    print(json.dumps(result))
+    return 0
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .body import load_body_model
     from .eval.alignment import evaluate_alignment
@@ -245,6 +324,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from .eval.garments import evaluate_garments
 
         metrics["garments"] = evaluate_garments(args.out, args.truth, model)
+    if stage_manifest(args.out, "undress").is_file():
+        from .eval.retarget import evaluate_undress
+
+        metrics["undress"] = evaluate_undress(args.out, args.truth, model)
     write_json(Path(args.out) / "metrics.json", metrics)
     print(json.dumps({stage: m["summary"] for stage, m in metrics.items()}, indent=2))
     return 0
@@ -424,6 +507,51 @@ def build_parser() -> argparse.ArgumentParser:
     _frame_flags(track)
     _common(track)
     track.set_defaults(func=_cmd_track_garments)
+
+    und = sub.add_parser("undress", help="minimally clothed and undressed shapes, "
+                         "displacements (paper 5.4, Eq. 22-23)")
+    und.add_argument("out", type=Path, help="the output folder of clothcap track-garments")
+    und.add_argument("--mcs-scan", type=Path, default=None,
+                     help="a minimally clothed scan of the subject (default: the sequence "
+                          "manifest's minimal_scan, else estimated from the sequence)")
+    und.add_argument("--mcs-from-sequence", action="store_true",
+                     help="estimate the minimally clothed shape from the sequence even if a "
+                          "minimally clothed scan is named")
+    _frame_flags(und)
+    _common(und)
+    und.set_defaults(func=_cmd_undress)
+
+    def retarget_flags(parser: argparse.ArgumentParser, poses: bool = True) -> None:
+        parser.add_argument("out", type=Path, help="the output folder of clothcap undress")
+        if poses:
+            parser.add_argument("--poses", default="captured",
+                                help="captured, or an npz of poses (global_orient, body_pose, "
+                                     "optional transl: the smplx layout)")
+        parser.add_argument("--frames", default=None, help="captured frame ids, e.g. 0,5,10")
+        parser.add_argument("--name", default=None, help="folder under OUT/retarget/")
+        parser.add_argument("--force", action="store_true", help="rewrite finished frames")
+        _common(parser)
+
+    ret = sub.add_parser("retarget", help="dress other bodies in the captured garments "
+                         "(paper Eq. 24-25)")
+    ret.add_argument("--target", default="self",
+                     help="self, random:N, a betas .npz or a body mesh in the model topology")
+    ret.add_argument("--seed", type=int, default=0, help="for random:N")
+    retarget_flags(ret)
+    ret.set_defaults(func=_cmd_retarget)
+
+    pop = sub.add_parser("dress-population", help="dress N sampled body shapes (paper "
+                         "Fig. 15), with a contact sheet PNG")
+    pop.add_argument("--n", type=int, default=50, help="body shapes")
+    pop.add_argument("--seed", type=int, default=0)
+    retarget_flags(pop, poses=False)
+    pop.set_defaults(func=_cmd_dress_population)
+
+    resh = sub.add_parser("reshape", help="the subject made fatter or thinner (paper Fig. 13)")
+    resh.add_argument("--beta", action="append", required=True, metavar="K=CHANGE",
+                      help="add CHANGE to beta K of the minimally clothed shape (repeatable)")
+    retarget_flags(resh)
+    resh.set_defaults(func=_cmd_reshape)
 
     runp = sub.add_parser("run", help="every landed stage over a scan sequence, resumable")
     runp.add_argument("scan_dir", type=Path, nargs="?", help="the scan folder")

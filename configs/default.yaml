@@ -124,6 +124,28 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                            # (0: those of the body vertex each part vertex was cut from)
   min_island_faces: 30     # label islands of the template smaller than this are merged away
   max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
+retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); energies are means of
+                       # squared lengths in mm^2 (Geman-McClure costs for scan points)
+  mcs_frames: 6        # frames the minimally clothed shape (MCS) is estimated from, no scan given
+  mcs_rounds: 4        # correspondence updates of that estimate
+  mcs_iterations: 30   # LBFGS iterations per round
+  undress_rounds: 3    # per frame: correspondence updates of the undressed shape N_bar_k
+  undress_iterations: 25
+  skin_sigma: 0.005    # m; Geman-McClure bandwidth of the skin data term
+  skin_points: 20000   # skin scan points per frame the optimiser uses
+  w_skin: 100.0        # skin scan points on the body (tight to visible skin)
+  w_outside: 10.0      # body outside the cloth (it must stay inside)
+  w_tight: 0.05        # body inside the cloth, robust: pulls it out to where the cloth is tight
+  tight_sigma: 0.01    # m; bandwidth of that pull (looser cloth hardly pulls)
+  w_mcs: 0.02          # per frame: N_bar_k close to the MCS
+  w_detail: 0.002      # MCS from the sequence: the detail D off the model's shape space
+  w_laplacian: 20.0    # smoothness of D (and of D_dyna) in the rest pose
+  w_shape_prior: 0.001 # betas of the MCS estimate
+  cloth_radius: 0.06   # m; covered body vertices farther than this from the cloth are left free
+  margin: 0.002        # m; clearance the interpenetration resolution keeps (body, garments)
+  resolve_rounds: 3    # passes of the interpenetration resolution
+  uv_resolution: 1024  # texels per side of a displacement map (grown until no two vertices share
+                       # a texel)
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10
   points: 150000

@@ -50,6 +50,20 @@ def segmented(aligned, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def tracked(segmented, tmp_path_factory):
+    """``segmented``'s multi-cloth alignment, in a copy: ``(sequence, output folder, model)``."""
+    import shutil
+
+    from clothcap_torch.cli import main
+
+    seq, out, model = segmented
+    copy = tmp_path_factory.mktemp("mc") / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    assert main(["track-garments", str(copy)]) == 0
+    return seq, copy, model
+
+
+@pytest.fixture(scope="session")
 def open_model64():
     return load_body_model("open", dtype=torch.float64)
 

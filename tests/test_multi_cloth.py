@@ -207,15 +207,6 @@ def test_posing_parts_matches_the_body_model_and_unposes_back(open_model):
 
 
 # ----- the stage, end to end ------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def tracked(segmented, tmp_path_factory):
-    seq, out, model = segmented
-    copy = tmp_path_factory.mktemp("mc") / "out"
-    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
-    assert main(["track-garments", str(copy)]) == 0
-    return seq, copy, model
-
-
 @pytest.mark.xfail(reason="issue 6 open: on this sparse (30k-point) sequence the left ankle ring "
                           "is at the 8 mm bound in frame 0 (passed here, 8.8 mm in CI)",
                    strict=False)

@@ -128,3 +128,9 @@ def a_pose_prior(joint_names: tuple[str, ...], rest_joints: np.ndarray,
     std = np.array([A_POSE_JOINT_STD.get(name, _FINGER_STD) for name in joint_names])
     cov = np.diag(np.repeat(std ** 2, 3))
     return GaussianPrior(mean.reshape(-1), cov)
+
+
+def sample_adult_betas(num_betas: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, num_betas) random adult body shapes: 0.8 times the shape prior's standard normal
+    (the synthetic subjects and the dressed populations of retargeting share it)."""
+    return 0.8 * rng.normal(size=(count, num_betas))

@@ -76,12 +76,23 @@ class Sequence:
     label_names: tuple[str, ...] | None = None
     garments: str | None = None
     ground_truth: Path | None = None
+    minimal_scan: FrameEntry | None = None
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def read_frame(self, index: int, check: bool = True) -> Scan:
         """The scan of frame ``index`` (position in the manifest) in metres, +Y up, with its
         labels when the manifest names them."""
-        entry = self.frames[index]
+        return self.read_entry(self.frames[index], check)
+
+    def read_minimal_scan(self, check: bool = True) -> Scan:
+        """The minimally clothed scan the manifest names (metres, +Y up)."""
+        if self.minimal_scan is None:
+            raise SequenceError(f"{self.manifest} names no minimal_scan",
+                                fix="pass the minimally clothed scan with --mcs-scan, or "
+                                    "estimate the shape from the sequence")
+        return self.read_entry(self.minimal_scan, check)
+
+    def read_entry(self, entry: FrameEntry, check: bool = True) -> Scan:
         scan = read_scan(entry.scan, entry.format, units=self.units, up_axis=self.up_axis,
                          texture=entry.texture, texture_origin=entry.texture_origin,
                          to_canonical_matrix=self.to_canonical, check=check)
@@ -126,17 +137,19 @@ def load_sequence(path: str | os.PathLike) -> Sequence:
     root = Path(raw.get("root", "."))
     root = root if root.is_absolute() else manifest.parent / root
     fps = float(raw["fps"])
-    frames = []
-    for index, item in enumerate(raw["frames"]):
-        scan = item["scan"]
-        frames.append(FrameEntry(
-            index=index, frame_id=int(item["frame_id"]),
-            time=float(item.get("time", item["frame_id"] / fps)), scan=root / scan["path"],
+    def entry(index: int, frame_id: int, time: float, scan: dict[str, Any],
+              item: dict[str, Any]) -> FrameEntry:
+        return FrameEntry(
+            index=index, frame_id=frame_id, time=time, scan=root / scan["path"],
             format=scan["format"],
             texture=root / scan["texture"] if "texture" in scan else None,
             texture_origin=scan.get("texture_origin", "top-left"),
             labels=root / item["labels"] if "labels" in item else None,
-            body=root / item["body"] if "body" in item else None))
+            body=root / item["body"] if "body" in item else None)
+
+    frames = [entry(index, int(item["frame_id"]), float(item.get("time", item["frame_id"] / fps)),
+                    item["scan"], item) for index, item in enumerate(raw["frames"])]
+    minimal = entry(-1, -1, 0.0, raw["minimal_scan"], {}) if "minimal_scan" in raw else None
     ids = [f.frame_id for f in frames]
     if len(set(ids)) != len(ids) or ids != sorted(ids):
         raise SequenceError(f"{manifest}: frame ids must be unique and increasing",
@@ -148,7 +161,8 @@ def load_sequence(path: str | os.PathLike) -> Sequence:
         to_canonical=np.asarray(raw["to_canonical"]) if "to_canonical" in raw else None,
         label_names=tuple(label_set["names"]) if label_set else None,
         garments=raw.get("garments"),
-        ground_truth=root / raw["ground_truth"] if "ground_truth" in raw else None, raw=raw)
+        ground_truth=root / raw["ground_truth"] if "ground_truth" in raw else None,
+        minimal_scan=minimal, raw=raw)
 
 
 # ----- import -----------------------------------------------------------------------------

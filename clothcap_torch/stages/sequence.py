@@ -69,7 +69,7 @@ ARTIFACTS: dict[str, dict[str, Any]] = {
 #: Where each stage keeps its manifest, relative to the output folder (``clothcap run`` writes
 #: the whole pipeline's into ``OUT/run.json``).
 STAGE_MANIFESTS = {"align": "alignment/run.json", "segment": "segmentation/run.json",
-                   "track_garments": "garments/run.json"}
+                   "track_garments": "garments/run.json", "undress": "undress/run.json"}
 
 
 def stage_manifest(out: str | Path, stage: str) -> Path:
@@ -80,7 +80,7 @@ def stage_manifest(out: str | Path, stage: str) -> Path:
 #: The configuration sections whose values each stage's outputs depend on: resuming a stage
 #: with other values would mix two configurations in one output, so it is refused.
 STAGE_CONFIG = {"align": ("body", "align"), "segment": ("segment",),
-                "track_garments": ("multi_cloth",)}
+                "track_garments": ("multi_cloth",), "undress": ("align", "retarget")}
 
 
 def config_changes(old: dict[str, Any], new: dict[str, Any], sections: tuple[str, ...]

@@ -13,6 +13,9 @@ Written, in exactly the pipeline's input format::
     OUT/ground_truth/subject.npz            betas, detail field, rest body, garment templates
     OUT/ground_truth/frames/frame_000000.npz  per-point labels and clean points, pose, posed
                                             body and garments (fixed topology over time)
+    OUT/minimal/scan.ply                    a minimally clothed scan of the subject (the body
+                                            alone, in the first frame's A-pose, same scanner)
+    OUT/ground_truth/minimal.npz            its ground truth (as a frame's, without garments)
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import torch
 
 from .. import __version__
 from ..body import BodyModel, load_body_model, lbs
+from ..body.priors import sample_adult_betas
 from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
 from ..geometry.closest import closest_on_mesh, face_normals
@@ -99,7 +103,7 @@ def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
 def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
                  rng: np.random.Generator) -> Subject:
     data = model.data
-    betas = 0.8 * rng.normal(size=model.num_betas)
+    betas = sample_adult_betas(model.num_betas, 1, rng)[0]
     with torch.no_grad():
         shaped, joints = model.shape(torch.as_tensor(betas, dtype=model.v_template.dtype)[None])
     shaped, joints = shaped[0].double().numpy(), joints[0].double().numpy()
@@ -223,9 +227,11 @@ class Generator:
         return body + transl, [g + transl for g in garments], transl
 
     def surfaces(self, body: np.ndarray, garments: list[np.ndarray]) -> list[Surface]:
+        """The scanned surfaces: the body (where garments cover it, at a depth), then each
+        garment's inner and outer sheet. No garments: the body alone, nothing covered."""
         subject = self.subject
         rest = subject.rest
-        regions = [g.region() for g in subject.garments]
+        regions = [g.region() for g in subject.garments] if garments else []
         sub_body = rest.subdivision @ body
         covered = np.max([np.maximum(0.0, -r) for r in regions], axis=0) if regions else \
             np.zeros(len(sub_body))
@@ -254,10 +260,14 @@ class Generator:
         return out
 
     # ----- scanning -----------------------------------------------------------------------
-    def scan_frame(self, k: int) -> tuple[Scan, dict[str, np.ndarray]]:
-        """The scan of frame k (metres, +Y up) and its ground truth."""
-        settings, rng = self.settings, np.random.default_rng([self.settings.seed, k])
+    def scan_frame(self, k: int, dressed: bool = True) -> tuple[Scan, dict[str, np.ndarray]]:
+        """The scan of frame k (metres, +Y up) and its ground truth; ``dressed`` False scans the
+        subject minimally clothed (the body alone) in frame k's pose."""
+        settings = self.settings
+        rng = np.random.default_rng([settings.seed, k] if dressed else [settings.seed, k, 1])
         body, garments, transl = self.pose_frame(k)
+        if not dressed:
+            garments = []
         surfaces = self.surfaces(body, garments)
         num_layers = 1 + 2 * len(garments)
         area = sum(float(np.linalg.norm(np.cross(s.vertices[s.faces[:, 1]] - s.vertices[
@@ -400,6 +410,12 @@ def synthesize(out: str | Path, settings: SynthConfig | None = None, force: bool
         written.append(k)
         if progress is not None:
             progress(k)
+    minimal_path = out / "minimal" / "scan.ply"
+    if force or not minimal_path.exists() or not (gt_dir / "minimal.npz").exists():
+        scan, gt = gen.scan_frame(0, dressed=False)
+        write_npz(gt_dir / "minimal.npz", **gt)
+        scan.points = (scan.points / scale).astype(np.float32)
+        write_scan_ply(minimal_path, scan)
     manifest = {
         "schema_version": "1.0", "name": out.name, "fps": settings.fps, "units": settings.units,
         "up_axis": "+y",
@@ -407,6 +423,7 @@ def synthesize(out: str | Path, settings: SynthConfig | None = None, force: bool
         "garments": config.name, "label_set": {"names": list(config.label_names),
                                                "ignore_index": -1},
         "ground_truth": "ground_truth", "frames": frames,
+        "minimal_scan": {"path": "minimal/scan.ply", "format": "ply"},
     }
     write_json(out / "sequence.json", manifest)
     return {"out": str(out), "frames": settings.frames, "written": written,

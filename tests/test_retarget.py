@@ -1,0 +1,229 @@
+"""Undressing and retargeting (paper 5.4, Eq. 22-25): the energies against analytic values and
+gradcheck, interpenetration resolution on spheres, the inputs' errors, and the stage end to end
+on the tiny tracked sequence against the generator's true body."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from clothcap_torch.cli import main
+from clothcap_torch.energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
+                                           signed_cloth_distance, tight_to_cloth)
+from clothcap_torch.eval.retarget import evaluate_undress
+from clothcap_torch.geometry.closest import penetration_depth
+from clothcap_torch.stages.retarget import (RetargetError, dressing_metrics, load_targets,
+                                            read_pose_file, resolve_interpenetration)
+
+
+# ----- energies ---------------------------------------------------------------------------------
+def test_outside_and_tight_terms_are_one_sided_with_analytic_values_and_gradients():
+    normals = torch.tensor([[0.0, 0.0, 1.0]] * 3, dtype=torch.float64)
+    closest = torch.zeros(3, 3, dtype=torch.float64)
+    body = torch.tensor([[0, 0, 0.002], [0, 0, -0.004], [0, 0, -0.05]], dtype=torch.float64,
+                        requires_grad=True)
+    assert torch.allclose(signed_cloth_distance(body, closest, normals),
+                          torch.tensor([0.002, -0.004, -0.05], dtype=torch.float64))
+    # only the vertex 2 mm outside costs: mean (2 mm)^2 over three vertices
+    assert outside_cloth(body, closest, normals).item() == pytest.approx(4.0 / 3)
+    sigma = 0.01
+    rho = lambda d: d ** 2 / (d ** 2 + sigma ** 2)  # noqa: E731
+    assert tight_to_cloth(body, closest, normals, sigma).item() == pytest.approx(
+        (rho(0.004) + rho(0.05)) / 3)
+    inside = body.detach().clone()
+    inside[0, 2] = -0.001
+    inside.requires_grad_(True)
+    outside_cloth(inside, closest, normals).backward()
+    assert torch.count_nonzero(inside.grad) == 0    # wholly inside: no push
+    for fn in (lambda b: outside_cloth(b, closest, normals),
+               lambda b: tight_to_cloth(b, closest, normals, sigma)):
+        assert torch.autograd.gradcheck(fn, (body,))
+
+
+def test_offset_terms_vanish_for_constant_offsets_and_pass_gradcheck():
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    edges = torch.as_tensor(mesh.edges_unique)
+    degree = torch.as_tensor(np.bincount(mesh.edges_unique.reshape(-1)), dtype=torch.float64)
+    constant = torch.full((len(mesh.vertices), 3), 0.003, dtype=torch.float64)
+    assert offset_laplacian(constant, edges, degree).item() == pytest.approx(0.0, abs=1e-12)
+    assert offset_magnitude(constant).item() == pytest.approx(27.0)   # (3 mm)^2 * 3 axes
+    bumpy = torch.randn(len(mesh.vertices), 3, dtype=torch.float64, requires_grad=True)
+    assert offset_laplacian(bumpy, edges, degree).item() > 0
+    assert torch.autograd.gradcheck(lambda d: offset_laplacian(d * 1e-3, edges, degree),
+                                    (bumpy,))
+    assert torch.autograd.gradcheck(lambda d: offset_magnitude(d * 1e-3), (bumpy,))
+
+
+# ----- interpenetration ---------------------------------------------------------------------
+def test_resolution_moves_garments_out_of_the_body_and_the_outer_one_outside_the_inner():
+    body = trimesh.creation.icosphere(subdivisions=3, radius=0.10)
+    inner = trimesh.creation.icosphere(subdivisions=3, radius=0.105)
+    outer = trimesh.creation.icosphere(subdivisions=3, radius=0.112)
+    rng = np.random.default_rng(0)
+    inner_v = inner.vertices * (1 + rng.uniform(-0.1, 0.03, (len(inner.vertices), 1)))
+    outer_v = outer.vertices * (1 + rng.uniform(-0.12, 0.0, (len(outer.vertices), 1)))
+    bv, bf = np.asarray(body.vertices), np.asarray(body.faces)
+    assert (penetration_depth(inner_v, bv, bf)[0] > 0).mean() > 0.3
+    fixed = resolve_interpenetration(bv, bf, [(inner_v, inner.faces), (outer_v, outer.faces)],
+                                     margin=0.002, rounds=3)
+    metrics = dressing_metrics(bv, bf, [("inner", fixed[0], np.asarray(inner.faces)),
+                                        ("outer", fixed[1], np.asarray(outer.faces))])
+    assert metrics["inner__inside_body_share"] == 0.0
+    assert metrics["outer__inside_body_share"] == 0.0
+    assert metrics["inner__outside_outer_share"] == 0.0
+    assert metrics["inner__outside_outer_max_mm"] <= 3.0
+    # only what was wrong moves, and only as far as it was wrong
+    moved = np.linalg.norm(fixed[0] - inner_v, axis=1)
+    assert 0.3 < (moved > 0).mean() < 0.9
+    assert moved.max() < 0.015
+
+
+# ----- inputs -----------------------------------------------------------------------------------
+def test_pose_files_in_the_smplx_layout_and_their_errors(open_model, tmp_path):
+    K = open_model.num_joints
+    poses = np.random.default_rng(1).normal(scale=0.1, size=(5, 3 * K))
+    path = tmp_path / "poses.npz"
+    np.savez(path, global_orient=poses[:, :3], body_pose=poses[:, 3:], transl=np.zeros((5, 3)))
+    read, transl = read_pose_file(path, open_model)
+    assert np.allclose(read, poses) and transl.shape == (5, 3)
+    np.savez(tmp_path / "amass.npz", poses=poses)
+    assert read_pose_file(tmp_path / "amass.npz", open_model)[1] is None
+    np.savez(tmp_path / "short.npz", global_orient=poses[:, :3], body_pose=poses[:, 3:30])
+    with pytest.raises(RetargetError, match="does not fit body model"):
+        read_pose_file(tmp_path / "short.npz", open_model)
+    with pytest.raises(RetargetError, match="does not exist"):
+        read_pose_file(tmp_path / "missing.npz", open_model)
+
+
+def test_targets_and_their_errors(open_model, tmp_path):
+    ref = open_model.v_template
+    mcs, betas = ref[None].clone(), torch.zeros(1, open_model.num_betas)
+    assert len(load_targets("random:3", open_model, mcs, betas)) == 3
+    with pytest.raises(RetargetError, match="random:N"):
+        load_targets("random:x", open_model, mcs, betas)
+    np.savez(tmp_path / "b.npz", betas=np.ones(open_model.num_betas + 1))
+    with pytest.raises(RetargetError, match="more betas"):
+        load_targets(str(tmp_path / "b.npz"), open_model, mcs, betas)
+    true = np.zeros(open_model.num_betas)
+    true[:3] = (1.0, -0.5, 0.3)
+    with torch.no_grad():
+        shaped = open_model.shape(torch.as_tensor(true, dtype=ref.dtype)[None])[0][0].numpy()
+    trimesh.Trimesh(shaped, open_model.data.faces, process=False).export(tmp_path / "t.ply")
+    target = load_targets(str(tmp_path / "t.ply"), open_model, mcs, betas)[0]
+    assert np.allclose(target.betas[0].numpy(), true, atol=1e-3)   # the shape recovered
+    trimesh.creation.box().export(tmp_path / "box.ply")
+    with pytest.raises(RetargetError, match="not in the topology"):
+        load_targets(str(tmp_path / "box.ply"), open_model, mcs, betas)
+
+
+# ----- the stage end to end ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def undressed(tracked, tmp_path_factory):
+    import shutil
+
+    seq, out, model = tracked
+    copy = tmp_path_factory.mktemp("undress") / "out"
+    shutil.copytree(out, copy)
+    assert main(["undress", str(copy)]) == 0      # the sequence names its minimal scan
+    return seq, copy, model
+
+
+def test_the_generator_writes_a_minimally_clothed_scan(tracked):
+    seq = tracked[0]
+    manifest = json.loads((seq / "sequence.json").read_text())
+    assert manifest["minimal_scan"]["path"] == "minimal/scan.ply"
+    with np.load(seq / "ground_truth" / "minimal.npz") as gt:
+        assert set(np.unique(gt["labels"])) <= {-1, 0}        # skin and outliers only
+        assert gt["body_vertices"].shape[1] == 3
+
+
+def test_undressed_shapes_against_the_true_body(undressed):
+    seq, out, model = undressed
+    metrics = evaluate_undress(out, seq, model)
+    s = metrics["summary"]
+    assert metrics["frames_evaluated"] == 4
+    assert metrics["mcs_source"].endswith("minimal/scan.ply")
+    assert s["undressed_covered_mm"]["max"] <= 10.0
+    assert s["undressed_skin_mm"]["max"] <= 3.0
+    # the single-mesh model fit to the clothed scan is biased outwards under the cloth
+    assert s["single_mesh_model_covered_mm"]["mean"] > 2 * s["undressed_covered_mm"]["mean"]
+    run = json.loads((out / "undress" / "run.json").read_text())
+    assert all(f["metrics"]["outside_cloth_share"] <= 0.02 for f in run["frames"])
+
+
+def test_the_mcs_estimated_from_the_sequence(undressed, tmp_path):
+    import shutil
+
+    seq, out, model = undressed
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("undress", "retarget"))
+    assert main(["undress", str(copy), "--mcs-from-sequence", "--set", "retarget.mcs_frames=2",
+                 "--set", "retarget.mcs_rounds=2"]) == 0
+    s = evaluate_undress(copy, seq, model)["summary"]
+    assert s["undressed_covered_mm"]["max"] <= 10.0
+    assert s["undressed_skin_mm"]["max"] <= 3.0
+    assert s["mcs_rest_covered_mm"] < s["single_mesh_rest_covered_mm"]
+    assert main(["undress", str(copy), "--mcs-scan", str(tmp_path / "none.ply")]) == 2
+
+
+def test_retargeting_the_subject_onto_itself_gives_back_its_alignment(undressed):
+    seq, out, model = undressed
+    assert main(["retarget", str(out), "--target", "self"]) == 0
+    for k in range(4):
+        mine = np.load(out / "retarget" / "self" / "self" / f"frame_{k:06d}.npz")
+        theirs = np.load(out / "garments" / "frames" / f"frame_{k:06d}.npz")
+        for g in ("tshirt", "longpants"):
+            err = np.linalg.norm(mine[f"{g}__vertices"] - theirs[f"{g}__vertices"], axis=1)
+            assert err.mean() <= 1e-3, (k, g, err.mean())
+    ply = trimesh.load(out / "retarget" / "self" / "self" / "frame_000000_tshirt.ply",
+                       process=False)
+    assert np.asarray(ply.visual.vertex_colors)[:, :3].std() > 0   # the captured colours
+    stamp = (out / "retarget" / "self" / "self" / "frame_000000.npz").stat().st_mtime_ns
+    assert main(["retarget", str(out), "--target", "self"]) == 0   # a rerun keeps frames
+    assert (out / "retarget" / "self" / "self" / "frame_000000.npz").stat().st_mtime_ns == stamp
+    assert main(["retarget", str(out), "--target", "random:2", "--name", "self"]) == 2
+
+
+def _dressed_bounds(root, subject_doc):
+    doc = json.loads((root / "retarget.json").read_text())
+    subject = {k: np.mean([f[k] for f in subject_doc.values()]) for k in
+               next(iter(subject_doc.values())) if k.endswith("__body_distance_mm")}
+    for target, frames in doc["frames"].items():
+        for frame in frames.values():
+            for g in ("tshirt", "longpants"):
+                assert frame[f"{g}__inside_body_share"] <= 0.01, (target, frame)
+                ratio = frame[f"{g}__body_distance_mm"] / subject[f"{g}__body_distance_mm"]
+                assert 0.8 <= ratio <= 1.2, (target, g, ratio)
+            assert frame["longpants__outside_outer_max_mm"] <= 3.0, (target, frame)
+    return doc
+
+
+def test_dressing_a_population_and_reposing(undressed, tmp_path):
+    seq, out, model = undressed
+    if not (out / "retarget" / "self" / "retarget.json").is_file():
+        assert main(["retarget", str(out), "--target", "self"]) == 0
+    subject = json.loads((out / "retarget" / "self" / "retarget.json").read_text())
+    assert main(["dress-population", str(out), "--n", "6", "--seed", "3"]) == 0
+    root = out / "retarget" / "population_6"
+    _dressed_bounds(root, subject["frames"]["self"])
+    assert (root / "contact_sheet.png").stat().st_size > 1000
+    # a new pose sequence: the capture's poses with the arms lowered and a knee bent
+    with np.load(seq / "ground_truth" / "subject.npz") as data:
+        poses = data["poses"].astype(np.float64).copy()
+    names = list(model.joint_names)
+    for k in range(len(poses)):
+        poses[k, 3 * names.index("left_knee")] += 0.4 * (k + 1) / len(poses)
+    np.savez(tmp_path / "poses.npz", global_orient=poses[:, :3], body_pose=poses[:, 3:])
+    assert main(["retarget", str(out), "--target", "random:3", "--poses",
+                 str(tmp_path / "poses.npz"), "--name", "reposed"]) == 0
+    _dressed_bounds(out / "retarget" / "reposed", subject["frames"]["self"])
+    assert main(["reshape", str(out), "--beta", "0=+2", "--frames", "0"]) == 0
+    assert main(["reshape", str(out), "--beta", "999=+2"]) == 2
+    assert math.isfinite(json.loads((out / "retarget" / "reshape_b0+2" / "retarget.json")
+                                    .read_text())["frames"]["reshape_b0+2"]["0"][
+                                        "tshirt__body_distance_mm"])
