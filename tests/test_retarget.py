@@ -47,7 +47,7 @@ def test_outside_and_tight_terms_are_one_sided_with_analytic_values_and_gradient
 
 def test_offset_terms_vanish_for_constant_offsets_and_pass_gradcheck():
     mesh = trimesh.creation.icosphere(subdivisions=1)
-    edges = torch.as_tensor(mesh.edges_unique)
+    edges = torch.as_tensor(np.array(mesh.edges_unique))
     degree = torch.as_tensor(np.bincount(mesh.edges_unique.reshape(-1)), dtype=torch.float64)
     constant = torch.full((len(mesh.vertices), 3), 0.003, dtype=torch.float64)
     assert offset_laplacian(constant, edges, degree).item() == pytest.approx(0.0, abs=1e-12)
@@ -227,3 +227,53 @@ def test_dressing_a_population_and_reposing(undressed, tmp_path):
     assert math.isfinite(json.loads((out / "retarget" / "reshape_b0+2" / "retarget.json")
                                     .read_text())["frames"]["reshape_b0+2"]["0"][
                                         "tshirt__body_distance_mm"])
+
+
+# ----- displacement maps --------------------------------------------------------------------
+def test_uv_maps_hold_vertex_values_exactly_and_interpolate_linearly(tmp_path):
+    from clothcap_torch.geometry.uv import bake, sample_bilinear, uv_layout, vertex_values
+    from clothcap_torch.io.exr import ExrError, read_vector_map, write_vector_map
+
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    layout = uv_layout(mesh.vertices, mesh.faces, 256)
+    assert np.array_equal(layout.vertex[layout.faces], mesh.faces)
+    values = np.random.default_rng(0).normal(scale=0.01, size=(len(mesh.vertices), 3))
+    image = bake(layout, values)
+    write_vector_map(tmp_path / "d.exr", image, {"garment": "ball"})
+    back, attributes = read_vector_map(tmp_path / "d.exr")
+    assert attributes["garment"] == "ball" and back.dtype == np.float32
+    assert np.abs(vertex_values(layout, back, len(mesh.vertices)) - values).max() < 1e-8
+    # inside a triangle the map is the linear interpolation of its corners
+    f = 10
+    a, b, c = layout.uv[layout.faces[f]]
+    centroid = (a + b + c) / 3
+    expected = values[mesh.faces[f]].mean(0)
+    got = sample_bilinear(back, centroid[None])[0]
+    assert np.abs(got - expected).max() < 0.3 * np.abs(values).max()
+    with pytest.raises(ExrError, match="does not exist"):
+        read_vector_map(tmp_path / "none.exr")
+    (tmp_path / "bad.exr").write_bytes(b"not an exr")
+    with pytest.raises(ExrError, match="cannot be read"):
+        read_vector_map(tmp_path / "bad.exr")
+
+
+def test_exr_displacement_maps_round_trip_to_the_garments(undressed):
+    from clothcap_torch.stages.retarget import read_cloth_displacements
+
+    seq, out, model = undressed
+    from clothcap_torch.stages.single_mesh import Topology
+
+    garments = np.load(out / "undress" / "garments.npz")
+    faces = Topology.of(model, 1.0).surface_faces.numpy()
+    assert trimesh.load(out / "undress" / "uv" / "tshirt.obj", process=False).visual.uv.shape[1] \
+        == 2
+    for k in range(4):
+        frame = np.load(out / "undress" / "frames" / f"frame_{k:06d}.npz")
+        rest = frame["undressed"].astype(np.float64)
+        for g in ("tshirt", "longpants"):
+            d = read_cloth_displacements(out, g, k)
+            attached = np.einsum("nk,nkj->nj", garments[f"{g}__bary"],
+                                 rest[faces[garments[f"{g}__face"]]])
+            applied = attached + d                                 # Eq. 23 undone
+            err = np.linalg.norm(applied - frame[f"{g}__rest"], axis=1)
+            assert err.max() <= 1e-4, (k, g, err.max())            # <= 0.1 mm

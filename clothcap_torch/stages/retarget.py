@@ -27,6 +27,9 @@ Outputs of ``clothcap undress OUT`` (its manifest ``OUT/undress/run.json``)::
     OUT/undress/frames/frame_<id>.npz   pose, transl, undressed (N_bar_k), d_dyna,
                                         <garment>__d_cloth, <garment>__rest (G_bar_k)
     OUT/undress/frames/frame_<id>_body.ply  the posed undressed shape N_k
+    OUT/undress/uv/<garment>.npz, .obj      the garment's UV layout (xatlas, texel-centred)
+    OUT/undress/frames/frame_<id>_<garment>_d_cloth.exr  D_cloth baked into that layout
+                                        (float32 channels X, Y, Z, metres, rest pose)
 """
 
 from __future__ import annotations
@@ -368,12 +371,59 @@ ARTIFACTS: dict[str, dict[str, Any]] = {
                                  "<g>__d_cloth (Eq. 23), <g>__rest (G_bar_k)"},
     "body_mesh": {"path": "undress/frames/frame_{frame:06d}_body.ply", "format": "ply",
                   "description": "the posed undressed shape N_k"},
+    "uv_layout": {"path": "undress/uv/{garment}.npz", "format": "npz",
+                  "description": "a garment's UV layout: uv (A, 2) at texel centres, vertex "
+                                 "(A,) its mesh vertex, faces (F, 3) into uv, resolution"},
+    "uv_mesh": {"path": "undress/uv/{garment}.obj", "format": "obj",
+                "description": "the garment's rest template with its UV layout (vt)"},
+    "displacement_map": {"path": "undress/frames/frame_{frame:06d}_{garment}_d_cloth.exr",
+                         "format": "exr",
+                         "description": "D_cloth of one garment and frame in its UV layout: "
+                                        "float32 channels X, Y, Z in metres (rest pose)"},
 }
 
 
-def _path(out: Path, artifact: str, frame_id: int | None = None) -> Path:
-    pattern = ARTIFACTS[artifact]["path"]
-    return out / (pattern.format(frame=frame_id) if frame_id is not None else pattern)
+def _path(out: Path, artifact: str, frame_id: int | None = None, garment: str | None = None
+          ) -> Path:
+    return out / ARTIFACTS[artifact]["path"].format(frame=frame_id, garment=garment)
+
+
+def garment_layouts(out: Path, garments: list["CapturedGarment"], resolution: int
+                    ) -> dict[str, tuple[Any, Any]]:
+    """Each garment's UV layout and raster: read from ``OUT/undress/uv/`` or made (xatlas on
+    its rest template) and written there with an OBJ for DCC tools."""
+    from ..geometry.uv import UVLayout, obj_with_uvs, rasterize, uv_layout
+    from ..io.writer import atomic_path
+
+    layouts = {}
+    for g in garments:
+        path = _path(out, "uv_layout", garment=g.name)
+        if path.is_file():
+            with np.load(path) as data:
+                layout = UVLayout.from_arrays(dict(data))
+        else:
+            layout = uv_layout(g.part.rest, g.part.faces, resolution)
+            with atomic_path(_path(out, "uv_mesh", garment=g.name)) as tmp:
+                tmp.write_text(obj_with_uvs(g.part.rest, layout))
+            write_npz(path, **layout.to_arrays())
+        layouts[g.name] = (layout, rasterize(layout))
+    return layouts
+
+
+def read_cloth_displacements(out: str | Path, garment: str, frame_id: int) -> np.ndarray:
+    """D_cloth (Vg, 3) of ``garment`` in frame ``frame_id``, read back from its EXR map."""
+    from ..geometry.uv import UVLayout, vertex_values
+    from ..io.exr import read_vector_map
+
+    out = Path(out)
+    layout_path = _path(out, "uv_layout", garment=garment)
+    if not layout_path.is_file():
+        raise RetargetError(f"no UV layout of garment {garment!r} in {out}",
+                            fix="run `clothcap undress` first")
+    with np.load(layout_path) as data:
+        layout = UVLayout.from_arrays(dict(data))
+    image, _ = read_vector_map(_path(out, "displacement_map", frame_id, garment))
+    return vertex_values(layout, image, int(layout.vertex.max()) + 1)
 
 
 def _tracked(out: Path, model: BodyModel) -> tuple[Any, list[Part], np.ndarray, dict[int, str]]:
@@ -483,6 +533,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     if not force and garments_path.is_file():
         captured = load_captured_garments(garments_path, parts)
 
+    layouts = garment_layouts(out, captured, config.retarget.uv_resolution) if captured else None
     previous: torch.Tensor | None = None
     start = 0
     if not force:
@@ -497,7 +548,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        nonlocal previous, captured
+        nonlocal previous, captured, layouts
         frame_id = item["frame_id"]
         if status.get(frame_id) != "done":
             raise RetargetError(f"frame {frame_id} has no multi-cloth alignment",
@@ -529,6 +580,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
                     p, face, bary, vertex_colours(verts, points[mine],
                                                   None if colours is None else colours[mine])))
             save_captured_garments(garments_path, captured)
+            layouts = garment_layouts(out, captured, config.retarget.uv_resolution)
         undressed, history = undresser.undress_frame(mcs, betas, frame, previous, frame_id)
         arrays: dict[str, np.ndarray] = {
             "pose": frame.pose[0].cpu().numpy().astype(np.float32),
@@ -543,6 +595,16 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
                 ).astype(np.float32)
         with torch.no_grad():
             posed = model.pose_vertices(undressed, betas, frame.pose, frame.transl)[0]
+        from ..geometry.uv import bake
+        from ..io.exr import write_vector_map
+
+        for g in captured:
+            layout, raster = layouts[g.name]
+            write_vector_map(_path(out, "displacement_map", frame_id, g.name),
+                             bake(layout, arrays[f"{g.name}__d_cloth"], raster),
+                             {"garment": g.name, "frame_id": str(frame_id), "units": "m",
+                              "quantity": "D_cloth (paper Eq. 23), rest pose",
+                              "uv_layout": f"undress/uv/{g.name}.npz"})
         write_ply(_path(out, "body_mesh", frame_id), posed.cpu().numpy(), model.data.faces)
         write_npz(_path(out, "undressed", frame_id), **arrays)
         metrics = {"outside_cloth_share": undresser.outside_share(posed, frame),
@@ -964,6 +1026,6 @@ def load_captured_garments(path: Path, parts: list[Part]) -> list[CapturedGarmen
 
 __all__ = ["CapturedGarment", "Displacements", "Dresser", "FrameCloth", "RetargetError",
            "TargetBody", "Undresser", "contact_sheet", "covered_vertices", "dress_frame",
-           "dressing_metrics", "garment_body_distance", "load_targets", "mcs_from_scan",
-           "read_pose_file", "reshape_target", "resolve_interpenetration", "retarget",
-           "undress_sequence"]
+           "dressing_metrics", "garment_body_distance", "garment_layouts", "load_targets",
+           "mcs_from_scan", "read_cloth_displacements", "read_pose_file", "reshape_target",
+           "resolve_interpenetration", "retarget", "undress_sequence"]

@@ -1,0 +1,196 @@
+"""UV layouts of garment meshes and per-vertex values baked into them (displacement maps).
+
+A layout comes from xatlas (the UV unwrapper Blender and trimesh use): charts cut along seams,
+so a mesh vertex on a seam has one atlas vertex per chart. Every atlas vertex's UV is snapped to
+the centre of its texel: a map baked by linear interpolation over the UV triangles then holds
+each vertex's value exactly at its texel centre, where bilinear filtering (as DCC tools sample)
+returns it unchanged, so a write-read round trip is exact up to float32. The resolution grows
+until no two mesh vertices share a texel.
+
+Image convention: row 0 is the top of the image, ``v = 1``; ``u`` runs along the columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ClothCapError
+
+MAX_RESOLUTION = 8192
+
+
+@dataclass
+class UVLayout:
+    """``uv`` (A, 2) atlas vertex coordinates in [0, 1] (texel centres), ``vertex`` (A,) the
+    mesh vertex of each atlas vertex, ``faces`` (F, 3) into the atlas vertices (the mesh's
+    faces, same order) and the square map's ``resolution``."""
+
+    uv: np.ndarray
+    vertex: np.ndarray
+    faces: np.ndarray
+    resolution: int
+
+    def texels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column (A,) of every atlas vertex's texel."""
+        col = np.floor(self.uv[:, 0] * self.resolution).astype(np.int64)
+        row = self.resolution - 1 - np.floor(self.uv[:, 1] * self.resolution).astype(np.int64)
+        return row, col
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"uv": self.uv.astype(np.float64), "vertex": self.vertex.astype(np.int64),
+                "faces": self.faces.astype(np.int64), "resolution": np.int64(self.resolution)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "UVLayout":
+        return cls(arrays["uv"], arrays["vertex"], arrays["faces"], int(arrays["resolution"]))
+
+
+def snap(uv: np.ndarray, resolution: int) -> np.ndarray:
+    """UVs (A, 2) moved to the centres of their texels."""
+    index = np.clip(np.floor(uv * resolution), 0, resolution - 1)
+    return (index + 0.5) / resolution
+
+
+def uv_layout(vertices: np.ndarray, faces: np.ndarray, resolution: int = 1024) -> UVLayout:
+    """An xatlas layout of a triangle mesh, snapped to texel centres at the smallest power-of-two
+    multiple of ``resolution`` at which no two mesh vertices share a texel."""
+    import xatlas
+
+    vmapping, indices, uv = xatlas.parametrize(np.ascontiguousarray(vertices, np.float32),
+                                               np.ascontiguousarray(faces, np.uint32))
+    vmapping, indices = vmapping.astype(np.int64), indices.astype(np.int64)
+    uv = np.asarray(uv, np.float64)
+    # xatlas keeps the face order; check it, the layout's faces must be the mesh's
+    if not np.array_equal(vmapping[indices], np.asarray(faces, np.int64)):
+        raise ClothCapError("xatlas reordered the mesh's faces", fix="report this xatlas version")
+    size = resolution
+    while size <= MAX_RESOLUTION:
+        layout = UVLayout(snap(uv, size), vmapping, indices, size)
+        row, col = layout.texels()
+        texel = row * size + col
+        order = np.lexsort((vmapping, texel))
+        clash = (texel[order][1:] == texel[order][:-1]) & (vmapping[order][1:]
+                                                            != vmapping[order][:-1])
+        if not clash.any():
+            return layout
+        size *= 2
+    raise ClothCapError(f"no UV layout up to {MAX_RESOLUTION} texels keeps the mesh's vertices "
+                        "apart", expected="distinct texels per vertex",
+                        fix="the mesh has near-degenerate triangles; remesh it")
+
+
+@dataclass
+class Raster:
+    """Which texels a layout covers and how: texel ``texel`` (T,) (row-major) holds
+    ``sum_k weight[:, k] * value[corner[:, k]]`` of per-atlas-vertex values. Built once per
+    layout (:func:`rasterize`), it bakes any per-vertex values in one gather."""
+
+    resolution: int
+    texel: np.ndarray
+    corner: np.ndarray
+    weight: np.ndarray
+
+
+def rasterize(layout: UVLayout, padding: int = 2) -> Raster:
+    """The texels inside the layout's UV triangles (barycentric weights at texel centres),
+    each vertex's own texel set to it alone (exact there), grown ``padding`` texels past the
+    charts by copying the nearest covered texel (so filtering at a chart's edge does not mix in
+    the background, which is 0)."""
+    R = layout.resolution
+    px = layout.uv * R - 0.5                                        # texel-centre units
+    tri = px[layout.faces]                                          # (F, 3, 2)
+    lo = np.clip(np.ceil(tri.min(1)), 0, R - 1).astype(np.int64)
+    hi = np.clip(np.floor(tri.max(1)), 0, R - 1).astype(np.int64)
+    w, h = np.maximum(hi - lo + 1, 0).T
+    count = w * h
+    keep = count > 0
+    face = np.repeat(np.flatnonzero(keep), count[keep])
+    start = np.repeat(np.cumsum(count[keep]) - count[keep], count[keep])
+    local = np.arange(len(face)) - start
+    cx = lo[face, 0] + local % w[face]
+    cy = lo[face, 1] + local // w[face]
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    v0, v1 = b - a, c - a
+    v2 = np.stack([cx, cy], 1) - a
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    ok = np.abs(den) > 1e-12
+    den = np.where(ok, den, 1.0)
+    l1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+    l2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+    l0 = 1 - l1 - l2
+    inside = ok & (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
+    corner = np.full((R * R, 3), -1, np.int64)
+    weight = np.zeros((R * R, 3))
+    texel = (R - 1 - cy[inside]) * R + cx[inside]
+    corner[texel] = layout.faces[face[inside]]
+    weight[texel] = np.stack([l0, l1, l2], 1)[inside]
+    row, col = layout.texels()
+    own = row * R + col                                             # exact at the vertices
+    corner[own] = np.arange(len(layout.uv))[:, None]
+    weight[own] = (1.0, 0.0, 0.0)
+    filled = (corner[:, 0] >= 0).reshape(R, R)
+    source = np.where(filled.reshape(-1), np.arange(R * R), -1).reshape(R, R)
+    for _ in range(padding):
+        grown = source.copy()
+        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            src = np.roll(np.roll(source, dr, 0), dc, 1)
+            take = (src >= 0) & (grown < 0)
+            grown[take] = src[take]
+        source = grown
+    source = source.reshape(-1)
+    covered = np.flatnonzero(source >= 0)
+    return Raster(R, covered, corner[source[covered]], weight[source[covered]])
+
+
+def bake(layout: UVLayout, values: np.ndarray, raster: Raster | None = None) -> np.ndarray:
+    """(R, R, C) float32 map of per-mesh-vertex ``values`` (V, C): linear over each UV
+    triangle, exact at the vertices' texels, padded past the charts (see :func:`rasterize`;
+    pass its ``raster`` to bake many maps of one layout)."""
+    raster = raster if raster is not None else rasterize(layout)
+    R = layout.resolution
+    vals = np.asarray(values, np.float64)[layout.vertex]           # per atlas vertex
+    image = np.zeros((R * R, vals.shape[1]))
+    image[raster.texel] = np.einsum("tk,tkc->tc", raster.weight, vals[raster.corner])
+    return image.reshape(R, R, -1).astype(np.float32)
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples (A, C) of an (R, R, C) map at UVs (A, 2), as a DCC tool filters."""
+    R = image.shape[0]
+    x = uv[:, 0] * R - 0.5
+    y = (1 - uv[:, 1]) * R - 0.5
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, R - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, R - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    img = image.astype(np.float64)
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+
+
+def vertex_values(layout: UVLayout, image: np.ndarray, num_vertices: int) -> np.ndarray:
+    """Per mesh vertex values (V, C) read back from a map (each vertex's first atlas vertex,
+    bilinear at its texel centre)."""
+    first = np.full(num_vertices, -1, np.int64)
+    first[layout.vertex[::-1]] = np.arange(len(layout.vertex))[::-1]
+    if (first < 0).any():
+        raise ClothCapError("the UV layout misses mesh vertices",
+                            got=f"{int((first < 0).sum())} of {num_vertices}",
+                            fix="rebuild the layout from this mesh")
+    return sample_bilinear(image, layout.uv[first])
+
+
+def obj_with_uvs(vertices: np.ndarray, layout: UVLayout) -> str:
+    """Wavefront OBJ text of the mesh with its UV layout (``vt``), for DCC tools."""
+    lines = ["# clothcap_torch garment template with its displacement-map UV layout (metres)"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    lines += [f"vt {u:.8f} {v:.8f}" for u, v in layout.uv]
+    corners = layout.faces + 1
+    mesh = layout.vertex[layout.faces] + 1
+    lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(mesh, corners)]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["Raster", "UVLayout", "bake", "obj_with_uvs", "rasterize", "sample_bilinear", "snap",
+           "uv_layout", "vertex_values"]
