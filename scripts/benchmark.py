@@ -22,7 +22,10 @@ Rows so far:
     and the ratio of a later frame to its floor (the nearest-vertex query and the colour
     posterior of every point, which any per-point labelling needs);
   * multi-cloth alignment (paper 5.3) at 150k points: the template frame (stage 1) and tracking
-    per later frame, split like the single-mesh rows, ratio against the same floor.
+    per later frame, split like the single-mesh rows, ratio against the same floor;
+  * undressing (paper 5.4) per frame, and retargeting a 100-frame new pose sequence to a new
+    body, seconds per dressed frame (writes included) against posing the body and garments
+    alone (Eq. 24-25), with the 100-frame total (the 20 s target).
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -36,6 +39,7 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from clothcap_torch import __version__
@@ -262,26 +266,32 @@ def segment_rows(points: int, frames: int = 6) -> list[dict]:
              "max_s": float(np.max(later))}]
 
 
-def multi_cloth_rows(points: int, frames: int = 6) -> list[dict]:
-    """Multi-cloth tracking (paper 5.3) per later frame, from the drivers' own records: total,
-    BVH queries, energy + gradient evaluations; the floor is the correspondence updates x one
-    query, as for the single-mesh rows."""
-    import tempfile
-
+def _tracked_sequence(root: Path, points: int, frames: int, model) -> Path:
+    """A synthetic tshirt_longpants sequence through align, segment and track-garments."""
     from clothcap_torch.config import SynthConfig, load_config
     from clothcap_torch.stages.multi_cloth import track_garments_sequence
     from clothcap_torch.stages.segment import segment_sequence
     from clothcap_torch.stages.sequence import align_sequence
     from clothcap_torch.synth import synthesize
 
-    model = load_body_model("open")
     config = load_config()
+    seq, out = root / "seq", root / "out"
+    synthesize(seq, SynthConfig(frames=frames, points=points, seed=0))
+    align_sequence(seq, out, model, config, workers=0)
+    segment_sequence(out, "tshirt_longpants", model, config, workers=0)
+    track_garments_sequence(out, model, config, workers=0)
+    return out
+
+
+def multi_cloth_rows(points: int, frames: int = 6) -> list[dict]:
+    """Multi-cloth tracking (paper 5.3) per later frame, from the drivers' own records: total,
+    BVH queries, energy + gradient evaluations; the floor is the correspondence updates x one
+    query, as for the single-mesh rows."""
+    import tempfile
+
+    model = load_body_model("open")
     with tempfile.TemporaryDirectory() as tmp:
-        seq, out = Path(tmp) / "seq", Path(tmp) / "out"
-        synthesize(seq, SynthConfig(frames=frames, points=points, seed=0))
-        align_sequence(seq, out, model, config, workers=0)
-        segment_sequence(out, "tshirt_longpants", model, config, workers=0)
-        track_garments_sequence(out, model, config, workers=0)
+        out = _tracked_sequence(Path(tmp), points, frames, model)
         run = json.loads(stage_manifest(out, "track_garments").read_text())
         later = [f for f in run["frames"][1:] if f["status"] == "done"]
         history = [json.loads((out / "garments" / "frames"
@@ -302,6 +312,53 @@ def multi_cloth_rows(points: int, frames: int = 6) -> list[dict]:
              "evaluations": sum(r["evaluations"] for r in rounds) / len(later)}]
 
 
+def retarget_rows(points: int, frames: int = 4, new_frames: int = 100) -> list[dict]:
+    """Undressing (paper 5.4) per frame, and retargeting a ``new_frames`` pose sequence to a new
+    body (the 20 s target for 100 frames): seconds per dressed frame with its writes, against
+    posing the body and garments alone (Eq. 24-25 without the interpenetration resolution and
+    the files)."""
+    import tempfile
+
+    from clothcap_torch.config import load_config
+    from clothcap_torch.stages.retarget import (Dresser, load_targets, retarget,
+                                                undress_sequence)
+    from clothcap_torch.synth.motion import capture_motion
+
+    model = load_body_model("open")
+    config = load_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = _tracked_sequence(Path(tmp), points, frames, model)
+        undress_sequence(out, model, config, workers=0)
+        run = json.loads(stage_manifest(out, "undress").read_text())
+        undress = statistics.median(f["seconds"] for f in run["frames"][1:])
+        poses, _, _ = capture_motion(model.joint_names, model.pose_prior().mean, new_frames,
+                                     60.0, np.random.default_rng(1))
+        np.savez(Path(tmp) / "poses.npz", poses=poses)
+        result = retarget(out, model, config, target="random:1", poses=str(Path(tmp) /
+                                                                         "poses.npz"))
+        dresser = Dresser(out, model, config)
+        body = load_targets("random:1", model, dresser.mcs, dresser.mcs_betas)[0]
+        shift, pose, transl = dresser.captured(dresser.frame_ids[0])
+        ref = model.v_template
+
+        def posing_only():
+            with torch.no_grad():
+                rest = body.rest + shift.d_dyna
+                model.pose_vertices(rest, body.betas, pose, transl)
+                for g in dresser.garments:
+                    model.pose_points(g.attach(rest, dresser.body_faces) + shift.d_cloth[g.name],
+                                      torch.as_tensor(g.part.weights, dtype=ref.dtype),
+                                      torch.as_tensor(g.part.source), body.betas, pose, transl)
+
+        posing = _median_seconds(posing_only, 20)
+    per_frame = result["seconds"] / result["written"]
+    return [{"case": f"undress, {points} pts (s/frame)", "seconds": undress,
+             "baseline": "a dressed frame", "ratio": undress / per_frame},
+            {"case": f"retarget {new_frames} new poses to a new body (s/frame)",
+             "seconds": per_frame, "baseline": "posing body + garments only",
+             "ratio": per_frame / posing, f"total_{new_frames}_frames_s": result["seconds"]}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -311,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
-    parser.add_argument("--only", choices=["segment", "multi_cloth"], default=None,
+    parser.add_argument("--only", choices=["segment", "multi_cloth", "retarget"], default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -319,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = segment_rows(args.points)
     elif args.only == "multi_cloth":
         rows = multi_cloth_rows(args.points)
+    elif args.only == "retarget":
+        rows = retarget_rows(args.points)
     else:
         rows = body_model_rows(args.repeats)
         rows += loader_rows(args.loader_frames, args.points)
@@ -326,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += align_rows(args.align_points)
         rows += segment_rows(args.points)
         rows += multi_cloth_rows(args.points)
+        rows += retarget_rows(args.points)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
@@ -334,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
         if "mrf_s" in r:
             print(f"  {r['case']}: " + ", ".join(f"{k[:-2]} {r[k]:.3f} s" for k in (
                 "attach_s", "posterior_s", "mrf_s", "point_labels_s", "rings_s")))
+        if "total_100_frames_s" in r:
+            print(f"  {r['case']}: 100 frames in {r['total_100_frames_s']:.1f} s")
         if "correspondence_s" in r:
             print(f"  {r['case']}: queries {r['correspondence_s']:.3f} s ({r['updates']:.0f} "
                   f"updates), evaluations {r['evaluation_s']:.3f} s ({r['evaluations']:.0f}), "
