@@ -293,6 +293,26 @@ def test_an_interrupted_run_resumes_to_the_same_result(tracked, tmp_path):
         assert (frames / f"frame_{k:06d}.npz").read_bytes() == before[k]
 
 
+def test_a_run_killed_before_its_template_frame_was_recorded_starts_over(tracked, tmp_path):
+    """Killed after writing the template and frame 0's files but before run.json said so (the
+    kill test of tests/test_batch.py found this once): the resume makes the template again."""
+    _, out, model = tracked
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    frames = copy / "garments" / "frames"
+    before = (frames / "frame_000001.npz").read_bytes()
+    for k in (1, 2, 3):
+        for path in frames.glob(f"frame_{k:06d}*"):
+            path.unlink()
+    run_path = copy / "garments" / "run.json"
+    run = json.loads(run_path.read_text())
+    run["frames"] = [{"frame_id": k, "status": "pending"} for k in range(4)]
+    run_path.write_text(json.dumps(run))
+    result = track_garments_sequence(copy, model, load_config(), workers=0)
+    assert result["skipped"] == [] and result["done"] == [0, 1, 2, 3]
+    assert (frames / "frame_000001.npz").read_bytes() == before
+
+
 def test_a_corrupt_segmentation_fails_its_frame_only(segmented, tmp_path):
     _, out, model = segmented
     copy = tmp_path / "out"

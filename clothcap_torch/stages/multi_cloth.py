@@ -880,6 +880,10 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
             elif entry["status"] != "failed":
                 break
             start += 1
+        if previous is None:
+            # a run killed after writing the template but before recording its frame: the
+            # template is unfinished work, made again from the first frame
+            aligner, start = None, 0
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
