@@ -258,15 +258,17 @@ class RetargetConfig:
     mcs_frames: int = 6             # frames the minimally clothed shape is estimated from
     mcs_rounds: int = 4             # correspondence updates of that estimate
     mcs_iterations: int = 30        # LBFGS iterations per round
-    undress_rounds: int = 3         # per frame: correspondence updates of N_bar_k
-    undress_iterations: int = 25
-    skin_sigma: float = 0.005       # m; Geman-McClure bandwidth of the skin data term
+    undress_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # per frame: one round (a
+                                    # correspondence update) per skin-term bandwidth (m)
+    undress_iterations: int = 40
+    skin_sigma: float = 0.005       # m; bandwidth of the skin term in the MCS estimate
     skin_points: int = 20000        # skin scan points per frame the optimiser uses
     w_skin: float = 100.0           # skin scan points on the body (tight to visible skin)
     w_outside: float = 10.0         # body outside the cloth (it must stay inside)
     w_tight: float = 0.05           # body inside the cloth, robust (pulls it to tight cloth)
     tight_sigma: float = 0.01       # m; bandwidth of that pull: looser cloth hardly pulls
     w_mcs: float = 0.02             # per frame: N_bar_k close to the MCS
+    w_pose: float = 10.0            # per frame: the refined pose near the tracking's (rad^2)
     w_detail: float = 0.002         # MCS from the sequence: detail D off the shape space
     w_laplacian: float = 20.0       # smoothness of D (and of D_dyna) in the rest pose
     w_shape_prior: float = 0.001    # betas of the MCS estimate
@@ -276,13 +278,14 @@ class RetargetConfig:
     uv_resolution: int = 1024       # texels per side of a displacement map (grown on collisions)
 
     def validate(self) -> None:
-        if min(self.mcs_frames, self.mcs_rounds, self.mcs_iterations, self.undress_rounds,
+        if min(self.mcs_frames, self.mcs_rounds, self.mcs_iterations, len(self.undress_sigmas),
                self.undress_iterations, self.skin_points, self.resolve_rounds) < 1:
             raise ConfigError("retarget", expected="frames, rounds, iterations and points >= 1",
                               got=f"mcs_frames {self.mcs_frames}, rounds {self.mcs_rounds}")
-        if min(self.w_skin, self.w_outside, self.w_tight, self.w_mcs, self.w_detail,
+        if min(self.w_skin, self.w_outside, self.w_tight, self.w_mcs, self.w_detail, self.w_pose,
                self.w_laplacian, self.w_shape_prior, self.margin) < 0 or min(
-                   self.skin_sigma, self.tight_sigma, self.cloth_radius) <= 0:
+                   self.skin_sigma, self.tight_sigma, self.cloth_radius,
+                   *self.undress_sigmas) <= 0:
             raise ConfigError("retarget", expected="weights and margin >= 0, sigmas and radius "
                               "> 0", got=f"w_skin {self.w_skin}, skin_sigma {self.skin_sigma}")
         if self.uv_resolution < 64 or self.uv_resolution > 8192:

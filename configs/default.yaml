@@ -129,15 +129,19 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   mcs_frames: 6        # frames the minimally clothed shape (MCS) is estimated from, no scan given
   mcs_rounds: 4        # correspondence updates of that estimate
   mcs_iterations: 30   # LBFGS iterations per round
-  undress_rounds: 3    # per frame: correspondence updates of the undressed shape N_bar_k
-  undress_iterations: 25
-  skin_sigma: 0.005    # m; Geman-McClure bandwidth of the skin data term
+  undress_sigmas: [0.015, 0.01, 0.005, 0.005]  # per frame: one round (correspondence update)
+                       # of the undressed shape N_bar_k per skin-term bandwidth (m), coarse to
+                       # fine (measured: 3 rounds at 5 mm left hands and feet 4-8 mm off)
+  undress_iterations: 40
+  skin_sigma: 0.005    # m; Geman-McClure bandwidth of the skin term in the MCS estimate
   skin_points: 20000   # skin scan points per frame the optimiser uses
   w_skin: 100.0        # skin scan points on the body (tight to visible skin)
   w_outside: 10.0      # body outside the cloth (it must stay inside)
   w_tight: 0.05        # body inside the cloth, robust: pulls it out to where the cloth is tight
   tight_sigma: 0.01    # m; bandwidth of that pull (looser cloth hardly pulls)
   w_mcs: 0.02          # per frame: N_bar_k close to the MCS
+  w_pose: 10.0         # per frame: the pose, refined with N_bar_k on the MCS's joints, held near
+                       # the tracking's (sum of squared radians)
   w_detail: 0.002      # MCS from the sequence: the detail D off the model's shape space
   w_laplacian: 20.0    # smoothness of D (and of D_dyna) in the rest pose
   w_shape_prior: 0.001 # betas of the MCS estimate

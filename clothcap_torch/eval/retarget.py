@@ -3,7 +3,11 @@
 
 The truth is the generator's body (the same model and topology, with a detail field its shape
 space cannot represent). Body vertices are *covered* where a garment was cut from them (the
-garments' embeddings in ``subject.npz``) and *skin* elsewhere (interior vertices left out).
+garments' embeddings in ``subject.npz``) and *skin* elsewhere (interior vertices left out);
+*visible_skin* is, per frame, the skin the scanner saw: skin vertices with a true skin scan
+point of that frame within 2 mm, half the point spacing of a 150k-point scan (soles on the
+floor, between the fingers and behind the ears
+are not seen, and no data term can hold them).
 Per frame, the mean distance (mm) of each estimated vertex to the true body's surface
 (``*_mm``, the vertex-to-surface error BUFF and Zhang et al. 2017 report) and to its own true
 vertex (``*_v2v_mm``, which adds correspondence error: a head turned by a degree or two moves
@@ -46,6 +50,19 @@ def body_regions(subject: dict[str, np.ndarray], names: list[str], model: BodyMo
     return {"covered": covered & usable, "skin": ~covered & usable}
 
 
+def visible_skin(regions: dict[str, np.ndarray], true_body: np.ndarray, gt: dict[str, np.ndarray],
+                 radius: float = 0.002) -> np.ndarray:
+    """(V,) bool: skin vertices of the true body within ``radius`` of a clean scan point the
+    generator labelled skin (label 0, not an outlier)."""
+    from pykdtree.kdtree import KDTree
+
+    seen = gt["clean_points"][(gt["labels"] == 0) & ~gt["outlier"]].astype(np.float64)
+    if not len(seen):
+        return np.zeros(len(true_body), bool)
+    dist, _ = KDTree(seen).query(true_body)
+    return regions["skin"] & (dist < radius)
+
+
 def _errors(estimate: np.ndarray, truth: np.ndarray, regions: dict[str, np.ndarray],
             prefix: str, faces: np.ndarray) -> dict[str, float]:
     v2v = np.linalg.norm(estimate - truth, axis=1) * 1e3
@@ -82,6 +99,7 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
         k = entry["frame_id"]
         with np.load(gt_dir / "frames" / f"frame_{k:06d}.npz") as gt:
             true_body = gt["body_vertices"].astype(np.float64)
+            seen = {**regions, "visible_skin": visible_skin(regions, true_body, dict(gt))}
         with np.load(out / "undress" / "frames" / f"frame_{k:06d}.npz") as data:
             with torch.no_grad():
                 posed = model.pose_vertices(t(data["undressed"]), t(mcs_betas), t(data["pose"]),
@@ -90,9 +108,9 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
             single_betas = fit["betas"]
             with torch.no_grad():
                 single = model(t(fit["betas"]), t(fit["pose"]), t(fit["transl"])).vertices[0]
-        record = {"frame_id": k, **_errors(posed, true_body, regions, "undressed", faces),
-                  **_errors(single.cpu().numpy(), true_body, regions, "single_mesh_model",
-                            faces)}
+        record = {"frame_id": k, **_errors(posed, true_body, seen, "undressed", faces),
+                  **_errors(single.cpu().numpy(), true_body, seen, "single_mesh_model", faces),
+                  "visible_skin_vertices": int(seen["visible_skin"].sum())}
         frames.append(record)
     if not frames:
         raise ClothCapError(f"no undressed frames in {out}", fix="run `clothcap undress`")

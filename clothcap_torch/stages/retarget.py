@@ -52,6 +52,8 @@ from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
 from ..energies.terms import data_term
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
+from ..geometry.uv import bake
+from ..io.exr import write_vector_map
 from ..io.schema import read_arrays
 from ..io.sequence import load_sequence
 from ..io.writer import locks_output, write_npz, write_ply
@@ -153,13 +155,12 @@ class Undresser:
         return ClothTarget(closest, normal, near)
 
     def _terms(self, posed: torch.Tensor, skin: torch.Tensor | None, corr: Any,
-               cloth: ClothTarget, tight: bool) -> dict[str, torch.Tensor]:
+               cloth: ClothTarget, tight: bool, sigma: float) -> dict[str, torch.Tensor]:
         c = self.config
         terms: dict[str, torch.Tensor] = {}
         if skin is not None and len(skin):
             terms["skin"] = c.w_skin * data_term(skin, posed, self.topology.surface_faces,
-                                                 corr.face_ids, corr.bary, c.skin_sigma,
-                                                 corr.valid)
+                                                 corr.face_ids, corr.bary, sigma, corr.valid)
         body = posed[self.covered][cloth.near]
         if len(body):
             terms["outside"] = c.w_outside * outside_cloth(body, cloth.closest[cloth.near],
@@ -200,7 +201,7 @@ class Undresser:
                 total: dict[str, torch.Tensor] = {}
                 for f, s, co, cl in zip(frames, skins, corr, cloth):
                     posed = model.pose_vertices(rest, beta, f.pose, f.transl)[0]
-                    for k, v in self._terms(posed, s, co, cl, tight=True).items():
+                    for k, v in self._terms(posed, s, co, cl, True, c.skin_sigma).items():
                         total[k] = total.get(k, 0.0) + v / len(frames)
                 total["detail"] = c.w_detail * offset_magnitude(detail[0])
                 total["laplacian"] = c.w_laplacian * offset_laplacian(detail[0], topo.edges,
@@ -217,33 +218,40 @@ class Undresser:
     # ----- one frame -------------------------------------------------------------------------
     def undress_frame(self, mcs: torch.Tensor, betas: torch.Tensor, frame: "FrameCloth",
                       start: torch.Tensor | None = None, seed: int = 0
-                      ) -> tuple[torch.Tensor, list[dict[str, float]]]:
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[dict[str, float]]]:
         """``N_bar_k`` (1, V, 3) in the rest pose: inside ``frame``'s cloth, on its skin, close
         to the MCS ``mcs`` (1, V, 3) (Eq. 22: ``D_dyna_k = N_bar_k - N_bar_mcs``); warm
-        started from ``start`` (the previous frame's, or the MCS)."""
+        started from ``start`` (the previous frame's, or the MCS). The pose and translation
+        are refined with it, held near the tracking's by ``w_pose``: the tracking posed the
+        single-mesh fit's skeleton, and on the MCS's joints its hands and feet land a little
+        off (measured: 8 mm on the left hand without the refinement). Returns ``N_bar_k``,
+        the pose (1, P), the translation (1, 3) and the energies of every round."""
         c, topo, model = self.config, self.topology, self.model
         dyna = ((start - mcs) if start is not None else torch.zeros_like(mcs)).detach().clone()
-        dyna.requires_grad_(True)
+        pose, transl = frame.pose.detach().clone(), frame.transl.detach().clone()
+        for p in (dyna, pose, transl):
+            p.requires_grad_(True)
         skin = self._skin_subset(frame.skin, seed)
-        optimizer = make_lbfgs([dyna], c.undress_iterations)
+        optimizer = make_lbfgs([dyna, pose, transl], c.undress_iterations)
         history = []
-        for _ in range(c.undress_rounds):
+        for sigma in c.undress_sigmas:
             with torch.no_grad():
-                posed = model.pose_vertices(mcs + dyna, betas, frame.pose, frame.transl)[0]
+                posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
                 corr = find_correspondences(skin, posed, topo.surface_faces, 0.05)
                 cloth = self.cloth_target(posed, frame.garments)
 
-            def energy() -> dict[str, torch.Tensor]:
-                posed = model.pose_vertices(mcs + dyna, betas, frame.pose, frame.transl)[0]
-                terms = self._terms(posed, skin, corr, cloth, tight=False)
+            def energy(sigma: float = sigma) -> dict[str, torch.Tensor]:
+                posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
+                terms = self._terms(posed, skin, corr, cloth, False, sigma)
                 terms["mcs"] = c.w_mcs * offset_magnitude(dyna[0])
                 terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0], topo.edges,
                                                                       topo.degree)
+                terms["pose"] = c.w_pose * ((pose - frame.pose) ** 2).sum()
                 return terms
 
             terms, _, _ = _lbfgs(optimizer, energy)
             history.append({k: float(v) for k, v in terms.items()})
-        return (mcs + dyna).detach(), history
+        return (mcs + dyna).detach(), pose.detach(), transl.detach(), history
 
     def outside_share(self, posed: torch.Tensor, frame: "FrameCloth", tolerance: float = 0.002
                       ) -> float:
@@ -557,6 +565,9 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
         points = item["points"].numpy()
         frame = frame_cloth(out, frame_id, parts, points, model)
         began = time.perf_counter()
+        undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame, previous,
+                                                                   frame_id)
+        frame.pose, frame.transl = pose, transl
         rest_garments = {}
         with torch.no_grad():
             for p, (verts, _) in zip(garment_parts, frame.garments):
@@ -581,7 +592,6 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
                                                   None if colours is None else colours[mine])))
             save_captured_garments(garments_path, captured)
             layouts = garment_layouts(out, captured, config.retarget.uv_resolution)
-        undressed, history = undresser.undress_frame(mcs, betas, frame, previous, frame_id)
         arrays: dict[str, np.ndarray] = {
             "pose": frame.pose[0].cpu().numpy().astype(np.float32),
             "transl": frame.transl[0].cpu().numpy().astype(np.float32),
@@ -595,9 +605,6 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
                 ).astype(np.float32)
         with torch.no_grad():
             posed = model.pose_vertices(undressed, betas, frame.pose, frame.transl)[0]
-        from ..geometry.uv import bake
-        from ..io.exr import write_vector_map
-
         for g in captured:
             layout, raster = layouts[g.name]
             write_vector_map(_path(out, "displacement_map", frame_id, g.name),
