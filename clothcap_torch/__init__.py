@@ -3,7 +3,7 @@
 The steps of the pipeline as functions (see the README's Python section)::
 
     import clothcap_torch as cc
-    result = cc.run("scans/", "tshirt_longpants", "out/")   # align, segment, track_garments
+    result = cc.run("scans/", "tshirt_longpants", "out/")   # align ... undress
     result.stages[0].frames_per_second, result.failed
 """
 
@@ -18,9 +18,11 @@ from .body import BodyModel, BodyParams, load_body_model  # noqa: E402
 from .config import Config, SynthConfig, load_config, load_garment_config  # noqa: E402
 from .errors import ClothCapError  # noqa: E402
 from .io.sequence import load_sequence  # noqa: E402
-from .pipeline import RunResult, StageResult, align, run, segment, track_garments  # noqa: E402
+from .pipeline import (RunResult, StageResult, align, retarget, run, segment,  # noqa: E402
+                       track_garments, undress)
 from .synth import synthesize  # noqa: E402
 
 __all__ = ["BodyModel", "BodyParams", "ClothCapError", "Config", "RunResult", "StageResult",
            "__version__", "align", "load_body_model", "load_config", "load_garment_config",
-           "load_sequence", "run", "segment", "synthesize", "track_garments", "SynthConfig"]
+           "load_sequence", "retarget", "run", "segment", "synthesize", "track_garments",
+           "undress", "SynthConfig"]

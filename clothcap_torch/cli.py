@@ -367,7 +367,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = _config(args)
     model = _body_model(config)
     result = run(scan_dir, garments, out, config, model, force=args.force,
-                 workers=args.workers, fail_fast=args.fail_fast)
+                 workers=args.workers, fail_fast=args.fail_fast, mcs_scan=args.mcs_scan)
     print(_stage_table(result.stages), file=sys.stderr)
     for frame in result.frames:
         if frame["status"] == "failed":
@@ -558,6 +558,9 @@ def build_parser() -> argparse.ArgumentParser:
     runp.add_argument("--garments", default=None,
                       help="garment configuration name (configs/garments) or YAML file")
     runp.add_argument("--out", type=Path, default=None, help="the output folder")
+    runp.add_argument("--mcs-scan", type=Path, default=None,
+                      help="a minimally clothed scan of the subject for undress (default: the "
+                           "manifest's minimal_scan, else estimated from the sequence)")
     runp.add_argument("--plan", type=Path, default=None,
                       help="a plan.json of clothcap plan / slurm: run one of its entries")
     runp.add_argument("--array-index", type=int, default=None,

@@ -4,9 +4,10 @@ The embedded default is a synthetic clothed 4D sequence made from the open body 
 (``clothcap synth`` with the ``demo`` settings). Stages so far: synthesise the sequence (scan
 folder + ground truth), validate it as any input folder is validated, render previews of its
 first frame, run the pipeline on it (``clothcap run``: single-mesh alignment, paper 5.1; garment
-segmentation, 5.2; one tracked mesh per garment, 5.3), evaluate all three against the ground
-truth and write the report page. Finished frames are kept, so a killed demo resumes where it
-stopped.
+segmentation, 5.2; one tracked mesh per garment, 5.3; the minimally clothed and undressed
+shapes, 5.4, from the sequence's minimally clothed scan), evaluate every stage against the
+ground truth, dress a few sampled bodies in the captured garments (5.4, Eq. 24-25) and write
+the report page. Finished frames are kept, so a killed demo resumes where it stopped.
 
 Output::
 
@@ -15,8 +16,10 @@ Output::
                 frame_000000_segmentation.png (the labels found),
                 frame_000000_parts.png (the tracked garment meshes over the scan)
     OUT/align/             the run (run.json): the alignment (alignment/, body/), its
-                           segmentation (segmentation/), the garment meshes (garments/),
-                           metrics.json and the report (report/index.html)
+                           segmentation (segmentation/), the garment meshes (garments/), the
+                           undressed shapes and displacement maps (undress/), the dressed
+                           bodies (retarget/population/, contact_sheet.png), metrics.json and
+                           the report (report/index.html)
     OUT/body_info.json     the body model used
     OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
@@ -24,6 +27,7 @@ Output::
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -37,13 +41,18 @@ from .config import Config
 from .errors import ClothCapError
 from .eval.alignment import evaluate_alignment
 from .eval.garments import evaluate_garments
+from .eval.retarget import evaluate_undress
 from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
 from .pipeline import run
+from .stages.retarget import contact_sheet, retarget
 from .synth import synthesize
 from .viz.preview import label_colours, parts_over_scan, preview_image, save_png
 from .viz.report import write_report
+
+
+POPULATION = 6   # sampled bodies the demo dresses
 
 
 def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
@@ -70,7 +79,7 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
     result = run(seq_dir, demo.garments, out / "align", config, model, force=force)
-    aligned, segmented, tracked = result.stages
+    aligned, segmented, tracked, undressed = result.stages
     with np.load(out / "align" / "segmentation" / "frames" / "frame_000000.npz") as seg:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
@@ -79,13 +88,20 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_parts.png", preview_image(points, colours))
     metrics = {"alignment": evaluate_alignment(out / "align", seq_dir, model),
                "segmentation": evaluate_segmentation(out / "align", seq_dir),
-               "garments": evaluate_garments(out / "align", seq_dir, model)}
+               "garments": evaluate_garments(out / "align", seq_dir, model),
+               "undress": evaluate_undress(out / "align", seq_dir, model)}
     write_json(out / "align" / "metrics.json", metrics)
+    dressed = retarget(out / "align", model, config, target=f"random:{POPULATION}",
+                       name="population", frames=[0], force=force)
+    root = Path(dressed["out"])
+    garment_names = json.loads((root / "retarget.json").read_text())["garments"]
+    save_png(root / "contact_sheet.png", contact_sheet(root, dressed["targets"], 0,
+                                                       garment_names, columns=POPULATION))
     report = write_report(out / "align", model)
     summary = {
         "clothcap_torch": __version__,
         "stages": ["synth", "validate", "preview", "align", "segment", "track_garments",
-                   "evaluate", "report"],
+                   "undress", "evaluate", "retarget", "report"],
         "body_model": {"name": model.name, "fingerprint": info["fingerprint"]},
         "config": config.to_dict(),
         "sequence": str(seq_dir),
@@ -93,7 +109,8 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         "frames_written": synth["written"],
         "frames_skipped": [k for k in range(demo.frames) if k not in synth["written"]],
         "run": str(result.manifest),
-        **{s.stage: s.record() for s in (aligned, segmented, tracked)},
+        **{s.stage: s.record() for s in (aligned, segmented, tracked, undressed)},
+        "retarget": {**dressed, "contact_sheet": str(root / "contact_sheet.png")},
         "report": report["html"],
         "metrics": {stage: m["summary"] for stage, m in metrics.items()},
     }

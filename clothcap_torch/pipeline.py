@@ -4,7 +4,9 @@
 
 1. ``align``: single-mesh alignment and tracking (paper 5.1), ``OUT/alignment/run.json``;
 2. ``segment``: garment segmentation (5.2), ``OUT/segmentation/run.json``;
-3. ``track_garments``: multi-cloth alignment (5.3), ``OUT/garments/run.json``.
+3. ``track_garments``: multi-cloth alignment (5.3), ``OUT/garments/run.json``;
+4. ``undress``: the minimally clothed shape, undressed shapes and displacements (5.4),
+   ``OUT/undress/run.json`` (``clothcap retarget`` then dresses other bodies from it).
 
 After every stage it writes ``OUT/run.json`` (``data_schema/run.schema.json``): the resolved
 configuration, package and body model versions and hashes, the stages' artifacts (as
@@ -33,7 +35,7 @@ from .stages.sequence import (STAGE_CONFIG, STAGE_MANIFESTS, align_sequence, fil
                               refuse_other_run, stage_manifest)
 
 #: The stages ``run`` chains, in order.
-STAGES = ("align", "segment", "track_garments")
+STAGES = ("align", "segment", "track_garments", "undress")
 
 
 @dataclass
@@ -139,6 +141,35 @@ def track_garments(out: str | Path, config: Config | None = None,
         out, model, config, force, workers, fail_fast))
 
 
+def undress(out: str | Path, config: Config | None = None, model: BodyModel | None = None,
+            mcs_scan: str | Path | None = None, force: bool = False, workers: int = 1,
+            fail_fast: bool = False) -> StageResult:
+    """Minimally clothed and undressed shapes, D_dyna and D_cloth of the multi-cloth alignment
+    in ``out`` (paper 5.4); the MCS from ``mcs_scan``, else the sequence's ``minimal_scan``,
+    else estimated from the sequence."""
+    from .stages.retarget import undress_sequence
+
+    config, model = _setup(config, model)
+    out = Path(out)
+    return _stage("undress", out, lambda: undress_sequence(
+        out, model, config, mcs_scan=mcs_scan, force=force, workers=workers,
+        fail_fast=fail_fast))
+
+
+def retarget(out: str | Path, target: str = "self", poses: str = "captured",
+             config: Config | None = None, model: BodyModel | None = None,
+             name: str | None = None, seed: int = 0, frames: list[int] | None = None,
+             force: bool = False) -> dict[str, Any]:
+    """Dress ``target`` (``self``, ``random:N``, a betas ``.npz`` or a body mesh) in the
+    garments captured in ``out`` (after ``undress``; paper Eq. 24-25), with the captured poses
+    or a pose file; see :func:`clothcap_torch.stages.retarget.retarget`."""
+    from .stages.retarget import retarget as dress
+
+    config, model = _setup(config, model)
+    return dress(out, model, config, target=target, poses=poses, name=name, seed=seed,
+                 force=force, frames=frames)
+
+
 def _frame_status(docs: dict[str, dict[str, Any]], stages: list[str]) -> list[dict[str, Any]]:
     """Per frame of the stages' manifests ``docs``: done when every stage in ``stages``
     finished it, else failed (the first stage that failed it and why) or pending; the seconds
@@ -197,9 +228,11 @@ def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
 def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         config: Config | None = None, model: BodyModel | None = None, force: bool = False,
         workers: int = 1, fail_fast: bool = False,
-        progress: Callable[[StageResult], None] | None = None) -> RunResult:
+        progress: Callable[[StageResult], None] | None = None,
+        mcs_scan: str | Path | None = None) -> RunResult:
     """Every landed stage over the scan folder ``scan_dir`` into ``out`` (see the module
-    docstring); ``progress`` is called with each stage's result as it ends."""
+    docstring); ``progress`` is called with each stage's result as it ends; ``mcs_scan`` a
+    minimally clothed scan of the subject for ``undress``."""
     config, model = _setup(config, model)
     scan_dir, out = Path(scan_dir), Path(out)
     load_garment_config(garments)          # an unknown configuration fails before any work
@@ -214,7 +247,8 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
     steps: list[Callable[[], StageResult]] = [
         lambda: align(scan_dir, out, config, model, force, workers, fail_fast),
         lambda: segment(out, garments, config, model, force, workers, fail_fast),
-        lambda: track_garments(out, config, model, force, workers, fail_fast)]
+        lambda: track_garments(out, config, model, force, workers, fail_fast),
+        lambda: undress(out, config, model, mcs_scan, force, workers, fail_fast)]
     results: list[StageResult] = []
     written: RunResult | None = None
     for step in steps:
@@ -229,4 +263,5 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
     return written   # set: align either returned or raised
 
 
-__all__ = ["RunResult", "STAGES", "StageResult", "align", "run", "segment", "track_garments"]
+__all__ = ["RunResult", "STAGES", "StageResult", "align", "retarget", "run", "segment",
+           "track_garments", "undress"]

@@ -986,12 +986,12 @@ def contact_sheet(folder: Path, names: list[str], frame_id: int, garments: list[
     for name in names:
         pts, cols = [], []
         body = trimesh.load(folder / name / f"frame_{frame_id:06d}_body.ply", process=False)
-        p, _ = trimesh.sample.sample_surface(body, 6000, seed=0)
+        p, _ = trimesh.sample.sample_surface(body, 12000, seed=0)
         pts.append(p)
         cols.append(np.full((len(p), 3), 200.0))
         for g in garments:
             mesh = trimesh.load(folder / name / f"frame_{frame_id:06d}_{g}.ply", process=False)
-            p, face = trimesh.sample.sample_surface(mesh, 8000, seed=0)
+            p, face = trimesh.sample.sample_surface(mesh, 24000, seed=0)
             pts.append(p)
             colours = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64)
             cols.append(colours[mesh.faces[face]].mean(1))
