@@ -256,12 +256,12 @@ class RetargetConfig:
     mm^2 (Geman-McClure costs for scan points), so the weights do not depend on resolution."""
 
     mcs_frames: int = 6             # frames the minimally clothed shape is estimated from
-    mcs_rounds: int = 4             # correspondence updates of that estimate
+    mcs_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # the MCS (from a minimally clothed
+                                    # scan or the sequence): one round per skin bandwidth (m)
     mcs_iterations: int = 30        # LBFGS iterations per round
     undress_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # per frame: one round (a
                                     # correspondence update) per skin-term bandwidth (m)
     undress_iterations: int = 40
-    skin_sigma: float = 0.005       # m; bandwidth of the skin term in the MCS estimate
     skin_points: int = 20000        # skin scan points per frame the optimiser uses
     w_skin: float = 100.0           # skin scan points on the body (tight to visible skin)
     w_outside: float = 10.0         # body outside the cloth (it must stay inside)
@@ -278,16 +278,17 @@ class RetargetConfig:
     uv_resolution: int = 1024       # texels per side of a displacement map (grown on collisions)
 
     def validate(self) -> None:
-        if min(self.mcs_frames, self.mcs_rounds, self.mcs_iterations, len(self.undress_sigmas),
+        if min(self.mcs_frames, len(self.mcs_sigmas), self.mcs_iterations,
+               len(self.undress_sigmas),
                self.undress_iterations, self.skin_points, self.resolve_rounds) < 1:
             raise ConfigError("retarget", expected="frames, rounds, iterations and points >= 1",
-                              got=f"mcs_frames {self.mcs_frames}, rounds {self.mcs_rounds}")
+                              got=f"mcs_frames {self.mcs_frames}, mcs_sigmas {self.mcs_sigmas}")
         if min(self.w_skin, self.w_outside, self.w_tight, self.w_mcs, self.w_detail, self.w_pose,
                self.w_laplacian, self.w_shape_prior, self.margin) < 0 or min(
-                   self.skin_sigma, self.tight_sigma, self.cloth_radius,
+                   self.tight_sigma, self.cloth_radius, *self.mcs_sigmas,
                    *self.undress_sigmas) <= 0:
             raise ConfigError("retarget", expected="weights and margin >= 0, sigmas and radius "
-                              "> 0", got=f"w_skin {self.w_skin}, skin_sigma {self.skin_sigma}")
+                              "> 0", got=f"w_skin {self.w_skin}, mcs_sigmas {self.mcs_sigmas}")
         if self.uv_resolution < 64 or self.uv_resolution > 8192:
             raise ConfigError("retarget.uv_resolution", expected="64 to 8192 texels",
                               got=str(self.uv_resolution))

@@ -127,13 +127,13 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
 retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); energies are means of
                        # squared lengths in mm^2 (Geman-McClure costs for scan points)
   mcs_frames: 6        # frames the minimally clothed shape (MCS) is estimated from, no scan given
-  mcs_rounds: 4        # correspondence updates of that estimate
+  mcs_sigmas: [0.015, 0.01, 0.005, 0.005]  # the MCS, from a minimally clothed scan or the
+                       # sequence: one round (correspondence update) per skin bandwidth (m)
   mcs_iterations: 30   # LBFGS iterations per round
   undress_sigmas: [0.015, 0.01, 0.005, 0.005]  # per frame: one round (correspondence update)
                        # of the undressed shape N_bar_k per skin-term bandwidth (m), coarse to
                        # fine (measured: 3 rounds at 5 mm left hands and feet 4-8 mm off)
   undress_iterations: 40
-  skin_sigma: 0.005    # m; Geman-McClure bandwidth of the skin term in the MCS estimate
   skin_points: 20000   # skin scan points per frame the optimiser uses
   w_skin: 100.0        # skin scan points on the body (tight to visible skin)
   w_outside: 10.0      # body outside the cloth (it must stay inside)

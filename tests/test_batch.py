@@ -92,16 +92,17 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, t
     assert _run(seq, garments, out) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["failed"] == [] and [s["stage"] for s in printed["stages"]] == \
-        ["align", "segment", "track_garments"]
+        ["align", "segment", "track_garments", "undress"]
     doc = json.loads((out / "run.json").read_text())
     validate(doc, "run", "run.json")
-    assert doc["stages"] == ["align", "segment", "track_garments"]
+    assert doc["stages"] == ["align", "segment", "track_garments", "undress"]
     assert doc["input"]["garments"] == garments
     assert [f["status"] for f in doc["frames"]] == ["done", "done"]
     for frame in doc["frames"]:
-        assert frame["stage"] == "track_garments" and frame["seconds"] > 0
+        assert frame["stage"] == "undress" and frame["seconds"] > 0
         assert frame["metrics"]["align.scan_to_mesh_mean_mm"] < 5
         assert frame["metrics"]["track_garments.tshirt__scan_to_mesh_mean_mm"] < 5
+        assert frame["metrics"]["undress.outside_cloth_share"] < 0.05
         assert "segment.confidence" in frame["metrics"]
     for stage in doc["pipeline"]["stages"]:
         assert stage["done"] == 2 and stage["frames_per_second"] > 0

@@ -59,12 +59,15 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
     assert summary["stages"] == ["synth", "validate", "preview", "align", "segment",
-                                 "track_garments", "evaluate", "report"]
+                                 "track_garments", "undress", "evaluate", "retarget", "report"]
     assert summary["metrics"]["alignment"]["scan_to_alignment_mean_mm"]["max"] < 3.0
     assert summary["metrics"]["segmentation"]["accuracy"]["min"] > 0.97
     assert summary["segment"]["done"] == 2 and summary["track_garments"]["failed"] == []
     assert (out / "align" / "report" / "index.html").is_file()
-    assert json.loads((out / "align" / "run.json").read_text())["stages"][-1] == "track_garments"
+    assert json.loads((out / "align" / "run.json").read_text())["stages"][-1] == "undress"
+    assert summary["undress"]["failed"] == [] and summary["retarget"]["written"] == 6
+    assert summary["metrics"]["undress"]["undressed_covered_mm"]["max"] < 10.0
+    assert (out / "align" / "retarget" / "population" / "contact_sheet.png").stat().st_size > 1000
     for png in ("labels", "segmentation"):
         assert (out / "preview" / f"frame_000000_{png}.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)

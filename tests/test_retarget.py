@@ -163,7 +163,7 @@ def test_the_mcs_estimated_from_the_sequence(undressed, tmp_path):
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("undress", "retarget"))
     assert main(["undress", str(copy), "--mcs-from-sequence", "--set", "retarget.mcs_frames=2",
-                 "--set", "retarget.mcs_rounds=2"]) == 0
+                 "--set", "retarget.mcs_sigmas=[0.015,0.005]"]) == 0
     s = evaluate_undress(copy, seq, model)["summary"]
     assert s["undressed_covered_mm"]["max"] <= 10.0
     assert s["undressed_skin_mm"]["max"] <= 3.0

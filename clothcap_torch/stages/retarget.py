@@ -3,10 +3,10 @@
 Every shape lives in the body model's rest pose and is posed by the body model's skinning
 (``C(., theta)``, Eq. 8) with the joints ``J(beta_mcs)`` of the minimally clothed shape:
 
-1. **Minimally clothed shape** ``N_bar_mcs`` (:func:`mcs_from_scan`, :func:`mcs_from_sequence`):
-   stage 1 of the single-mesh alignment on a minimally clothed scan (the body model plus a
-   free-form mesh), unposed; or, without a scan, ``T(beta) + D`` estimated from several frames:
-   inside the cloth, tight to the visible skin (:mod:`..energies.shape`).
+1. **Minimally clothed shape** ``N_bar_mcs = T(beta) + D`` (:meth:`Undresser.mcs_from_frames`):
+   on a minimally clothed scan (started from the single-mesh stage's model-only fit,
+   :func:`mcs_from_scan`), or, without one, over several tracked frames: on their visible skin,
+   inside the cloth and pulled out to where it is tight (:mod:`..energies.shape`).
 2. **Undressed shape per frame** ``N_bar_k = N_bar_mcs + D_dyna_k`` (Eq. 22,
    :meth:`Undresser.undress_frame`): inside frame k's cloth, on its visible skin, close to the
    MCS. ``D_dyna_k`` are the dynamic shape displacements.
@@ -130,9 +130,12 @@ class Undresser:
 
     # ----- correspondences ---------------------------------------------------------------
     def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
-                     ) -> ClothTarget:
+                     ) -> ClothTarget | None:
         """The closest points on the union of the posed garments ``[(vertices, faces)]`` of
-        the covered vertices of ``body`` (V, 3), normals oriented like the body's."""
+        the covered vertices of ``body`` (V, 3), normals oriented like the body's; None
+        without garments (a minimally clothed scan)."""
+        if not garments:
+            return None
         ref = body
         offset, verts, faces = 0, [], []
         for v, f in garments:
@@ -155,12 +158,15 @@ class Undresser:
         return ClothTarget(closest, normal, near)
 
     def _terms(self, posed: torch.Tensor, skin: torch.Tensor | None, corr: Any,
-               cloth: ClothTarget, tight: bool, sigma: float) -> dict[str, torch.Tensor]:
+               cloth: ClothTarget | None, tight: bool, sigma: float
+               ) -> dict[str, torch.Tensor]:
         c = self.config
         terms: dict[str, torch.Tensor] = {}
         if skin is not None and len(skin):
             terms["skin"] = c.w_skin * data_term(skin, posed, self.topology.surface_faces,
                                                  corr.face_ids, corr.bary, sigma, corr.valid)
+        if cloth is None:
+            return terms
         body = posed[self.covered][cloth.near]
         if len(body):
             terms["outside"] = c.w_outside * outside_cloth(body, cloth.closest[cloth.near],
@@ -180,29 +186,37 @@ class Undresser:
     # ----- the MCS from the sequence ---------------------------------------------------------
     def mcs_from_frames(self, frames: list["FrameCloth"], betas: torch.Tensor
                         ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, float]]]:
-        """``T(beta) + D`` (1, V, 3) and ``beta`` (1, S) that stay inside the cloth of
-        ``frames`` and tight to their skin, from ``betas`` (1, S) (the single-mesh fit's)."""
+        """The MCS ``T(beta) + D`` (1, V, 3) and ``beta`` (1, S), from ``betas`` (1, S): on the
+        skin points of ``frames``, inside their cloth and pulled out to where it is tight (a
+        minimally clothed scan is one frame with no garments, all of it skin). Each frame's
+        pose is refined with it, held near its start by ``w_pose``; one round per bandwidth of
+        ``mcs_sigmas``, coarse to fine."""
         c, topo, model = self.config, self.topology, self.model
         beta = betas.detach().clone().requires_grad_(True)
         detail = torch.zeros_like(model.v_template)[None].requires_grad_(True)
+        poses = [f.pose.detach().clone().requires_grad_(True) for f in frames]
+        transls = [f.transl.detach().clone().requires_grad_(True) for f in frames]
         skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
-        optimizer = make_lbfgs([beta, detail], c.mcs_iterations)
+        optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
         history = []
-        for _ in range(c.mcs_rounds):
+        for sigma in c.mcs_sigmas:
             with torch.no_grad():
                 rest = model.shape(beta)[0] + detail
-                posed = [model.pose_vertices(rest, beta, f.pose, f.transl)[0] for f in frames]
+                posed = [model.pose_vertices(rest, beta, p, t)[0]
+                         for p, t in zip(poses, transls)]
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
                         for s, p in zip(skins, posed)]
                 cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
 
-            def energy() -> dict[str, torch.Tensor]:
+            def energy(sigma: float = sigma) -> dict[str, torch.Tensor]:
                 rest = model.shape(beta)[0] + detail
                 total: dict[str, torch.Tensor] = {}
-                for f, s, co, cl in zip(frames, skins, corr, cloth):
-                    posed = model.pose_vertices(rest, beta, f.pose, f.transl)[0]
-                    for k, v in self._terms(posed, s, co, cl, True, c.skin_sigma).items():
+                for f, p, t, s, co, cl in zip(frames, poses, transls, skins, corr, cloth):
+                    posed = model.pose_vertices(rest, beta, p, t)[0]
+                    for k, v in self._terms(posed, s, co, cl, True, sigma).items():
                         total[k] = total.get(k, 0.0) + v / len(frames)
+                    total["pose"] = total.get("pose", 0.0) + c.w_pose * (
+                        (p - f.pose) ** 2).sum() / len(frames)
                 total["detail"] = c.w_detail * offset_magnitude(detail[0])
                 total["laplacian"] = c.w_laplacian * offset_laplacian(detail[0], topo.edges,
                                                                       topo.degree)
@@ -284,21 +298,25 @@ class FrameCloth:
 
 
 # ----- the MCS from a minimally clothed scan -------------------------------------------------
-def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config
-                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
-    """The MCS of a minimally clothed scan (N, 3), metres: stage 1 of the single-mesh
-    alignment (the body model, then a free-form mesh coupled to it, paper 5.1) unposed to the
-    rest pose (Eq. 8). Returns the rest vertices (1, V, 3), betas (1, S) and statistics."""
+def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
+                  undresser: Undresser) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """The MCS of a minimally clothed scan (N, 3), metres: the single-mesh stage's model-only
+    fit (global alignment, then pose and shape, paper 5.1) starts ``T(beta) + D`` on every
+    scan point (:meth:`Undresser.mcs_from_frames` with one frame, no cloth). Returns the rest
+    vertices (1, V, 3), betas (1, S) and statistics."""
     from .single_mesh import SingleMeshAligner, scan_to_mesh
 
     ref = model.v_template
     pts = torch.as_tensor(points, dtype=ref.dtype, device=ref.device)
     aligner = SingleMeshAligner(model, config.align)
-    state = aligner.fit_first_frame(pts)
-    residual = scan_to_mesh(pts, state.free[0].detach(), aligner.topology.surface_faces)
-    stats = {"scan_to_mesh_mean_mm": float(residual.mean() * 1e3),
-             "pose": state.pose[0].detach().cpu().numpy().tolist()}
-    return aligner.template.detach(), aligner.betas.detach(), stats
+    state = aligner.fit_model(aligner.subset(pts))
+    frame = FrameCloth(-1, state.pose.detach(), state.transl.detach(), [], points)
+    rest, betas, history = undresser.mcs_from_frames([frame], state.betas.detach())
+    with torch.no_grad():
+        posed = model.pose_vertices(rest, betas, state.pose, state.transl)[0]
+    residual = scan_to_mesh(pts, posed, aligner.topology.surface_faces)
+    stats = {"scan_to_mesh_mean_mm": float(residual.mean() * 1e3), "energies": history}
+    return rest, betas, stats
 
 
 # ----- dressing ----------------------------------------------------------------------------
@@ -518,7 +536,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
         if source != "sequence":
             scan = (read_scan(mcs_scan, units=seq.units, up_axis=seq.up_axis)
                     if mcs_scan is not None else seq.read_minimal_scan())
-            mcs, betas, stats = mcs_from_scan(scan.points, model, config)
+            mcs, betas, stats = mcs_from_scan(scan.points, model, config, undresser)
         else:
             chosen = np.unique(np.linspace(0, len(done) - 1, config.retarget.mcs_frames)
                                .round().astype(int))

@@ -191,7 +191,8 @@ class SingleMeshAligner:
         return {"pose_prior": c.w_pose_prior * prior.mahalanobis_sq(state.pose)[0],
                 "shape_prior": c.w_shape_prior * (state.betas ** 2).sum()}
 
-    def _subset(self, points: torch.Tensor, seed: int = 0) -> torch.Tensor:
+    def subset(self, points: torch.Tensor, seed: int = 0) -> torch.Tensor:
+        """At most ``align.max_points`` of ``points`` (N, 3), drawn with ``seed``."""
         if len(points) <= self.config.max_points:
             return points
         gen = torch.Generator().manual_seed(seed)
@@ -312,7 +313,7 @@ class SingleMeshAligner:
             raise AlignmentError("too few scan points for stage 1",
                                  expected=f"at least {c.min_points}", got=str(len(scan_points)),
                                  fix="check the first frame of the sequence")
-        points = self._subset(scan_points)
+        points = self.subset(scan_points)
         state = self.fit_model(points)
         with torch.no_grad():
             state.free = self.model(state.betas, state.pose, state.transl).vertices.clone()
@@ -340,7 +341,7 @@ class SingleMeshAligner:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
         c = self.config
-        points = self._subset(scan_points, seed)
+        points = self.subset(scan_points, seed)
         state = FitState.from_betas(self.betas, previous.pose.detach().clone(),
                                     previous.transl.detach().clone())
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
