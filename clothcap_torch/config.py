@@ -264,6 +264,8 @@ class RetargetConfig:
     undress_iterations: int = 40
     skin_points: int = 20000        # skin scan points per frame the optimiser uses
     w_skin: float = 100.0           # skin scan points on the body (tight to visible skin)
+    w_skin_reverse: float = 20.0    # skin vertices on their nearest skin scan point: the skin
+                                    # term alone lets the body grow where no point lies
     w_outside: float = 10.0         # body outside the cloth (it must stay inside)
     w_tight: float = 0.05           # body inside the cloth, robust (pulls it to tight cloth)
     tight_sigma: float = 0.01       # m; bandwidth of that pull: looser cloth hardly pulls
@@ -282,8 +284,9 @@ class RetargetConfig:
                len(self.undress_sigmas),
                self.undress_iterations, self.skin_points, self.resolve_rounds) < 1:
             raise ConfigError("retarget", expected="frames, rounds, iterations and points >= 1",
-                              got=f"mcs_frames {self.mcs_frames}, mcs_sigmas {self.mcs_sigmas}")
-        if min(self.w_skin, self.w_outside, self.w_tight, self.w_mcs, self.w_detail, self.w_pose,
+                              got=f"mcs_frames {self.mcs_frames}, "
+                                  f"mcs_sigmas {self.mcs_sigmas}")
+        if min(self.w_skin, self.w_skin_reverse, self.w_outside, self.w_tight, self.w_mcs, self.w_detail, self.w_pose,
                self.w_laplacian, self.w_shape_prior, self.margin) < 0 or min(
                    self.tight_sigma, self.cloth_radius, *self.mcs_sigmas,
                    *self.undress_sigmas) <= 0:

@@ -136,6 +136,9 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   undress_iterations: 40
   skin_points: 20000   # skin scan points per frame the optimiser uses
   w_skin: 100.0        # skin scan points on the body (tight to visible skin)
+  w_skin_reverse: 20.0 # skin vertices on their nearest skin scan point, robust: the skin term
+                       # alone pulls only where points are, and a foot grew 9 mm past the scan
+                       # (measured: visible-skin error 2.7 -> 1.5 mm)
   w_outside: 10.0      # body outside the cloth (it must stay inside)
   w_tight: 0.05        # body inside the cloth, robust: pulls it out to where the cloth is tight
   tight_sigma: 0.01    # m; bandwidth of that pull (looser cloth hardly pulls)

@@ -4,6 +4,7 @@ sequences, resumable outputs, bad input."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -129,3 +130,16 @@ def test_far_from_origin_is_handled_and_upside_down_is_refused(tmp_path):
         align_sequence(flipped, flipped / "out", model, load_config(), workers=0)
     run = json.loads(stage_manifest(flipped / "out", "align").read_text())
     assert run["frames"][0]["status"] == "failed" and "implausible" in run["frames"][0]["error"]
+
+
+def test_lbfgs_rounds_undo_a_step_into_nan():
+    """An energy undefined past x = 1.2 with its minimum beyond: the line search runs into
+    NaN; the round gives back the start, finite, instead of NaN parameters."""
+    from clothcap_torch.stages.single_mesh import _lbfgs, make_lbfgs
+
+    x = torch.tensor([0.5], dtype=torch.float64, requires_grad=True)
+    optimizer = make_lbfgs([x], 20)
+    terms, _, _ = _lbfgs(optimizer, lambda: {"e": ((x - 3.0) ** 2).sum()
+                                             + torch.log(1.2 - x).sum()})
+    assert torch.isfinite(x).all() and math.isfinite(terms["e"])
+    assert x.item() <= 1.2

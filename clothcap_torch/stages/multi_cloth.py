@@ -917,6 +917,10 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
                                        previous=previous)
             _, pose, transl = _first_fit(out, frame_id, model)
             state = aligner.track_frame(frame, previous, before, proposal=(pose, transl))
+        if not (torch.isfinite(state.vertices).all() and torch.isfinite(state.pose).all()):
+            raise MultiClothError(f"frame {frame_id}: the multi-cloth fit is not finite",
+                                  expected="finite vertices and pose", got="NaN or inf",
+                                  fix="check the frame's scan and segmentation")
         stats = aligner.summary(state, frame)
         worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
         if worst > 1e3 * config.multi_cloth.max_mean_residual:

@@ -49,7 +49,7 @@ from ..body.priors import sample_adult_betas
 from ..config import Config, RetargetConfig
 from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
                               signed_cloth_distance, tight_to_cloth)
-from ..energies.terms import data_term
+from ..energies.terms import data_term, geman_mcclure
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
 from ..geometry.uv import bake
@@ -127,6 +127,9 @@ class Undresser:
         self.topology = Topology.of(model, 1.0)
         ref = model.v_template
         self.covered = torch.as_tensor(np.flatnonzero(covered), device=ref.device)
+        usable = ~covered if model.data.interior_mask is None else (
+            ~covered & ~model.data.interior_mask)
+        self.skin_ids = torch.as_tensor(np.flatnonzero(usable), device=ref.device)
 
     # ----- correspondences ---------------------------------------------------------------
     def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
@@ -158,13 +161,18 @@ class Undresser:
         return ClothTarget(closest, normal, near)
 
     def _terms(self, posed: torch.Tensor, skin: torch.Tensor | None, corr: Any,
-               cloth: ClothTarget | None, tight: bool, sigma: float
+               cloth: ClothTarget | None, tight: bool, sigma: float,
+               reverse: tuple[torch.Tensor, torch.Tensor] | None = None
                ) -> dict[str, torch.Tensor]:
         c = self.config
         terms: dict[str, torch.Tensor] = {}
         if skin is not None and len(skin):
             terms["skin"] = c.w_skin * data_term(skin, posed, self.topology.surface_faces,
                                                  corr.face_ids, corr.bary, sigma, corr.valid)
+        if reverse is not None and c.w_skin_reverse > 0:
+            ids, targets = reverse
+            sq = ((posed[ids] - targets) ** 2).sum(-1)
+            terms["skin_reverse"] = c.w_skin_reverse * geman_mcclure(sq, sigma).mean()
         if cloth is None:
             return terms
         body = posed[self.covered][cloth.near]
@@ -175,6 +183,19 @@ class Undresser:
                 terms["tight"] = c.w_tight * tight_to_cloth(
                     body, cloth.closest[cloth.near], cloth.normals[cloth.near], c.tight_sigma)
         return terms
+
+    def _reverse(self, posed: torch.Tensor, skin: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The reverse skin correspondences: the uncovered vertices of ``posed`` (V, 3) and
+        their nearest skin scan points (no_grad); with the skin term they make the data term
+        two-sided, so the body cannot grow where the scan has no point (robust, with the
+        round's bandwidth: a sole on the floor, far from every point, costs little)."""
+        if not len(skin):
+            return None
+        ids = self.skin_ids
+        _, nearest = KDTree(skin.detach().cpu().numpy().astype(np.float64)).query(
+            posed.detach()[ids].cpu().numpy().astype(np.float64))
+        return ids, skin[torch.as_tensor(nearest.astype(np.int64), device=skin.device)]
 
     def _skin_subset(self, skin: np.ndarray, seed: int) -> torch.Tensor:
         ref = self.model.v_template
@@ -207,13 +228,15 @@ class Undresser:
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
                         for s, p in zip(skins, posed)]
                 cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
+                reverse = [self._reverse(p, s) for p, s in zip(posed, skins)]
 
             def energy(sigma: float = sigma) -> dict[str, torch.Tensor]:
                 rest = model.shape(beta)[0] + detail
                 total: dict[str, torch.Tensor] = {}
-                for f, p, t, s, co, cl in zip(frames, poses, transls, skins, corr, cloth):
+                for f, p, t, s, co, cl, rv in zip(frames, poses, transls, skins, corr, cloth,
+                                                  reverse):
                     posed = model.pose_vertices(rest, beta, p, t)[0]
-                    for k, v in self._terms(posed, s, co, cl, True, sigma).items():
+                    for k, v in self._terms(posed, s, co, cl, True, sigma, rv).items():
                         total[k] = total.get(k, 0.0) + v / len(frames)
                     total["pose"] = total.get("pose", 0.0) + c.w_pose * (
                         (p - f.pose) ** 2).sum() / len(frames)
@@ -253,10 +276,11 @@ class Undresser:
                 posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
                 corr = find_correspondences(skin, posed, topo.surface_faces, 0.05)
                 cloth = self.cloth_target(posed, frame.garments)
+                reverse = self._reverse(posed, skin)
 
             def energy(sigma: float = sigma) -> dict[str, torch.Tensor]:
                 posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
-                terms = self._terms(posed, skin, corr, cloth, False, sigma)
+                terms = self._terms(posed, skin, corr, cloth, False, sigma, reverse)
                 terms["mcs"] = c.w_mcs * offset_magnitude(dyna[0])
                 terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0], topo.edges,
                                                                       topo.degree)
@@ -585,6 +609,10 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
         began = time.perf_counter()
         undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame, previous,
                                                                    frame_id)
+        if not (torch.isfinite(undressed).all() and torch.isfinite(pose).all()):
+            raise RetargetError(f"frame {frame_id}: the undressed shape is not finite",
+                                expected="finite vertices and pose", got="NaN or inf",
+                                fix="check the frame's multi-cloth alignment")
         frame.pose, frame.transl = pose, transl
         rest_garments = {}
         with torch.no_grad():

@@ -150,7 +150,15 @@ def make_lbfgs(params: list[torch.Tensor], iterations: int) -> torch.optim.LBFGS
 def _lbfgs(optimizer: torch.optim.LBFGS, energy: Callable[[], dict[str, torch.Tensor]]
            ) -> tuple[dict[str, float], float, int]:
     """``optimizer.max_iter`` LBFGS iterations on ``energy``'s total: the final terms, the
-    seconds spent evaluating energy and gradient, and the number of evaluations."""
+    seconds spent evaluating energy and gradient, and the number of evaluations.
+
+    A step that leaves the parameters non-finite, or a line search that fails on a NaN energy
+    (one that overshot into a region where a term is undefined; seen in multi-cloth stage 1
+    on a 6k-point scan, which then tracked NaN vertices as done), is undone:
+    the parameters go back to where the call started and the optimiser's history is cleared,
+    so the next round starts afresh from finite values instead of carrying NaN on."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    saved = [p.detach().clone() for p in params]
     spent = [0.0, 0]
 
     def closure():
@@ -163,7 +171,16 @@ def _lbfgs(optimizer: torch.optim.LBFGS, energy: Callable[[], dict[str, torch.Te
         spent[1] += 1
         return total
 
-    optimizer.step(closure)
+    try:
+        optimizer.step(closure)
+        diverged = not all(bool(torch.isfinite(p).all()) for p in params)
+    except IndexError:   # torch's strong-Wolfe search fails so when the energy turns NaN
+        diverged = True
+    if diverged:
+        with torch.no_grad():
+            for p, before in zip(params, saved):
+                p.copy_(before)
+        optimizer.state.clear()
     with torch.no_grad():
         terms = energy()
     return {k: float(v) for k, v in terms.items()}, spent[0], spent[1]
