@@ -286,7 +286,8 @@ class RetargetConfig:
             raise ConfigError("retarget", expected="frames, rounds, iterations and points >= 1",
                               got=f"mcs_frames {self.mcs_frames}, "
                                   f"mcs_sigmas {self.mcs_sigmas}")
-        if min(self.w_skin, self.w_skin_reverse, self.w_outside, self.w_tight, self.w_mcs, self.w_detail, self.w_pose,
+        if min(self.w_skin, self.w_skin_reverse, self.w_outside, self.w_tight, self.w_mcs,
+               self.w_detail, self.w_pose,
                self.w_laplacian, self.w_shape_prior, self.margin) < 0 or min(
                    self.tight_sigma, self.cloth_radius, *self.mcs_sigmas,
                    *self.undress_sigmas) <= 0:

@@ -179,7 +179,7 @@ def test_retargeting_the_subject_onto_itself_gives_back_its_alignment(undressed)
         theirs = np.load(out / "garments" / "frames" / f"frame_{k:06d}.npz")
         for g in ("tshirt", "longpants"):
             err = np.linalg.norm(mine[f"{g}__vertices"] - theirs[f"{g}__vertices"], axis=1)
-            assert err.mean() <= 1e-3, (k, g, err.mean())
+            assert err.max() <= 1e-3, (k, g, err.max())            # <= 1 mm everywhere
     ply = trimesh.load(out / "retarget" / "self" / "self" / "frame_000000_tshirt.ply",
                        process=False)
     assert np.asarray(ply.visual.vertex_colors)[:, :3].std() > 0   # the captured colours

@@ -793,11 +793,12 @@ class Displacements:
 
 def dress_frame(model: BodyModel, target: TargetBody, garments: list[CapturedGarment],
                 shift: Displacements, pose: torch.Tensor, transl: torch.Tensor,
-                body_faces: torch.Tensor, config: RetargetConfig
+                body_faces: torch.Tensor, config: RetargetConfig, resolve: bool = True
                 ) -> tuple[np.ndarray, list[np.ndarray], dict[str, float]]:
     """Eq. 24-25 for one frame: the posed body (V, 3) and garments [(Vg, 3)] (listed inner to
     outer) of ``target`` dressed with ``shift``, posed with ``pose`` (1, P) and ``transl``
-    (1, 3), interpenetrations resolved; statistics of the resolution."""
+    (1, 3), interpenetrations resolved unless not ``resolve``; statistics of the
+    resolution."""
     rest_body = target.rest + shift.d_dyna
     ref = rest_body
     with torch.no_grad():
@@ -812,9 +813,10 @@ def dress_frame(model: BodyModel, target: TargetBody, garments: list[CapturedGar
     body_np = body.cpu().numpy().astype(np.float64)
     faces_np = body_faces.cpu().numpy()
     before = [p.copy() for p in posed]
-    resolved = resolve_interpenetration(body_np, faces_np,
-                                        [(p, g.part.faces) for p, g in zip(posed, garments)],
-                                        config.margin, config.resolve_rounds)
+    resolved = resolve_interpenetration(
+        body_np, faces_np, [(p, g.part.faces) for p, g in zip(posed, garments)],
+        config.margin, config.resolve_rounds) if resolve else [p.astype(np.float64)
+                                                               for p in posed]
     stats = {f"{g.name}__resolved_mean_mm": float(np.linalg.norm(r - b, axis=1).mean() * 1e3)
              for g, r, b in zip(garments, resolved, before)}
     return body_np, resolved, stats
@@ -908,8 +910,10 @@ class Dresser:
         transl = captured_transl if transl is None else transl
         if target.kind != "self":
             transl = self.floor_shift(target, shift, pose, transl)
+        # the subject itself gets its capture back: nothing to resolve that was not captured
         body, garments, stats = dress_frame(self.model, target, self.garments, shift, pose,
-                                            transl, self.body_faces, self.config.retarget)
+                                            transl, self.body_faces, self.config.retarget,
+                                            resolve=target.kind != "self")
         faces = self.body_faces.cpu().numpy()
         stats.update(dressing_metrics(body, faces, [(g.name, v, g.part.faces)
                                                     for g, v in zip(self.garments, garments)]))
