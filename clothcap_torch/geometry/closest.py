@@ -108,16 +108,41 @@ def closest_points(index: MeshIndex, vertices: torch.Tensor, faces: torch.Tensor
     return face_ids, closest, bary
 
 
+class SurfaceIndex:
+    """One triangle mesh (numpy, float64) with its BVH and face normals, built once for many
+    closest-point and inside queries (building the BVH costs more than a query)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.index = MeshIndex(self.vertices, self.faces)
+        self.normals = face_normals(self.vertices, self.faces)
+
+    def closest(self, points: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest face (N,), barycentrics (N, 3), distance (N,) and closest point (N, 3) of
+        points (N, 3)."""
+        pts = torch.as_tensor(np.asarray(points, dtype=np.float64))
+        ids = torch.as_tensor(self.index.nearest_faces(pts))
+        tri = torch.as_tensor(self.vertices)[torch.as_tensor(self.faces)[ids]]
+        closest, bary = closest_point_on_triangles(pts, tri)
+        return (ids.numpy(), bary.numpy(), (closest - pts).norm(dim=1).numpy(),
+                closest.numpy())
+
+    def depth(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (N,) of points inside this closed, outward-oriented mesh (m; 0 outside) and
+        the outward normal (N, 3) of the nearest face."""
+        face, _, dist, closest = self.closest(points)
+        normal = self.normals[face]
+        inside = ((np.asarray(points, np.float64) - closest) * normal).sum(1) < 0
+        return np.where(inside, dist, 0.0), normal
+
+
 def closest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest face (N,), barycentrics (N, 3) and distance (N,) of points (N, 3) on a mesh
     (numpy in, numpy out, float64)."""
-    pts = torch.as_tensor(np.asarray(points, dtype=np.float64))
-    verts = torch.as_tensor(np.asarray(vertices, dtype=np.float64))
-    tri_faces = torch.as_tensor(np.asarray(faces, dtype=np.int64))
-    ids = torch.as_tensor(MeshIndex(verts, tri_faces).nearest_faces(pts))
-    closest, bary = closest_point_on_triangles(pts, verts[tri_faces[ids]])
-    return ids.numpy(), bary.numpy(), (closest - pts).norm(dim=1).numpy()
+    return SurfaceIndex(vertices, faces).closest(points)[:3]
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -131,8 +156,4 @@ def penetration_depth(points: np.ndarray, body: np.ndarray, faces: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Depth (N,) of points inside a closed, outward-oriented mesh (m; 0 outside) and the
     outward normal (N, 3) of the nearest face."""
-    face, bary, dist = closest_on_mesh(points, body, faces)
-    closest = np.einsum("nk,nkj->nj", bary, body[faces[face]])
-    normal = face_normals(body, faces)[face]
-    inside = ((points - closest) * normal).sum(1) < 0
-    return np.where(inside, dist, 0.0), normal
+    return SurfaceIndex(body, faces).depth(points)

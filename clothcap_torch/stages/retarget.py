@@ -51,7 +51,8 @@ from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
                               signed_cloth_distance, tight_to_cloth)
 from ..energies.terms import data_term, geman_mcclure
 from ..errors import ClothCapError
-from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
+from ..geometry.closest import (MeshIndex, SurfaceIndex, closest_on_mesh,
+                                closest_point_on_triangles)
 from ..geometry.uv import bake
 from ..io.exr import write_vector_map
 from ..io.schema import read_arrays
@@ -356,37 +357,26 @@ def resolve_interpenetration(body: np.ndarray, body_faces: np.ndarray,
     stays on the body, the outer one gives way); an inner vertex still outside the outer
     garment's faces moves in beneath them (the next pass takes it out of the body again if
     that went too far). ``rounds`` passes. Returns the new vertices."""
-    from ..geometry.closest import face_normals, penetration_depth
-
+    skin = SurfaceIndex(body, body_faces)
     out = [np.array(v, np.float64) for v, _ in garments]
     for _ in range(rounds):
         moved = 0
         for g, (_, faces) in enumerate(garments):
-            depth, normal = penetration_depth(out[g], body, body_faces)
+            depth, normal = skin.depth(out[g])
             inside = depth > 0
             out[g][inside] += (depth[inside] + margin)[:, None] * normal[inside]
             moved += int(inside.sum())
             for inner in range(g):
-                inner_v, inner_f = out[inner], garments[inner][1]
-                face, bary, dist = closest_on_mesh(out[g], inner_v, inner_f)
-                closest = np.einsum("nk,nkj->nj", bary, inner_v[inner_f[face]])
-                n = face_normals(inner_v, inner_f)[face]
-                # the inner garment's normal points away from the body
-                _, body_normal = penetration_depth(closest, body, body_faces)
-                n = np.where(((n * body_normal).sum(1) < 0)[:, None], -n, n)
-                s = ((out[g] - closest) * n).sum(1)
-                fix = (dist < reach) & (s < margin) & _interior(bary)
+                inner_v = out[inner]
+                s, n, near = _signed_offset(out[g], SurfaceIndex(inner_v, garments[inner][1]),
+                                            skin, reach)
+                fix = near & (s < margin)
                 out[g][fix] += (margin - s[fix])[:, None] * n[fix]
                 moved += int(fix.sum())
                 # what the outer garment's faces still leave poking through: the inner
                 # vertices move in under it, as far as the body lets them
-                face, bary, dist = closest_on_mesh(inner_v, out[g], faces)
-                closest = np.einsum("nk,nkj->nj", bary, out[g][faces[face]])
-                n = face_normals(out[g], faces)[face]
-                _, body_normal = penetration_depth(closest, body, body_faces)
-                n = np.where(((n * body_normal).sum(1) < 0)[:, None], -n, n)
-                s = ((inner_v - closest) * n).sum(1)
-                poke = (dist < reach) & (s > 0) & _interior(bary)
+                s, n, near = _signed_offset(inner_v, SurfaceIndex(out[g], faces), skin, reach)
+                poke = near & (s > 0)
                 inner_v[poke] -= (s[poke] + 0.5 * margin)[:, None] * n[poke]
                 moved += int(poke.sum())
         if moved == 0:
@@ -394,15 +384,28 @@ def resolve_interpenetration(body: np.ndarray, body_faces: np.ndarray,
     return out
 
 
+def _signed_offset(points: np.ndarray, surface: SurfaceIndex, skin: SurfaceIndex,
+                   reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How far points (N, 3) lie outside a garment ``surface`` along its normal turned away
+    from the body ``skin`` (N,), that normal (N, 3), and which points count: within ``reach``
+    of it and closest to a point inside one of its triangles (not on an edge, where a garment
+    ends)."""
+    face, bary, dist, closest = surface.closest(points)
+    n = surface.normals[face]
+    _, body_normal = skin.depth(closest)
+    n = np.where(((n * body_normal).sum(1) < 0)[:, None], -n, n)
+    s = ((points - closest) * n).sum(1)
+    return s, n, (dist < reach) & _interior(bary)
+
+
 def _interior(bary: np.ndarray) -> np.ndarray:
     """Closest points strictly inside their triangle (not on an edge, where a garment ends)."""
     return bary.min(axis=1) > 1e-6
 
 
-def garment_body_distance(garment: np.ndarray, body: np.ndarray, body_faces: np.ndarray
-                          ) -> float:
-    """Mean distance (m) of garment vertices (Vg, 3) to the body surface."""
-    return float(closest_on_mesh(garment, body, body_faces)[2].mean())
+def garment_body_distance(garment: np.ndarray, skin: SurfaceIndex) -> float:
+    """Mean distance (m) of garment vertices (Vg, 3) to the body surface ``skin``."""
+    return float(skin.closest(garment)[2].mean())
 
 
 # ----- the stage driver -------------------------------------------------------------------
@@ -829,23 +832,15 @@ def dressing_metrics(body: np.ndarray, body_faces: np.ndarray,
     vertices inside the body, its mean distance to the body (mm), and for an inner garment
     the share of its vertices outside an outer garment covering them by more than ``limit``
     (m) and the largest such excess (mm)."""
-    from ..geometry.closest import face_normals, penetration_depth
-
+    skin = SurfaceIndex(body, body_faces)
     metrics: dict[str, float] = {}
     for i, (name, verts, faces) in enumerate(garments):
-        depth, _ = penetration_depth(verts, body, body_faces)
+        depth, _ = skin.depth(verts)
         metrics[f"{name}__inside_body_share"] = float((depth > 0).mean())
-        metrics[f"{name}__body_distance_mm"] = garment_body_distance(verts, body,
-                                                                     body_faces) * 1e3
+        metrics[f"{name}__body_distance_mm"] = garment_body_distance(verts, skin) * 1e3
         worst, share = 0.0, 0.0
         for _, outer_v, outer_f in garments[i + 1:]:
-            face, bary, dist = closest_on_mesh(verts, outer_v, outer_f)
-            closest = np.einsum("nk,nkj->nj", bary, outer_v[outer_f[face]])
-            n = face_normals(outer_v, outer_f)[face]
-            _, body_normal = penetration_depth(closest, body, body_faces)
-            n = np.where(((n * body_normal).sum(1) < 0)[:, None], -n, n)
-            s = ((verts - closest) * n).sum(1)
-            under = (dist < 0.05) & _interior(bary)
+            s, _, under = _signed_offset(verts, SurfaceIndex(outer_v, outer_f), skin, 0.05)
             excess = np.where(under, s, -np.inf)
             worst = max(worst, float(excess.max()) * 1e3 if under.any() else 0.0)
             share = max(share, float((excess > limit).mean()))
