@@ -277,7 +277,7 @@ class RetargetConfig:
     cloth_radius: float = 0.06      # m; covered body vertices farther from the cloth are free
     margin: float = 0.002           # m; interpenetration resolution keeps this clearance
     resolve_rounds: int = 3         # passes of the interpenetration resolution
-    uv_resolution: int = 1024       # texels per side of a displacement map (grown on collisions)
+    uv_resolution: int = 1024       # texels per side of a displacement map
 
     def validate(self) -> None:
         if min(self.mcs_frames, len(self.mcs_sigmas), self.mcs_iterations,

@@ -151,8 +151,8 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   cloth_radius: 0.06   # m; covered body vertices farther than this from the cloth are left free
   margin: 0.002        # m; clearance the interpenetration resolution keeps (body, garments)
   resolve_rounds: 3    # passes of the interpenetration resolution
-  uv_resolution: 1024  # texels per side of a displacement map (grown until no two vertices share
-                       # a texel)
+  uv_resolution: 1024  # texels per side of a displacement map (a vertex whose texel another one
+                       # took moves to the nearest free texel)
 demo:                  # clothcap demo: a synthetic sequence through every landed stage
   frames: 10
   points: 150000

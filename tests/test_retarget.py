@@ -277,3 +277,25 @@ def test_exr_displacement_maps_round_trip_to_the_garments(undressed):
             applied = attached + d                                 # Eq. 23 undone
             err = np.linalg.norm(applied - frame[f"{g}__rest"], axis=1)
             assert err.max() <= 1e-4, (k, g, err.max())            # <= 0.1 mm
+
+
+def test_coincident_vertices_get_texels_of_their_own():
+    """A cut template can hold two vertices at one place; xatlas gives them one UV, and the
+    layout must still keep their (different) values apart."""
+    from clothcap_torch.geometry.uv import bake, uv_layout, vertex_values
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    vertices = np.concatenate([mesh.vertices, mesh.vertices[:1]])     # vertex V = vertex 0
+    faces = np.array(mesh.faces)
+    touching = np.flatnonzero((faces == 0).any(axis=1))
+    half = faces[touching[: len(touching) // 2]]
+    half[half == 0] = len(mesh.vertices)                              # half the fan uses the copy
+    faces[touching[: len(touching) // 2]] = half
+    layout = uv_layout(vertices, faces, 128)
+    row, col = layout.texels()
+    texel = row * 128 + col
+    pairs = {(t, v) for t, v in zip(texel, layout.vertex)}
+    assert len({t for t, _ in pairs}) == len(pairs)                   # one vertex per texel
+    values = np.random.default_rng(1).normal(size=(len(vertices), 3))
+    back = vertex_values(layout, bake(layout, values), len(vertices))
+    assert np.abs(back - values).max() < 1e-6

@@ -4,8 +4,8 @@ A layout comes from xatlas (the UV unwrapper Blender and trimesh use): charts cu
 so a mesh vertex on a seam has one atlas vertex per chart. Every atlas vertex's UV is snapped to
 the centre of its texel: a map baked by linear interpolation over the UV triangles then holds
 each vertex's value exactly at its texel centre, where bilinear filtering (as DCC tools sample)
-returns it unchanged, so a write-read round trip is exact up to float32. The resolution grows
-until no two mesh vertices share a texel.
+returns it unchanged, so a write-read round trip is exact up to float32. No two mesh vertices
+share a texel: one whose texel is taken moves to the nearest free one.
 
 Image convention: row 0 is the top of the image, ``v = 1``; ``u`` runs along the columns.
 """
@@ -17,9 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ClothCapError
-
-MAX_RESOLUTION = 8192
-
 
 @dataclass
 class UVLayout:
@@ -54,31 +51,47 @@ def snap(uv: np.ndarray, resolution: int) -> np.ndarray:
 
 
 def uv_layout(vertices: np.ndarray, faces: np.ndarray, resolution: int = 1024) -> UVLayout:
-    """An xatlas layout of a triangle mesh, snapped to texel centres at the smallest power-of-two
-    multiple of ``resolution`` at which no two mesh vertices share a texel."""
+    """An xatlas layout of a triangle mesh at ``resolution`` texels a side, every atlas vertex
+    at a texel centre and no two mesh vertices in one texel: a vertex whose texel is taken
+    (coincident vertices, as a cut template can have, get the same UV from xatlas) moves to the
+    nearest free texel, which shifts its UV by a texel or two."""
     import xatlas
 
     vmapping, indices, uv = xatlas.parametrize(np.ascontiguousarray(vertices, np.float32),
                                                np.ascontiguousarray(faces, np.uint32))
     vmapping, indices = vmapping.astype(np.int64), indices.astype(np.int64)
-    uv = np.asarray(uv, np.float64)
     # xatlas keeps the face order; check it, the layout's faces must be the mesh's
     if not np.array_equal(vmapping[indices], np.asarray(faces, np.int64)):
-        raise ClothCapError("xatlas reordered the mesh's faces", fix="report this xatlas version")
-    size = resolution
-    while size <= MAX_RESOLUTION:
-        layout = UVLayout(snap(uv, size), vmapping, indices, size)
-        row, col = layout.texels()
-        texel = row * size + col
-        order = np.lexsort((vmapping, texel))
-        clash = (texel[order][1:] == texel[order][:-1]) & (vmapping[order][1:]
-                                                            != vmapping[order][:-1])
-        if not clash.any():
-            return layout
-        size *= 2
-    raise ClothCapError(f"no UV layout up to {MAX_RESOLUTION} texels keeps the mesh's vertices "
-                        "apart", expected="distinct texels per vertex",
-                        fix="the mesh has near-degenerate triangles; remesh it")
+        raise ClothCapError("xatlas reordered or dropped the mesh's faces",
+                            expected=f"{len(faces)} faces in order", got=f"{len(indices)}",
+                            fix="remove degenerate faces from the mesh")
+    R = resolution
+    cell = np.clip(np.floor(np.asarray(uv, np.float64) * R), 0, R - 1).astype(np.int64)
+    owner: dict[tuple[int, int], int] = {}
+    for a in range(len(cell)):
+        key = (int(cell[a, 0]), int(cell[a, 1]))
+        if owner.setdefault(key, int(vmapping[a])) == vmapping[a]:
+            continue
+        cell[a] = _free_texel(key, int(vmapping[a]), owner, R)
+    return UVLayout((cell + 0.5) / R, vmapping, indices, R)
+
+
+def _free_texel(key: tuple[int, int], vertex: int, owner: dict[tuple[int, int], int],
+                resolution: int, reach: int = 16) -> tuple[int, int]:
+    """The nearest texel to ``key`` that is free (or already ``vertex``'s), claimed for it."""
+    for radius in range(1, reach + 1):
+        for du in range(-radius, radius + 1):
+            for dv in range(-radius, radius + 1):
+                if max(abs(du), abs(dv)) != radius:
+                    continue
+                cand = (key[0] + du, key[1] + dv)
+                if not (0 <= cand[0] < resolution and 0 <= cand[1] < resolution):
+                    continue
+                if owner.setdefault(cand, vertex) == vertex:
+                    return cand
+    raise ClothCapError(f"no free texel within {reach} of a crowded UV spot",
+                        expected="a layout with room for every vertex",
+                        fix="raise retarget.uv_resolution")
 
 
 @dataclass

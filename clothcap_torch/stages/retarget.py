@@ -672,7 +672,8 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
         return {"metrics": metrics}, {"outside": f"{metrics['outside_cloth_share']:.3f}"}
 
     results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
-    return drive_frames(run, seq, start, "undress", process, results, workers, fail_fast)
+    return drive_frames(run, seq, start, "undress", process, results, workers, fail_fast,
+                        lambda: layouts is None)   # no frame can go on without the garments
 
 
 # ----- targets, poses and dressing ------------------------------------------------------------
