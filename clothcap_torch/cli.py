@@ -268,22 +268,12 @@ def _cmd_retarget(args: argparse.Namespace) -> int:
 
 
 def _cmd_dress_population(args: argparse.Namespace) -> int:
-    from .stages.retarget import Dresser, contact_sheet, retarget
-    from .viz.preview import save_png
+    from .pipeline import dress_population
 
     config = _config(args)
     model = _body_model(config)
-    frames = _frames_arg(args.frames)
-    if frames is None:
-        frames = Dresser(args.out, model, config).frame_ids[:1]
-    name = args.name or f"population_{args.n}"
-    result = retarget(args.out, model, config, target=f"random:{args.n}", poses="captured",
-                      name=name, seed=args.seed, force=args.force, frames=frames)
-    root = Path(result["out"])
-    doc = json.loads((root / "retarget.json").read_text())
-    sheet = contact_sheet(root, result["targets"], frames[0], doc["garments"])
-    save_png(root / "contact_sheet.png", sheet)
-    result["contact_sheet"] = str(root / "contact_sheet.png")
+    result = dress_population(args.out, args.n, args.seed, _frames_arg(args.frames), args.name,
+                              config, model, force=args.force)
     print(json.dumps(result))
     return 0
 

@@ -27,7 +27,6 @@ Output::
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +44,7 @@ from .eval.retarget import evaluate_undress
 from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
-from .pipeline import run
-from .stages.retarget import contact_sheet, retarget
+from .pipeline import dress_population, run
 from .synth import synthesize
 from .viz.preview import label_colours, parts_over_scan, preview_image, save_png
 from .viz.report import write_report
@@ -91,12 +89,8 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
                "garments": evaluate_garments(out / "align", seq_dir, model),
                "undress": evaluate_undress(out / "align", seq_dir, model)}
     write_json(out / "align" / "metrics.json", metrics)
-    dressed = retarget(out / "align", model, config, target=f"random:{POPULATION}",
-                       name="population", frames=[0], force=force)
-    root = Path(dressed["out"])
-    garment_names = json.loads((root / "retarget.json").read_text())["garments"]
-    save_png(root / "contact_sheet.png", contact_sheet(root, dressed["targets"], 0,
-                                                       garment_names, columns=POPULATION))
+    dressed = dress_population(out / "align", POPULATION, frames=[0], name="population",
+                               config=config, model=model, force=force)
     report = write_report(out / "align", model)
     summary = {
         "clothcap_torch": __version__,
@@ -110,7 +104,7 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         "frames_skipped": [k for k in range(demo.frames) if k not in synth["written"]],
         "run": str(result.manifest),
         **{s.stage: s.record() for s in (aligned, segmented, tracked, undressed)},
-        "retarget": {**dressed, "contact_sheet": str(root / "contact_sheet.png")},
+        "retarget": dressed,
         "report": report["html"],
         "metrics": {stage: m["summary"] for stage, m in metrics.items()},
     }

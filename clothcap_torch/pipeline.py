@@ -170,6 +170,29 @@ def retarget(out: str | Path, target: str = "self", poses: str = "captured",
                  force=force, frames=frames)
 
 
+def dress_population(out: str | Path, n: int = 50, seed: int = 0,
+                     frames: list[int] | None = None, name: str | None = None,
+                     config: Config | None = None, model: BodyModel | None = None,
+                     force: bool = False) -> dict[str, Any]:
+    """Dress ``n`` sampled adult bodies in the garments captured in ``out`` (paper Fig. 15) at
+    the captured ``frames`` (default: the first undressed one), into
+    ``OUT/retarget/<name>/`` with a front-view ``contact_sheet.png`` of the first frame."""
+    from .stages.retarget import Dresser
+    from .stages.retarget import retarget as dress
+    from .viz.preview import contact_sheet, save_png
+
+    config, model = _setup(config, model)
+    if frames is None:
+        frames = Dresser(out, model, config).frame_ids[:1]
+    result = dress(out, model, config, target=f"random:{n}", name=name or f"population_{n}",
+                   seed=seed, force=force, frames=frames)
+    root = Path(result["out"])
+    garments = json.loads((root / "retarget.json").read_text())["garments"]
+    save_png(root / "contact_sheet.png", contact_sheet(root, result["targets"], frames[0],
+                                                       garments, columns=min(n, 10)))
+    return {**result, "contact_sheet": str(root / "contact_sheet.png")}
+
+
 def _frame_status(docs: dict[str, dict[str, Any]], stages: list[str]) -> list[dict[str, Any]]:
     """Per frame of the stages' manifests ``docs``: done when every stage in ``stages``
     finished it, else failed (the first stage that failed it and why) or pending; the seconds
@@ -263,5 +286,6 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
     return written   # set: align either returned or raised
 
 
-__all__ = ["RunResult", "STAGES", "StageResult", "align", "retarget", "run", "segment",
+__all__ = ["RunResult", "STAGES", "StageResult", "align", "dress_population", "retarget", "run",
+           "segment",
            "track_garments", "undress"]

@@ -1020,37 +1020,6 @@ def reshape_target(dresser: "Dresser", changes: dict[int, float]) -> TargetBody:
     return TargetBody(name, rest, dresser.mcs_betas + delta, "reshape")
 
 
-def contact_sheet(folder: Path, names: list[str], frame_id: int, garments: list[str],
-                  columns: int = 10, size: int = 160) -> np.ndarray:
-    """(rows size, columns size, 3) uint8: each dressed body of ``folder/<name>`` at
-    ``frame_id``, front view, garments in their captured colours over a grey body."""
-    import trimesh
-
-    from ..viz.preview import render_points
-
-    tiles = []
-    for name in names:
-        pts, cols = [], []
-        body = trimesh.load(folder / name / f"frame_{frame_id:06d}_body.ply", process=False)
-        p, _ = trimesh.sample.sample_surface(body, 12000, seed=0)
-        pts.append(p)
-        cols.append(np.full((len(p), 3), 200.0))
-        for g in garments:
-            mesh = trimesh.load(folder / name / f"frame_{frame_id:06d}_{g}.ply", process=False)
-            p, face = trimesh.sample.sample_surface(mesh, 24000, seed=0)
-            pts.append(p)
-            colours = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64)
-            cols.append(colours[mesh.faces[face]].mean(1))
-        points, colours = np.concatenate(pts), np.concatenate(cols)
-        tiles.append(render_points(points, colours, 0.0, size, extent=1.0))  # one scale
-    rows = (len(tiles) + columns - 1) // columns
-    sheet = np.full((rows * size, columns * size, 3), 255, np.uint8)
-    for i, tile in enumerate(tiles):
-        r, c = divmod(i, columns)
-        sheet[r * size:(r + 1) * size, c * size:(c + 1) * size] = tile
-    return sheet
-
-
 def save_captured_garments(path: Path, garments: list[CapturedGarment]) -> None:
     arrays: dict[str, np.ndarray] = {"names": np.array([g.name for g in garments])}
     for g in garments:
@@ -1078,7 +1047,7 @@ def load_captured_garments(path: Path, parts: list[Part]) -> list[CapturedGarmen
 
 
 __all__ = ["CapturedGarment", "Displacements", "Dresser", "FrameCloth", "RetargetError",
-           "TargetBody", "Undresser", "contact_sheet", "covered_vertices", "dress_frame",
+           "TargetBody", "Undresser", "covered_vertices", "dress_frame",
            "dressing_metrics", "garment_body_distance", "garment_layouts", "load_targets",
            "mcs_from_scan", "read_cloth_displacements", "read_pose_file", "reshape_target",
            "resolve_interpenetration", "retarget", "undress_sequence"]

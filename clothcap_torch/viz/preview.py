@@ -77,6 +77,35 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
         Image.fromarray(image).save(tmp, format="PNG")
 
 
+def contact_sheet(folder: Path, names: list[str], frame_id: int, garments: list[str],
+                  columns: int = 10, size: int = 160) -> np.ndarray:
+    """(rows size, columns size, 3) uint8: each dressed body of ``folder/<name>`` at
+    ``frame_id``, front view, garments in their captured colours over a grey body."""
+    import trimesh
+
+    tiles = []
+    for name in names:
+        pts, cols = [], []
+        body = trimesh.load(folder / name / f"frame_{frame_id:06d}_body.ply", process=False)
+        p, _ = trimesh.sample.sample_surface(body, 12000, seed=0)
+        pts.append(p)
+        cols.append(np.full((len(p), 3), 200.0))
+        for g in garments:
+            mesh = trimesh.load(folder / name / f"frame_{frame_id:06d}_{g}.ply", process=False)
+            p, face = trimesh.sample.sample_surface(mesh, 24000, seed=0)
+            pts.append(p)
+            colours = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64)
+            cols.append(colours[mesh.faces[face]].mean(1))
+        points, colours = np.concatenate(pts), np.concatenate(cols)
+        tiles.append(render_points(points, colours, 0.0, size, extent=1.0))  # one scale
+    rows = (len(tiles) + columns - 1) // columns
+    sheet = np.full((rows * size, columns * size, 3), 255, np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, columns)
+        sheet[r * size:(r + 1) * size, c * size:(c + 1) * size] = tile
+    return sheet
+
+
 def parts_over_scan(scan_points, garments_out, frame_id: int):
     """Every tenth scan point in grey with the vertices of every tracked part (clothcap
     track-garments in ``garments_out``) in its class colour on top: ``(points, colours)``."""
