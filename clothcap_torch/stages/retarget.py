@@ -744,10 +744,15 @@ def load_targets(spec: str, model: BodyModel, mcs: torch.Tensor, mcs_betas: torc
 
 def fit_betas(model: BodyModel, rest: torch.Tensor) -> torch.Tensor:
     """Betas (1, S) whose shape ``T(beta)`` is closest to rest vertices (1, V, 3) (their
-    joints pose a mesh of the model's topology; least squares, one solve)."""
-    dirs = model.shapedirs.reshape(-1, model.num_betas)
-    target = (rest - model.v_template[None]).reshape(-1, 1)
-    return torch.linalg.lstsq(dirs, target).solution.reshape(1, -1)
+    joints pose a mesh of the model's topology; least squares, one solve).
+
+    The solve is in float64 with the SVD driver: the shape directions' condition number is
+    ~1e5, and a float32 rank-revealing QR (torch's default CPU driver) counts them as rank
+    deficient and drops directions, which directions depending on the CPU's rounding."""
+    dirs = model.shapedirs.reshape(-1, model.num_betas).double().cpu()
+    target = (rest - model.v_template[None]).reshape(-1, 1).double().cpu()
+    solution = torch.linalg.lstsq(dirs, target, driver="gelsd").solution
+    return solution.reshape(1, -1).to(device=rest.device, dtype=rest.dtype)
 
 
 def read_pose_file(path: str | Path, model: BodyModel) -> tuple[np.ndarray, np.ndarray | None]:
