@@ -217,17 +217,21 @@ class MultiClothConfig:
     track_sigmas: tuple = (0.003, 0.003)       # stage 2: free rounds per frame
     track_boundary_radii: tuple = (0.02, 0.015)
     track_iterations: int = 20
+    boundary_both_ways: bool = True   # E_bound also from each ring vertex to its nearest
+                                      # hem point (see configs/default.yaml)
     boundary_radius: float = 0.03     # m; scan neighbourhood of the hem test
     boundary_neighbours: int = 32     # neighbours of a point in the hem test
     boundary_offset: float = 0.5      # neighbours' centroid offset over their mean distance
     boundary_reach: float = 0.03      # m; skin or inner cloth must be this close past the edge
     hem_confidence: float = 0.9       # ... and its colour posterior of its label at least this
-    hem_opening_cosine: float = 0.0   # a hem edge faces out of the garment through its ring
+    hem_opening_cosine: float = 0.5   # a hem edge faces out of the garment through its ring
+                                      # (cosine above this; see configs/default.yaml)
     min_colour_agreement: float = 0.5  # points whose colour posterior of their own label is
                                       # lower are relabelled (skin labelled as a loose sleeve)
     relabel_confidence: float = 0.9   # ... to the label their colour gives this posterior,
                                       # else left out; so are unlabelled points
     min_island_faces: int = 30        # smaller label islands of the template are merged away
+    garment_opening_rings: int = 2    # morphological opening of the template's garments
     rebind_rounds: int = 2            # L_bar's skinning weights from the body beneath it
     max_mean_residual: float = 0.02   # a part with a larger mean scan-to-mesh distance fails
 

@@ -103,6 +103,10 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   track_sigmas: [0.003, 0.003]      # then free rounds
   track_boundary_radii: [0.02, 0.015]
   track_iterations: 20
+  boundary_both_ways: true # E_bound from each hem point to its ring, and from each ring vertex
+                           # to its nearest hem point (within the round's radius): where the
+                           # first frame's cut left a stretch of ring centimetres from the hem
+                           # no hem point is nearest to that stretch, and one way it stays
   boundary_radius: 0.03    # m; neighbourhood of the scan's hem test
   boundary_neighbours: 32
   boundary_offset: 0.5     # a point whose neighbours' centroid is off by this share of their
@@ -111,9 +115,12 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                            # edge where an outer garment starts is an occlusion, not a hem)
   hem_confidence: 0.9      # ... and be sure of its label by colour: a patch of the garment
                            # mislabelled as the garment beneath makes an edge that is no hem
-  hem_opening_cosine: 0.0  # a hem point's edge faces out of the garment through its nearest
+  hem_opening_cosine: 0.5  # a hem point's edge faces out of the garment through its nearest
                            # ring (cosine above this): inside a loose sleeve the cameras see
-                           # the inner sheet, whose edge faces back in (measured: jersey)
+                           # the inner sheet, whose edge faces back in or sideways towards the
+                           # arm. Measured, 150k points, 30 frames, worst visible ring of the
+                           # four configurations: 0.0 -> 9.7 mm (jersey's left sleeve), 0.3 ->
+                           # 8.8, 0.5 -> 7.5 (hem points > 15 mm from a true hem: 9% -> 2%)
   min_colour_agreement: 0.5  # points whose colour posterior (segmentation) of their own label
                              # is lower are relabelled: arm skin under a loose sleeve, labelled
                              # as the sleeve by its nearest vertex, would pull the sleeve in
@@ -123,6 +130,10 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   rebind_rounds: 2         # L_bar takes the skinning weights of the body surface beneath it
                            # (0: those of the body vertex each part vertex was cut from)
   min_island_faces: 30     # label islands of the template smaller than this are merged away
+  garment_opening_rings: 2  # the template's garments are opened (eroded, then dilated) by
+                            # this many rings of faces: tongues of a garment's label up to
+                            # ~4 faces wide go (a loose sleeve's label run 14 cm down the arm
+                            # left its ring 24 mm from the hem; opened: see the issue notes)
   max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
 retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); energies are means of
                        # squared lengths in mm^2 (Geman-McClure costs for scan points)

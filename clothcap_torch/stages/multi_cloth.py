@@ -32,11 +32,17 @@ The scan's hem points of garment g (:func:`scan_boundary_points`) are points of 
 g's point cloud (their neighbours' centroid lies off to one side) with skin or an inner garment
 just past that edge: where an outer garment begins instead, g is hidden, not ended. The point past
 the edge must be sure of its label by colour: a patch of g's cloth that the segmentation gave to
-the garment beneath (similar colours) has an edge too, and it is no hem. And the edge must face
+the garment beneath (similar colours) has an edge too, and it is no hem; so must the hem point
+itself (skin the segmentation gave to a sleeve, down the arm, has an edge). And the edge must face
 out of the garment through its nearest ring: inside a loose sleeve the cameras see the inner
-sheet, whose edge (where the arm hides it) faces back into the sleeve. Each hem point
-is matched to the nearest segment of g's rings (no_grad; farther than the round's radius: left
-out) and its distance to that point of the ring stays differentiable.
+sheet, whose edge (where the arm hides it) faces back into the sleeve (or sideways, towards
+the arm: the edge must face out within ``multi_cloth.hem_opening_cosine``). Each hem point
+is matched to the nearest segment of g's rings, and each ring vertex to its nearest hem point
+(no_grad; farther than the round's radius: left out), and their distances stay
+differentiable. Both ways: the first frame's cut can leave a stretch of a ring centimetres
+from the hem (a loose sleeve hanging below the arm is labelled on the single mesh's bridge),
+and no hem point is nearest to that stretch (measured: a sleeve ring 9.5 mm from its hem one
+way, 4.3 mm both ways).
 """
 
 from __future__ import annotations
@@ -124,15 +130,55 @@ def face_adjacency(faces: np.ndarray) -> sp.csr_matrix:
     return (adj > 0).astype(np.float64).tocsr()
 
 
+def open_garments(faces: np.ndarray, labels: np.ndarray, num_classes: int, rings: int
+                  ) -> np.ndarray:
+    """A morphological opening of every garment's faces (labels (F,) >= 1; the skin is left
+    as it is: fingers are thin): eroded by ``rings`` rings of faces sharing a vertex, then
+    dilated back inside the garment by ``rings + 1`` (on a triangle strip ``rings`` leave out
+    the row of faces along a straight hem). What the opening removes, strips and tongues up to about
+    2 ``rings`` faces wide, takes the label most of its neighbouring faces of other classes
+    carry. A hem is a smooth curve; a tongue of the segmentation (a loose sleeve's label run
+    down the arm on the single mesh's bridge) becomes a ring that stage 1 cannot straighten
+    (measured: a 14 cm tongue left a sleeve ring 24 mm from its hem)."""
+    if rings <= 0:
+        return labels
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, faces.reshape(-1))))
+    around = (incidence @ incidence.T).tocsr()     # faces sharing a vertex, itself included
+    out = labels.copy()
+    for label in range(1, num_classes):
+        mine = labels == label
+        kept = mine.copy()
+        for _ in range(rings):
+            kept = (around @ (~kept).astype(np.float64)) == 0
+        for _ in range(rings + 1):   # one ring more: a straight hem comes back whole
+            kept = (around @ kept.astype(np.float64)) > 0
+        removed = np.flatnonzero(mine & ~kept)
+        out[removed] = -1
+        while len(removed):
+            votes = np.asarray(around[removed] @ np.eye(num_classes + 1)[out + 1])[:, 1:]
+            votes[:, label] = 0
+            decided = votes.max(1) > 0
+            if not decided.any():
+                out[removed] = label     # nothing else around: the garment keeps it
+                break
+            out[removed[decided]] = votes[decided].argmax(1)
+            removed = removed[~decided]
+    return out
+
+
 def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
-                min_island_faces: int, max_rounds: int = 10) -> np.ndarray:
+                min_island_faces: int, max_rounds: int = 10, opening_rings: int = 0
+                ) -> np.ndarray:
     """``(F,)`` label of every face: the label most of its vertices carry (three different
-    labels: the outermost, the largest). Islands smaller than ``min_island_faces`` take the
+    labels: the outermost, the largest), garments opened by ``opening_rings``
+    (:func:`open_garments`). Islands smaller than ``min_island_faces`` take the
     label most of their neighbouring faces carry, and every garment keeps only its largest
     connected piece; the skin may have several pieces (head, hands, feet)."""
     lab = vertex_labels[faces]
     a, b, c = lab.T
     out = np.where(a == b, a, np.where(b == c, b, np.where(a == c, a, lab.max(1))))
+    out = open_garments(faces, out, num_classes, opening_rings)
     adj = face_adjacency(faces)
     for _ in range(max_rounds):
         changed = False
@@ -198,7 +244,8 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
     data = model.data
     faces = data.faces[surface_face_mask(data.faces, data.interior_mask)].astype(np.int64)
     names = garments.label_names
-    labels = face_labels(faces, vertex_labels, len(names), config.min_island_faces)
+    labels = face_labels(faces, vertex_labels, len(names), config.min_island_faces,
+                         opening_rings=config.garment_opening_rings)
     adjacency = vertex_adjacency(unique_edges(data.faces), data.num_vertices)
     parts = []
     for label, name in enumerate(names):
@@ -292,8 +339,8 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
             then only points within ``band`` m of them are tested (the test's neighbourhoods
             reach ``boundary_radius`` further), which is what makes tracking frames cheap.
         sure: (N,) bool, the points whose colour is sure of their label (see
-            :func:`colour_sure`), or None (all): only those count as skin or inner cloth past
-            an edge.
+            :func:`colour_sure`), or None (all): only those are hem points, and only those
+            count as skin or inner cloth past an edge.
         openings: the garment's rings near this frame with the direction out of the garment
             through each (:func:`ring_openings`), or None: an edge must face out of the
             garment through its nearest ring (cosine above ``hem_opening_cosine``). Inside a
@@ -325,6 +372,8 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     edge = (size > config.boundary_offset * spread) & (count >= k // 2)
     if candidate is not None:
         edge &= candidate
+    if sure is not None:   # the hem point itself sure of its label (skin the segmentation
+        edge &= sure[own]  # gave to a sleeve has an edge too; measured: 32 of 34 such points)
     if not edge.any():
         return np.zeros(0, dtype=np.int64)
     candidates, outward = own[edge], -offset[edge] / size[edge, None]
@@ -507,9 +556,13 @@ class MultiClothAligner:
 
     # ----- energies ------------------------------------------------------------------------
     def _boundary_match(self, vertices: torch.Tensor, hems: torch.Tensor | None,
-                        part_index: int, radius: float) -> tuple[torch.Tensor, ...] | None:
+                        part_index: int, radius: float, scale: float
+                        ) -> tuple[torch.Tensor, ...] | None:
         """Each hem point's nearest segment of the part's rings (no_grad): the hem points
-        within ``radius`` of it, segment ends and parameters; None when there are none."""
+        within ``radius`` of it, segment ends, parameters and weights (1); with
+        ``multi_cloth.boundary_both_ways`` also each ring vertex's nearest hem point within
+        ``radius`` (weight ``1 / scale``, the frame's boundary_scale). None when there are
+        none."""
         rings = self.packed.rings[part_index]
         if hems is None or len(hems) == 0 or not rings:
             return None
@@ -531,9 +584,23 @@ class MultiClothAligner:
                 seg = torch.where(better, chunk[arg], seg)
                 tpar = torch.where(better, tt.gather(1, arg[:, None])[:, 0], tpar)
             keep = best < radius ** 2
-            if not keep.any():
+            points, seg_start, seg_end = hems[keep], start[seg[keep]], end[seg[keep]]
+            tpar, weights = tpar[keep], torch.ones_like(tpar[keep])
+            if self.config.boundary_both_ways:
+                # and every ring vertex to its nearest hem point: a stretch of the ring with
+                # no hem point nearest to it (the cut left it centimetres off) is pulled in too
+                # (a zero-length segment at the vertex); one entry per vertex, not scaled by
+                # the scan's density as the hem points' are (boundary_scale)
+                dist, nearest = torch.cdist(vertices[start], hems).min(1)
+                near = dist < radius
+                points = torch.cat([points, hems[nearest[near]]])
+                seg_start = torch.cat([seg_start, start[near]])
+                seg_end = torch.cat([seg_end, start[near]])
+                tpar = torch.cat([tpar, torch.zeros_like(dist[near])])
+                weights = torch.cat([weights, torch.full_like(dist[near], 1.0 / scale)])
+            if not len(points):
                 return None
-            return hems[keep], start[seg[keep]], end[seg[keep]], tpar[keep]
+            return points, seg_start, seg_end, tpar, weights
 
     def _energy(self, vertices: torch.Tensor, target: torch.Tensor | None, frame: FrameData,
                 correspondences: list, matches: list, sigma: float, template: bool
@@ -553,8 +620,8 @@ class MultiClothAligner:
         bound = vertices.new_zeros(())
         for match in matches:
             if match is not None:
-                pts, a, b, tt = match
-                bound = bound + boundary_term(pts, vertices, a, b, tt)
+                pts, a, b, tt, weights = match
+                bound = bound + boundary_term(pts, vertices, a, b, tt, weights)
         lap = garment_laplacian(vertices, target, pk.edges, pk.degree, pk.vertex_weights)
         flip = {} if not c.w_flip else {"flip": c.w_flip * sum(
             flip_barrier(vertices, target, faces) for faces in pk.faces)}
@@ -585,7 +652,8 @@ class MultiClothAligner:
                                                     self.config.correspondence_radius)
                                if len(pts) else None
                                for pts, faces in zip(frame.points, self.packed.faces)]
-            matches = [self._boundary_match(current, hems, i, boundary_radius)
+            matches = [self._boundary_match(current, hems, i, boundary_radius,
+                                            frame.boundary_scale)
                        for i, hems in enumerate(frame.boundary)]
         query = time.perf_counter() - start
         norm = self._normaliser(frame)
