@@ -114,6 +114,24 @@ def test_face_labels_merge_islands_and_keep_one_piece_per_garment():
     assert (out[face_row > 11] == 0).all()      # the stray band is gone
 
 
+def test_opening_removes_a_garment_tongue_and_keeps_the_garment():
+    vertices, faces, _, _ = tube_mesh(np.zeros(2), np.linspace(1.0, 0.0, 21),
+                                      np.full((21, 16), 0.2))
+    rows, cols = np.repeat(np.arange(21), 16), np.tile(np.arange(16), 21)
+    labels = np.where(rows < 10, 1, 0)                  # garment on top, skin below
+    labels[(rows >= 10) & (rows < 17) & (cols < 2)] = 1  # a tongue two vertices wide
+    face_row = rows[faces].min(1)
+    tongue = (face_row >= 10) & (labels[faces] == 1).all(1)
+    assert tongue.sum() >= 10
+    plain = face_labels(faces, labels, 2, min_island_faces=40)
+    assert (plain[tongue] == 1).all()                  # connected: no island merge removes it
+    opened = face_labels(faces, labels, 2, min_island_faces=40, opening_rings=2)
+    assert (opened[tongue & (face_row >= 11)] == 0).all()   # all but its root
+    assert (opened[face_row < 8] == 1).all() and (opened[face_row > 10] == 0).all()
+    assert np.array_equal(face_labels(faces, np.where(rows < 10, 1, 0), 2, 40, opening_rings=2),
+                          face_labels(faces, np.where(rows < 10, 1, 0), 2, 40))  # straight hem
+
+
 def test_skirt_template_is_an_open_tube_on_the_root_joint():
     rng = np.random.default_rng(0)
     n = 4000
@@ -130,6 +148,44 @@ def test_skirt_template_is_an_open_tube_on_the_root_joint():
     assert np.allclose(r_hem, 0.15 + 0.1 * (0.9 - part.rest[part.rings["hem"], 1]), atol=0.01)
     again = parts_from_arrays(template_arrays([part], np.zeros(3), 0))[0]
     assert np.array_equal(again.faces, part.faces) and again.attach == "root"
+
+
+def test_boundary_pulls_every_ring_vertex_near_a_hem_point_only_both_ways(open_model):
+    """E_bound one way (hem point -> nearest ring segment) leaves a stretch of the ring that
+    no hem point is nearest to where the cut put it; both ways every ring vertex within the
+    radius is pulled to its nearest hem point (weight 1 / boundary_scale)."""
+    import dataclasses
+
+    from clothcap_torch.stages.multi_cloth import MultiClothAligner
+
+    rng = np.random.default_rng(3)
+    phi = rng.uniform(-np.pi, np.pi, 4000)
+    y = rng.uniform(0.5, 0.9, 4000)
+    part = skirt_template(np.stack([0.2 * np.cos(phi), y, 0.2 * np.sin(phi)], 1), 1, 24)
+    ring = part.rings["hem"]
+    verts = torch.as_tensor(part.rest, dtype=torch.float32)
+    # hem points 1 cm below a quarter of the ring only
+    angle = np.arctan2(part.rest[ring, 2], part.rest[ring, 0])
+    quarter = ring[np.abs(angle) < np.pi / 4]
+    hems = verts[quarter] - torch.tensor([0.0, 0.01, 0.0])
+    result = {}
+    for both in (False, True):
+        config = dataclasses.replace(load_config().multi_cloth, boundary_both_ways=both)
+        aligner = MultiClothAligner(open_model, [part], torch.zeros(1, open_model.num_betas),
+                                    config)
+        match = aligner._boundary_match(verts, hems, 0, radius=0.05, scale=2.0)
+        pts, a, b, t, weights = match
+        x = verts.clone().requires_grad_(True)
+        grad, = torch.autograd.grad(boundary_term(pts, x, a, b, t, weights), x)
+        moved = grad[ring].norm(dim=1) > 0
+        result[both] = moved, weights
+    one_way, _ = result[False]
+    both_ways, weights = result[True]
+    near = (torch.cdist(verts[ring], hems).min(1).values < 0.05).numpy()
+    assert np.array_equal(both_ways.numpy(), near)       # every ring vertex within the radius
+    assert one_way.sum() < both_ways.sum()               # one way: only the hem's segments
+    assert torch.allclose(weights[len(hems):], torch.tensor(0.5))
+    assert torch.all(weights[:len(hems)] == 1.0)
 
 
 def test_scan_hem_points_lie_on_the_garment_edge_and_not_where_it_is_hidden():
@@ -207,11 +263,28 @@ def test_posing_parts_matches_the_body_model_and_unposes_back(open_model):
 
 
 # ----- the stage, end to end ------------------------------------------------------------------
-@pytest.mark.xfail(reason="issue 6 open: on this sparse (30k-point) sequence the left ankle ring "
-                          "is at the 8 mm bound in frame 0 (passed here, 8.8 mm in CI)",
-                   strict=False)
-def test_multi_cloth_against_ground_truth(tracked):
-    seq, out, model = tracked
+@pytest.fixture(scope="module")
+def tracked_100k(open_model, tmp_path_factory):
+    """A 4-frame tshirt_longpants sequence of 100k points, aligned, segmented and tracked:
+    ``(sequence, output folder, model)``. 100k points per frame is the low end of real 4D
+    scans; on the 30k-point sequence of the other tests the hem test finds ~5 hem points along
+    an ankle, too few to place a ring within 8 mm (measured 8.8-10.8 mm there)."""
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.synth import synthesize
+
+    root = tmp_path_factory.mktemp("dense")
+    seq, out = root / "seq", root / "out"
+    synthesize(seq, SynthConfig(garments="tshirt_longpants", frames=4, points=100_000, seed=2))
+    align_sequence(seq, out, open_model, load_config(), workers=0)
+    assert main(["segment", str(out), "--garments", "tshirt_longpants"]) == 0
+    assert main(["track-garments", str(out)]) == 0
+    return seq, out, open_model
+
+
+def test_multi_cloth_against_ground_truth(tracked_100k):
+    """The issue's bounds per frame: scan-to-mesh, visible rings, flips, penetration, drift."""
+    seq, out, model = tracked_100k
     metrics = evaluate_garments(out, seq, model)
     assert metrics["frames_evaluated"] == 4
     assert metrics["hidden_rings"] == ["longpants__waist"]
