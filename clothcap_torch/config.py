@@ -212,7 +212,7 @@ class MultiClothConfig:
     template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
     template_iterations: int = 30
     track_pose_sigmas: tuple = (0.03, 0.01, 0.005)  # stage 2: pose-only rounds per frame
-    track_pose_iterations: int = 20
+    track_pose_iterations: int = 40   # per pose round (see configs/default.yaml)
     track_velocity: float = 0.8       # share of the last frame's pose change in the warm start
     track_sigmas: tuple = (0.003, 0.003)       # stage 2: free rounds per frame
     track_boundary_radii: tuple = (0.02, 0.015)

@@ -94,7 +94,10 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                                       # ring are left out of E_bound (m)
   template_iterations: 30
   track_pose_sigmas: [0.03, 0.01, 0.005]  # stage 2 per frame: pose-only rounds
-  track_pose_iterations: 20
+  track_pose_iterations: 40  # LBFGS iterations per pose round: the pose was not converged at
+                             # 20, and the cloth drifts along its unconverged directions
+                             # (measured, 30 frames: tangential drift 20 -> 40 iterations,
+                             # shirt 2.33 -> 2.20 mm, jersey 2.92 -> 2.87, 80: 2.82)
   track_velocity: 0.8  # the warm start adds this share of the last frame's pose change: a fast
                        # knee bend outran the pose rounds without it (measured, 150 frames:
                        # drift 33 mm at 0, 16 at 0.5, 9 at 0.8); on slow motion it carries the
