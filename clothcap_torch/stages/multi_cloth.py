@@ -41,8 +41,8 @@ is matched to the nearest segment of g's rings, and each ring vertex to its near
 (no_grad; farther than the round's radius: left out), and their distances stay
 differentiable. Both ways: the first frame's cut can leave a stretch of a ring centimetres
 from the hem (a loose sleeve hanging below the arm is labelled on the single mesh's bridge),
-and no hem point is nearest to that stretch (measured: a sleeve ring 9.5 mm from its hem one
-way, 4.3 mm both ways).
+and no hem point is nearest to that stretch (measured over 30 frames: the jersey's left
+sleeve ring 7.5 mm from its hem one way, 6.7 mm both ways).
 """
 
 from __future__ import annotations
