@@ -214,6 +214,9 @@ class MultiClothConfig:
     track_pose_sigmas: tuple = (0.03, 0.01, 0.005)  # stage 2: pose-only rounds per frame
     track_pose_iterations: int = 40   # per pose round (see configs/default.yaml)
     track_velocity: float = 0.8       # share of the last frame's pose change in the warm start
+    w_spine_evenness: float = 1.0     # the spine joints' unevenness in the pose rounds (per
+                                      # rad^2, against the mean data cost per point)
+    spine_joints: tuple = ("spine1", "spine2", "spine3")   # parent first
     track_sigmas: tuple = (0.003, 0.003)       # stage 2: free rounds per frame
     track_boundary_radii: tuple = (0.02, 0.015)
     track_iterations: int = 20
@@ -248,7 +251,7 @@ class MultiClothConfig:
         if self.max_points < 100 or min(self.w_data, self.w_boundary, self.w_coupling,
                                         self.w_laplacian, self.w_ring_smoothness,
                                         self.w_boundary_template,
-                                        self.w_laplacian_template) < 0:
+                                        self.w_laplacian_template, self.w_spine_evenness) < 0:
             raise ConfigError("multi_cloth", expected="max_points >= 100, weights >= 0",
                               got=f"{self.max_points}, w_data {self.w_data}")
 
@@ -395,7 +398,13 @@ def _build(values: dict[str, Any]) -> Config:
                 except ValueError:
                     pass
             if isinstance(default, tuple) and isinstance(value, list):
-                values[section.name][f.name] = value = tuple(float(x) for x in value)
+                item = str if default and isinstance(default[0], str) else float
+                try:
+                    values[section.name][f.name] = value = tuple(item(x) for x in value)
+                except (TypeError, ValueError):
+                    raise ConfigError(f"config key '{section.name}.{f.name}'",
+                                      expected=f"a list of {item.__name__}s",
+                                      got=repr(value)) from None
             wrong_type = (value is not None and default is not None
                           and not isinstance(value, type(default)))
             if wrong_type or isinstance(value, bool) != isinstance(default, bool):

@@ -53,6 +53,13 @@ def test_unknown_config_key_is_an_error(capsys):
     assert "unknown config key 'body.modle'" in capsys.readouterr().err
 
 
+def test_a_list_setting_of_the_wrong_kind_is_an_error(capsys):
+    assert main(["body", "info", "--set", "multi_cloth.track_sigmas=[a, b]"]) == 2
+    err = capsys.readouterr().err
+    assert "multi_cloth.track_sigmas" in err and "a list of floats" in err
+    assert "Traceback" not in err
+
+
 def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     out = tmp_path / "demo_out"
     assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from clothcap_torch.energies.terms import (data_term, displacement_laplacian, edge_coupling,
-                                           geman_mcclure, point_to_surface)
+from clothcap_torch.energies.terms import (chain_unevenness, data_term, displacement_laplacian,
+                                           edge_coupling, geman_mcclure, point_to_surface)
 
 
 def _mesh(seed=0):
@@ -85,3 +86,15 @@ def test_displacement_laplacian_matches_a_loop_and_ignores_rigid_offsets():
     free.requires_grad_(True)
     assert torch.autograd.gradcheck(
         lambda v: displacement_laplacian(v, model, edges, degree, 0.5), (free,))
+
+
+def test_chain_unevenness_is_zero_for_an_even_twist_and_passes_gradcheck():
+    chain = torch.tensor([3, 6, 9])
+    pose = torch.zeros(2, 72, dtype=torch.float64)
+    pose[:, [3 * 3 + 1, 6 * 3 + 1, 9 * 3 + 1]] = 0.2     # the same twist on every joint
+    assert torch.allclose(chain_unevenness(pose, chain), torch.zeros(2, dtype=torch.float64))
+    pose[1, 6 * 3 + 1] += 0.1       # the middle joint against its neighbours
+    assert chain_unevenness(pose, chain)[1].item() == pytest.approx(2 * 0.1 ** 2)
+    pose = torch.randn(2, 72, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: chain_unevenness(p, chain), (pose,))
+

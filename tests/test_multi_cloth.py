@@ -347,6 +347,67 @@ def test_tracking_starts_from_the_single_mesh_pose_unless_it_lost_the_body(track
         assert frames[2]["metrics"][f"{part}__scan_to_mesh_mean_mm"] < 2.5
 
 
+def test_the_spine_evenness_removes_a_twist_the_parts_data_leave_free(tracked):
+    """Stage 2's pose rounds see the longpants only and start from a pose whose upper two
+    spine joints turn against each other by 0.1 rad about the vertical, and whose knees are
+    bent 0.05 rad off: nothing in the data moves the spine. Without the evenness term the
+    twist is kept; with it the two turn alike again, and the knees, which the data determine,
+    come back alike either way."""
+    from dataclasses import replace
+
+    from clothcap_torch.stages.multi_cloth import (ClothState, FrameData, MultiClothAligner,
+                                                   _load_state)
+
+    _, out, model = tracked
+    with np.load(out / ARTIFACTS["template"]["path"]) as data:
+        arrays = dict(data)
+    joint = {name: i for i, name in enumerate(model.joint_names)}
+    upper, legs = [joint["spine2"], joint["spine3"]], [
+        joint[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee")]
+    found, knees = {}, {}
+    for weight in (0.0, 1.0):
+        config = replace(load_config().multi_cloth, w_spine_evenness=weight, track_sigmas=(),
+                         track_boundary_radii=())
+        aligner = MultiClothAligner(model, parts_from_arrays(arrays),
+                                    torch.as_tensor(arrays["betas"])[None], config)
+        aligner.templated = True
+        previous = _load_state(out, 1, aligner)
+        truth = previous.pose.reshape(-1, 3)
+        with torch.no_grad():
+            posed = aligner.packed.split(aligner.pose(aligner.rest, previous.pose,
+                                                      previous.transl)[0])
+        points = [v if part.name == "longpants" else v[:0]
+                  for part, v in zip(aligner.parts, posed)]
+        frame = FrameData(points, 1.0, 1.0, [None] * len(points), points)
+        twisted = previous.pose.clone().reshape(1, -1, 3)
+        twisted[0, upper[0], 1] += 0.05
+        twisted[0, upper[1], 1] -= 0.05
+        twisted[0, legs[2:], 0] += 0.05
+        start = ClothState(twisted.reshape(1, -1), previous.transl, previous.vertices)
+        pose = aligner.track_frame(frame, start).pose.reshape(-1, 3).detach()
+        knees[weight] = pose[legs[2:], 0] - truth[legs[2:], 0]
+        assert knees[weight].abs().max() < 0.03, weight    # from 0.05
+        found[weight] = float(pose[upper[0], 1] - pose[upper[1], 1])
+    initial = float(truth[upper[0], 1] - truth[upper[1], 1]) + 0.1
+    assert found[0.0] == pytest.approx(initial, abs=1e-4)
+    assert abs(found[1.0]) < 0.1 * abs(initial)
+    assert torch.allclose(knees[0.0], knees[1.0], atol=2e-3)
+
+
+def test_spine_joints_the_model_lacks_are_an_error(open_model):
+    from dataclasses import replace
+
+    from clothcap_torch.stages.multi_cloth import MultiClothError, spine_chain
+
+    config = load_config().multi_cloth
+    chain = spine_chain(open_model, config)
+    assert [open_model.joint_names[i] for i in chain] == ["spine1", "spine2", "spine3"]
+    with pytest.raises(MultiClothError, match="no spine joints"):
+        spine_chain(open_model, replace(config, spine_joints=("spine1", "chest")))
+    assert len(spine_chain(open_model, replace(config, spine_joints=("chest",),
+                                               w_spine_evenness=0.0))) == 0
+
+
 def test_an_interrupted_run_resumes_to_the_same_result(tracked, tmp_path):
     _, out, model = tracked
     copy = tmp_path / "out"

@@ -86,3 +86,22 @@ def displacement_laplacian(free: torch.Tensor, model: torch.Tensor, edges: torch
     lap = disp - neighbours / degree[:, None].clamp(min=1)
     return (lap ** 2).sum(-1).mean() / (edge_scale.mean() if torch.is_tensor(edge_scale)
                                         else edge_scale)
+
+
+def chain_unevenness(pose: torch.Tensor, chain: torch.Tensor) -> torch.Tensor:
+    """How unevenly a chain of joints shares its rotation (not in the paper; the multi-cloth
+    pose rounds, stage 2 of 5.3): ``sum_i |r_{i+1} - r_i|^2`` over consecutive joints of
+    ``chain``, ``r`` their axis-angle rotations relative to their parents.
+
+    A twist or bend spread evenly along the chain costs nothing; the model's three spine joints
+    turning against each other (a mode the body's surface hardly shows) costs the square of
+    the difference.
+
+    Args:
+        pose: ``(B, 3 K)`` axis-angle pose, radians.
+        chain: ``(n,)`` joint indices, parent first.
+    Returns:
+        ``(B,)``, rad^2.
+    """
+    rotations = pose.reshape(pose.shape[0], -1, 3)[:, chain]
+    return ((rotations[:, 1:] - rotations[:, :-1]) ** 2).sum((1, 2))

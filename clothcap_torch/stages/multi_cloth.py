@@ -19,7 +19,17 @@
    E_smth the second differences along every ordered boundary loop (Eq. 20). The result is
    unposed (Eq. 8) into the multi-cloth template L_bar, posable with the body model.
 3. Stage 2 tracks every frame: pose and translation from the previous frame with L =
-   C(L_bar, theta), then L free with the coupling to C(L_bar, theta_k) (Eq. 21).
+   C(L_bar, theta), then L free with the coupling to C(L_bar, theta_k) (Eq. 21). The pose
+   rounds also keep the spine's joints turning alike (``multi_cloth.w_spine_evenness``, not in
+   the paper): the parts' data hardly see the model's spine joints turning against each other,
+   and on the loose jersey they did, by +3.2 and -2.5 degrees about the vertical over 30
+   frames as the arms rose (the true spine stayed straight), and the torso's cloth slid with
+   them. Measured, 30 frames, 150k points, tangential drift of the cloth tied to both
+   alignments: jersey 2.87 -> 1.96 mm (single mesh 2.82), spine error 3.4 -> 0.6 degrees. The
+   A-pose prior of 5.1 straightened the spine too, but held a fast knee bend back: a 150-frame
+   sequence lost frames 118-121 with it in every pose round at 5.1's weight, and frames
+   100-142 with ten times that weight in the last pose round only; with the evenness term it
+   loses none.
 
 The pose is not optimised together with free vertices (the paper optimises both in Eq. 15):
 E''_c compares edge vectors and E_lap the Laplacian of the displacement, and a rotation of the
@@ -64,6 +74,7 @@ from ..config import Config, GarmentConfig, MultiClothConfig, SegmentConfig
 from ..energies.cloth import (boundary_term, closest_on_segments, edge_difference,
                               flip_barrier, garment_laplacian, robust_point_to_surface_sum,
                               ring_smoothness)
+from ..energies.terms import chain_unevenness
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
@@ -476,6 +487,22 @@ class ClothState:
     start_cost_ratio: float = float("nan")   # single-mesh start's data term / warm start's
 
 
+def spine_chain(model: BodyModel, config: MultiClothConfig) -> torch.Tensor:
+    """Indices (n,) of ``multi_cloth.spine_joints`` in ``model``, parent first."""
+    index = {name: i for i, name in enumerate(model.joint_names)}
+    missing = [name for name in config.spine_joints if name not in index]
+    if config.w_spine_evenness and (missing or len(config.spine_joints) < 2):
+        raise MultiClothError(f"the body model has no spine joints {missing}",
+                              expected="two or more joint names of the model in "
+                              "multi_cloth.spine_joints",
+                              got=f"{list(config.spine_joints)}; the model's joints: "
+                              f"{', '.join(model.joint_names)}",
+                              fix="name the model's spine joints, or set "
+                              "multi_cloth.w_spine_evenness=0")
+    return torch.as_tensor([index[n] for n in config.spine_joints if n in index],
+                           dtype=torch.long, device=model.v_template.device)
+
+
 class MultiClothAligner:
     """Both stages of paper 5.3 for one sequence (state between frames kept explicitly)."""
 
@@ -492,6 +519,7 @@ class MultiClothAligner:
         self.packed = _Packed.of(parts, extremity, config.extremity_weight, ref.dtype,
                                  ref.device)
         self.rest = self._rest_of(parts)          # coupling target in the rest pose
+        self.spine = spine_chain(model, config)
         self.templated = False                    # True once rest is L_bar
 
     def _rest_of(self, parts: list[Part]) -> torch.Tensor:
@@ -641,9 +669,12 @@ class MultiClothAligner:
     def _round(self, frame: FrameData, state: ClothState, optimizer: torch.optim.LBFGS,
                phase: str, surface: Callable[[], torch.Tensor],
                target: torch.Tensor | None, sigma: float, boundary_radius: float,
-               template: bool) -> None:
+               template: bool,
+               prior: Callable[[], dict[str, torch.Tensor]] | None = None) -> None:
         """One round: correspondences of every part's points and of the hem points on the
-        current surface (no_grad), then LBFGS on Eq. 15 (``template``) or Eq. 21."""
+        current surface (no_grad), then LBFGS on Eq. 15 (``template``) or Eq. 21. ``prior``
+        gives terms already on the optimiser's scale (that of a mean data cost per point),
+        added to the normalised total."""
         params = optimizer.param_groups[0]["params"]
         start = time.perf_counter()
         with torch.no_grad():
@@ -663,7 +694,8 @@ class MultiClothAligner:
         def energy() -> dict[str, torch.Tensor]:
             terms = self._energy(surface()[0], None if target is None else target[0], frame,
                                  correspondences, matches, sigma, template)
-            return {k: v / norm for k, v in terms.items()}
+            return {**{k: v / norm for k, v in terms.items()},
+                    **({} if prior is None else prior())}
 
         terms, evaluating, evaluations = _lbfgs(optimizer, energy)
         for p in params:
@@ -783,10 +815,16 @@ class MultiClothAligner:
         def cloth() -> torch.Tensor:
             return self.pose(rest, state.pose, state.transl)
 
+        prior = None
+        if c.w_spine_evenness:
+            def prior() -> dict[str, torch.Tensor]:
+                return {"spine_evenness": c.w_spine_evenness
+                        * chain_unevenness(state.pose, self.spine)[0]}
+
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
-        for sigma in c.track_pose_sigmas:   # the parts' data only (L = C(L_bar, theta))
+        for sigma in c.track_pose_sigmas:   # the parts' data (L = C(L_bar, theta)), the spine
             self._round(frame, state, optimizer, "track_pose", cloth, None, sigma, 0.0,
-                        template=False)
+                        template=False, prior=prior)
         with torch.no_grad():
             target = cloth()
             state.vertices = target.clone()
