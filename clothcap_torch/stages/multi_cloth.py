@@ -372,22 +372,22 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     if len(own) <= k or len(lower) == 0:
         return np.zeros(0, dtype=np.int64)
     p = np.ascontiguousarray(points[own], dtype=np.float32)
-    dist, idx = KDTree(p).query(p, k=k, distance_upper_bound=config.boundary_radius)
+    tested = own if candidate is None else own[candidate]   # their neighbours: all of own
+    q = p if candidate is None else np.ascontiguousarray(p[candidate])
+    dist, idx = KDTree(p).query(q, k=k, distance_upper_bound=config.boundary_radius)
     valid = np.isfinite(dist)
     count = valid.sum(1)
     neighbours = p[np.where(valid, idx, 0)]
     centroid = (neighbours * valid[..., None]).sum(1) / np.maximum(count, 1)[:, None]
-    offset = centroid - p
+    offset = centroid - q
     size = np.linalg.norm(offset, axis=1)
     spread = np.where(valid, dist, 0.0).sum(1) / np.maximum(count - 1, 1)  # self at distance 0
     edge = (size > config.boundary_offset * spread) & (count >= k // 2)
-    if candidate is not None:
-        edge &= candidate
-    if sure is not None:   # the hem point itself sure of its label (skin the segmentation
-        edge &= sure[own]  # gave to a sleeve has an edge too; measured: 32 of 34 such points)
+    if sure is not None:      # the hem point itself sure of its label (skin the segmentation
+        edge &= sure[tested]  # gave to a sleeve has an edge too; measured: 32 of 34 such points)
     if not edge.any():
         return np.zeros(0, dtype=np.int64)
-    candidates, outward = own[edge], -offset[edge] / size[edge, None]
+    candidates, outward = tested[edge], -offset[edge] / size[edge, None]
     if openings:
         near = np.stack([KDTree(np.ascontiguousarray(ring, dtype=np.float32)).query(
             np.ascontiguousarray(points[candidates], dtype=np.float32))[0]
