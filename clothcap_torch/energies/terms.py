@@ -1,4 +1,5 @@
-"""The energy terms of single-mesh alignment (paper section 5.1, Eq. 3-10).
+"""The energy terms of single-mesh alignment (paper section 5.1, Eq. 3-10), and the pose term
+of the multi-cloth tracking's pose rounds (:func:`chain_unevenness`, not in the paper).
 
 Each term is a pure function of tensors; weights are applied by the stage. Units: metres.
 """

@@ -27,9 +27,9 @@
    them. Measured, 30 frames, 150k points, tangential drift of the cloth tied to both
    alignments: jersey 2.87 -> 1.96 mm (single mesh 2.82), spine error 3.4 -> 0.6 degrees. The
    A-pose prior of 5.1 straightened the spine too, but held a fast knee bend back: a 150-frame
-   sequence lost frames 118-121 with it in every pose round at 5.1's weight, and frames
-   100-142 with ten times that weight in the last pose round only; with the evenness term it
-   loses none.
+   sequence lost frames 118-121 with it in every pose round at 5.1's weight, and 41 of its
+   frames 100-142 with ten times that weight in the last pose round only; with the evenness
+   term it loses none.
 
 The pose is not optimised together with free vertices (the paper optimises both in Eq. 15):
 E''_c compares edge vectors and E_lap the Laplacian of the displacement, and a rotation of the
