@@ -394,6 +394,19 @@ def test_the_spine_evenness_removes_a_twist_the_parts_data_leave_free(tracked):
     assert torch.allclose(knees[0.0], knees[1.0], atol=2e-3)
 
 
+def test_spine_joints_the_model_lacks_stop_the_run_before_it_writes(tracked, tmp_path, capsys):
+    _, out, _ = tracked
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    before = {p: p.read_bytes() for p in (copy / "garments").rglob("*") if p.is_file()}
+    assert main(["track-garments", str(copy), "--force",
+                 "--set", "multi_cloth.spine_joints=[spine1, chest]"]) == 2
+    err = capsys.readouterr().err
+    assert "no spine joints ['chest']" in err and "Fix:" in err
+    after = {p: p.read_bytes() for p in (copy / "garments").rglob("*") if p.is_file()}
+    assert after == before
+
+
 def test_spine_joints_the_model_lacks_are_an_error(open_model):
     from dataclasses import replace
 

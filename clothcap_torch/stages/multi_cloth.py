@@ -962,6 +962,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     from .sequence import RunManifest, drive_frames, stage_manifest
 
     out = Path(out)
+    spine_chain(model, config.multi_cloth)   # a model without those joints: before any write
     seq, garments, seg_status, _ = segment_run(out, model)
     ids = [f.frame_id for f in seq.frames]
     run = RunManifest(stage_manifest(out, "track_garments"), seq.manifest, ids, seq.fps,
