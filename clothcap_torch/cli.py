@@ -113,7 +113,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     extra = [f"synth.{key}={value}" for key, value in (
         ("garments", args.garments), ("frames", args.frames), ("points", args.points),
-        ("seed", args.seed), ("units", args.units)) if value is not None]
+        ("seed", args.seed), ("units", args.units), ("motion", args.motion),
+        ("speed", args.speed), ("fps", args.fps), ("start", args.start),
+        ("first_pose", args.first_pose)) if value is not None]
     config = _config(args, extra)
     config.runtime.apply()
     with tqdm(total=config.synth.frames, desc="synth", unit="frame") as bar:
@@ -444,6 +446,15 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--points", type=int, default=None, help="scan points per frame")
     synth.add_argument("--seed", type=int, default=None)
     synth.add_argument("--units", choices=["m", "cm", "mm"], default=None)
+    synth.add_argument("--motion", default=None, help="what the subject does: capture "
+                       "(default), arm_raise, jumping_jack, walk_turn, squat, arms_cross")
+    synth.add_argument("--speed", type=float, default=None,
+                       help="motion speed factor (default 1.0; 3 is a brisk 60 fps take)")
+    synth.add_argument("--fps", type=float, default=None, help="frame rate (default 60)")
+    synth.add_argument("--start", type=float, default=None,
+                       help="seconds into the motion at frame 0 (a take cut mid-motion)")
+    synth.add_argument("--first-pose", default=None, help="the stance the motion starts "
+                       "from: a_pose (default), t_pose, arms_down, mid_step")
     synth.add_argument("--force", action="store_true", help="rewrite finished frames")
     _common(synth)
     synth.set_defaults(func=_cmd_synth)

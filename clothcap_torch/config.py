@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,8 +79,26 @@ class SynthConfig:
     noise_sigma: float = 0.002
     outlier_fraction: float = 0.001
     skin_like_garment: str | None = None
+    motion: str = "capture"           # a motion of synth.motion.MOTIONS
+    speed: float = 1.0                # motion speed factor (hands move this much farther a frame)
+    start: float = 0.0                # seconds of the motion (natural speed) before frame 0
+    first_pose: str = "a_pose"        # the stance the motion starts from and moves about
 
     def validate(self) -> None:
+        from .synth.motion import FIRST_POSES, MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise ConfigError("synth.motion", expected=f"one of {list(MOTIONS)}",
+                              got=repr(self.motion))
+        if self.first_pose not in FIRST_POSES:
+            raise ConfigError("synth.first_pose", expected=f"one of {list(FIRST_POSES)}",
+                              got=repr(self.first_pose))
+        if not (math.isfinite(self.speed) and 0 < self.speed <= 20) or not (
+                math.isfinite(self.start) and self.start >= 0) or not (
+                math.isfinite(self.fps) and self.fps > 0):
+            raise ConfigError("synth.speed / synth.start / synth.fps",
+                              expected="0 < speed <= 20, start >= 0 s, fps > 0",
+                              got=f"{self.speed}, {self.start}, {self.fps}")
         if self.frames < 1 or self.points < 1000:
             raise ConfigError("synth settings", expected="frames >= 1 and points >= 1000",
                               got=f"frames {self.frames}, points {self.points}")
@@ -101,7 +120,7 @@ class AlignConfig:
     # stage 1 (A-pose frame)
     yaw_candidates: int = 4           # facings tried by the global alignment
     init_sigmas: tuple = (0.3, 0.1, 0.1, 0.05)  # rounds per facing candidate (no shape)
-    model_sigmas: tuple = (0.3, 0.1, 0.03, 0.01)  # Geman-McClure bandwidths, annealed
+    model_sigmas: tuple = (0.1, 0.03, 0.01)  # Geman-McClure bandwidths, annealed
     model_rounds: int = 15            # rounds per bandwidth, one correspondence update each
     model_iterations: int = 5         # LBFGS iterations per round
     beta_scale: float = 10.0          # shape is optimised as beta / beta_scale
@@ -113,10 +132,21 @@ class AlignConfig:
     coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head
     w_laplacian: float = 3.0                    # smoothness of the displacement A - M
     # stage 2 (tracking)
-    track_sigmas: tuple = (0.03, 0.01, 0.005)
+    track_sigmas: tuple = (0.1, 0.03, 0.01, 0.005)  # the first wide: fast limbs come back
     track_pose_iterations: int = 20
     track_free_iterations: int = 20
     track_coupling: float = 0.5
+    # robust pose (stages/robust_pose.py; not in the paper)
+    any_pose: bool = True             # stage 1 searches the limbs' poses (no A-pose needed)
+    search_candidates: int = 2        # facing candidates (best by chamfer) whose limbs are searched
+    predict_motion: bool = True       # tracking also starts from the constant-velocity pose
+    w_model_to_scan: float = 0.5      # the reverse data term in the model and pose rounds
+    search_sigma: float = 0.05        # bandwidth of the two-way chamfer the limb search scores
+    lost_far: float = 0.02            # a scan point farther than this from C(A_bar, theta) ...
+    lost_far_share: float = 0.1       # ... in more than this share of a part's points: lost
+    lost_vertex_gap: float = 0.03     # a part whose vertices are farther from the scan: lost
+    max_p95_residual: float = 0.01    # a frame whose A_k has a larger p95 is lost
+    lost_max_joint_step: float = 0.25  # m per frame: a joint that moved farther is lost
     # sanity
     max_mean_residual: float = 0.02   # a fit whose mean scan-to-mesh distance exceeds this fails
 

@@ -18,13 +18,18 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   noise_sigma: 0.002   # depth noise along the view ray, metres
   outlier_fraction: 0.001
   skin_like_garment: null  # name of a garment coloured like the skin (hard segmentation)
+  motion: capture      # capture, arm_raise, jumping_jack, walk_turn, squat, arms_cross
+  speed: 1.0           # motion speed factor: hands move this many times farther a frame
+  start: 0.0           # seconds of the motion (natural speed) before frame 0: mid-motion takes
+  first_pose: a_pose   # a_pose, t_pose, arms_down, mid_step: the stance the motion moves about
 align:                 # single-mesh alignment (paper 5.1); metres; energies are means
   max_points: 30000    # scan points the optimiser uses (random subset; all are evaluated)
   min_points: 1000     # a first frame with fewer points is an error
   correspondence_radius: 0.08  # BVH search radius (m); farther points are ignored
   yaw_candidates: 4    # facings tried by the global alignment
   init_sigmas: [0.3, 0.1, 0.1, 0.05]  # model-only rounds per facing candidate (no shape)
-  model_sigmas: [0.3, 0.1, 0.03, 0.01]  # Geman-McClure bandwidths (m), annealed
+  model_sigmas: [0.1, 0.03, 0.01]  # Geman-McClure bandwidths (m), annealed (a 0.3 first,
+                       # from the A-pose, pulled searched arms overhead back down)
   model_rounds: 15     # rounds per bandwidth; each round updates the correspondences
   model_iterations: 5  # LBFGS iterations per round (one optimiser over all rounds)
   beta_scale: 10.0     # shape is optimised as beta / beta_scale (pose and shape step alike)
@@ -38,10 +43,23 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   coupling_extremity_weight: 10.0     # coupling on hands, feet and head (paper 5.1)
   w_laplacian: 3.0                    # smoothness of the cloth displacement A - M: keeps
                                       # folds at the collar and hems from flipping triangles
-  track_sigmas: [0.03, 0.01, 0.005]   # stage 2 per frame: pose rounds
+  track_sigmas: [0.1, 0.03, 0.01, 0.005]  # stage 2 per frame: pose rounds; the first, wide,
+                                      # brings back limbs that moved far (fast motion)
   track_pose_iterations: 20
   track_free_iterations: 20
   track_coupling: 0.5
+  any_pose: true                      # stage 1 searches the limbs' poses: no A-pose needed
+  search_candidates: 2                # facings (best by two-way chamfer) whose limbs are searched
+  predict_motion: true                # tracking also tries the constant-velocity pose
+  w_model_to_scan: 0.5                # reverse data term (vertices to nearest scan points)
+  search_sigma: 0.05                  # bandwidth (m) of the limb search's two-way chamfer
+  lost_far: 0.02                      # a part is lost when more than lost_far_share of its
+  lost_far_share: 0.1                 # scan points are farther than lost_far (m) from the
+                                      # posed template C(A_bar, theta) ...
+  lost_vertex_gap: 0.03               # ... or its vertices lie farther (median, m) from the scan
+  max_p95_residual: 0.01              # a frame whose aligned mesh has a larger p95 is lost
+  lost_max_joint_step: 0.25           # m per frame: a joint that jumped farther is lost (15 m/s
+                                      # at 60 fps; a limb whose points vanished goes anywhere)
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
 segment:               # garment segmentation (paper 5.2); unary costs are per vertex
   assign_radius: 0.05  # scan points farther than this (m) from the alignment get label -1

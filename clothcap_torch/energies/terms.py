@@ -1,5 +1,6 @@
-"""The energy terms of single-mesh alignment (paper section 5.1, Eq. 3-10), and the pose term
-of the multi-cloth tracking's pose rounds (:func:`chain_unevenness`, not in the paper).
+"""The energy terms of single-mesh alignment (paper section 5.1, Eq. 3-10), the reverse data term
+of robust tracking (:func:`model_to_scan`, not in the paper), and the pose term of the
+multi-cloth tracking's pose rounds (:func:`chain_unevenness`, not in the paper).
 
 Each term is a pure function of tensors; weights are applied by the stage. Units: metres.
 """
@@ -44,6 +45,28 @@ def data_term(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
     ``weights`` (N,) can switch points off (outliers with no correspondence).
     """
     rho = geman_mcclure(point_to_surface(points, vertices, faces, face_ids, bary), sigma)
+    if weights is None:
+        return rho.mean()
+    return (weights * rho).sum() / weights.sum().clamp(min=1.0)
+
+
+def model_to_scan(vertices: torch.Tensor, targets: torch.Tensor, sigma: float,
+                  weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The reverse data term (not in the paper's Eq. 4; the other half of a two-way match):
+    mean robust cost ``rho(|v_i - s_{n(i)}|^2)`` of mesh vertices to their nearest scan points
+    (found under no_grad, fixed between correspondence updates).
+
+    Scan-to-mesh distances alone cannot pull a limb back that moved away: its points lie beyond
+    the robust bandwidth of the limb they belong to. The limb's own vertices, left in empty
+    space, are far from every scan point, and this term pulls them onto the nearest ones.
+
+    Args:
+        vertices: (M, 3) mesh vertices (a subset); targets: (M, 3) their nearest scan points;
+        sigma: Geman-McClure bandwidth, metres; weights: (M,) optional (0 switches a vertex off).
+    Returns:
+        a scalar in [0, 1).
+    """
+    rho = geman_mcclure(((vertices - targets) ** 2).sum(-1), sigma)
     if weights is None:
         return rho.mean()
     return (weights * rho).sum() / weights.sum().clamp(min=1.0)

@@ -38,7 +38,7 @@ from ..io.dataset import ScanSequence, frame_loader
 from ..io.schema import validate
 from ..io.sequence import load_sequence
 from ..io.writer import locks_output, write_json, write_npz, write_ply
-from .single_mesh import AlignmentError, FitState, SingleMeshAligner, fit_summary
+from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner, fit_summary
 
 FRAME = "frame_{frame:06d}"
 ARTIFACTS: dict[str, dict[str, Any]] = {
@@ -197,7 +197,8 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
                     raise ClothCapError(item["error"])
                 entry, postfix = process(item)
             except ClothCapError as exc:
-                run.set(frame_id, status="failed", stage=stage, error=str(exc))
+                run.set(frame_id, status="failed", stage=stage, error=str(exc),
+                        **getattr(exc, "record", {}))
                 results["failed"].append(frame_id)
                 if fail_fast or cannot_go_on():
                     raise
@@ -277,6 +278,9 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
     device = model.v_template.device
     start_index = 0
     previous: FitState | None = None
+    before: FitState | None = None     # the good frame before ``previous``, if consecutive
+    previous_index = -10
+    latest: FitState | None = None     # a lost frame tracked since ``previous``
     template = _path(out, "template")
     if not force and template.is_file():
         with np.load(template) as data:
@@ -293,17 +297,23 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         good = [i for i in ids[:start_index] if i in done]
         if good:
             previous = _load_state(out, good[-1], model)
+            previous_index = ids.index(good[-1])
+            if len(good) > 1 and ids.index(good[-2]) == previous_index - 1:
+                before = _load_state(out, good[-2], model)
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        nonlocal previous
+        nonlocal previous, before, previous_index, latest
         frame_id = item["frame_id"]
+        index = ids.index(frame_id)
         points = item["points"].to(device=device, dtype=model.v_template.dtype)
         first = aligner.template is None
         if first:
             state = aligner.fit_first_frame(points)
-        else:
-            state = aligner.track_frame(points, previous, seed=frame_id)
+        else:   # constant-velocity prediction only from the two frames just before this one
+            state = aligner.track_frame(points, previous, seed=frame_id,
+                                        before=before if previous_index == index - 1 else None,
+                                        latest=latest, frames_since=index - previous_index)
         stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
         if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
             if first:  # no cloth template from an implausible fit
@@ -324,7 +334,16 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
                                                 "scan_to_mesh_median_mm",
                                                 "scan_to_mesh_p95_mm", "flipped_faces")}
-        previous = state
+        if state.report is not None:
+            metrics["far_share"] = float(state.report.far_share_all)
+        lost = aligner.lost_reason(state, stats)
+        latest = state if lost is not None else None
+        if lost is not None and not first:
+            # written for inspection, recorded failed: later stages skip it, and the next
+            # frame is tracked from the last good one
+            raise LostFrame(frame_id, lost, metrics)
+        before = previous if previous_index == index - 1 else None
+        previous, previous_index = state, index
         return {"metrics": metrics}, {"mean_mm": f"{metrics['scan_to_mesh_mean_mm']:.2f}"}
 
     results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start_index]}

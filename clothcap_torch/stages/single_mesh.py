@@ -31,18 +31,36 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+from pykdtree.kdtree import KDTree
 
 from ..body import BodyModel
+from ..body import lbs
 from ..body.parts import PART_INDEX
 from ..config import AlignConfig
-from ..energies.terms import data_term, displacement_laplacian, edge_coupling
+from ..energies.terms import data_term, displacement_laplacian, edge_coupling, model_to_scan
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
 from ..geometry.topology import surface_face_mask, unique_edges
+from .robust_pose import PartReport, ScanMatch, limbs_of, part_report, search_limbs
 
 
 class AlignmentError(ClothCapError):
     """The alignment could not produce a plausible fit for a frame."""
+
+
+class LostFrame(AlignmentError):
+    """Tracking lost the body (or a part of it) in a frame, and re-initialising did not find it
+    again. ``record`` goes into the frame's ``run.json`` entry."""
+
+    def __init__(self, frame_id: int, lost: dict[str, Any], metrics: dict[str, float]) -> None:
+        super().__init__(f"frame {frame_id}: tracking lost ({lost['reason']})",
+                         expected="every body part near its scan points",
+                         got=", ".join(lost["parts"]) or "a large residual",
+                         fix="the frame's files are written for inspection; the next frame is "
+                         "tracked from the last good one. If many frames are lost, check the "
+                         "scans (missing limbs, other people) or raise align.track_pose_"
+                         "iterations")
+        self.record = {"lost": lost, "metrics": metrics}
 
 
 # ----- set-up shared by both stages --------------------------------------------------------
@@ -100,6 +118,23 @@ def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: to
     return Correspondences(ids, bary, valid.to(points.dtype))
 
 
+class ReverseMatch:
+    """The scan side of the reverse data term: a kd-tree over the scan points an optimiser
+    uses, and the surface vertices that take part (``subset``)."""
+
+    def __init__(self, points: torch.Tensor, subset: torch.Tensor) -> None:
+        self.points = points
+        self.tree = KDTree(np.ascontiguousarray(points.detach().cpu().numpy(),
+                                                dtype=np.float32))
+        self.subset = subset
+
+    def targets(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(M, 3) the nearest scan point of each subset vertex of ``vertices`` (V, 3)."""
+        v = vertices.detach()[self.subset].cpu().numpy().astype(np.float32)
+        _, idx = self.tree.query(np.ascontiguousarray(v))
+        return self.points[torch.as_tensor(idx.astype(np.int64), device=self.points.device)]
+
+
 @dataclass
 class RoundRecord:
     """One round of a fit: its energies after LBFGS and where its time went (seconds:
@@ -127,6 +162,9 @@ class FitState:
     beta_scale: float = 1.0
     free: torch.Tensor | None = None   # (1, V, 3) the free-form mesh A
     history: list[RoundRecord] = field(default_factory=list)
+    report: PartReport | None = None   # the per-part judgement of the pose (tracking)
+    joint_step: float = 0.0            # largest joint displacement from the start frame, m
+    frames_since: int = 1              # frames since the frame tracking started from
 
     @classmethod
     def from_betas(cls, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
@@ -200,6 +238,13 @@ class SingleMeshAligner:
                                          device=model.v_template.device)[None]
         self.template: torch.Tensor | None = None   # A_bar (1, V, 3)
         self.betas: torch.Tensor | None = None
+        data = model.data
+        visible = np.ones(data.num_vertices, bool) if data.interior_mask is None else \
+            ~np.asarray(data.interior_mask, bool)
+        self.visible = visible
+        #: the vertices the two-way terms use: every third visible one
+        self.match_vertices = np.flatnonzero(visible)[::3]
+        self._match_index = torch.as_tensor(self.match_vertices, device=model.v_template.device)
 
     # energies ----------------------------------------------------------------------------
     def _priors(self, state: FitState) -> dict[str, torch.Tensor]:
@@ -218,16 +263,20 @@ class SingleMeshAligner:
 
     def _round(self, points: torch.Tensor, state: FitState, sigma: float,
                optimizer: torch.optim.LBFGS, phase: str, surface: Callable[[], torch.Tensor],
-               extra: Callable[[torch.Tensor], dict[str, torch.Tensor]] | None = None) -> None:
-        """One round: correspondences of ``points`` on ``surface()`` (V, 3), then LBFGS on the
-        robust data term plus ``extra(surface)`` over the optimiser's parameters; the energies
-        are recorded."""
+               extra: Callable[[torch.Tensor], dict[str, torch.Tensor]] | None = None,
+               reverse: ReverseMatch | None = None) -> None:
+        """One round: correspondences of ``points`` on ``surface()`` (V, 3) (and, with
+        ``reverse``, of the surface's vertices on the scan), then LBFGS on the robust data
+        term(s) plus ``extra(surface)`` over the optimiser's parameters; the energies are
+        recorded."""
         params = optimizer.param_groups[0]["params"]
         start = time.perf_counter()
         faces = self.topology.surface_faces
         with torch.no_grad():
-            corr = find_correspondences(points, surface(), faces,
+            current = surface()
+            corr = find_correspondences(points, current, faces,
                                         self.config.correspondence_radius)
+            targets = reverse.targets(current) if reverse is not None else None
         query = time.perf_counter() - start
         for p in params:
             p.requires_grad_(True)
@@ -236,6 +285,9 @@ class SingleMeshAligner:
             verts = surface()
             terms = {"data": data_term(points, verts, faces, corr.face_ids, corr.bary, sigma,
                                        corr.valid)}
+            if targets is not None:
+                terms["model_to_scan"] = self.config.w_model_to_scan * model_to_scan(
+                    verts[reverse.subset], targets, sigma)
             if extra is not None:
                 terms.update(extra(verts))
             return terms
@@ -248,8 +300,8 @@ class SingleMeshAligner:
                                          evaluations))
 
     def _model_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
-                      rounds: int, iterations: int, phase: str, with_shape: bool = True
-                      ) -> None:
+                      rounds: int, iterations: int, phase: str, with_shape: bool = True,
+                      reverse: ReverseMatch | None = None) -> None:
         """Model-only rounds (A = M(beta, theta) + transl, with the priors): ``rounds`` per
         bandwidth in ``sigmas``, one LBFGS optimiser throughout."""
         params = [state.pose, state.transl] + ([state.shape] if with_shape else [])
@@ -258,16 +310,18 @@ class SingleMeshAligner:
             for _ in range(rounds):
                 self._round(points, state, sigma, optimizer, phase,
                             lambda: self.model(state.betas, state.pose, state.transl).vertices[0],
-                            lambda _: self._priors(state))
+                            lambda _: self._priors(state), reverse)
 
     def _free_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
                      couplings: tuple, iterations: int, phase: str,
-                     target: Callable[[], torch.Tensor], priors: bool) -> None:
-        """Free-form rounds: A (and pose, translation) against the data, coupled to
-        ``target()`` (M in stage 1, C(A_bar, theta) in stage 2) with weight ``couplings[k]``
-        in round k."""
+                     target: Callable[[], torch.Tensor], priors: bool,
+                     with_pose: bool = True) -> None:
+        """Free-form rounds: A (and, ``with_pose``, pose and translation) against the data,
+        coupled to ``target()`` (M in stage 1, C(A_bar, theta) in stage 2) with weight
+        ``couplings[k]`` in round k."""
         topo = self.topology
-        optimizer = make_lbfgs([state.free, state.pose, state.transl], iterations)
+        params = [state.free] + ([state.pose, state.transl] if with_pose else [])
+        optimizer = make_lbfgs(params, iterations)
         for sigma, coupling in zip(sigmas, couplings):
             def extra(free: torch.Tensor, coupling: float = coupling
                       ) -> dict[str, torch.Tensor]:
@@ -284,8 +338,9 @@ class SingleMeshAligner:
 
     # global alignment ----------------------------------------------------------------------
     def initial_states(self, points: torch.Tensor) -> list[FitState]:
-        """Beta = 0, the prior's A-pose, stood on the scan's floor and centred, for each facing
-        candidate."""
+        """Beta = 0, the prior's A-pose, stood on the scan's floor (with ``align.any_pose``, its
+        head at the scan's top when the scan is much shorter than the model: a crouch) and
+        centred, for each facing candidate."""
         model = self.model
         dtype, device = model.v_template.dtype, model.v_template.device
         betas = torch.zeros(1, model.num_betas, dtype=dtype, device=device)
@@ -307,21 +362,88 @@ class SingleMeshAligner:
             transl[0, [0, 2]] = centre - surface_centroid(turned, self.topology.surface_faces)[
                 [0, 2]]
             transl[0, 1] = low - turned[:, 1].min()
+            model_height = float(turned[:, 1].max() - turned[:, 1].min())
+            if self.config.any_pose and float(high - low) < 0.9 * model_height:
+                # a crouching subject (a squat, a deep knee bend): head to the scan's top,
+                # and the legs, through the floor, are bent by the limb search
+                transl[0, 1] = high - turned[:, 1].max()
             states.append(FitState.from_betas(betas, pose, transl, self.config.beta_scale))
         return states
 
     # stage 1 -----------------------------------------------------------------------------
+    def reverse_match(self, points: torch.Tensor) -> ReverseMatch | None:
+        """The reverse data term's matcher for ``points``, or None when its weight is 0."""
+        if self.config.w_model_to_scan <= 0:
+            return None
+        return ReverseMatch(points, self._match_index)
+
     def fit_model(self, points: torch.Tensor) -> FitState:
-        """Global alignment, then the model-only fit (A = M) of stage 1."""
+        """Global alignment, then the model-only fit (A = M) of stage 1.
+
+        With ``align.any_pose`` the ``align.search_candidates`` facing candidates of lowest
+        two-way chamfer, after their short fits, have their limbs placed by the grid search
+        (:func:`.robust_pose.search_limbs`) and are fitted again; the one of lowest chamfer
+        wins. Without it (the paper's A-pose start) the lowest data energy wins."""
         c = self.config
         candidates = self.initial_states(points)
+        reverse = self.reverse_match(points)
         for state in candidates:
             self._model_rounds(points, state, c.init_sigmas, 1, c.model_iterations, "facing",
                                with_shape=False)
-        state = min(candidates, key=lambda s: s.history[-1].energies["data"])
+        if c.any_pose:
+            match = ScanMatch(points, self.match_vertices, c.search_sigma)
+
+            def chamfer(s: FitState) -> float:
+                with torch.no_grad():
+                    return float(match.cost(self.model(s.betas, s.pose, s.transl).vertices)[0])
+
+            candidates = sorted(candidates, key=chamfer)[: c.search_candidates]
+            for state in candidates:
+                with torch.no_grad():
+                    rest = self.model.shape(state.betas)[0]
+                self.place_limbs(state, match, self.posed_surface(rest, state.betas,
+                                                                  state.transl))
+                self._model_rounds(points, state, c.init_sigmas[-2:], 1, c.model_iterations,
+                                   "facing", with_shape=False, reverse=reverse)
+            state = min(candidates, key=chamfer)
+        else:
+            state = min(candidates, key=lambda s: s.history[-1].energies["data"])
         self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
                            "model")
         return state
+
+    def posed_surface(self, rest: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor
+                      ) -> Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]:
+        """``(pose (B, 3K), ids (n,) or None) -> (B, n or V, 3)``: the rest vertices ``rest``
+        (1, V, 3) skinned by the body's joints J(betas) and translated, only the vertices
+        ``ids`` where given (without pose correctives: the limb search's surface)."""
+        weights = self.model.weights
+
+        def surface(pose: torch.Tensor, ids: torch.Tensor | None) -> torch.Tensor:
+            n = len(pose)
+            transforms = self.model.joint_transforms(betas.expand(n, -1), pose)
+            part = rest if ids is None else rest[:, ids]
+            w = weights if ids is None else weights[ids]
+            return lbs.skin(part.expand(n, -1, -1), w, transforms) + transl[:, None]
+        return surface
+
+    def place_limbs(self, state: FitState, match: ScanMatch,
+                    surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
+                    limbs: tuple[str, ...] | None = None) -> dict[str, float]:
+        """The limb search on ``state`` (its pose replaced in place); the costs before and
+        after are recorded in its history."""
+        start = time.perf_counter()
+        kwargs = {} if limbs is None else {"limbs": limbs}
+        pose, costs = search_limbs(surface, state.pose, match, self.model.joint_names,
+                                   self.model.data.part_labels, reset=self.pose_mean,
+                                   **kwargs)
+        with torch.no_grad():
+            state.pose.copy_(pose)
+        state.history.append(RoundRecord("limb_search", match.sigma, 0,
+                                         {"chamfer_before": costs["before"],
+                                          "chamfer": costs["after"]},
+                                         time.perf_counter() - start))
+        return costs
 
     def fit_first_frame(self, scan_points: torch.Tensor) -> FitState:
         """Stage 1 on the A-pose frame; sets the cloth template A_bar and the shape."""
@@ -338,8 +460,11 @@ class SingleMeshAligner:
         def target() -> torch.Tensor:
             return self.model(state.betas, state.pose, state.transl).vertices
 
+        # the pose stays the model-only fit's: free, it drifted under the cloth towards the
+        # pose prior's A-pose while A held the data (a first frame with arms raised: MPJPE
+        # 17 -> 104 mm)
         self._free_rounds(points, state, c.free_sigmas, c.free_couplings, c.free_iterations,
-                          "free", target, priors=True)
+                          "free", target, priors=False, with_pose=False)
         with torch.no_grad():
             self.template = self.model.unpose(state.free, state.betas, state.pose,
                                               state.transl)
@@ -351,25 +476,116 @@ class SingleMeshAligner:
         """C(A_bar, theta) + transl, (1, V, 3)."""
         return self.model.pose_vertices(self.template, self.betas, state.pose, state.transl)
 
-    def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0
-                    ) -> FitState:
-        """Stage 2 for one frame, warm-started from ``previous``."""
+    def lost_reason(self, state: FitState, stats: dict[str, Any]) -> dict[str, Any] | None:
+        """Why a tracked frame counts as lost (``{"reason", "parts", ...}``), or None: a body
+        part judged lost by :meth:`judge` after re-initialisation, a p95 scan-to-mesh
+        distance of A_k above ``align.max_p95_residual``, or a joint that moved farther than
+        ``align.lost_max_joint_step`` per frame since the frame tracking started from."""
+        c = self.config
+        parts = list(state.report.lost) if state.report is not None else []
+        p95 = stats["scan_to_mesh_p95_mm"]
+        reasons = []
+        if parts:
+            reasons.append(f"regions {', '.join(parts)} away from their scan points")
+        if not p95 <= 1e3 * c.max_p95_residual:
+            reasons.append(f"p95 scan-to-mesh {p95:.1f} mm above "
+                           f"{1e3 * c.max_p95_residual:.1f} mm")
+        step = c.lost_max_joint_step * state.frames_since
+        if not state.joint_step <= step:   # a limb whose points vanished goes anywhere
+            reasons.append(f"a joint moved {1e3 * state.joint_step:.0f} mm in "
+                           f"{state.frames_since} frame(s), above {1e3 * step:.0f} mm")
+        if not reasons:
+            return None
+        report = state.report.as_dict() if state.report is not None else {}
+        return {"reason": "; ".join(reasons), "parts": parts,
+                "far_share": {p: report["far_share"][p] for p in parts} if parts else {},
+                "vertex_gap_mm": {p: report["vertex_gap_mm"][p] for p in parts}
+                if parts else {}}
+
+    def cloth_poses(self, pose: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
+        """C(A_bar, theta) + transl for a batch of poses (B, 3K), one translation (1, 3):
+        (B, V, 3)."""
+        n = len(pose)
+        return self.model.pose_vertices(self.template.expand(n, -1, -1),
+                                        self.betas.expand(n, -1), pose, transl.expand(n, -1))
+
+    def judge(self, points: torch.Tensor, surface: torch.Tensor) -> PartReport:
+        """The per-part judgement (:func:`.robust_pose.part_report`) of the posed surface
+        (V, 3) against ``points`` (N, 3), with the ``align.lost_*`` thresholds."""
+        c = self.config
+        faces = self.topology.surface_faces
+        with torch.no_grad():
+            corr = find_correspondences(points, surface, faces, float("inf"))
+            closest = (corr.bary[:, :, None] * surface[faces[corr.face_ids]]).sum(1)
+            dist = (closest - points).norm(dim=1).cpu().numpy()
+        parts = self.model.data.part_labels
+        point_part = parts[faces[corr.face_ids, 0].cpu().numpy()]
+        tree = KDTree(np.ascontiguousarray(points.cpu().numpy(), dtype=np.float32))
+        return part_report(dist, point_part, surface.detach().cpu().numpy(), parts,
+                           self.visible, tree, c.lost_far, c.lost_far_share, c.lost_vertex_gap)
+
+    def _pose_rounds(self, points: torch.Tensor, state: FitState,
+                     reverse: ReverseMatch | None) -> None:
+        c = self.config
+        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
+        for sigma in c.track_sigmas:
+            self._round(points, state, sigma, optimizer, "track_pose",
+                        lambda: self.cloth(state)[0], reverse=reverse)
+
+    def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
+                    before: FitState | None = None, latest: FitState | None = None,
+                    frames_since: int = 1) -> FitState:
+        """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
+        from whichever of these matches the scan better (two-way chamfer): with
+        ``align.predict_motion`` and ``before`` (the good frame just before ``previous``) the
+        constant-velocity prediction, and ``latest``, the pose of a lost frame tracked since
+        ``previous`` (a lost frame is often nearer the motion than the last good one).
+        ``frames_since`` is how many frames ago ``previous`` was.
+
+        The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
+        Their result is judged per body part (:meth:`judge`); a lost part's limbs (every limb
+        for a lost torso or head) are placed again by the grid search and the pose rounds
+        repeated. The free-form rounds follow; ``state.report`` holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
         c = self.config
         points = self.subset(scan_points, seed)
-        state = FitState.from_betas(self.betas, previous.pose.detach().clone(),
-                                    previous.transl.detach().clone())
-        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
-        for sigma in c.track_sigmas:
-            self._round(points, state, sigma, optimizer, "track_pose",
-                        lambda: self.cloth(state)[0])
+        reverse = self.reverse_match(points)
+        starts = [(previous.pose.detach(), previous.transl.detach())]
+        if c.predict_motion and before is not None:
+            starts.append((2 * previous.pose.detach() - before.pose.detach(),
+                           2 * previous.transl.detach() - before.transl.detach()))
+        if latest is not None:
+            starts.append((latest.pose.detach(), latest.transl.detach()))
+        match = ScanMatch(points, self.match_vertices, c.search_sigma, seed=seed)
+        if len(starts) > 1:
+            with torch.no_grad():
+                costs = [float(match.cost(self.cloth_poses(p, t))[0]) for p, t in starts]
+            pose, transl = starts[int(np.argmin(costs))]
+        else:
+            pose, transl = starts[0]
+        state = FitState.from_betas(self.betas, pose.clone(), transl.clone())
+        self._pose_rounds(points, state, reverse)
+        with torch.no_grad():
+            state.report = self.judge(points, self.cloth(state)[0])
+        if state.report.lost:
+            self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
+                                                              state.transl),
+                             limbs_of(state.report.lost))
+            self._pose_rounds(points, state, reverse)
+            with torch.no_grad():
+                state.report = self.judge(points, self.cloth(state)[0])
         with torch.no_grad():
             state.free = self.cloth(state).clone()
         self._free_rounds(points, state, (c.track_sigmas[-1],), (c.track_coupling,),
                           c.track_free_iterations, "track_free", lambda: self.cloth(state),
                           priors=False)
+        with torch.no_grad():
+            joints = self.model(self.betas, torch.cat([state.pose, previous.pose]),
+                                torch.cat([state.transl, previous.transl])).joints
+        state.joint_step = float((joints[0] - joints[1]).norm(dim=-1).max())
+        state.frames_since = frames_since
         return state
 
 
@@ -420,5 +636,5 @@ def fit_summary(state: FitState, scan_points: torch.Tensor, topology: Topology,
             "seconds": float(sum(r.seconds for r in state.history))}
 
 
-__all__ = ["AlignmentError", "FitState", "SingleMeshAligner", "Topology", "fit_summary",
+__all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner", "Topology", "fit_summary",
            "scan_to_mesh"]

@@ -181,8 +181,9 @@ class Generator:
         self.rng = np.random.default_rng(settings.seed)
         self.subject = make_subject(self.model, garments, settings, self.rng)
         a_pose = self.model.pose_prior().mean
-        self.poses, drift, self.yaw = capture_motion(self.model.joint_names, a_pose,
-                                                     settings.frames, settings.fps, self.rng)
+        self.poses, drift, self.yaw = capture_motion(
+            self.model.joint_names, a_pose, settings.frames, settings.fps, self.rng,
+            settings.motion, settings.speed, settings.start, settings.first_pose)
         self.activity = np.minimum(1.0, np.linalg.norm(self.poses - self.poses[:1], axis=1)
                                    / 1.5)
         place = np.array([self.rng.uniform(-0.3, 0.3), 0.0, self.rng.uniform(-0.3, 0.3)])

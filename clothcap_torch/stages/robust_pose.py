@@ -1,0 +1,266 @@
+"""Robust pose for single-mesh alignment (not in the paper, which starts from an A-pose and
+tracks slow motion): two-way matching of a posed surface to a scan, a discrete search over
+limb poses, and the per-part figures that tell a lost limb.
+
+* :class:`ScanMatch` scores posed surfaces against one scan by a robust two-way chamfer:
+  scan points to their nearest surface vertex and surface vertices to their nearest scan point,
+  each through Geman-McClure. It sees both a limb that left its points behind (its vertices in
+  empty space) and points nobody explains.
+* :func:`search_limbs` places each limb (shoulder + elbow, hip + knee) by trying a grid of joint
+  rotations with the rest of the body fixed, the best kept, limb after limb. It needs no
+  learned model and works from any starting pose, so it serves both the any-pose start of
+  stage 1 and the re-initialisation of a lost frame.
+* :func:`part_report` measures, per body region (each limb, the trunk, the head), the share of scan points farther than a
+  distance from the fitted surface and how far the part's own vertices are from the scan: the
+  figures a lost limb shows and a mean over all points hides.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from pykdtree.kdtree import KDTree
+
+from ..body.parts import PART_INDEX
+
+#: The chains placed by the search: (joint searched on a grid, joint bent after it, parts).
+LIMBS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "arm_l": ("left_shoulder", "left_elbow", ("upper_arm_l", "forearm_l", "hand_l")),
+    "arm_r": ("right_shoulder", "right_elbow", ("upper_arm_r", "forearm_r", "hand_r")),
+    "leg_l": ("left_hip", "left_knee", ("thigh_l", "calf_l", "foot_l")),
+    "leg_r": ("right_hip", "right_knee", ("thigh_r", "calf_r", "foot_r")),
+}
+#: The joints of each limb that every candidate takes from the rest pose (``reset``): the
+#: collar above a shoulder and the wrist or ankle below, which a lost fit leaves anywhere.
+LIMB_RESET: dict[str, tuple[str, ...]] = {
+    "arm_l": ("left_collar", "left_wrist"), "arm_r": ("right_collar", "right_wrist"),
+    "leg_l": ("left_ankle",), "leg_r": ("right_ankle",),
+}
+
+
+def _grid(*axes: tuple[float, ...]) -> np.ndarray:
+    return np.array(list(itertools.product(*axes)), dtype=np.float64)
+
+
+#: Absolute local rotations (axis-angle x, y, z, rad) tried for each searched joint, and the
+#: bends tried for the joint after it (about y for elbows, x for knees). The arm grid spans
+#: arms down to overhead, forwards and backwards; the leg grid a stride, a squat and a spread.
+SHOULDER_GRID = _grid((-1.6, -0.8, 0.0, 0.8), (-1.2, -0.6, 0.0, 0.6, 1.2),
+                      (-0.8, -0.3, 0.2, 0.7, 1.2, 1.7, 2.2))
+ELBOW_BENDS = (0.0, -0.5, -1.0, -1.6)   # the left elbow's flexion (mirrored for the right)
+HIP_GRID = _grid((-1.8, -1.2, -0.6, -0.2, 0.2, 0.6), (0.0,), (-0.5, -0.2, 0.0, 0.2, 0.5))
+KNEE_BENDS = (0.0, 0.4, 0.9, 1.5, 2.1)
+#: Offsets about the best grid point (rotation x, y, z and bend, rad) of the finer search.
+REFINE_STEPS = _grid((-0.25, 0.0, 0.25), (-0.25, 0.0, 0.25), (-0.25, 0.0, 0.25),
+                     (-0.25, 0.0, 0.25))
+
+
+class ScanMatch:
+    """A scan (N, 3) subsampled to ``samples`` points, with a kd-tree, to score posed surfaces.
+
+    Args:
+        points: scan points, metres.
+        vertex_subset: (M,) indices of the surface vertices that take part (visible ones).
+        sigma: Geman-McClure bandwidth of both directions, metres.
+    """
+
+    def __init__(self, points: torch.Tensor, vertex_subset: np.ndarray, sigma: float = 0.05,
+                 samples: int = 4000, seed: int = 0) -> None:
+        pts = points.detach().cpu().numpy().astype(np.float32)
+        if len(pts) > samples:
+            pts = pts[np.random.default_rng(seed).choice(len(pts), samples, replace=False)]
+        self.points = np.ascontiguousarray(pts)
+        self.tree = KDTree(self.points)
+        self.subset = vertex_subset
+        self.sigma = sigma
+
+    def _rho(self, dist: np.ndarray, sigma: float | None = None) -> np.ndarray:
+        d2 = dist.astype(np.float64) ** 2
+        return d2 / (d2 + (self.sigma if sigma is None else sigma) ** 2)
+
+    def cost(self, vertices: torch.Tensor) -> np.ndarray:
+        """(B,) two-way robust chamfer of posed surfaces ``vertices`` (B, V, 3): the mean
+        Geman-McClure cost of scan points to the nearest surface vertex plus that of the
+        surface's vertices to the nearest scan point, each in [0, 1)."""
+        verts = vertices.detach().cpu().numpy()[:, self.subset].astype(np.float32)
+        out = np.empty(len(verts))
+        for b, v in enumerate(verts):
+            v = np.ascontiguousarray(v)
+            out[b] = self._rho(KDTree(v).query(self.points)[0]).mean() + \
+                self._rho(self.tree.query(v)[0]).mean()
+        return out
+
+    def part_cost(self, fixed: np.ndarray, moving: torch.Tensor, sigma: float | None = None
+                  ) -> np.ndarray:
+        """(B,) :meth:`cost` of surfaces whose vertices ``fixed`` (F, 3) (of the subset) stay
+        while the others, ``moving`` (B, M, 3), change: the same value at the cost of queries
+        over the moving vertices alone (a limb is about an eighth of the body). ``sigma``
+        overrides the bandwidth."""
+        fixed = np.ascontiguousarray(fixed, dtype=np.float32)
+        to_fixed = KDTree(fixed).query(self.points)[0]
+        fixed_sum = self._rho(self.tree.query(fixed)[0], sigma).sum()
+        total = len(fixed) + moving.shape[1]
+        out = np.empty(len(moving))
+        for b, v in enumerate(moving.detach().cpu().numpy().astype(np.float32)):
+            v = np.ascontiguousarray(v)
+            nearest = np.minimum(to_fixed, KDTree(v).query(self.points)[0])
+            out[b] = self._rho(nearest, sigma).mean() + (
+                fixed_sum + self._rho(self.tree.query(v)[0], sigma).sum()) / total
+        return out
+
+
+def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
+                 pose: torch.Tensor,
+                 match: ScanMatch, joint_names: tuple[str, ...], vertex_part: np.ndarray,
+                 limbs: tuple[str, ...] = tuple(LIMBS), passes: int = 2, batch: int = 64,
+                 reset: torch.Tensor | None = None, top: int = 4) -> tuple[torch.Tensor, dict[str, float]]:
+    """Place ``limbs`` one after another by grid search with the rest of the pose fixed.
+
+    For each limb every pair of a rotation of its grid (shoulder or hip) and a bend of the next
+    joint (elbow or knee) is scored by :meth:`ScanMatch.part_cost` at twice the bandwidth; the
+    ``top`` best are refined on a local grid of halving steps at the bandwidth, and the best
+    of those is kept if it beats the current pose. ``passes`` sweeps over the limbs let a limb placed while another
+    was still wrong be placed again.
+
+    Args:
+        surface: ``(pose (B, 3K), vertex ids (n,) or None) -> (B, n or V, 3)`` the posed
+            surface (body model or cloth template), or only the given vertices of it.
+        pose: (1, 3K) the starting pose.
+        vertex_part: (V,) the body part of every vertex.
+        reset: (1, 3K) the pose whose :data:`LIMB_RESET` joints every candidate takes
+            (the prior's mean); None keeps them as they are.
+    Returns:
+        the pose (1, 3K) and the cost before and after, ``{"before", "after"}``.
+    """
+    index = {n: i for i, n in enumerate(joint_names)}
+    best = pose.detach().clone()
+    with torch.no_grad():
+        best_cost = float(match.cost(surface(best, None))[0])
+    before = best_cost
+    subset_part = vertex_part[match.subset]
+    for _ in range(passes):
+        for limb in limbs:
+            joint, bend, parts = LIMBS[limb]
+            if joint not in index or bend not in index:
+                continue
+            mine = np.isin(subset_part, [PART_INDEX[p] for p in parts])
+            moving = torch.as_tensor(match.subset[mine], device=best.device)
+            arm = joint.endswith("shoulder")
+            sign = 1.0 if joint.startswith("left") else -1.0
+            grid = SHOULDER_GRID.copy() if arm else HIP_GRID.copy()
+            grid[:, [1, 2]] *= sign   # mirrored for the right side
+            bends = np.asarray(ELBOW_BENDS) * sign if arm else np.asarray(KNEE_BENDS)
+            values = np.concatenate([np.repeat(grid, len(bends), 0),
+                                     np.tile(bends, len(grid))[:, None]], 1)
+            with torch.no_grad():
+                fixed = surface(best, None)[0].cpu().numpy()[match.subset[~mine]]
+            j, k, axis = index[joint], index[bend], 1 if arm else 0
+            resets = [index[n] for n in LIMB_RESET[limb] if n in index] \
+                if reset is not None else []
+
+            def scored(values: np.ndarray, sigma: float) -> tuple[np.ndarray, torch.Tensor]:
+                """The costs (n,) of ``values`` (n, 4) at ``sigma`` and their poses."""
+                chunk = torch.as_tensor(values, dtype=best.dtype, device=best.device)
+                poses = best.repeat(len(chunk), 1)
+                poses[:, 3 * j:3 * j + 3] = chunk[:, :3]
+                poses[:, 3 * k:3 * k + 3] = 0.0
+                poses[:, 3 * k + axis] = chunk[:, 3]
+                for r in resets:
+                    poses[:, 3 * r:3 * r + 3] = reset[0, 3 * r:3 * r + 3]
+                costs = []
+                for start in range(0, len(values), batch):
+                    with torch.no_grad():
+                        costs.append(match.part_cost(fixed, surface(
+                            poses[start:start + batch], moving), sigma))
+                return np.concatenate(costs), poses
+
+            # coarse, at twice the bandwidth (a smoother landscape: a grid point a cell from
+            # the truth still scores well), then the best few refined at the bandwidth with
+            # halving steps while they improve
+            coarse, _ = scored(values, 2 * match.sigma)
+            for seed_value in values[np.argsort(coarse)[:top]]:
+                current, current_cost = seed_value, float(scored(seed_value[None],
+                                                                 match.sigma)[0][0])
+                for step in (1.0, 1.0, 0.5, 0.5, 0.25):
+                    costs, _ = scored(current + step * REFINE_STEPS, match.sigma)
+                    n = int(np.argmin(costs))
+                    if costs[n] < current_cost - 1e-6:
+                        current, current_cost = (current + step * REFINE_STEPS)[n], \
+                            float(costs[n])
+                    elif step < 1.0:
+                        break
+                if current_cost < best_cost - 1e-9:
+                    _, poses = scored(current[None], match.sigma)
+                    best_cost, best = current_cost, poses[:1].clone()
+    return best, {"before": before, "after": best_cost}
+
+
+@dataclass
+class PartReport:
+    """Per body part figures of one fit (mm and shares), and the parts judged lost."""
+
+    far_share: dict[str, float]      # share of the region's scan points beyond ``far``
+    vertex_gap_mm: dict[str, float]  # median distance of the region's vertices to the scan
+    far_share_all: float             # share of all scan points beyond ``far``
+    lost: list[str]                  # regions judged lost
+
+    def as_dict(self) -> dict[str, object]:
+        return {"far_share": {k: round(v, 4) for k, v in self.far_share.items()},
+                "vertex_gap_mm": {k: round(v, 2) for k, v in self.vertex_gap_mm.items()},
+                "far_share_all": round(self.far_share_all, 4), "lost": self.lost}
+
+
+#: The regions a fit is judged by: each limb whole (a hand or foot alone holds too few points
+#: to judge, and its fingers or toes are merged into it), the trunk and the head.
+REGIONS: dict[str, tuple[str, ...]] = {
+    **{limb: parts for limb, (_, _, parts) in LIMBS.items()},
+    "trunk": ("torso", "hips", "neck"), "head": ("head",),
+}
+
+
+def part_report(point_dist: np.ndarray, point_part: np.ndarray, vertices: np.ndarray,
+                vertex_part: np.ndarray, visible: np.ndarray, scan_tree: KDTree,
+                far: float, max_far_share: float, max_vertex_gap: float,
+                min_points: int = 50) -> PartReport:
+    """Judge a fit per body region (:data:`REGIONS`).
+
+    Args:
+        point_dist: (N,) distance of each scan point to the fitted surface, metres.
+        point_part: (N,) part index of each point's nearest surface face.
+        vertices: (V, 3) the fitted surface; vertex_part: (V,) part of each vertex;
+        visible: (V,) vertices a scanner can see (not the mouth or eye sockets).
+        scan_tree: kd-tree over the scan points.
+        far: distance beyond which a point is unexplained, metres.
+        max_far_share: a part with a larger share of unexplained points (and at least
+            ``min_points`` points) is lost.
+        max_vertex_gap: a part whose vertices are farther from the scan (median) is lost.
+    """
+    gap, _ = scan_tree.query(np.ascontiguousarray(vertices[visible], dtype=np.float32))
+    gap_part = vertex_part[visible]
+    far_share, vertex_gap, lost = {}, {}, []
+    for name, parts in REGIONS.items():
+        ids = [PART_INDEX[p] for p in parts]
+        mine = np.isin(point_part, ids)
+        share = float((point_dist[mine] > far).mean()) if mine.sum() >= min_points else 0.0
+        own = gap[np.isin(gap_part, ids)]
+        median = float(np.median(own)) if len(own) else 0.0
+        far_share[name], vertex_gap[name] = share, 1e3 * median
+        if share > max_far_share or median > max_vertex_gap:
+            lost.append(name)
+    return PartReport(far_share, vertex_gap, float((point_dist > far).mean()), lost)
+
+
+def limbs_of(regions: list[str]) -> tuple[str, ...]:
+    """The searchable limbs among ``regions`` (all of them for the trunk or head: a turned
+    trunk moves every limb)."""
+    if set(regions) - set(LIMBS):
+        return tuple(LIMBS)
+    return tuple(r for r in regions if r in LIMBS)
+
+
+__all__ = ["LIMBS", "LIMB_RESET", "REGIONS", "PartReport", "ScanMatch", "limbs_of", "part_report",
+           "search_limbs"]
