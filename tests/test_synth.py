@@ -189,3 +189,48 @@ def test_every_configuration_dresses_several_subjects(config):
         assert overlap.any()  # e.g. the shirt hangs over the waistband
         gap = offsets[1][overlap] - offsets[0][overlap]
         assert gap.min() >= inner.params.thickness + 0.003 - 1e-9
+
+
+def _hand_steps(model, poses, drift):
+    from clothcap_torch.synth.motion import hand_speed
+
+    with torch.no_grad():
+        out = model(torch.zeros(len(poses), model.num_betas, dtype=torch.float64),
+                    torch.as_tensor(poses), torch.as_tensor(drift))
+    return hand_speed(out.joints.numpy(), model.joint_names)
+
+
+@pytest.mark.parametrize("motion", ["capture", "arm_raise", "jumping_jack", "walk_turn",
+                                    "squat", "arms_cross"])
+def test_every_motion_moves_and_speed_scales_it(motion):
+    from clothcap_torch.synth.motion import capture_motion
+
+    model = load_body_model("open", dtype=torch.float64)
+    mean = model.pose_prior().mean
+    slow = capture_motion(model.joint_names, mean, 60, 60.0, np.random.default_rng(1), motion)
+    fast = capture_motion(model.joint_names, mean, 30, 60.0, np.random.default_rng(1), motion,
+                          speed=2.0)
+    assert np.isfinite(slow[0]).all() and slow[0].shape == (60, 72)
+    # frame k at speed 2 is frame 2k at speed 1: the same poses, half as many frames apart
+    assert np.abs(fast[0] - slow[0][::2]).max() < 1e-9
+    steps = _hand_steps(model, slow[0], slow[1])
+    assert steps.max() > 0.005, f"{motion}: the hands hardly move ({steps.max():.4f} m)"
+    assert steps.max() < 0.05, f"{motion}: natural speed is ordinary ({steps.max():.3f} m)"
+
+
+def test_a_take_can_start_mid_motion_in_another_first_pose(tmp_path):
+    from clothcap_torch.errors import ConfigError
+
+    model = load_body_model("open")
+    settings = SynthConfig(garments="tshirt_shorts", frames=1, points=5000, seed=4,
+                           motion="arm_raise", start=0.6, first_pose="t_pose", fps=30.0)
+    synthesize(tmp_path / "seq", settings)
+    pose = _frame(tmp_path / "seq", 0)["pose"].reshape(24, 3)
+    mean = model.pose_prior().mean.reshape(24, 3)
+    shoulder = model.joint_names.index("left_shoulder")
+    assert np.abs(pose[shoulder] - mean[shoulder]).max() > 0.5   # not the A-pose
+    assert json.loads((tmp_path / "seq" / "sequence.json").read_text())["fps"] == 30.0
+    for bad in ({"motion": "moonwalk"}, {"first_pose": "handstand"}, {"speed": 0.0},
+                {"start": -1.0}):
+        with pytest.raises(ConfigError):
+            SynthConfig(**bad).validate()

@@ -54,9 +54,9 @@ SHOULDER_GRID = _grid((-1.6, -0.8, 0.0, 0.8), (-1.2, -0.6, 0.0, 0.6, 1.2),
 ELBOW_BENDS = (0.0, -0.5, -1.0, -1.6)   # the left elbow's flexion (mirrored for the right)
 HIP_GRID = _grid((-1.8, -1.2, -0.6, -0.2, 0.2, 0.6), (0.0,), (-0.5, -0.2, 0.0, 0.2, 0.5))
 KNEE_BENDS = (0.0, 0.4, 0.9, 1.5, 2.1)
-#: Offsets about the best grid point (rotation x, y, z and bend, rad) of the finer search.
-REFINE_STEPS = _grid((-0.25, 0.0, 0.25), (-0.25, 0.0, 0.25), (-0.25, 0.0, 0.25),
-                     (-0.25, 0.0, 0.25))
+#: The pattern search's moves about the best grid point: +-0.25 rad along each of rotation
+#: x, y, z and the bend, shrunk by half whenever none improves.
+REFINE_STEPS = np.concatenate([0.25 * np.eye(4), -0.25 * np.eye(4)])
 
 
 class ScanMatch:
@@ -117,13 +117,13 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
                  pose: torch.Tensor,
                  match: ScanMatch, joint_names: tuple[str, ...], vertex_part: np.ndarray,
                  limbs: tuple[str, ...] = tuple(LIMBS), passes: int = 2, batch: int = 64,
-                 reset: torch.Tensor | None = None, top: int = 4) -> tuple[torch.Tensor, dict[str, float]]:
+                 reset: torch.Tensor | None = None, top: int = 2) -> tuple[torch.Tensor, dict[str, float]]:
     """Place ``limbs`` one after another by grid search with the rest of the pose fixed.
 
     For each limb every pair of a rotation of its grid (shoulder or hip) and a bend of the next
     joint (elbow or knee) is scored by :meth:`ScanMatch.part_cost` at twice the bandwidth; the
-    ``top`` best are refined on a local grid of halving steps at the bandwidth, and the best
-    of those is kept if it beats the current pose. ``passes`` sweeps over the limbs let a limb placed while another
+    ``top`` best are refined by a pattern search of halving steps at the bandwidth, and the
+    best of those is kept if it beats the current pose. ``passes`` sweeps over the limbs let a limb placed while another
     was still wrong be placed again.
 
     Args:
@@ -185,13 +185,16 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
             for seed_value in values[np.argsort(coarse)[:top]]:
                 current, current_cost = seed_value, float(scored(seed_value[None],
                                                                  match.sigma)[0][0])
-                for step in (1.0, 1.0, 0.5, 0.5, 0.25):
-                    costs, _ = scored(current + step * REFINE_STEPS, match.sigma)
+                step = 1.0
+                for _ in range(12):
+                    moves = current + step * REFINE_STEPS
+                    costs, _ = scored(moves, match.sigma)
                     n = int(np.argmin(costs))
                     if costs[n] < current_cost - 1e-6:
-                        current, current_cost = (current + step * REFINE_STEPS)[n], \
-                            float(costs[n])
-                    elif step < 1.0:
+                        current, current_cost = moves[n], float(costs[n])
+                    elif step > 0.2:
+                        step /= 2
+                    else:
                         break
                 if current_cost < best_cost - 1e-9:
                     _, poses = scored(current[None], match.sigma)

@@ -429,14 +429,15 @@ class SingleMeshAligner:
 
     def place_limbs(self, state: FitState, match: ScanMatch,
                     surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
-                    limbs: tuple[str, ...] | None = None) -> dict[str, float]:
+                    limbs: tuple[str, ...] | None = None, passes: int = 2
+                    ) -> dict[str, float]:
         """The limb search on ``state`` (its pose replaced in place); the costs before and
         after are recorded in its history."""
         start = time.perf_counter()
         kwargs = {} if limbs is None else {"limbs": limbs}
         pose, costs = search_limbs(surface, state.pose, match, self.model.joint_names,
                                    self.model.data.part_labels, reset=self.pose_mean,
-                                   **kwargs)
+                                   passes=passes, **kwargs)
         with torch.no_grad():
             state.pose.copy_(pose)
         state.history.append(RoundRecord("limb_search", match.sigma, 0,
@@ -572,7 +573,7 @@ class SingleMeshAligner:
         if state.report.lost:
             self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
                                                               state.transl),
-                             limbs_of(state.report.lost))
+                             limbs_of(state.report.lost), passes=1)
             self._pose_rounds(points, state, reverse)
             with torch.no_grad():
                 state.report = self.judge(points, self.cloth(state)[0])

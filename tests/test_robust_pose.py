@@ -1,0 +1,159 @@
+"""Robust pose (stages/robust_pose.py): the two-way chamfer against a slow reference, the limb
+search recovering known limb poses from body-model scans, the per-region judgement, and lost
+frames in a sequence found again when their points return."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pykdtree.kdtree import KDTree
+
+from clothcap_torch.body import load_body_model
+from clothcap_torch.body.parts import PART_INDEX
+from clothcap_torch.config import SynthConfig, load_config
+from clothcap_torch.stages.robust_pose import (LIMBS, ScanMatch, limbs_of, part_report,
+                                               search_limbs)
+from clothcap_torch.stages.single_mesh import SingleMeshAligner
+
+
+def _posed(model, pose, transl=None, betas=None):
+    betas = torch.zeros(1, model.num_betas) if betas is None else betas
+    transl = torch.zeros(1, 3) if transl is None else transl
+    with torch.no_grad():
+        return model(betas, pose, transl)
+
+
+def _surface_points(model, vertices, n=8000, seed=0):
+    """Points on the visible surface of ``vertices`` (V, 3), uniform by area."""
+    from clothcap_torch.synth.scanner import Surface, sample_surfaces
+
+    data = model.data
+    faces = data.faces[~data.interior_mask[data.faces].all(1)]
+    verts = vertices.double().numpy()
+    surf = Surface(verts, faces, 0, 0, 0, np.zeros(len(faces), bool), np.zeros(len(verts)),
+                   1.0, verts)
+    return torch.as_tensor(sample_surfaces([surf], n, np.random.default_rng(seed)).points,
+                           dtype=torch.float32)
+
+
+def _pose_with(model, **joints):
+    pose = torch.as_tensor(model.pose_prior().mean, dtype=torch.float32)[None].clone()
+    for name, value in joints.items():
+        i = model.joint_names.index(name)
+        pose[0, 3 * i:3 * i + 3] = torch.tensor(value)
+    return pose
+
+
+def _chamfer_reference(points, vertices, sigma):
+    """The two-way Geman-McClure chamfer by brute force (all pairwise distances)."""
+    d = torch.cdist(points.double(), vertices.double())
+    rho = lambda x: x ** 2 / (x ** 2 + sigma ** 2)  # noqa: E731
+    return float(rho(d.min(1).values).mean() + rho(d.min(0).values).mean())
+
+
+def test_chamfer_and_its_limb_form_match_a_brute_force_reference(open_model):
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    points = _surface_points(model, _posed(model, _pose_with(model)).vertices[0], 3000) + 0.01
+    match = ScanMatch(points, aligner.match_vertices, sigma=0.05)
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, 1.0))
+    verts = _posed(model, pose).vertices
+    subset = verts[0, aligner.match_vertices]
+    reference = _chamfer_reference(torch.as_tensor(match.points), subset, 0.05)
+    assert match.cost(verts)[0] == pytest.approx(reference, rel=1e-5)
+    arm = np.isin(model.data.part_labels[aligner.match_vertices],
+                  [PART_INDEX[p] for p in LIMBS["arm_l"][2]])
+    limb_form = match.part_cost(subset[~arm].numpy(), subset[arm][None])
+    assert limb_form[0] == pytest.approx(reference, rel=1e-5)
+
+
+@pytest.mark.parametrize("arm", [(0.0, 0.0, 1.3), (-0.9, 0.5, 0.5)])
+def test_limb_search_finds_a_known_arm_pose(open_model, arm):
+    """A body-model scan with the left arm raised (or forwards and bent); the search starts
+    from the A-pose and must bring the wrist within a few centimetres."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    truth = _pose_with(model, left_shoulder=arm, left_elbow=(0.0, -0.6, 0.0))
+    target = _posed(model, truth)
+    match = ScanMatch(_surface_points(model, target.vertices[0]), aligner.match_vertices,
+                      sigma=0.05)
+    betas, transl = torch.zeros(1, model.num_betas), torch.zeros(1, 3)
+    surface = aligner.posed_surface(model.shape(betas)[0], betas, transl)
+    start = _pose_with(model)
+    pose, costs = search_limbs(surface, start, match, model.joint_names,
+                               model.data.part_labels, limbs=("arm_l",),
+                               reset=aligner.pose_mean)
+    assert costs["after"] < costs["before"]
+    wrist = model.joint_names.index("left_wrist")
+    error = (_posed(model, pose).joints[0, wrist] - target.joints[0, wrist]).norm()
+    assert float(error) < 0.04, float(error)
+
+
+def test_any_pose_stage_one_recovers_a_body_far_from_the_a_pose(open_model):
+    """A body-model scan in a T-pose with a bent elbow and knee, turned and away from the
+    origin: the any-pose stage 1 must find it within the issue's 30 mm MPJPE."""
+    model = open_model
+    gen = torch.Generator().manual_seed(3)
+    betas = 0.6 * torch.randn(1, model.num_betas, generator=gen)
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, 1.2), right_shoulder=(0.0, 0.0, -1.2),
+                      left_elbow=(0.0, -0.8, 0.0), right_hip=(-0.5, 0.0, 0.0),
+                      right_knee=(0.6, 0.0, 0.0))
+    pose[0, :3] = torch.tensor([0.0, 2.2, 0.0])
+    transl = torch.tensor([[0.4, 0.9, -0.3]])
+    truth = _posed(model, pose, transl, betas)
+    points = _surface_points(model, truth.vertices[0], 10_000)
+    aligner = SingleMeshAligner(model, load_config().align)
+    state = aligner.fit_model(points)
+    fit = _posed(model, state.pose, state.transl, state.betas)
+    mpjpe = float((fit.joints - truth.joints).norm(dim=-1).mean()) * 1e3
+    assert mpjpe < 30.0, mpjpe
+
+
+def test_region_report_sees_a_lost_arm(open_model):
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    scan = _surface_points(model, _posed(model, _pose_with(
+        model, left_shoulder=(0.0, 0.0, 1.3))).vertices[0])
+    fitted = _posed(model, _pose_with(model)).vertices[0]     # the arm left down
+    report = aligner.judge(scan, fitted)
+    assert report.lost == ["arm_l"], report.as_dict()
+    good = aligner.judge(scan, _posed(model, _pose_with(
+        model, left_shoulder=(0.0, 0.0, 1.3))).vertices[0])
+    assert good.lost == [] and good.far_share_all < 0.01
+    assert limbs_of(["arm_l"]) == ("arm_l",) and limbs_of(["trunk"]) == tuple(LIMBS)
+
+
+def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, open_model):
+    """A 5-frame arm-raise sequence whose frame 2 has the left arm's points removed: frame 2
+    is written but recorded failed with a lost reason; frame 3 (points back) is done and fits
+    as well as the frames before."""
+    from clothcap_torch.io.scans import write_scan_ply
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.stages.sequence import align_sequence, stage_manifest
+    from clothcap_torch.synth import synthesize
+
+    model = open_model
+    seq_dir = tmp_path / "seq"
+    synthesize(seq_dir, SynthConfig(garments="tshirt_shorts", frames=5, points=30_000, seed=5,
+                                    motion="arm_raise"))
+    scan = load_sequence(seq_dir).read_frame(2)
+    with np.load(seq_dir / "ground_truth" / "frames" / "frame_000002.npz") as gt:
+        _, nearest = KDTree(gt["body_vertices"].astype(np.float64)).query(
+            gt["clean_points"].astype(np.float64))
+    arm = np.isin(model.data.part_labels[nearest],
+                  [PART_INDEX[p] for p in LIMBS["arm_l"][2]])
+    scan.points = (scan.points[~arm] * 1000).astype(np.float32)   # the files are in mm
+    scan.colors = scan.colors[~arm]
+    write_scan_ply(seq_dir / "scans" / "frame_000002.ply", scan)
+    out = tmp_path / "out"
+    result = align_sequence(seq_dir, out, model, load_config(), workers=0)
+    assert result["failed"] == [2] and result["done"] == [0, 1, 3, 4], result
+    run = json.loads(stage_manifest(out, "align").read_text())
+    frames = {f["frame_id"]: f for f in run["frames"]}
+    assert frames[2]["lost"]["reason"] and "lost" in frames[2]["error"]
+    assert (out / "alignment" / "frames" / "frame_000002.npz").is_file()  # for inspection
+    p95 = [frames[i]["metrics"]["scan_to_mesh_p95_mm"] for i in (0, 1, 3, 4)]
+    assert max(p95[2:]) < max(p95[:2]) + 1.5, p95
