@@ -120,7 +120,7 @@ class AlignConfig:
     # stage 1 (A-pose frame)
     yaw_candidates: int = 4           # facings tried by the global alignment
     init_sigmas: tuple = (0.3, 0.1, 0.1, 0.05)  # rounds per facing candidate (no shape)
-    model_sigmas: tuple = (0.1, 0.03, 0.01)  # Geman-McClure bandwidths, annealed
+    model_sigmas: tuple = (0.1, 0.05, 0.03, 0.01, 0.005)  # Geman-McClure bandwidths
     model_rounds: int = 15            # rounds per bandwidth, one correspondence update each
     model_iterations: int = 5         # LBFGS iterations per round
     beta_scale: float = 10.0          # shape is optimised as beta / beta_scale
@@ -143,7 +143,7 @@ class AlignConfig:
     w_model_to_scan: float = 0.5      # the reverse data term in the model and pose rounds
     search_sigma: float = 0.05        # bandwidth of the two-way chamfer the limb search scores
     lost_far: float = 0.02            # a scan point farther than this from C(A_bar, theta) ...
-    lost_far_share: float = 0.1       # ... in more than this share of a part's points: lost
+    lost_far_share: float = 0.2       # ... in more than this share of a region's points: lost
     lost_vertex_gap: float = 0.03     # a part whose vertices are farther from the scan: lost
     max_p95_residual: float = 0.01    # a frame whose A_k has a larger p95 is lost
     lost_max_joint_step: float = 0.25  # m per frame: a joint that moved farther is lost
@@ -158,6 +158,16 @@ class AlignConfig:
         if self.max_points < 100 or self.yaw_candidates < 1:
             raise ConfigError("align", expected="max_points >= 100, yaw_candidates >= 1",
                               got=f"{self.max_points}, {self.yaw_candidates}")
+        robust = {k: getattr(self, k) for k in (
+            "search_sigma", "lost_far", "lost_far_share", "lost_vertex_gap",
+            "max_p95_residual", "lost_max_joint_step")}
+        bad = {k: v for k, v in robust.items() if not (math.isfinite(v) and v > 0)}
+        if bad or self.search_candidates < 1 or not (math.isfinite(self.w_model_to_scan)
+                                                     and self.w_model_to_scan >= 0):
+            raise ConfigError("align (robust pose)", expected="positive finite thresholds, "
+                              "search_candidates >= 1, w_model_to_scan >= 0",
+                              got=str({**bad, "search_candidates": self.search_candidates,
+                                       "w_model_to_scan": self.w_model_to_scan}))
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,8 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   correspondence_radius: 0.08  # BVH search radius (m); farther points are ignored
   yaw_candidates: 4    # facings tried by the global alignment
   init_sigmas: [0.3, 0.1, 0.1, 0.05]  # model-only rounds per facing candidate (no shape)
-  model_sigmas: [0.1, 0.03, 0.01]  # Geman-McClure bandwidths (m), annealed (a 0.3 first,
-                       # from the A-pose, pulled searched arms overhead back down)
+  model_sigmas: [0.1, 0.05, 0.03, 0.01, 0.005]  # Geman-McClure bandwidths (m), annealed (a 0.3
+                       # first, from the A-pose, pulled searched arms overhead back down)
   model_rounds: 15     # rounds per bandwidth; each round updates the correspondences
   model_iterations: 5  # LBFGS iterations per round (one optimiser over all rounds)
   beta_scale: 10.0     # shape is optimised as beta / beta_scale (pose and shape step alike)
@@ -53,9 +53,10 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   predict_motion: true                # tracking also tries the constant-velocity pose
   w_model_to_scan: 0.5                # reverse data term (vertices to nearest scan points)
   search_sigma: 0.05                  # bandwidth (m) of the limb search's two-way chamfer
-  lost_far: 0.02                      # a part is lost when more than lost_far_share of its
-  lost_far_share: 0.1                 # scan points are farther than lost_far (m) from the
-                                      # posed template C(A_bar, theta) ...
+  lost_far: 0.02                      # a region is lost when more than lost_far_share of its
+  lost_far_share: 0.2                 # scan points are farther than lost_far (m) from the
+                                      # posed template C(A_bar, theta) (0.1 flagged loose
+                                      # sleeves on raised arms, fitted at MPJPE 5-8 mm) ...
   lost_vertex_gap: 0.03               # ... or its vertices lie farther (median, m) from the scan
   max_p95_residual: 0.01              # a frame whose aligned mesh has a larger p95 is lost
   lost_max_joint_step: 0.25           # m per frame: a joint that jumped farther is lost (15 m/s

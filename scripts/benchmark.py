@@ -17,6 +17,9 @@ Rows so far:
     synthetic sequences of 50k, 150k and 500k points, with the time split into BVH
     correspondence queries, energy + gradient evaluations and the rest, and the ratio of the
     total to its floor (correspondence updates x one query);
+  * robust pose: stage 1 from a non-A-pose first frame, and tracking per frame of an arm-raise
+    motion at 1x and 4x speed (150k points), each against its floor, and 1x also with the
+    previous release's tracker settings (its slow-motion cost baseline);
   * garment segmentation (paper 5.2) at 150k points: the first frame (k-means voting, GMM fits,
     refits) and later frames (GMM update + MRF), with the parts of a later frame timed alone
     and the ratio of a later frame to its floor (the nearest-vertex query and the colour
@@ -195,16 +198,72 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
                     prev = aligner.track_frame(scan, prev)
                     states.append(prev)
             total = (time.perf_counter() - start) / len(states)
-            history = [r for st in states for r in st.history]
-            query = sum(r.correspondence_seconds for r in history) / len(states)
-            evaluating = sum(r.evaluation_seconds for r in history) / len(states)
-            updates = len(history) / len(states)
-            floor = updates * (query / updates)
-            rows.append({"case": f"align {stage}, {points} pts (s/frame)", "seconds": total,
-                         "baseline": "floor: updates x one query", "ratio": total / floor,
-                         "correspondence_s": query, "evaluation_s": evaluating,
-                         "other_s": total - query - evaluating, "updates": updates,
-                         "evaluations": sum(r.evaluations for r in history) / len(states)})
+            rows.append(_fit_row(f"align {stage}, {points} pts (s/frame)", states, total))
+    return rows
+
+
+def _fit_row(case: str, states: list, total: float) -> dict:
+    """A row of fits ``states`` that took ``total`` seconds each: the time split into BVH
+    correspondence queries, energy + gradient evaluations and the rest, and its ratio to the
+    floor (the correspondence updates x one query)."""
+    history = [r for st in states for r in st.history]
+    query = sum(r.correspondence_seconds for r in history) / len(states)
+    evaluating = sum(r.evaluation_seconds for r in history) / len(states)
+    updates = sum(1 for r in history if r.correspondence_seconds > 0) / len(states)
+    return {"case": case, "seconds": total, "baseline": "floor: updates x one query",
+            "ratio": total / query, "correspondence_s": query, "evaluation_s": evaluating,
+            "other_s": total - query - evaluating, "updates": updates,
+            "evaluations": sum(r.evaluations for r in history) / len(states),
+            "limb_searches": sum(1 for r in history if r.phase == "limb_search") / len(states)}
+
+
+def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
+    """Robust pose (stages/robust_pose.py): stage 1 from a non-A-pose first frame (arms half
+    raised, mid-motion), and tracking per frame of the arm-raise motion at 1x and 4x speed,
+    each against its floor; tracking at 1x is also timed with the previous release's tracker
+    settings (three pose bandwidths from 3 cm, no prediction) as the baseline of the
+    robust tracker's cost on slow motion."""
+    import tempfile
+
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.synth import synthesize
+
+    model = load_body_model("open")
+    rows = []
+    previous = ["align.track_sigmas=[0.03, 0.01, 0.005]", "align.predict_motion=false"]
+    for speed in (1.0, 4.0):
+        with tempfile.TemporaryDirectory() as tmp:
+            synthesize(Path(tmp) / "seq", SynthConfig(
+                garments="tshirt_shorts", frames=frames, points=points, seed=1,
+                motion="arm_raise", speed=speed, start=0.45 if speed == 1.0 else 0.0))
+            seq = load_sequence(Path(tmp) / "seq")
+            scans = [torch.as_tensor(seq.read_frame(k).points) for k in range(frames)]
+        aligner = SingleMeshAligner(model, load_config().align)
+        start = time.perf_counter()
+        first = aligner.fit_first_frame(scans[0])
+        if speed == 1.0:
+            rows.append(_fit_row(f"align stage 1, non-A-pose frame, {points} pts",
+                                 [first], time.perf_counter() - start))
+        settings = [("robust", load_config().align)]
+        if speed == 1.0:
+            settings.append(("previous", load_config(overrides=previous).align))
+        for name, config in settings:
+            tracker = SingleMeshAligner(model, config)
+            tracker.template, tracker.betas = aligner.template, aligner.betas
+            start = time.perf_counter()
+            states, prev, before = [], first, None
+            for scan in scans[1:]:
+                state = tracker.track_frame(scan, prev, before=before)
+                states.append(state)
+                before, prev = prev, state
+            total = (time.perf_counter() - start) / len(states)
+            rows.append(_fit_row(f"align tracking {speed:.0f}x arm raise, {name} "
+                                 f"({points} pts, s/frame)", states, total))
+    slow, old = rows[1], rows[2]
+    old.update(baseline="-", ratio=1.0)
+    slow["vs_previous"] = slow["seconds"] / old["seconds"]
     return rows
 
 
@@ -368,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
-    parser.add_argument("--only", choices=["segment", "multi_cloth", "retarget"], default=None,
+    parser.add_argument("--only", choices=["segment", "multi_cloth", "retarget", "robust_pose"],
+                        default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -378,11 +438,14 @@ def main(argv: list[str] | None = None) -> int:
         rows = multi_cloth_rows(args.points)
     elif args.only == "retarget":
         rows = retarget_rows(args.points)
+    elif args.only == "robust_pose":
+        rows = robust_pose_rows(args.points)
     else:
         rows = body_model_rows(args.repeats)
         rows += loader_rows(args.loader_frames, args.points)
         rows += synth_rows(args.points)
         rows += align_rows(args.align_points)
+        rows += robust_pose_rows(args.points)
         rows += segment_rows(args.points)
         rows += multi_cloth_rows(args.points)
         rows += retarget_rows(args.points)
@@ -396,6 +459,8 @@ def main(argv: list[str] | None = None) -> int:
                 "attach_s", "posterior_s", "mrf_s", "point_labels_s", "rings_s")))
         if "total_100_frames_s" in r:
             print(f"  {r['case']}: 100 frames in {r['total_100_frames_s']:.1f} s")
+        if "vs_previous" in r:
+            print(f"  {r['case']}: {r['vs_previous']:.2f}x the previous release's tracker")
         if "correspondence_s" in r:
             print(f"  {r['case']}: queries {r['correspondence_s']:.3f} s ({r['updates']:.0f} "
                   f"updates), evaluations {r['evaluation_s']:.3f} s ({r['evaluations']:.0f}), "
