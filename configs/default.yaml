@@ -58,7 +58,9 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # posed template C(A_bar, theta) (0.1 flagged loose
                                       # sleeves on raised arms, fitted at MPJPE 5-8 mm) ...
   lost_vertex_gap: 0.03               # ... or its vertices lie farther (median, m) from the scan
-  max_p95_residual: 0.01              # a frame whose aligned mesh has a larger p95 is lost
+  lost_p95_margin: 0.003              # a frame whose aligned mesh's p95 scan-to-mesh distance
+                                      # exceeds the first frame's by more (m) is lost (relative:
+                                      # loose garments raise every frame's p95 alike)
   lost_max_joint_step: 0.25           # m per frame: a joint that jumped farther is lost (15 m/s
                                       # at 60 fps; a limb whose points vanished goes anywhere)
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails

@@ -281,6 +281,7 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
     before: FitState | None = None     # the good frame before ``previous``, if consecutive
     previous_index = -10
     latest: FitState | None = None     # a lost frame tracked since ``previous``
+    reference_p95 = float("nan")       # the stage-1 frame's p95 scan-to-mesh distance, mm
     template = _path(out, "template")
     if not force and template.is_file():
         with np.load(template) as data:
@@ -288,6 +289,9 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
                                                device=device)[None]
             aligner.betas = torch.as_tensor(data["betas"], dtype=model.v_template.dtype,
                                             device=device)[None]
+            template_frame = int(data["frame_id"])
+        if template_frame in ids and "metrics" in run.frame(template_frame):
+            reference_p95 = run.frame(template_frame)["metrics"]["scan_to_mesh_p95_mm"]
         done = [i for i in ids if run.frame(i)["status"] == "done" and _frame_done(out, i)]
         for i in ids:  # resume after the last frame that finished in order
             if run.frame(i)["status"] not in ("done", "failed") or (
@@ -303,7 +307,7 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        nonlocal previous, before, previous_index, latest
+        nonlocal previous, before, previous_index, latest, reference_p95
         frame_id = item["frame_id"]
         index = ids.index(frame_id)
         points = item["points"].to(device=device, dtype=model.v_template.dtype)
@@ -336,7 +340,9 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
                                                 "scan_to_mesh_p95_mm", "flipped_faces")}
         if state.report is not None:
             metrics["far_share"] = float(state.report.far_share_all)
-        lost = aligner.lost_reason(state, stats)
+        if first:
+            reference_p95 = stats["scan_to_mesh_p95_mm"]
+        lost = aligner.lost_reason(state, stats, reference_p95)
         latest = state if lost is not None else None
         if lost is not None and not first:
             # written for inspection, recorded failed: later stages skip it, and the next

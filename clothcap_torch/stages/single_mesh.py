@@ -477,10 +477,12 @@ class SingleMeshAligner:
         """C(A_bar, theta) + transl, (1, V, 3)."""
         return self.model.pose_vertices(self.template, self.betas, state.pose, state.transl)
 
-    def lost_reason(self, state: FitState, stats: dict[str, Any]) -> dict[str, Any] | None:
+    def lost_reason(self, state: FitState, stats: dict[str, Any], reference_p95_mm: float
+                    ) -> dict[str, Any] | None:
         """Why a tracked frame counts as lost (``{"reason", "parts", ...}``), or None: a body
         part judged lost by :meth:`judge` after re-initialisation, a p95 scan-to-mesh
-        distance of A_k above ``align.max_p95_residual``, or a joint that moved farther than
+        distance of A_k more than ``align.lost_p95_margin`` above ``reference_p95_mm`` (the
+        stage-1 frame's, mm), or a joint that moved farther than
         ``align.lost_max_joint_step`` per frame since the frame tracking started from."""
         c = self.config
         parts = list(state.report.lost) if state.report is not None else []
@@ -488,9 +490,12 @@ class SingleMeshAligner:
         reasons = []
         if parts:
             reasons.append(f"regions {', '.join(parts)} away from their scan points")
-        if not p95 <= 1e3 * c.max_p95_residual:
-            reasons.append(f"p95 scan-to-mesh {p95:.1f} mm above "
-                           f"{1e3 * c.max_p95_residual:.1f} mm")
+        # (no reference only where a run was killed between writing the template and
+        # recording its frame: that frame is fitted again, and the check waits for it)
+        limit = reference_p95_mm + 1e3 * c.lost_p95_margin
+        if math.isfinite(reference_p95_mm) and not p95 <= limit:
+            reasons.append(f"p95 scan-to-mesh {p95:.1f} mm above {limit:.1f} mm (the first "
+                           f"frame's {reference_p95_mm:.1f} + {1e3 * c.lost_p95_margin:.1f})")
         step = c.lost_max_joint_step * state.frames_since
         if not state.joint_step <= step:   # a limb whose points vanished goes anywhere
             reasons.append(f"a joint moved {1e3 * state.joint_step:.0f} mm in "
