@@ -144,6 +144,7 @@ class AlignConfig:
     search_sigma: float = 0.05        # bandwidth of the two-way chamfer the limb search scores
     lost_far: float = 0.02            # a scan point farther than this from C(A_bar, theta) ...
     lost_far_share: float = 0.2       # ... in more than this share of a region's points: lost
+    search_far_share: float = 0.1     # ... in more than this share: its limbs searched again
     lost_vertex_gap: float = 0.03     # a part whose vertices are farther from the scan: lost
     lost_p95_margin: float = 0.003    # a frame whose A_k's p95 exceeds stage 1's by more is lost
     lost_max_joint_step: float = 0.25  # m per frame: a joint that moved farther is lost
@@ -159,7 +160,7 @@ class AlignConfig:
             raise ConfigError("align", expected="max_points >= 100, yaw_candidates >= 1",
                               got=f"{self.max_points}, {self.yaw_candidates}")
         robust = {k: getattr(self, k) for k in (
-            "search_sigma", "lost_far", "lost_far_share", "lost_vertex_gap",
+            "search_sigma", "lost_far", "lost_far_share", "search_far_share", "lost_vertex_gap",
             "lost_p95_margin", "lost_max_joint_step")}
         bad = {k: v for k, v in robust.items() if not (math.isfinite(v) and v > 0)}
         if bad or self.search_candidates < 1 or not (math.isfinite(self.w_model_to_scan)

@@ -57,6 +57,8 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   lost_far_share: 0.2                 # scan points are farther than lost_far (m) from the
                                       # posed template C(A_bar, theta) (0.1 flagged loose
                                       # sleeves on raised arms, fitted at MPJPE 5-8 mm) ...
+  search_far_share: 0.1               # ... above this share its limbs are searched again
+                                      # (cheap insurance: it kept fast frames on track)
   lost_vertex_gap: 0.03               # ... or its vertices lie farther (median, m) from the scan
   lost_p95_margin: 0.003              # a frame whose aligned mesh's p95 scan-to-mesh distance
                                       # exceeds the first frame's by more (m) is lost (relative:

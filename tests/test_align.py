@@ -67,7 +67,10 @@ def test_frames_are_aligned_and_written(aligned):
         check_arrays(str(path), ARTIFACTS["alignment"]["arrays"], {"V": sizes["V"]})
     energies = json.loads((out / "alignment" / "frames" / "frame_000000_energies.json")
                           .read_text())
-    assert {"data", "coupling", "pose_prior", "shape_prior"} <= set(energies[-1]["energies"])
+    # the model rounds carry the priors; the free-form rounds (pose held) the coupling
+    assert {"data", "pose_prior", "shape_prior"} <= set(
+        next(r for r in energies if r["phase"] == "model")["energies"])
+    assert {"data", "coupling", "laplacian"} <= set(energies[-1]["energies"])
 
 
 def test_alignment_accuracy_against_ground_truth(aligned):

@@ -549,9 +549,9 @@ class SingleMeshAligner:
         ``frames_since`` is how many frames ago ``previous`` was.
 
         The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
-        Their result is judged per body part (:meth:`judge`); a lost part's limbs (every limb
-        for a lost torso or head) are placed again by the grid search and the pose rounds
-        repeated. The free-form rounds follow; ``state.report`` holds the last judgement."""
+        Their result is judged per body region (:meth:`judge`); a region judged lost, or with
+        more than ``align.search_far_share`` of its points far, has its limbs (every limb for
+        the trunk or head) placed again by the grid search and the pose rounds repeated. The free-form rounds follow; ``state.report`` holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
@@ -575,10 +575,12 @@ class SingleMeshAligner:
         self._pose_rounds(points, state, reverse)
         with torch.no_grad():
             state.report = self.judge(points, self.cloth(state)[0])
-        if state.report.lost:
+        doubtful = sorted(set(state.report.lost) | {
+            r for r, share in state.report.far_share.items() if share > c.search_far_share})
+        if doubtful:   # searched when in doubt, judged lost only past the lost thresholds
             self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
                                                               state.transl),
-                             limbs_of(state.report.lost), passes=1)
+                             limbs_of(doubtful), passes=1)
             self._pose_rounds(points, state, reverse)
             with torch.no_grad():
                 state.report = self.judge(points, self.cloth(state)[0])
