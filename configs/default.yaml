@@ -33,7 +33,8 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   model_rounds: 15     # rounds per bandwidth; each round updates the correspondences
   model_iterations: 5  # LBFGS iterations per round (one optimiser over all rounds)
   beta_scale: 10.0     # shape is optimised as beta / beta_scale (pose and shape step alike)
-  w_pose_prior: 0.002
+  w_pose_prior: 0.0002 # the A-pose Gaussian prior: 0.002 pulled arms overhead and squats back
+                       # to the A-pose (first-frame MPJPE 38-179 mm -> 6-24 mm)
   w_shape_prior: 0.0005
   free_sigmas: [0.01, 0.005, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
                                       # body to explain the cloth
@@ -57,8 +58,9 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   lost_far_share: 0.2                 # scan points are farther than lost_far (m) from the
                                       # posed template C(A_bar, theta) (0.1 flagged loose
                                       # sleeves on raised arms, fitted at MPJPE 5-8 mm) ...
-  search_far_share: 0.1               # ... above this share its limbs are searched again
-                                      # (cheap insurance: it kept fast frames on track)
+  search_far_share: 0.1               # ... above this share a limb is searched again
+                                      # (cheap insurance: it kept fast frames on track; the
+                                      # head and trunk only when lost: hair and loose tops)
   lost_vertex_gap: 0.03               # ... or its vertices lie farther (median, m) from the scan
   lost_p95_margin: 0.003              # a frame whose aligned mesh's p95 scan-to-mesh distance
                                       # exceeds the first frame's by more (m) is lost (relative:

@@ -50,8 +50,9 @@ def test_recovers_known_shape_and_pose_from_a_model_scan():
         fit = model(state.betas, state.pose, state.transl)
     v2v = (fit.vertices - truth.vertices).norm(dim=-1).mean() * 1e3
     mpjpe = (fit.joints - truth.joints).norm(dim=-1).mean() * 1e3
-    # 3.6-4.1 mm before the any-pose limb search; with it 3.6-8.3 mm between runs (the grid
-    # search's choice is sensitive to the scan's subset and the thread count): issue 16
+    # 3.6-4.1 mm before the any-pose limb search; 3.6-8.3 mm between runs while the search ran
+    # on every first frame (now only when the A-pose fit leaves a limb lost; the bound was not
+    # tightened again without more runs): issue 16
     assert v2v < 10.0 and mpjpe < 10.0, (float(v2v), float(mpjpe))
     assert abs(float(state.pose[0, 1]) - 1.0) < 0.02  # the facing was found
 
@@ -73,6 +74,8 @@ def test_frames_are_aligned_and_written(aligned):
     assert {"data", "pose_prior", "shape_prior"} <= set(
         next(r for r in energies if r["phase"] == "model")["energies"])
     assert {"data", "coupling", "laplacian"} <= set(energies[-1]["energies"])
+    # an A-pose first frame passes the paper's fit: no limb search (stage 1 costs what it did)
+    assert not any(r["phase"] == "limb_search" for r in energies)
 
 
 def test_alignment_accuracy_against_ground_truth(aligned):

@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import trimesh
 from pykdtree.kdtree import KDTree
 
 from clothcap_torch.body import load_body_model
@@ -124,6 +125,27 @@ def test_region_report_sees_a_lost_arm(open_model):
         model, left_shoulder=(0.0, 0.0, 1.3))).vertices[0])
     assert good.lost == [] and good.far_share_all < 0.01
     assert limbs_of(["arm_l"]) == ("arm_l",) and limbs_of(["trunk"]) == tuple(LIMBS)
+
+
+def test_only_limbs_are_searched_below_the_lost_threshold(open_model):
+    """15% of a region's points 3 cm off the body (between search_far_share 0.1 and
+    lost_far_share 0.2): an arm is searched again, the head (hair, a hood) is not."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    body = _posed(model, _pose_with(model)).vertices[0]
+    scan = _surface_points(model, body, 20_000)
+    _, nearest = KDTree(body.double().numpy()).query(scan.double().numpy())
+    part = model.data.part_labels[nearest]
+    normals = torch.as_tensor(trimesh.Trimesh(body.numpy(), model.data.faces, process=False)
+                              .vertex_normals[nearest], dtype=torch.float32)
+    for region, parts in (("head", ("head",)), ("arm_l", ("upper_arm_l", "forearm_l"))):
+        mine = np.flatnonzero(np.isin(part, [PART_INDEX[p] for p in parts]))
+        moved = scan.clone()
+        off = mine[::7]                                     # ~15% of the region's points
+        moved[off] += 0.03 * normals[off]
+        report, doubtful = aligner.doubtful_regions(moved, body)
+        assert 0.1 < report.far_share[region] < 0.2, report.as_dict()
+        assert doubtful == ([] if region == "head" else ["arm_l"]), (region, doubtful)
 
 
 def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, open_model):

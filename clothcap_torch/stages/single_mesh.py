@@ -41,7 +41,7 @@ from ..energies.terms import data_term, displacement_laplacian, edge_coupling, m
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
 from ..geometry.topology import surface_face_mask, unique_edges
-from .robust_pose import PartReport, ScanMatch, limbs_of, part_report, search_limbs
+from .robust_pose import LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs
 
 
 class AlignmentError(ClothCapError):
@@ -380,37 +380,56 @@ class SingleMeshAligner:
     def fit_model(self, points: torch.Tensor) -> FitState:
         """Global alignment, then the model-only fit (A = M) of stage 1.
 
-        With ``align.any_pose`` the ``align.search_candidates`` facing candidates of lowest
-        two-way chamfer, after their short fits, have their limbs placed by the grid search
-        (:func:`.robust_pose.search_limbs`) and are fitted again; the one of lowest chamfer
-        wins. Without it (the paper's A-pose start) the lowest data energy wins."""
+        The paper's A-pose start first: a short fit per facing candidate, the one of lowest
+        data energy fitted fully. With ``align.any_pose``, when that fit leaves a limb lost
+        (:meth:`judge`, the ``align.lost_*`` thresholds: a first frame far from the A-pose),
+        the ``align.search_candidates`` facing candidates of lowest two-way chamfer
+        have their doubtful limbs placed by the grid search (:func:`.robust_pose.search_limbs`)
+        and are fitted again; of the best of these and the A-pose fit, the one of lowest
+        chamfer wins."""
         c = self.config
         candidates = self.initial_states(points)
-        reverse = self.reverse_match(points)
         for state in candidates:
             self._model_rounds(points, state, c.init_sigmas, 1, c.model_iterations, "facing",
                                with_shape=False)
-        if c.any_pose:
-            match = ScanMatch(points, self.match_vertices, c.search_sigma)
+        paper = min(candidates, key=lambda s: s.history[-1].energies["data"])
+        if c.any_pose:   # the facing states stay as they are for the search
+            paper = FitState(paper.shape.clone(), paper.pose.clone(), paper.transl.clone(),
+                             paper.beta_scale, history=list(paper.history))
+        self._model_rounds(points, paper, c.model_sigmas, c.model_rounds, c.model_iterations,
+                           "model")
+        if not c.any_pose:
+            return paper
+        with torch.no_grad():
+            paper.report = self.judge(
+                points, self.model(paper.betas, paper.pose, paper.transl).vertices[0])
+        if not set(paper.report.lost) & set(LIMBS):   # (the body inside loose clothes or
+            return paper                              # hair leaves some points far)
+        doubtful = paper.report.lost
+        match = ScanMatch(points, self.match_vertices, c.search_sigma)
+        reverse = self.reverse_match(points)
 
-            def chamfer(s: FitState) -> float:
-                with torch.no_grad():
-                    return float(match.cost(self.model(s.betas, s.pose, s.transl).vertices)[0])
+        def chamfer(s: FitState) -> float:
+            with torch.no_grad():
+                return float(match.cost(self.model(s.betas, s.pose, s.transl).vertices)[0])
 
-            candidates = sorted(candidates, key=chamfer)[: c.search_candidates]
-            for state in candidates:
-                with torch.no_grad():
-                    rest = self.model.shape(state.betas)[0]
-                self.place_limbs(state, match, self.posed_surface(rest, state.betas,
-                                                                  state.transl))
-                self._model_rounds(points, state, c.init_sigmas[-2:], 1, c.model_iterations,
-                                   "facing", with_shape=False, reverse=reverse)
-            state = min(candidates, key=chamfer)
-        else:
-            state = min(candidates, key=lambda s: s.history[-1].energies["data"])
+        searched = sorted(candidates, key=chamfer)[: c.search_candidates]
+        for state in searched:
+            with torch.no_grad():
+                _, limbs = self.doubtful_regions(
+                    points, self.model(state.betas, state.pose, state.transl).vertices[0])
+                rest = self.model.shape(state.betas)[0]
+            self.place_limbs(state, match, self.posed_surface(rest, state.betas, state.transl),
+                             limbs_of(limbs or doubtful))
+            self._model_rounds(points, state, c.init_sigmas[-2:], 1, c.model_iterations,
+                               "facing", with_shape=False, reverse=reverse)
+        state = min(searched, key=chamfer)
         self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
                            "model")
-        return state
+        with torch.no_grad():
+            state.report = self.judge(
+                points, self.model(state.betas, state.pose, state.transl).vertices[0])
+        return min((paper, state), key=chamfer)
 
     def posed_surface(self, rest: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor
                       ) -> Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]:
@@ -530,6 +549,17 @@ class SingleMeshAligner:
         return part_report(dist, point_part, surface.detach().cpu().numpy(), parts,
                            self.visible, tree, c.lost_far, c.lost_far_share, c.lost_vertex_gap)
 
+    def doubtful_regions(self, points: torch.Tensor, surface: torch.Tensor
+                         ) -> tuple[PartReport, list[str]]:
+        """:meth:`judge` of ``surface`` (V, 3), and the regions whose limbs the search should
+        place again: those judged lost, and the limbs with more than
+        ``align.search_far_share`` of their points far (not the head or trunk below the lost
+        threshold: hair or a loose top leaves their points off the body, and a search of
+        every limb would follow each frame)."""
+        report = self.judge(points, surface)
+        return report, sorted(set(report.lost) | {
+            r for r in LIMBS if report.far_share[r] > self.config.search_far_share})
+
     def _pose_rounds(self, points: torch.Tensor, state: FitState,
                      reverse: ReverseMatch | None) -> None:
         c = self.config
@@ -574,9 +604,7 @@ class SingleMeshAligner:
         state = FitState.from_betas(self.betas, pose.clone(), transl.clone())
         self._pose_rounds(points, state, reverse)
         with torch.no_grad():
-            state.report = self.judge(points, self.cloth(state)[0])
-        doubtful = sorted(set(state.report.lost) | {
-            r for r, share in state.report.far_share.items() if share > c.search_far_share})
+            state.report, doubtful = self.doubtful_regions(points, self.cloth(state)[0])
         if doubtful:   # searched when in doubt, judged lost only past the lost thresholds
             self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
                                                               state.transl),
