@@ -383,8 +383,8 @@ class SingleMeshAligner:
         The paper's A-pose start first: a short fit per facing candidate, the one of lowest
         data energy fitted fully. With ``align.any_pose``, when that fit leaves a limb lost
         (:meth:`judge`, the ``align.lost_*`` thresholds: a first frame far from the A-pose),
-        the ``align.search_candidates`` facing candidates of lowest two-way chamfer
-        have their doubtful limbs placed by the grid search (:func:`.robust_pose.search_limbs`)
+        the ``align.search_candidates`` facing candidates of lowest two-way chamfer have
+        their doubtful limbs placed by the grid search (:func:`.robust_pose.search_limbs`)
         and are fitted again; of the best of these and the A-pose fit, the one of lowest
         chamfer wins."""
         c = self.config
@@ -579,9 +579,11 @@ class SingleMeshAligner:
         ``frames_since`` is how many frames ago ``previous`` was.
 
         The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
-        Their result is judged per body region (:meth:`judge`); a region judged lost, or with
-        more than ``align.search_far_share`` of its points far, has its limbs (every limb for
-        the trunk or head) placed again by the grid search and the pose rounds repeated. The free-form rounds follow; ``state.report`` holds the last judgement."""
+        Their result is judged per body region (:meth:`doubtful_regions`): a region judged
+        lost (every limb for the trunk or head), or a limb with more than
+        ``align.search_far_share`` of its points far, has its limbs placed again by the grid
+        search and the pose rounds repeated. The free-form rounds follow; ``state.report``
+        holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
