@@ -3,6 +3,8 @@ a small aligned synthetic sequence."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,11 @@ import torch
 from clothcap_torch.body import load_body_model
 
 torch.set_flush_denormal(True)
+# Under pytest-xdist (the README's ``-n 2``) the workers share the cores: torch gets its share
+# in each, not every core in every worker.
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _workers > 1:
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // _workers))
 
 
 @pytest.fixture(scope="session")

@@ -179,3 +179,32 @@ def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, op
     assert (out / "alignment" / "frames" / "frame_000002.npz").is_file()  # for inspection
     p95 = [frames[i]["metrics"]["scan_to_mesh_p95_mm"] for i in (0, 1, 3, 4)]
     assert max(p95[2:]) < max(p95[:2]) + 1.5, p95
+
+
+def test_the_whole_pipeline_runs_from_a_t_pose_first_frame(tmp_path):
+    """No A-pose anywhere: a 2-frame jumping jack whose first frame (and minimally clothed
+    scan) is a T-pose runs through every stage (align with the limb search, segment,
+    multi-cloth, undress), and each stage meets its ground truth."""
+    from clothcap_torch.cli import main
+
+    seq, out = tmp_path / "seq", tmp_path / "out"
+    assert main(["synth", str(seq), "--garments", "tshirt_longpants", "--frames", "2",
+                 "--points", "8000", "--seed", "12", "--motion", "jumping_jack",
+                 "--first-pose", "t_pose", "--start", "0.6"]) == 0
+    short = ["--set", "retarget.mcs_iterations=15", "--set", "retarget.undress_iterations=15",
+             "--set", "retarget.uv_resolution=256"]   # undress's cost is not what is tested
+    assert main(["run", str(seq), "--garments", "tshirt_longpants", "--out", str(out),
+                 *short]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert [f["status"] for f in run["frames"]] == ["done", "done"]
+    energies = json.loads((out / "alignment" / "frames" / "frame_000000_energies.json")
+                          .read_text())
+    assert any(r["phase"] == "limb_search" for r in energies)   # it was not an A-pose
+    assert main(["evaluate", str(out), "--truth", str(seq), *short]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    align = metrics["alignment"]["summary"]
+    assert align["mpjpe_mm"]["max"] < 30 and align["scan_to_alignment_mean_mm"]["max"] < 3
+    assert metrics["segmentation"]["summary"]["accuracy"]["mean"] > 0.97
+    undress = metrics["undress"]["summary"]
+    assert undress["undressed_covered_mm"]["max"] < \
+        undress["single_mesh_model_covered_mm"]["mean"]
