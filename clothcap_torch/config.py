@@ -126,7 +126,7 @@ class AlignConfig:
     beta_scale: float = 10.0          # shape is optimised as beta / beta_scale
     w_pose_prior: float = 0.0002
     w_shape_prior: float = 0.0005
-    free_sigmas: tuple = (0.01, 0.005, 0.005, 0.005, 0.003, 0.003)  # free-form rounds
+    free_sigmas: tuple = (0.03, 0.01, 0.005, 0.005, 0.003, 0.003)  # free-form rounds
     free_couplings: tuple = (3.0, 1.0, 1.0, 0.5, 0.5, 0.5)  # w_c per round: A leaves the body
     free_iterations: int = 25
     coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head

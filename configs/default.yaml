@@ -36,8 +36,9 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   w_pose_prior: 0.0002 # the A-pose Gaussian prior: 0.002 pulled arms overhead and squats back
                        # to the A-pose (first-frame MPJPE 38-179 mm -> 6-24 mm)
   w_shape_prior: 0.0005
-  free_sigmas: [0.01, 0.005, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
-                                      # body to explain the cloth
+  free_sigmas: [0.03, 0.01, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
+                                      # body to explain the cloth (a first 0.01 left a head
+                                      # the clothed shape put 1-3 cm off: p95 12.4 -> 10.0 mm)
   free_couplings: [3.0, 1.0, 1.0, 0.5, 0.5, 0.5]  # coupling weight per round (E_c is a
                                       # dimensionless squared strain per edge)
   free_iterations: 25

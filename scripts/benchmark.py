@@ -218,8 +218,9 @@ def _fit_row(case: str, states: list, total: float) -> dict:
 
 
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
-    """Robust pose (stages/robust_pose.py): stage 1 from a non-A-pose first frame (arms half
-    raised, mid-motion), and tracking per frame of the arm-raise motion at 1x and 4x speed,
+    """Robust pose (stages/robust_pose.py): stage 1 from two non-A-pose first frames (a T-pose
+    mid jumping jack, which needs the limb search, and arms half raised mid arm raise, which
+    the A-pose fit passes), and tracking per frame of the arm-raise motion at 1x and 4x speed,
     each against its floor; tracking at 1x is also timed with the previous release's tracker
     settings (three pose bandwidths from 3 cm, no prediction) as the baseline of the
     robust tracker's cost on slow motion."""
@@ -232,6 +233,15 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
 
     model = load_body_model("open")
     rows = []
+    with tempfile.TemporaryDirectory() as tmp:   # a first frame the A-pose fit leaves lost
+        synthesize(Path(tmp) / "seq", SynthConfig(
+            garments="tshirt_shorts", frames=1, points=points, seed=1, motion="jumping_jack",
+            first_pose="t_pose", start=0.6))
+        scan = torch.as_tensor(load_sequence(Path(tmp) / "seq").read_frame(0).points)
+    start = time.perf_counter()
+    first = SingleMeshAligner(model, load_config().align).fit_first_frame(scan)
+    rows.append(_fit_row(f"align stage 1, T-pose frame (limb search), {points} pts",
+                         [first], time.perf_counter() - start))
     previous = ["align.track_sigmas=[0.03, 0.01, 0.005]", "align.predict_motion=false"]
     for speed in (1.0, 4.0):
         with tempfile.TemporaryDirectory() as tmp:
@@ -244,7 +254,7 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
         start = time.perf_counter()
         first = aligner.fit_first_frame(scans[0])
         if speed == 1.0:
-            rows.append(_fit_row(f"align stage 1, non-A-pose frame, {points} pts",
+            rows.append(_fit_row(f"align stage 1, arms half raised, {points} pts",
                                  [first], time.perf_counter() - start))
         settings = [("robust", load_config().align)]
         if speed == 1.0:
@@ -261,7 +271,7 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
             total = (time.perf_counter() - start) / len(states)
             rows.append(_fit_row(f"align tracking {speed:.0f}x arm raise, {name} "
                                  f"({points} pts, s/frame)", states, total))
-    slow, old = rows[1], rows[2]
+    slow, old = rows[2], rows[3]
     old.update(baseline="-", ratio=1.0)
     slow["vs_previous"] = slow["seconds"] / old["seconds"]
     return rows

@@ -314,9 +314,10 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         first = aligner.template is None
         if first:
             state = aligner.fit_first_frame(points)
-        else:   # constant-velocity prediction only from the two frames just before this one
-            state = aligner.track_frame(points, previous, seed=frame_id,
-                                        before=before if previous_index == index - 1 else None,
+        else:   # constant velocity from the last two good frames (consecutive ones), carried
+            # over the lost frames since the last (a squat at 4x speed: each lost frame's
+            # start fell farther behind)
+            state = aligner.track_frame(points, previous, seed=frame_id, before=before,
                                         latest=latest, frames_since=index - previous_index)
         stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
         if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
@@ -325,8 +326,10 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
             raise AlignmentError(
                 f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
                 f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
-                got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm", fix="check that the first "
-                "frame is an A-pose of one person and that units and up axis are right")
+                got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm",
+                fix="check that the scan holds one whole person and that units and up axis "
+                "are right" if first else "the body was lost in tracking: look at the frames "
+                "before it (recorded lost) for a motion faster than the tracker holds")
         if first:
             write_npz(template, vertices=aligner.template[0].cpu().numpy().astype(
                 np.float32), faces=model.data.faces.astype(np.int32),
