@@ -148,6 +148,33 @@ def test_only_limbs_are_searched_below_the_lost_threshold(open_model):
         assert doubtful == ([] if region == "head" else ["arm_l"]), (region, doubtful)
 
 
+def test_a_frame_whose_whole_body_was_left_behind_is_fitted_again_from_no_pose(open_model):
+    """Tracking from a previous frame 40 cm away and turned 1.5 rad (a squat or turn faster
+    than the tracker): the trunk is lost after the pose rounds and the limb search, and the
+    frame is re-initialised as stage 1 would fit it, within the issue's 30 mm MPJPE."""
+    from clothcap_torch.stages.single_mesh import FitState
+
+    model = open_model
+    gen = torch.Generator().manual_seed(4)
+    betas = 0.5 * torch.randn(1, model.num_betas, generator=gen)
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, 0.9), right_hip=(-0.6, 0.0, 0.0),
+                      right_knee=(0.8, 0.0, 0.0))
+    pose[0, :3] = torch.tensor([0.0, 0.6, 0.0])
+    transl = torch.tensor([[0.2, 0.9, 0.1]])
+    truth = _posed(model, pose, transl, betas)
+    points = _surface_points(model, truth.vertices[0], 10_000)
+    aligner = SingleMeshAligner(model, load_config().align)
+    aligner.betas, aligner.template = betas, model.shape(betas)[0]
+    away = pose.clone()
+    away[0, :3] = torch.tensor([0.0, 2.1, 0.0])
+    previous = FitState.from_betas(betas, away, transl + torch.tensor([[0.4, 0.0, 0.0]]))
+    state = aligner.track_frame(points, previous)
+    assert any(r.phase.startswith("reinit_") for r in state.history)
+    fit = _posed(model, state.pose, state.transl, betas)
+    mpjpe = float((fit.joints - truth.joints).norm(dim=-1).mean()) * 1e3
+    assert mpjpe < 30.0 and "trunk" not in state.report.lost, (mpjpe, state.report.as_dict())
+
+
 def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, open_model):
     """A 5-frame arm-raise sequence whose frame 2 has the left arm's points removed: frame 2
     is written but recorded failed with a lost reason; frame 3 (points back) is done and fits

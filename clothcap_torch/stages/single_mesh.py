@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -568,13 +568,33 @@ class SingleMeshAligner:
             self._round(points, state, sigma, optimizer, "track_pose",
                         lambda: self.cloth(state)[0], reverse=reverse)
 
+    def _reinitialise(self, points: torch.Tensor, state: FitState, match: ScanMatch,
+                      reverse: ReverseMatch | None) -> FitState:
+        """A frame whose trunk is lost after the limb search (the whole body left behind: a
+        fast squat or turn) fitted again from no pose at all, as stage 1 fits the first frame
+        (:meth:`fit_model`), then posed with the cloth template; whichever of it and
+        ``state`` has the lower two-way chamfer is returned, judged."""
+        found = self.fit_model(points)
+        fresh = FitState.from_betas(self.betas, found.pose.detach().clone(),
+                                    found.transl.detach().clone())
+        fresh.history = [replace(r, phase=f"reinit_{r.phase}") for r in found.history]
+        self._pose_rounds(points, fresh, reverse)
+        with torch.no_grad():
+            costs = match.cost(torch.cat([self.cloth(state), self.cloth(fresh)]))
+            if costs[1] >= costs[0]:
+                return state
+            fresh.report = self.judge(points, self.cloth(fresh)[0])
+        fresh.history = state.history + fresh.history
+        return fresh
+
     def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
                     before: FitState | None = None, latest: FitState | None = None,
                     frames_since: int = 1) -> FitState:
         """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
         from whichever of these matches the scan better (two-way chamfer): with
         ``align.predict_motion`` and ``before`` (the good frame just before ``previous``) the
-        constant-velocity prediction, and ``latest``, the pose of a lost frame tracked since
+        constant-velocity prediction (``frames_since`` frames ahead), and ``latest``, the pose
+        of a lost frame tracked since
         ``previous`` (a lost frame is often nearer the motion than the last good one).
         ``frames_since`` is how many frames ago ``previous`` was.
 
@@ -582,7 +602,8 @@ class SingleMeshAligner:
         Their result is judged per body region (:meth:`doubtful_regions`): a region judged
         lost (every limb for the trunk or head), or a limb with more than
         ``align.search_far_share`` of its points far, has its limbs placed again by the grid
-        search and the pose rounds repeated. The free-form rounds follow; ``state.report``
+        search and the pose rounds repeated; a trunk still lost, the frame is fitted again
+        from no pose (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
         holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
@@ -591,9 +612,11 @@ class SingleMeshAligner:
         points = self.subset(scan_points, seed)
         reverse = self.reverse_match(points)
         starts = [(previous.pose.detach(), previous.transl.detach())]
-        if c.predict_motion and before is not None:
-            starts.append((2 * previous.pose.detach() - before.pose.detach(),
-                           2 * previous.transl.detach() - before.transl.detach()))
+        if c.predict_motion and before is not None:   # carried over frames_since frames
+            starts.append((previous.pose.detach() + frames_since * (
+                previous.pose.detach() - before.pose.detach()),
+                previous.transl.detach() + frames_since * (
+                previous.transl.detach() - before.transl.detach())))
         if latest is not None:
             starts.append((latest.pose.detach(), latest.transl.detach()))
         match = ScanMatch(points, self.match_vertices, c.search_sigma, seed=seed)
@@ -614,6 +637,8 @@ class SingleMeshAligner:
             self._pose_rounds(points, state, reverse)
             with torch.no_grad():
                 state.report = self.judge(points, self.cloth(state)[0])
+        if c.any_pose and "trunk" in state.report.lost:
+            state = self._reinitialise(points, state, match, reverse)
         with torch.no_grad():
             state.free = self.cloth(state).clone()
         self._free_rounds(points, state, (c.track_sigmas[-1],), (c.track_coupling,),
