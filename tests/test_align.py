@@ -50,10 +50,9 @@ def test_recovers_known_shape_and_pose_from_a_model_scan():
         fit = model(state.betas, state.pose, state.transl)
     v2v = (fit.vertices - truth.vertices).norm(dim=-1).mean() * 1e3
     mpjpe = (fit.joints - truth.joints).norm(dim=-1).mean() * 1e3
-    # 3.6-4.1 mm before the any-pose limb search; 3.6-8.3 mm between runs while the search ran
-    # on every first frame (now only when the A-pose fit leaves a limb lost; the bound was not
-    # tightened again without more runs): issue 16
-    assert v2v < 10.0 and mpjpe < 10.0, (float(v2v), float(mpjpe))
+    # measured: v2v 4.84 / MPJPE 4.75 mm on 1 thread, 6.54 / 6.05 on 2 (no limb search; the
+    # weak pose prior of issue 16); 3.6-4.1 mm with the old prior (0.002)
+    assert v2v < 8.0 and mpjpe < 8.0, (float(v2v), float(mpjpe))
     assert abs(float(state.pose[0, 1]) - 1.0) < 0.02  # the facing was found
 
 

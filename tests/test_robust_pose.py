@@ -169,7 +169,7 @@ def test_a_frame_whose_whole_body_was_left_behind_is_fitted_again_from_no_pose(o
     away[0, :3] = torch.tensor([0.0, 2.1, 0.0])
     previous = FitState.from_betas(betas, away, transl + torch.tensor([[0.4, 0.0, 0.0]]))
     state = aligner.track_frame(points, previous)
-    assert any(r.phase.startswith("reinit_") for r in state.history)
+    assert [r.energies["kept"] for r in state.history if r.phase == "reinit"] == [1.0]
     fit = _posed(model, state.pose, state.transl, betas)
     mpjpe = float((fit.joints - truth.joints).norm(dim=-1).mean()) * 1e3
     assert mpjpe < 30.0 and "trunk" not in state.report.lost, (mpjpe, state.report.as_dict())

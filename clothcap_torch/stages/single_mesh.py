@@ -574,6 +574,7 @@ class SingleMeshAligner:
         fast squat or turn) fitted again from no pose at all, as stage 1 fits the first frame
         (:meth:`fit_model`), then posed with the cloth template; whichever of it and
         ``state`` has the lower two-way chamfer is returned, judged."""
+        start = time.perf_counter()
         found = self.fit_model(points)
         fresh = FitState.from_betas(self.betas, found.pose.detach().clone(),
                                     found.transl.detach().clone())
@@ -581,10 +582,16 @@ class SingleMeshAligner:
         self._pose_rounds(points, fresh, reverse)
         with torch.no_grad():
             costs = match.cost(torch.cat([self.cloth(state), self.cloth(fresh)]))
-            if costs[1] >= costs[0]:
-                return state
+        # recorded either way: what it cost, and whether it won
+        record = RoundRecord("reinit", match.sigma, 0, {
+            "chamfer_before": float(costs[0]), "chamfer": float(min(costs)),
+            "kept": float(costs[1] < costs[0])}, time.perf_counter() - start)
+        if costs[1] >= costs[0]:
+            state.history.append(record)
+            return state
+        with torch.no_grad():
             fresh.report = self.judge(points, self.cloth(fresh)[0])
-        fresh.history = state.history + fresh.history
+        fresh.history = state.history + fresh.history + [record]
         return fresh
 
     def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
