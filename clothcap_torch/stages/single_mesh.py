@@ -400,9 +400,13 @@ class SingleMeshAligner:
                            "model")
         if not c.any_pose:
             return paper
-        with torch.no_grad():
-            paper.report = self.judge(
-                points, self.model(paper.betas, paper.pose, paper.transl).vertices[0])
+
+        def body(s: FitState) -> torch.Tensor:
+            """The posed body model of ``s``, (1, V, 3), without gradients."""
+            with torch.no_grad():
+                return self.model(s.betas, s.pose, s.transl).vertices
+
+        paper.report = self.judge(points, body(paper)[0])
         if not set(paper.report.lost) & set(LIMBS):   # (the body inside loose clothes or
             return paper                              # hair leaves some points far)
         doubtful = paper.report.lost
@@ -410,14 +414,12 @@ class SingleMeshAligner:
         reverse = self.reverse_match(points)
 
         def chamfer(s: FitState) -> float:
-            with torch.no_grad():
-                return float(match.cost(self.model(s.betas, s.pose, s.transl).vertices)[0])
+            return float(match.cost(body(s))[0])
 
         searched = sorted(candidates, key=chamfer)[: c.search_candidates]
         for state in searched:
+            _, limbs = self.doubtful_regions(points, body(state)[0])
             with torch.no_grad():
-                _, limbs = self.doubtful_regions(
-                    points, self.model(state.betas, state.pose, state.transl).vertices[0])
                 rest = self.model.shape(state.betas)[0]
             self.place_limbs(state, match, self.posed_surface(rest, state.betas, state.transl),
                              limbs_of(limbs or doubtful))
@@ -426,9 +428,7 @@ class SingleMeshAligner:
         state = min(searched, key=chamfer)
         self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
                            "model")
-        with torch.no_grad():
-            state.report = self.judge(
-                points, self.model(state.betas, state.pose, state.transl).vertices[0])
+        state.report = self.judge(points, body(state)[0])
         return min((paper, state), key=chamfer)
 
     def posed_surface(self, rest: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor
@@ -618,12 +618,11 @@ class SingleMeshAligner:
         c = self.config
         points = self.subset(scan_points, seed)
         reverse = self.reverse_match(points)
-        starts = [(previous.pose.detach(), previous.transl.detach())]
+        pose, transl = previous.pose.detach(), previous.transl.detach()
+        starts = [(pose, transl)]
         if c.predict_motion and before is not None:   # carried over frames_since frames
-            starts.append((previous.pose.detach() + frames_since * (
-                previous.pose.detach() - before.pose.detach()),
-                previous.transl.detach() + frames_since * (
-                previous.transl.detach() - before.transl.detach())))
+            starts.append((pose + frames_since * (pose - before.pose.detach()),
+                           transl + frames_since * (transl - before.transl.detach())))
         if latest is not None:
             starts.append((latest.pose.detach(), latest.transl.detach()))
         match = ScanMatch(points, self.match_vertices, c.search_sigma, seed=seed)
