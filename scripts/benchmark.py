@@ -193,10 +193,14 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
                 states = run()
                 first = states[0]
             else:
-                states, prev = [], first
+                states, prev, before = [], first, None
+                reference = _first_p95(aligner, first, scans[0])
+                start = time.perf_counter()
                 for scan in scans[1:]:
-                    prev = aligner.track_frame(scan, prev)
-                    states.append(prev)
+                    state = aligner.track_frame(scan, prev, before=before,
+                                                reference_p95_mm=reference)
+                    states.append(state)
+                    before, prev = prev, state
             total = (time.perf_counter() - start) / len(states)
             rows.append(_fit_row(f"align {stage}, {points} pts (s/frame)", states, total))
     return rows
@@ -214,7 +218,17 @@ def _fit_row(case: str, states: list, total: float) -> dict:
             "ratio": total / query, "correspondence_s": query, "evaluation_s": evaluating,
             "other_s": total - query - evaluating, "updates": updates,
             "evaluations": sum(r.evaluations for r in history) / len(states),
-            "limb_searches": sum(1 for r in history if r.phase == "limb_search") / len(states)}
+            "limb_searches": sum(1 for r in history if r.phase == "limb_search") / len(states),
+            "root_searches": sum(1 for r in history if r.phase == "root_search") / len(states)}
+
+
+def _first_p95(aligner, state, scan) -> float:
+    """The stage-1 frame's p95 scan-to-mesh distance (mm): the reference the sequence driver
+    gives tracking (its residual-jump check)."""
+    from clothcap_torch.stages.single_mesh import fit_summary
+
+    return fit_summary(state, scan, aligner.topology,
+                       aligner.cloth(state).detach())["scan_to_mesh_p95_mm"]
 
 
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
@@ -223,7 +237,7 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
     the A-pose fit passes), and tracking per frame of the arm-raise motion at 1x and 4x speed,
     each against its floor; tracking at 1x is also timed with the previous release's tracker
     settings (three pose bandwidths from 3 cm, no prediction) as the baseline of the
-    robust tracker's cost on slow motion."""
+    robust tracker's cost on slow motion (the two in turn, twice, each its faster run)."""
     import tempfile
 
     from clothcap_torch.config import SynthConfig, load_config
@@ -253,22 +267,31 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
         aligner = SingleMeshAligner(model, load_config().align)
         start = time.perf_counter()
         first = aligner.fit_first_frame(scans[0])
+        reference = _first_p95(aligner, first, scans[0])
         if speed == 1.0:
             rows.append(_fit_row(f"align stage 1, arms half raised, {points} pts",
                                  [first], time.perf_counter() - start))
         settings = [("robust", load_config().align)]
         if speed == 1.0:
             settings.append(("previous", load_config(overrides=previous).align))
-        for name, config in settings:
+        # at 1x the two trackers run in turn, twice, and each keeps its faster run: one run
+        # each differed by 1.06-1.60x on the same work (the same evaluation counts)
+        fastest: dict[str, tuple[float, list]] = {}
+        for name, config in settings * (2 if len(settings) > 1 else 1):
             tracker = SingleMeshAligner(model, config)
             tracker.template, tracker.betas = aligner.template, aligner.betas
             start = time.perf_counter()
             states, prev, before = [], first, None
             for scan in scans[1:]:
-                state = tracker.track_frame(scan, prev, before=before)
+                state = tracker.track_frame(  # (the previous release had no jump check)
+                    scan, prev, before=before,
+                    reference_p95_mm=reference if name == "robust" else float("inf"))
                 states.append(state)
                 before, prev = prev, state
             total = (time.perf_counter() - start) / len(states)
+            if name not in fastest or total < fastest[name][0]:
+                fastest[name] = (total, states)
+        for name, (total, states) in fastest.items():
             rows.append(_fit_row(f"align tracking {speed:.0f}x arm raise, {name} "
                                  f"({points} pts, s/frame)", states, total))
     slow, old = rows[2], rows[3]

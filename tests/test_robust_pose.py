@@ -17,7 +17,7 @@ from clothcap_torch.body.parts import PART_INDEX
 from clothcap_torch.config import SynthConfig, load_config
 from clothcap_torch.stages.robust_pose import (LIMBS, ScanMatch, limbs_of, part_report,
                                                search_limbs)
-from clothcap_torch.stages.single_mesh import SingleMeshAligner
+from clothcap_torch.stages.single_mesh import FitState, SingleMeshAligner
 
 
 def _posed(model, pose, transl=None, betas=None):
@@ -91,6 +91,55 @@ def test_limb_search_finds_a_known_arm_pose(open_model, arm):
     wrist = model.joint_names.index("left_wrist")
     error = (_posed(model, pose).joints[0, wrist] - target.joints[0, wrist]).norm()
     assert float(error) < 0.04, float(error)
+
+
+def test_limb_search_brings_a_bent_arm_back_down_to_a_hanging_one(open_model):
+    """The arm hangs as in the A-pose (swung a little, as in a walk); the fit left it bent and
+    turned. The grid's points near a hanging arm score worse than bent ones, so the search
+    must also try the rest pose's arm: the wrist within 2 cm (it stayed 4 cm off without)."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    truth = _pose_with(model, left_shoulder=(0.03, -0.08, 0.04))
+    target = _posed(model, truth)
+    match = ScanMatch(_surface_points(model, target.vertices[0], 20_000),
+                      aligner.match_vertices, sigma=0.05)
+    betas, transl = torch.zeros(1, model.num_betas), torch.zeros(1, 3)
+    surface = aligner.posed_surface(model.shape(betas)[0], betas, transl)
+    start = _pose_with(model, left_shoulder=(0.0, 0.16, 0.14), left_elbow=(0.0, -0.53, 0.0))
+    pose, _ = search_limbs(surface, start, match, model.joint_names, model.data.part_labels,
+                           limbs=("arm_l",), reset=aligner.pose_mean, passes=1)
+    wrist = model.joint_names.index("left_wrist")
+    error = (_posed(model, pose).joints[0, wrist] - target.joints[0, wrist]).norm()
+    assert float(error) < 0.02, float(error)
+
+
+def test_root_search_turns_a_body_left_behind_back_onto_its_scan(open_model):
+    """A body-model scan of a walker turned 0.3 rad further, tilted 0.1 rad and 5 cm lower
+    than the fit (a fast turn into a squat); the root search alone must bring every joint
+    within 2 cm, the rest of the pose untouched, and record its round."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    pose = _pose_with(model, left_hip=(-0.4, 0.0, 0.0), right_hip=(0.3, 0.0, 0.0),
+                      left_knee=(0.3, 0.0, 0.0))
+    pose[0, :3] = torch.tensor([0.0, 1.0, 0.0])
+    transl = torch.tensor([[0.3, 0.0, -0.2]])
+    truth_pose = pose.clone()
+    truth_pose[0, :3] = torch.tensor([0.1, 1.3, 0.0])
+    # the root joint turns the body about the pelvis: the true pelvis is 5 cm lower
+    truth_transl = transl + torch.tensor([[0.0, -0.05, 0.0]])
+    truth = _posed(model, truth_pose, truth_transl)
+    match = ScanMatch(_surface_points(model, truth.vertices[0]), aligner.match_vertices,
+                      sigma=0.05)
+    state = FitState.from_betas(torch.zeros(1, model.num_betas), pose.clone(), transl.clone())
+    start = _posed(model, pose, transl)
+    error_before = float((start.joints - truth.joints).norm(dim=-1).max())
+    costs = aligner.place_root(state, match, lambda p: _posed(model, p, transl).vertices)
+    fit = _posed(model, state.pose, state.transl)
+    error = float((fit.joints - truth.joints).norm(dim=-1).max())
+    assert error_before > 0.1 and error < 0.02, (error_before, error)
+    assert costs["after"] < costs["before"]
+    assert torch.equal(state.pose[0, 3:], pose[0, 3:])
+    assert state.history[-1].phase == "root_search"
 
 
 def test_any_pose_stage_one_recovers_a_body_far_from_the_a_pose(open_model):

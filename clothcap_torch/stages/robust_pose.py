@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 from pykdtree.kdtree import KDTree
+from scipy.spatial.transform import Rotation
 
 from ..body.parts import PART_INDEX
 
@@ -154,6 +155,12 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
             grid = SHOULDER_GRID.copy() if arm else HIP_GRID.copy()
             grid[:, [1, 2]] *= sign   # mirrored for the right side
             bends = np.asarray(ELBOW_BENDS) * sign if arm else np.asarray(KNEE_BENDS)
+            if reset is not None:   # the rest pose's limb (arms as in the A-pose) is a
+                # candidate too: the grid's nearest point to it sits a cell off, and a bent
+                # limb scores better there than a straight one (a hanging arm searched from
+                # a bent one stayed bent, the wrist 4 cm off)
+                grid = np.concatenate([grid, reset[0, 3 * index[joint]:3 * index[joint] + 3]
+                                       .detach().cpu().numpy()[None].astype(np.float64)])
             values = np.concatenate([np.repeat(grid, len(bends), 0),
                                      np.tile(bends, len(grid))[:, None]], 1)
             with torch.no_grad():
@@ -202,6 +209,73 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
     return best, {"before": before, "after": best_cost}
 
 
+#: The root search's coarse grid: turns about the vertical (yaw, rad), tilts about the two
+#: horizontal axes (rad) and vertical shifts (m) of the whole posed body about its pelvis joint.
+ROOT_YAWS = (-0.4, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.4)
+ROOT_TILTS = (-0.2, 0.0, 0.2)
+ROOT_SHIFTS = (-0.08, 0.0, 0.08)
+#: Its pattern search's first moves (yaw, tilt x, tilt z, shift y), halved while none improves.
+ROOT_STEPS = np.concatenate([np.diag([0.05, 0.05, 0.05, 0.02]),
+                             -np.diag([0.05, 0.05, 0.05, 0.02])])
+
+
+def _rigid(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (n, 3, 3) and shifts (n, 3) of root-search values (n, 4): yaw about +Y, then
+    tilts about +X and +Z (world axes), and a vertical shift."""
+    rot = Rotation.from_euler("zxy", values[:, [2, 1, 0]]).as_matrix()
+    shift = np.zeros((len(values), 3))
+    shift[:, 1] = values[:, 3]
+    return rot, shift
+
+
+def search_root(vertices: torch.Tensor, pivot: torch.Tensor, match: ScanMatch,
+                batch: int = 64) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """The rigid turn and shift of a whole posed body that matches the scan best: what a limb
+    search cannot mend when tracking left the trunk turned, tilted or at the wrong height (a
+    fast turn or squat; the spine then bends to hold the data).
+
+    Every combination of :data:`ROOT_YAWS`, :data:`ROOT_TILTS` (about both horizontal axes)
+    and :data:`ROOT_SHIFTS` moves ``vertices`` (1, V, 3) about ``pivot`` (3,), the posed
+    pelvis joint, and is scored by :meth:`ScanMatch.cost`; the best is refined by a pattern
+    search of halving steps (:data:`ROOT_STEPS`). Because the root joint turns the body about
+    the pelvis, the result is a new root rotation ``rotation @ R_root`` and translation
+    ``transl + shift``.
+
+    Returns:
+        ``rotation`` (3, 3), ``shift`` (3,) and the costs ``{"before", "after"}``.
+    """
+    verts = vertices.detach()[0].cpu().numpy().astype(np.float64)
+    centre = pivot.detach().cpu().numpy().astype(np.float64)
+
+    def scored(values: np.ndarray) -> np.ndarray:
+        rot, shift = _rigid(values)
+        moved = np.einsum("nij,vj->nvi", rot, verts - centre) + centre + shift[:, None]
+        out = [match.cost(torch.as_tensor(moved[i:i + batch])) for i in range(0, len(moved),
+                                                                              batch)]
+        return np.concatenate(out)
+
+    grid = _grid(ROOT_YAWS, ROOT_TILTS, ROOT_TILTS, ROOT_SHIFTS)
+    before = float(scored(np.zeros((1, 4)))[0])
+    coarse = scored(grid)
+    best = grid[int(np.argmin(coarse))]
+    best_cost = float(coarse.min())
+    step = 1.0
+    for _ in range(12):
+        moves = best + step * ROOT_STEPS
+        costs = scored(moves)
+        n = int(np.argmin(costs))
+        if costs[n] < best_cost - 1e-6:
+            best, best_cost = moves[n], float(costs[n])
+        elif step > 0.2:
+            step /= 2
+        else:
+            break
+    if best_cost >= before:
+        return np.eye(3), np.zeros(3), {"before": before, "after": before}
+    rot, shift = _rigid(best[None])
+    return rot[0], shift[0], {"before": before, "after": best_cost}
+
+
 @dataclass
 class PartReport:
     """Per body part figures of one fit (mm and shares), and the parts judged lost."""
@@ -210,11 +284,13 @@ class PartReport:
     vertex_gap_mm: dict[str, float]  # median distance of the region's vertices to the scan
     far_share_all: float             # share of all scan points beyond ``far``
     lost: list[str]                  # regions judged lost
+    p95_mm: float = float("nan")     # 95th percentile of all points' distances
 
     def as_dict(self) -> dict[str, object]:
         return {"far_share": {k: round(v, 4) for k, v in self.far_share.items()},
                 "vertex_gap_mm": {k: round(v, 2) for k, v in self.vertex_gap_mm.items()},
-                "far_share_all": round(self.far_share_all, 4), "lost": self.lost}
+                "far_share_all": round(self.far_share_all, 4), "lost": self.lost,
+                "p95_mm": round(self.p95_mm, 2)}
 
 
 #: The regions a fit is judged by: each limb whole (a hand or foot alone holds too few points
@@ -254,7 +330,8 @@ def part_report(point_dist: np.ndarray, point_part: np.ndarray, vertices: np.nda
         far_share[name], vertex_gap[name] = share, 1e3 * median
         if share > max_far_share or median > max_vertex_gap:
             lost.append(name)
-    return PartReport(far_share, vertex_gap, float((point_dist > far).mean()), lost)
+    return PartReport(far_share, vertex_gap, float((point_dist > far).mean()), lost,
+                      1e3 * float(np.quantile(point_dist, 0.95)))
 
 
 def limbs_of(regions: list[str]) -> tuple[str, ...]:
@@ -266,4 +343,4 @@ def limbs_of(regions: list[str]) -> tuple[str, ...]:
 
 
 __all__ = ["LIMBS", "LIMB_RESET", "REGIONS", "PartReport", "ScanMatch", "limbs_of", "part_report",
-           "search_limbs"]
+           "search_limbs", "search_root"]

@@ -318,7 +318,8 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
             # over the lost frames since the last (a squat at 4x speed: each lost frame's
             # start fell farther behind)
             state = aligner.track_frame(points, previous, seed=frame_id, before=before,
-                                        latest=latest, frames_since=index - previous_index)
+                                        latest=latest, frames_since=index - previous_index,
+                                        reference_p95_mm=reference_p95)
         stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
         if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
             if first:  # no cloth template from an implausible fit

@@ -32,6 +32,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 from pykdtree.kdtree import KDTree
+from scipy.spatial.transform import Rotation
 
 from ..body import BodyModel
 from ..body import lbs
@@ -41,7 +42,8 @@ from ..energies.terms import data_term, displacement_laplacian, edge_coupling, m
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
 from ..geometry.topology import surface_face_mask, unique_edges
-from .robust_pose import LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs
+from .robust_pose import (LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs,
+                          search_root)
 
 
 class AlignmentError(ClothCapError):
@@ -133,6 +135,10 @@ class ReverseMatch:
         v = vertices.detach()[self.subset].cpu().numpy().astype(np.float32)
         _, idx = self.tree.query(np.ascontiguousarray(v))
         return self.points[torch.as_tensor(idx.astype(np.int64), device=self.points.device)]
+
+
+#: The spine's joints, which the root search also tries straight (the prior mean's).
+SPINE = ("spine1", "spine2", "spine3")
 
 
 @dataclass
@@ -465,6 +471,41 @@ class SingleMeshAligner:
                                          time.perf_counter() - start))
         return costs
 
+    def place_root(self, state: FitState, match: ScanMatch,
+                   posed: Callable[[torch.Tensor], torch.Tensor]) -> dict[str, float]:
+        """The root search (:func:`.robust_pose.search_root`) on ``state``, whose posed surface
+        for a pose (1, 3K) is ``posed(pose)`` (1, V, 3), with its spine as it is and with the
+        spine of the pose prior's mean (a trunk left turned bends the spine to hold the data;
+        turned back, the bend is wrong). Its pose and translation are replaced in place by the
+        best; the costs before and after are recorded in its history."""
+        start = time.perf_counter()
+        spine = [i for i, n in enumerate(self.model.joint_names) if n in SPINE]
+        straight = state.pose.detach().clone()
+        for i in spine:
+            straight[0, 3 * i:3 * i + 3] = self.pose_mean[0, 3 * i:3 * i + 3]
+        before, best = None, None
+        for pose in (state.pose.detach().clone(), straight):
+            with torch.no_grad():
+                pivot = self.model(state.betas, pose, state.transl).joints[0, 0]
+                found = search_root(posed(pose), pivot, match)
+            if before is None:
+                before = found[2]["before"]
+            if best is None or found[2]["after"] < best[3]["after"]:
+                best = (pose, *found)
+        pose, rotation, shift, costs = best
+        root = Rotation.from_rotvec(pose[0, :3].cpu().numpy().astype(np.float64))
+        pose[0, :3] = torch.as_tensor((Rotation.from_matrix(rotation) * root).as_rotvec(),
+                                      dtype=pose.dtype)
+        if costs["after"] < before:
+            with torch.no_grad():
+                state.pose.copy_(pose)
+                state.transl[0] += torch.as_tensor(shift, dtype=state.transl.dtype)
+        state.history.append(RoundRecord("root_search", match.sigma, 0,
+                                         {"chamfer_before": before,
+                                          "chamfer": min(before, costs["after"])},
+                                         time.perf_counter() - start))
+        return {"before": before, "after": min(before, costs["after"])}
+
     def fit_first_frame(self, scan_points: torch.Tensor) -> FitState:
         """Stage 1 on the A-pose frame; sets the cloth template A_bar and the shape."""
         c = self.config
@@ -596,7 +637,8 @@ class SingleMeshAligner:
 
     def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
                     before: FitState | None = None, latest: FitState | None = None,
-                    frames_since: int = 1) -> FitState:
+                    frames_since: int = 1, reference_p95_mm: float = float("inf")
+                    ) -> FitState:
         """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
         from whichever of these matches the scan better (two-way chamfer): with
         ``align.predict_motion`` and ``before`` (the good frame just before ``previous``) the
@@ -608,9 +650,12 @@ class SingleMeshAligner:
         The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
         Their result is judged per body region (:meth:`doubtful_regions`): a region judged
         lost (every limb for the trunk or head), or a limb with more than
-        ``align.search_far_share`` of its points far, has its limbs placed again by the grid
-        search and the pose rounds repeated; a trunk still lost, the frame is fitted again
-        from no pose (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
+        ``align.search_far_share`` of its points far, has the body turned and shifted whole by
+        the root search (:meth:`place_root`), its limbs placed again by the grid search and the
+        pose rounds repeated; so has every limb when the p95 distance of its points jumped
+        more than ``align.lost_p95_margin`` above ``reference_p95_mm`` (the stage-1 frame's,
+        mm). A trunk still lost, the frame is fitted again from no pose
+        (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
         holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
@@ -636,10 +681,14 @@ class SingleMeshAligner:
         self._pose_rounds(points, state, reverse)
         with torch.no_grad():
             state.report, doubtful = self.doubtful_regions(points, self.cloth(state)[0])
-        if doubtful:   # searched when in doubt, judged lost only past the lost thresholds
+        # the residual jumped: p95 past the lost margin over the stage-1 frame's, although no
+        # limb has many points far (a fast turn: the body a few degrees off everywhere)
+        jumped = state.report.p95_mm > reference_p95_mm + 1e3 * c.lost_p95_margin
+        if doubtful or jumped:   # searched when in doubt, judged lost only past the thresholds
+            self.place_root(state, match, lambda pose: self.cloth_poses(pose, state.transl))
             self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
                                                               state.transl),
-                             limbs_of(doubtful), passes=1)
+                             limbs_of(doubtful) if doubtful else tuple(LIMBS), passes=1)
             self._pose_rounds(points, state, reverse)
             with torch.no_grad():
                 state.report = self.judge(points, self.cloth(state)[0])
