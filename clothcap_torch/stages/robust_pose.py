@@ -220,8 +220,9 @@ ROOT_STEPS = np.concatenate([np.diag([0.05, 0.05, 0.05, 0.02]),
 
 
 def _rigid(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotations (n, 3, 3) and shifts (n, 3) of root-search values (n, 4): yaw about +Y, then
-    tilts about +X and +Z (world axes), and a vertical shift."""
+    """Rotations (n, 3, 3) and shifts (n, 3) of root-search values (n, 4) = (yaw, tilt x,
+    tilt z, shift y): the tilt about +Z, then about +X, then the yaw about +Y (world axes), and
+    a vertical shift."""
     rot = Rotation.from_euler("zxy", values[:, [2, 1, 0]]).as_matrix()
     shift = np.zeros((len(values), 3))
     shift[:, 1] = values[:, 3]

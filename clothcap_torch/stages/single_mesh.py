@@ -495,11 +495,12 @@ class SingleMeshAligner:
         pose, rotation, shift, costs = best
         root = Rotation.from_rotvec(pose[0, :3].cpu().numpy().astype(np.float64))
         pose[0, :3] = torch.as_tensor((Rotation.from_matrix(rotation) * root).as_rotvec(),
-                                      dtype=pose.dtype)
+                                      dtype=pose.dtype, device=pose.device)
         if costs["after"] < before:
             with torch.no_grad():
                 state.pose.copy_(pose)
-                state.transl[0] += torch.as_tensor(shift, dtype=state.transl.dtype)
+                state.transl[0] += torch.as_tensor(shift, dtype=state.transl.dtype,
+                                                   device=state.transl.device)
         state.history.append(RoundRecord("root_search", match.sigma, 0,
                                          {"chamfer_before": before,
                                           "chamfer": min(before, costs["after"])},
