@@ -643,7 +643,8 @@ class SingleMeshAligner:
         """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
         from whichever of these matches the scan better (two-way chamfer): with
         ``align.predict_motion`` and ``before`` (the good frame just before ``previous``) the
-        constant-velocity prediction (``frames_since`` frames ahead), and ``latest``, the pose
+        constant-velocity prediction (``frames_since`` frames ahead) and its root and
+        translation with the joints of ``latest`` (else ``previous``), and ``latest``, the pose
         of a lost frame tracked since
         ``previous`` (a lost frame is often nearer the motion than the last good one).
         ``frames_since`` is how many frames ago ``previous`` was.
@@ -667,8 +668,15 @@ class SingleMeshAligner:
         pose, transl = previous.pose.detach(), previous.transl.detach()
         starts = [(pose, transl)]
         if c.predict_motion and before is not None:   # carried over frames_since frames
-            starts.append((pose + frames_since * (pose - before.pose.detach()),
-                           transl + frames_since * (transl - before.transl.detach())))
+            predicted = pose + frames_since * (pose - before.pose.detach())
+            moved = transl + frames_since * (transl - before.transl.detach())
+            starts.append((predicted, moved))
+            # the predicted root and translation with the limbs of the latest frame: a turn
+            # extrapolates, walking legs swing back (4x walk-turn, 30 frames: the start that
+            # won was the lost frame's whole pose, its yaw 0.13 rad behind, and frames 21-29
+            # stayed lost; with this start all nine were held)
+            limbs = (latest if latest is not None else previous).pose.detach()
+            starts.append((torch.cat([predicted[:, :3], limbs[:, 3:]], 1), moved))
         if latest is not None:
             starts.append((latest.pose.detach(), latest.transl.detach()))
         match = ScanMatch(points, self.match_vertices, c.search_sigma, seed=seed)
