@@ -114,6 +114,25 @@ class ScanMatch:
         return out
 
 
+def _pattern_search(scored: Callable[[np.ndarray], np.ndarray], start: np.ndarray,
+                    start_cost: float, steps: np.ndarray) -> tuple[np.ndarray, float]:
+    """Refine ``start`` (d,) of cost ``start_cost`` by the moves ``steps`` (m, d): the best
+    improving move is taken, the steps halved while none improves (down to an eighth), at
+    most 12 rounds. ``scored`` maps values (n, d) to costs (n,)."""
+    current, current_cost, step = start, start_cost, 1.0
+    for _ in range(12):
+        moves = current + step * steps
+        costs = scored(moves)
+        n = int(np.argmin(costs))
+        if costs[n] < current_cost - 1e-6:
+            current, current_cost = moves[n], float(costs[n])
+        elif step > 0.2:
+            step /= 2
+        else:
+            break
+    return current, current_cost
+
+
 def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
                  pose: torch.Tensor,
                  match: ScanMatch, joint_names: tuple[str, ...], vertex_part: np.ndarray,
@@ -190,19 +209,9 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
             # halving steps while they improve
             coarse, _ = scored(values, 2 * match.sigma)
             for seed_value in values[np.argsort(coarse)[:top]]:
-                current, current_cost = seed_value, float(scored(seed_value[None],
-                                                                 match.sigma)[0][0])
-                step = 1.0
-                for _ in range(12):
-                    moves = current + step * REFINE_STEPS
-                    costs, _ = scored(moves, match.sigma)
-                    n = int(np.argmin(costs))
-                    if costs[n] < current_cost - 1e-6:
-                        current, current_cost = moves[n], float(costs[n])
-                    elif step > 0.2:
-                        step /= 2
-                    else:
-                        break
+                current, current_cost = _pattern_search(
+                    lambda v: scored(v, match.sigma)[0], seed_value,
+                    float(scored(seed_value[None], match.sigma)[0][0]), REFINE_STEPS)
                 if current_cost < best_cost - 1e-9:
                     _, poses = scored(current[None], match.sigma)
                     best_cost, best = current_cost, poses[:1].clone()
@@ -258,19 +267,8 @@ def search_root(vertices: torch.Tensor, pivot: torch.Tensor, match: ScanMatch,
     grid = _grid(ROOT_YAWS, ROOT_TILTS, ROOT_TILTS, ROOT_SHIFTS)
     before = float(scored(np.zeros((1, 4)))[0])
     coarse = scored(grid)
-    best = grid[int(np.argmin(coarse))]
-    best_cost = float(coarse.min())
-    step = 1.0
-    for _ in range(12):
-        moves = best + step * ROOT_STEPS
-        costs = scored(moves)
-        n = int(np.argmin(costs))
-        if costs[n] < best_cost - 1e-6:
-            best, best_cost = moves[n], float(costs[n])
-        elif step > 0.2:
-            step /= 2
-        else:
-            break
+    best, best_cost = _pattern_search(scored, grid[int(np.argmin(coarse))],
+                                      float(coarse.min()), ROOT_STEPS)
     if best_cost >= before:
         return np.eye(3), np.zeros(3), {"before": before, "after": before}
     rot, shift = _rigid(best[None])
