@@ -148,6 +148,8 @@ class AlignConfig:
     lost_vertex_gap: float = 0.03     # a part whose vertices are farther from the scan: lost
     lost_p95_margin: float = 0.003    # a frame whose A_k's p95 exceeds stage 1's by more is lost
     lost_max_joint_step: float = 0.25  # m per frame: a joint that moved farther is lost
+    search_pose_passes: int = 3       # pose-round passes at most on a searched frame, repeated
+                                      # while one lowers the data term by > 1%
     # sanity
     max_mean_residual: float = 0.02   # a fit whose mean scan-to-mesh distance exceeds this fails
 
@@ -163,11 +165,14 @@ class AlignConfig:
             "search_sigma", "lost_far", "lost_far_share", "search_far_share", "lost_vertex_gap",
             "lost_p95_margin", "lost_max_joint_step")}
         bad = {k: v for k, v in robust.items() if not (math.isfinite(v) and v > 0)}
-        if bad or self.search_candidates < 1 or not (math.isfinite(self.w_model_to_scan)
+        if bad or self.search_candidates < 1 or self.search_pose_passes < 1 or not (
+                math.isfinite(self.w_model_to_scan)
                                                      and self.w_model_to_scan >= 0):
             raise ConfigError("align (robust pose)", expected="positive finite thresholds, "
-                              "search_candidates >= 1, w_model_to_scan >= 0",
+                              "search_candidates >= 1, search_pose_passes >= 1, "
+                              "w_model_to_scan >= 0",
                               got=str({**bad, "search_candidates": self.search_candidates,
+                                       "search_pose_passes": self.search_pose_passes,
                                        "w_model_to_scan": self.w_model_to_scan}))
 
 

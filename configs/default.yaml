@@ -68,6 +68,10 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # loose garments raise every frame's p95 alike)
   lost_max_joint_step: 0.25           # m per frame: a joint that jumped farther is lost (15 m/s
                                       # at 60 fps; a limb whose points vanished goes anywhere)
+  search_pose_passes: 3               # a searched frame's pose rounds are run again while a
+                                      # pass lowers their data term by more than 1% (a fast
+                                      # frame is not converged after one: 4x walk-turn frame
+                                      # 29, p95 11.6 -> 7.9 mm)
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
 segment:               # garment segmentation (paper 5.2); unary costs are per vertex
   assign_radius: 0.05  # scan points farther than this (m) from the alignment get label -1

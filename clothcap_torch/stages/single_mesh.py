@@ -137,6 +137,9 @@ class ReverseMatch:
         return self.points[torch.as_tensor(idx.astype(np.int64), device=self.points.device)]
 
 
+#: A searched frame's pose rounds are run again while a pass lowers their data term by more
+#: than this share (4x walk-turn frame 29 at 150k: 0.444, 0.398, 0.371 over three passes).
+CONVERGED = 0.01
 #: The spine's joints, which the root search also tries straight (the prior mean's).
 SPINE = ("spine1", "spine2", "spine3")
 
@@ -392,7 +395,7 @@ class SingleMeshAligner:
         the ``align.search_candidates`` facing candidates of lowest two-way chamfer have
         their doubtful limbs placed by the grid search (:func:`.robust_pose.search_limbs`)
         and are fitted again; of the best of these and the A-pose fit, the one of lowest
-        chamfer wins."""
+        chamfer wins, and is refitted once more (:meth:`refit`)."""
         c = self.config
         candidates = self.initial_states(points)
         for state in candidates:
@@ -412,16 +415,16 @@ class SingleMeshAligner:
             with torch.no_grad():
                 return self.model(s.betas, s.pose, s.transl).vertices
 
-        paper.report = self.judge(points, body(paper)[0])
-        if not set(paper.report.lost) & set(LIMBS):   # (the body inside loose clothes or
-            return paper                              # hair leaves some points far)
-        doubtful = paper.report.lost
         match = ScanMatch(points, self.match_vertices, c.search_sigma)
         reverse = self.reverse_match(points)
 
         def chamfer(s: FitState) -> float:
             return float(match.cost(body(s))[0])
 
+        paper.report = self.judge(points, body(paper)[0])
+        if not set(paper.report.lost) & set(LIMBS):   # (the body inside loose clothes or
+            return self.refit(points, paper, match, reverse)   # hair leaves some far)
+        doubtful = paper.report.lost
         searched = sorted(candidates, key=chamfer)[: c.search_candidates]
         for state in searched:
             _, limbs = self.doubtful_regions(points, body(state)[0])
@@ -435,7 +438,38 @@ class SingleMeshAligner:
         self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
                            "model")
         state.report = self.judge(points, body(state)[0])
-        return min((paper, state), key=chamfer)
+        return self.refit(points, min((paper, state), key=chamfer), match, reverse)
+
+    def refit(self, points: torch.Tensor, state: FitState, match: ScanMatch,
+              reverse: ReverseMatch | None) -> FitState:
+        """The any-pose fit's last step: a copy of ``state`` turned and shifted by the root
+        search, its limbs placed again by the limb search, and fitted again coarse to fine
+        (``align.model_sigmas`` from the widest); of it and ``state``, the one of lower
+        two-way chamfer is returned, judged. One annealing from a start far from the pose
+        ends before it has converged (a squat with its pelvis tilted 0.26 rad back, MPJPE
+        38 mm; refitted 12 mm)."""
+        c = self.config
+        refit = FitState(state.shape.detach().clone(), state.pose.detach().clone(),
+                         state.transl.detach().clone(), state.beta_scale,
+                         history=list(state.history))
+        with torch.no_grad():
+            rest = self.model.shape(refit.betas)[0]
+        self.place_root(refit, match, lambda pose: self.model(refit.betas, pose,
+                                                               refit.transl).vertices)
+        self.place_limbs(refit, match, self.posed_surface(rest, refit.betas, refit.transl),
+                         tuple(LIMBS), passes=1)
+        self._model_rounds(points, refit, c.init_sigmas[-2:], 1, c.model_iterations,
+                           "facing", with_shape=False, reverse=reverse)
+        self._model_rounds(points, refit, c.model_sigmas, c.model_rounds, c.model_iterations,
+                           "model")
+        with torch.no_grad():
+            costs = match.cost(torch.cat([self.model(s.betas, s.pose, s.transl).vertices
+                                          for s in (state, refit)]))
+        best = refit if costs[1] < costs[0] else state
+        with torch.no_grad():
+            best.report = self.judge(points, self.model(best.betas, best.pose,
+                                                        best.transl).vertices[0])
+        return best
 
     def posed_surface(self, rest: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor
                       ) -> Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]:
@@ -610,6 +644,19 @@ class SingleMeshAligner:
             self._round(points, state, sigma, optimizer, "track_pose",
                         lambda: self.cloth(state)[0], reverse=reverse)
 
+    def _converge_pose(self, points: torch.Tensor, state: FitState,
+                       reverse: ReverseMatch | None) -> None:
+        """The pose rounds of a searched frame, repeated (``align.search_pose_passes`` at
+        most) while a pass lowers the data term at the last bandwidth by more than
+        :data:`CONVERGED`: a frame that moved fast is not converged after one pass."""
+        previous = float("inf")
+        for _ in range(self.config.search_pose_passes):
+            self._pose_rounds(points, state, reverse)
+            data = state.history[-1].energies["data"]
+            if data > (1.0 - CONVERGED) * previous:
+                break
+            previous = data
+
     def _reinitialise(self, points: torch.Tensor, state: FitState, match: ScanMatch,
                       reverse: ReverseMatch | None) -> FitState:
         """A frame whose trunk is lost after the limb search (the whole body left behind: a
@@ -654,7 +701,7 @@ class SingleMeshAligner:
         lost (every limb for the trunk or head), or a limb with more than
         ``align.search_far_share`` of its points far, has the body turned and shifted whole by
         the root search (:meth:`place_root`), its limbs placed again by the grid search and the
-        pose rounds repeated; so has every limb when the p95 distance of its points jumped
+        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb when the p95 distance of its points jumped
         more than ``align.lost_p95_margin`` above ``reference_p95_mm`` (the stage-1 frame's,
         mm). A trunk still lost, the frame is fitted again from no pose
         (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
@@ -698,7 +745,7 @@ class SingleMeshAligner:
             self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
                                                               state.transl),
                              limbs_of(doubtful) if doubtful else tuple(LIMBS), passes=1)
-            self._pose_rounds(points, state, reverse)
+            self._converge_pose(points, state, reverse)
             with torch.no_grad():
                 state.report = self.judge(points, self.cloth(state)[0])
         if c.any_pose and "trunk" in state.report.lost:
