@@ -162,6 +162,78 @@ def test_any_pose_stage_one_recovers_a_body_far_from_the_a_pose(open_model):
     assert mpjpe < 30.0, mpjpe
 
 
+def test_the_any_pose_refit_brings_a_tilted_squat_back_and_never_makes_a_fit_worse(open_model):
+    """A squat fitted with its pelvis tilted 0.25 rad back, the legs bent to hold the scan
+    and an arm 0.6 rad off (a first frame's annealing that ended early): the refit must bring
+    it within 15 mm MPJPE through its root and limb searches; refitting the true pose must not
+    make its chamfer worse."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    betas = torch.zeros(1, model.num_betas)
+    pose = _pose_with(model, left_hip=(-1.3, 0.0, 0.0), right_hip=(-1.3, 0.0, 0.0),
+                      left_knee=(1.6, 0.0, 0.0), right_knee=(1.6, 0.0, 0.0),
+                      left_shoulder=(-0.8, 0.0, 0.9))
+    pose[0, :3] = torch.tensor([0.0, 0.7, 0.0])
+    transl = torch.tensor([[0.1, 0.6, 0.2]])
+    truth = _posed(model, pose, transl, betas)
+    points = _surface_points(model, truth.vertices[0], 10_000)
+    match = ScanMatch(points, aligner.match_vertices, load_config().align.search_sigma)
+    reverse = aligner.reverse_match(points)
+    start = pose.clone()
+    start[0, :3] = torch.tensor([-0.25, 0.7, 0.0])
+    for joint, value in (("left_hip", (-1.0, 0.0, 0.0)), ("right_hip", (-1.0, 0.0, 0.0)),
+                         ("left_shoulder", (-0.8, 0.0, 0.3))):
+        i = model.joint_names.index(joint)
+        start[0, 3 * i:3 * i + 3] = torch.tensor(value)
+    state = FitState.from_betas(betas, start, transl.clone(), aligner.config.beta_scale)
+
+    def mpjpe(s):
+        fit = _posed(model, s.pose, s.transl, s.betas)
+        return float((fit.joints - truth.joints).norm(dim=-1).mean()) * 1e3
+
+    before = mpjpe(state)
+    refit = aligner.refit(points, state, match, reverse)
+    assert before > 40 and mpjpe(refit) < 15, (before, mpjpe(refit))
+    phases = [r.phase for r in refit.history]
+    assert "root_search" in phases and "limb_search" in phases and refit.report is not None
+    exact = FitState.from_betas(betas, pose.clone(), transl.clone(), aligner.config.beta_scale)
+    kept = aligner.refit(points, exact, match, reverse)
+    cost = lambda s: float(match.cost(_posed(model, s.pose, s.transl, s.betas).vertices)[0])  # noqa: E731
+    assert cost(kept) <= cost(exact) + 1e-9
+
+
+def test_a_searched_frame_runs_its_pose_rounds_again_until_they_converge(open_model):
+    """A frame tracked from a pose left behind (turned 0.15 rad, an arm 0.5 rad down), its
+    search forced (a reference p95 of 0): with ``align.search_pose_passes`` 3 the pose rounds
+    after the search run again while they still lower the data term, at most three passes,
+    and end closer to the scan than one pass."""
+    model = open_model
+    gen = torch.Generator().manual_seed(5)
+    betas = 0.5 * torch.randn(1, model.num_betas, generator=gen)
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, 1.1), right_shoulder=(-0.6, 0.0, -0.8))
+    pose[0, :3] = torch.tensor([0.0, 0.4, 0.0])
+    transl = torch.tensor([[0.0, 0.9, 0.0]])
+    points = _surface_points(model, _posed(model, pose, transl, betas).vertices[0], 10_000)
+    behind = pose.clone()
+    behind[0, :3] = torch.tensor([0.0, 0.25, 0.0])
+    i = model.joint_names.index("left_shoulder")
+    behind[0, 3 * i:3 * i + 3] = torch.tensor([0.0, 0.0, 0.6])
+    results = {}
+    for passes in (1, 3):
+        config = load_config(overrides=[f"align.search_pose_passes={passes}"]).align
+        aligner = SingleMeshAligner(model, config)
+        aligner.betas, aligner.template = betas, model.shape(betas)[0]
+        previous = FitState.from_betas(betas, behind.clone(), transl.clone())
+        state = aligner.track_frame(points, previous, reference_p95_mm=0.0)
+        phases = [r.phase for r in state.history]
+        after_search = phases[phases.index("limb_search") + 1:]
+        rounds = after_search.count("track_pose") // len(config.track_sigmas)
+        with torch.no_grad():
+            results[passes] = (rounds, aligner.judge(points, aligner.cloth(state)[0]).p95_mm)
+    assert results[1][0] == 1 and 1 <= results[3][0] <= 3, results
+    assert results[3][1] < results[1][1] - 0.5, results   # (measured: 3.1 -> 1.4 mm)
+
+
 def test_region_report_sees_a_lost_arm(open_model):
     model = open_model
     aligner = SingleMeshAligner(model, load_config().align)

@@ -648,11 +648,17 @@ class SingleMeshAligner:
                        reverse: ReverseMatch | None) -> None:
         """The pose rounds of a searched frame, repeated (``align.search_pose_passes`` at
         most) while a pass lowers the data term at the last bandwidth by more than
-        :data:`CONVERGED`: a frame that moved fast is not converged after one pass."""
+        :data:`CONVERGED`: a frame that moved fast is not converged after one pass. A pass
+        that raised it (new correspondences) is undone."""
         previous = float("inf")
         for _ in range(self.config.search_pose_passes):
+            kept = state.pose.detach().clone(), state.transl.detach().clone()
             self._pose_rounds(points, state, reverse)
             data = state.history[-1].energies["data"]
+            if data > previous:
+                with torch.no_grad():
+                    state.pose.copy_(kept[0])
+                    state.transl.copy_(kept[1])
             if data > (1.0 - CONVERGED) * previous:
                 break
             previous = data
