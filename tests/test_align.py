@@ -73,8 +73,10 @@ def test_frames_are_aligned_and_written(aligned):
     assert {"data", "pose_prior", "shape_prior"} <= set(
         next(r for r in energies if r["phase"] == "model")["energies"])
     assert {"data", "coupling", "laplacian"} <= set(energies[-1]["energies"])
-    # an A-pose first frame passes the paper's fit: no limb search (stage 1 costs what it did)
-    assert not any(r["phase"] == "limb_search" for r in energies)
+    # an A-pose first frame passes the paper's fit: no search of its candidates, only the
+    # refit's (recorded, kept or not)
+    phases = [r["phase"] for r in energies]
+    assert "limb_search" not in phases and "refit" in phases
 
 
 def test_alignment_accuracy_against_ground_truth(aligned):

@@ -195,9 +195,12 @@ def test_the_any_pose_refit_brings_a_tilted_squat_back_and_never_makes_a_fit_wor
     refit = aligner.refit(points, state, match, reverse)
     assert before > 40 and mpjpe(refit) < 15, (before, mpjpe(refit))
     phases = [r.phase for r in refit.history]
-    assert "root_search" in phases and "limb_search" in phases and refit.report is not None
+    assert "refit_root_search" in phases and "refit_limb_search" in phases
+    assert refit.history[-1].phase == "refit" and refit.history[-1].energies["kept"] == 1.0
+    assert refit.report is not None
     exact = FitState.from_betas(betas, pose.clone(), transl.clone(), aligner.config.beta_scale)
     kept = aligner.refit(points, exact, match, reverse)
+    assert kept.history[-1].phase == "refit"   # recorded, kept or not
     cost = lambda s: float(match.cost(_posed(model, s.pose, s.transl, s.betas).vertices)[0])  # noqa: E731
     assert cost(kept) <= cost(exact) + 1e-9
 

@@ -449,9 +449,9 @@ class SingleMeshAligner:
         ends before it has converged (a squat with its pelvis tilted 0.26 rad back, MPJPE
         38 mm; refitted 12 mm)."""
         c = self.config
+        start = time.perf_counter()
         refit = FitState(state.shape.detach().clone(), state.pose.detach().clone(),
-                         state.transl.detach().clone(), state.beta_scale,
-                         history=list(state.history))
+                         state.transl.detach().clone(), state.beta_scale, history=[])
         with torch.no_grad():
             rest = self.model.shape(refit.betas)[0]
         self.place_root(refit, match, lambda pose: self.model(refit.betas, pose,
@@ -465,7 +465,14 @@ class SingleMeshAligner:
         with torch.no_grad():
             costs = match.cost(torch.cat([self.model(s.betas, s.pose, s.transl).vertices
                                           for s in (state, refit)]))
-        best = refit if costs[1] < costs[0] else state
+        kept = bool(costs[1] < costs[0])
+        # its rounds are recorded either way: what it cost, and whether it won
+        record = RoundRecord("refit", match.sigma, 0, {
+            "chamfer_before": float(costs[0]), "chamfer": float(min(costs)),
+            "kept": float(kept)}, time.perf_counter() - start)
+        best = refit if kept else state
+        best.history = state.history + [replace(r, phase=f"refit_{r.phase}")
+                                        for r in refit.history] + [record]
         with torch.no_grad():
             best.report = self.judge(points, self.model(best.betas, best.pose,
                                                         best.transl).vertices[0])
