@@ -165,9 +165,8 @@ class AlignConfig:
             "search_sigma", "lost_far", "lost_far_share", "search_far_share", "lost_vertex_gap",
             "lost_p95_margin", "lost_max_joint_step")}
         bad = {k: v for k, v in robust.items() if not (math.isfinite(v) and v > 0)}
-        if bad or self.search_candidates < 1 or self.search_pose_passes < 1 or not (
-                math.isfinite(self.w_model_to_scan)
-                                                     and self.w_model_to_scan >= 0):
+        weight_ok = math.isfinite(self.w_model_to_scan) and self.w_model_to_scan >= 0
+        if bad or self.search_candidates < 1 or self.search_pose_passes < 1 or not weight_ok:
             raise ConfigError("align (robust pose)", expected="positive finite thresholds, "
                               "search_candidates >= 1, search_pose_passes >= 1, "
                               "w_model_to_scan >= 0",

@@ -359,3 +359,13 @@ def test_the_whole_pipeline_runs_from_a_t_pose_first_frame(tmp_path):
     undress = metrics["undress"]["summary"]
     assert undress["undressed_covered_mm"]["max"] < \
         undress["single_mesh_model_covered_mm"]["mean"]
+
+
+@pytest.mark.parametrize("setting", ["align.search_pose_passes=0", "align.lost_far=nan",
+                                     "align.search_candidates=0"])
+def test_a_robust_pose_setting_out_of_range_is_a_config_error(setting):
+    from clothcap_torch.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="robust pose") as error:
+        load_config(overrides=[setting])
+    assert setting.split(".")[1].split("=")[0] in str(error.value)

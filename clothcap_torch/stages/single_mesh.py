@@ -714,9 +714,9 @@ class SingleMeshAligner:
         lost (every limb for the trunk or head), or a limb with more than
         ``align.search_far_share`` of its points far, has the body turned and shifted whole by
         the root search (:meth:`place_root`), its limbs placed again by the grid search and the
-        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb when the p95 distance of its points jumped
-        more than ``align.lost_p95_margin`` above ``reference_p95_mm`` (the stage-1 frame's,
-        mm). A trunk still lost, the frame is fitted again from no pose
+        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb
+        when the p95 distance of its points jumped more than ``align.lost_p95_margin`` above
+        ``reference_p95_mm`` (the stage-1 frame's, mm). A trunk still lost, the frame is fitted again from no pose
         (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
         holds the last judgement."""
         if self.template is None:
