@@ -437,7 +437,6 @@ class SingleMeshAligner:
         state = min(searched, key=chamfer)
         self._model_rounds(points, state, c.model_sigmas, c.model_rounds, c.model_iterations,
                            "model")
-        state.report = self.judge(points, body(state)[0])
         return self.refit(points, min((paper, state), key=chamfer), match, reverse)
 
     def refit(self, points: torch.Tensor, state: FitState, match: ScanMatch,
