@@ -18,6 +18,18 @@ _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _workers > 1:
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // _workers))
 
+#: The session fixtures of one aligned sequence and what is built on it, each stage in turn.
+PIPELINE_FIXTURES = {"aligned", "segmented", "tracked", "undressed"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that uses the pipeline fixtures runs on one xdist worker (``--dist
+    loadgroup``, pyproject.toml), so that the sequence is aligned, segmented and tracked
+    once, not once on each worker."""
+    for item in items:
+        if PIPELINE_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group("pipeline"))
+
 
 @pytest.fixture(scope="session")
 def open_model():

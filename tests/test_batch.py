@@ -46,6 +46,30 @@ def sequences(tmp_path_factory):
     return out
 
 
+#: The orchestration tests run the paper's A-pose stage 1 (their sequences start in an A-pose):
+#: it halves their time. The any-pose stage 1 is tested in test_align and test_robust_pose.
+A_POSE = ("--set", "align.any_pose=false")
+
+
+@pytest.fixture(scope="module")
+def finished(sequences, tmp_path_factory):
+    """Sequence b run once through every stage by the CLI (a subprocess, one thread): its
+    output folder, which the tests that write copy first, and the last line it printed. The
+    tests that use it share one xdist worker (``xdist_group``), so it runs once."""
+    seq, garments = sequences["b"]
+    out = tmp_path_factory.mktemp("finished") / "out"
+    done = _cli("run", str(seq), "--garments", garments, "--out", str(out), "--threads", "1",
+                *A_POSE)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out, json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _copy(finished, tmp_path: Path) -> Path:
+    out = tmp_path / "out"
+    shutil.copytree(finished[0], out)
+    return out
+
+
 def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=timeout)
 
@@ -70,7 +94,7 @@ def _outputs(out: Path) -> dict[str, object]:
 def _run(seq: Path, garments: str, out: Path, *extra: str) -> int:
     """``clothcap run`` in this process, one thread."""
     return main(["run", str(seq), "--garments", garments, "--out", str(out), "--threads", "1",
-                 *extra])
+                 *A_POSE, *extra])
 
 
 def _same(a: dict[str, object], b: dict[str, object]) -> list[str]:
@@ -85,12 +109,12 @@ def _same(a: dict[str, object], b: dict[str, object]) -> list[str]:
     return differ
 
 
-def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, tmp_path,
-                                                                     capsys):
+@pytest.mark.xdist_group("finished")
+def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, finished,
+                                                                     tmp_path, capsys):
     seq, garments = sequences["b"]
-    out = tmp_path / "out"
-    assert _run(seq, garments, out) == 0
-    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = _copy(finished, tmp_path)
+    printed = finished[1]
     assert printed["failed"] == [] and [s["stage"] for s in printed["stages"]] == \
         ["align", "segment", "track_garments", "undress"]
     doc = json.loads((out / "run.json").read_text())
@@ -116,14 +140,12 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, t
     assert _same(before, _outputs(out)) == []
 
 
+@pytest.mark.xdist_group("finished")
 def test_a_run_killed_mid_frame_resumes_to_the_outputs_of_an_uninterrupted_run(sequences,
+                                                                                finished,
                                                                                 tmp_path):
-    seq, garments = sequences["a"]
-    args = [str(seq), "--garments", garments, "--threads", "1"]
-    whole = tmp_path / "whole"
-    done = _cli("run", *args, "--out", str(whole))
-    assert done.returncode == 0, done.stderr[-2000:]
-
+    seq, garments = sequences["b"]
+    args = [str(seq), "--garments", garments, "--threads", "1", *A_POSE]
     killed = tmp_path / "killed"
     proc = subprocess.Popen(CLI + ["run", *args, "--out", str(killed)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -135,7 +157,7 @@ def test_a_run_killed_mid_frame_resumes_to_the_outputs_of_an_uninterrupted_run(s
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     doc = json.loads((killed / "garments" / "run.json").read_text())
-    assert [f["status"] for f in doc["frames"]].count("done") < 3     # it did stop mid-stage
+    assert [f["status"] for f in doc["frames"]].count("done") < 2     # it did stop mid-stage
     for name in ("run.json",):     # what is there under its final name is complete
         for path in killed.rglob(name):
             json.loads(path.read_text())
@@ -143,9 +165,9 @@ def test_a_run_killed_mid_frame_resumes_to_the_outputs_of_an_uninterrupted_run(s
     resumed = _cli("run", *args, "--out", str(killed))
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     record = json.loads(resumed.stdout.strip().splitlines()[-1])
-    assert record["stages"][0]["skipped"] == 3                        # align was not redone
+    assert record["stages"][0]["skipped"] == 2                        # align was not redone
     assert not list(killed.rglob("*.tmp"))       # the killed run's temporaries are gone
-    assert _same(_outputs(whole), _outputs(killed)) == []
+    assert _same(_outputs(finished[0]), _outputs(killed)) == []
 
 
 def test_a_corrupt_frame_is_recorded_as_failed_and_the_run_goes_on(sequences, tmp_path,
@@ -167,7 +189,7 @@ def test_a_corrupt_frame_is_recorded_as_failed_and_the_run_goes_on(sequences, tm
     assert "frame 1 failed in align" in caplog.text
     capsys.readouterr()
 
-    assert main(["run", str(copy), "--garments", garments, "--out", str(out),
+    assert main(["run", str(copy), "--garments", garments, "--out", str(out), *A_POSE,
                  "--fail-fast", "--force"]) == 2
     assert "frame_000001" in capsys.readouterr().err
 
@@ -194,9 +216,10 @@ def test_a_second_writer_of_the_same_output_is_refused(sequences, tmp_path):
             pass
 
 
-def test_bad_input_gets_one_clear_line(sequences, tmp_path, capsys):
-    seq, garments = sequences["c"]
-    out = tmp_path / "out"
+@pytest.mark.xdist_group("finished")
+def test_bad_input_gets_one_clear_line(sequences, finished, tmp_path, capsys):
+    seq, garments = sequences["b"]
+    out = tmp_path / "fresh"
     cases = [
         (["run", str(seq), "--garments", "ballgown", "--out", str(out)],
          "unknown garment configuration 'ballgown'"),
@@ -211,17 +234,19 @@ def test_bad_input_gets_one_clear_line(sequences, tmp_path, capsys):
         assert message in err and "Fix:" in err and err.count("\n") == 1, err
     assert not out.exists() or not any(out.rglob("*.npz"))
 
-    assert _run(seq, garments, out) == 0
-    capsys.readouterr()
-    assert main(["run", str(seq), "--garments", garments, "--out", str(out),
+    out = _copy(finished, tmp_path)                  # a finished run of the sequence
+    before = _outputs(out)
+    assert main(["run", str(seq), "--garments", garments, "--out", str(out), *A_POSE,
                  "--set", "multi_cloth.w_data=500"]) == 2
     err = capsys.readouterr().err
     assert "belongs to another run" in err and "multi_cloth.w_data: 1000" in err
     assert "--force" in err
-    assert main(["run", str(seq), "--garments", "tshirt_shorts", "--out", str(out)]) == 2
-    assert "garments tshirt_longpants -> tshirt_shorts" in capsys.readouterr().err
+    assert main(["run", str(seq), "--garments", "tshirt_longpants", "--out", str(out),
+                 *A_POSE]) == 2
+    assert "garments tshirt_shorts -> tshirt_longpants" in capsys.readouterr().err
     assert main(["track-garments", str(out), "--set", "multi_cloth.w_boundary=1"]) == 2
     assert "multi_cloth.w_boundary" in capsys.readouterr().err
+    assert _same(before, _outputs(out)) == []         # nothing of the run was touched
 
 
 def test_output_errors_name_the_cause_and_keep_the_earlier_file(tmp_path, monkeypatch):
@@ -292,7 +317,7 @@ def test_a_slurm_array_runs_every_sequence(sequences, tmp_path, capsys):
                                 for folder, garments in sequences.values()))
     root = tmp_path / "root"
     assert main(["slurm", str(manifest), "--out", str(root), "--cpus", "1", "--wait",
-                 "--timeout", "900", "--set", "segment.history=4"]) == 0, \
+                 "--timeout", "900", "--set", "segment.history=4", *A_POSE]) == 0, \
         capsys.readouterr().err
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["tasks"] == 3 and report["job_id"].isdigit()
@@ -320,15 +345,12 @@ def _chromium(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=180)
 
 
-def test_the_report_shows_metrics_previews_and_the_garments_in_3d(sequences, tmp_path,
-                                                                   capsys):
+@pytest.mark.xdist_group("finished")
+def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_path, capsys):
     import trimesh
     from PIL import Image
 
-    seq, garments = sequences["b"]
-    out = tmp_path / "out"
-    assert _run(seq, garments, out) == 0
-    capsys.readouterr()
+    out = _copy(finished, tmp_path)
     assert main(["report", str(out)]) == 0
     made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     report = out / "report"
