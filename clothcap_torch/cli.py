@@ -115,7 +115,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         ("garments", args.garments), ("frames", args.frames), ("points", args.points),
         ("seed", args.seed), ("units", args.units), ("motion", args.motion),
         ("speed", args.speed), ("fps", args.fps), ("start", args.start),
-        ("first_pose", args.first_pose)) if value is not None]
+        ("first_pose", args.first_pose), ("skin_like_garment", args.skin_like),
+        ("skin_tone", args.skin_tone)) if value is not None]
+    extra += [f"synth.{key}={json.dumps(values)}" for key, values in (
+        ("cuts", args.cuts), ("garment_colours", args.colours)) if values]
     config = _config(args, extra)
     config.runtime.apply()
     with tqdm(total=config.synth.frames, desc="synth", unit="frame") as bar:
@@ -455,6 +458,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="seconds into the motion at frame 0 (a take cut mid-motion)")
     synth.add_argument("--first-pose", default=None, help="the stance the motion starts "
                        "from: a_pose (default), t_pose, arms_down, mid_step")
+    synth.add_argument("--skin-like", default=None, metavar="GARMENT",
+                       help="colour GARMENT within about 5 RGB levels of the skin, solid")
+    synth.add_argument("--skin-tone", type=int, default=None,
+                       help="0 (lightest) .. 5 (darkest); default: drawn")
+    synth.add_argument("--colour", dest="colours", action="append", default=[],
+                       metavar="GARMENT=COLOUR", help="one solid colour for GARMENT: navy, red, "
+                       "white, black, grey, green, denim, khaki, beige, yellow, pink, teal")
+    synth.add_argument("--cut", dest="cuts", action="append", default=[],
+                       help="a cut the configuration does not assume: cap_sleeves, "
+                       "three_quarter_sleeves, crop_top, long_shorts, leggings")
     synth.add_argument("--force", action="store_true", help="rewrite finished frames")
     _common(synth)
     synth.set_defaults(func=_cmd_synth)

@@ -78,7 +78,10 @@ class SynthConfig:
     units: str = "mm"
     noise_sigma: float = 0.002
     outlier_fraction: float = 0.001
-    skin_like_garment: str | None = None
+    skin_like_garment: str | None = None   # a garment of one colour within ~5 RGB levels of skin
+    skin_tone: int | None = None      # 0 (lightest) .. 5 (darkest) of synth SKIN_TONES; None: drawn
+    garment_colours: tuple[str, ...] = ()   # "garment=colour", a solid colour of GARMENT_COLOURS
+    cuts: tuple[str, ...] = ()        # cuts other than the configuration assumes (synth CUTS)
     motion: str = "capture"           # a motion of synth.motion.MOTIONS
     speed: float = 1.0                # motion speed factor (hands move this much farther a frame)
     start: float = 0.0                # seconds of the motion (natural speed) before frame 0
@@ -104,6 +107,21 @@ class SynthConfig:
                               got=f"frames {self.frames}, points {self.points}")
         if self.units not in ("m", "cm", "mm"):
             raise ConfigError("synth.units", expected="m, cm or mm", got=repr(self.units))
+        from .synth.garments import CUTS
+        from .synth.generator import GARMENT_COLOURS, SKIN_TONES
+
+        if self.skin_tone is not None and not 0 <= self.skin_tone < len(SKIN_TONES):
+            raise ConfigError("synth.skin_tone", expected=f"null or 0..{len(SKIN_TONES) - 1}",
+                              got=repr(self.skin_tone))
+        unknown = [c for c in self.cuts if c not in CUTS]
+        if unknown:
+            raise ConfigError("synth.cuts", expected=f"names of {sorted(CUTS)}",
+                              got=repr(unknown))
+        for entry in self.garment_colours:
+            name, _, colour = entry.partition("=")
+            if not name or colour not in GARMENT_COLOURS:
+                raise ConfigError("synth.garment_colours", expected="garment=colour with a "
+                                  f"colour of {sorted(GARMENT_COLOURS)}", got=repr(entry))
         if not 0 <= self.outlier_fraction < 0.5 or self.noise_sigma < 0:
             raise ConfigError("synth noise", expected="noise_sigma >= 0, outlier_fraction in "
                               "[0, 0.5)", got=f"{self.noise_sigma}, {self.outlier_fraction}")
@@ -443,7 +461,8 @@ def _build(values: dict[str, Any]) -> Config:
                 except ValueError:
                     pass
             if isinstance(default, tuple) and isinstance(value, list):
-                item = str if default and isinstance(default[0], str) else float
+                item = str if (default and isinstance(default[0], str)) or \
+                    "tuple[str" in str(f.type) else float
                 try:
                     values[section.name][f.name] = value = tuple(item(x) for x in value)
                 except (TypeError, ValueError):

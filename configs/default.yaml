@@ -17,7 +17,12 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   units: mm            # units of the written scan files (ground truth is always metres)
   noise_sigma: 0.002   # depth noise along the view ray, metres
   outlier_fraction: 0.001
-  skin_like_garment: null  # name of a garment coloured like the skin (hard segmentation)
+  skin_like_garment: null  # a garment of one colour within ~5 RGB levels of the skin (hard case)
+  skin_tone: null      # 0 (lightest) .. 5 (darkest); null: drawn per subject
+  garment_colours: []  # "garment=colour", one solid colour: navy red white black grey green denim
+                       # khaki beige yellow pink teal (e.g. [tshirt=black] on skin_tone 5)
+  cuts: []             # cap_sleeves, three_quarter_sleeves, crop_top, long_shorts, leggings:
+                       # garments cut otherwise than their configuration's prior assumes
   motion: capture      # capture, arm_raise, jumping_jack, walk_turn, squat, arms_cross
   speed: 1.0           # motion speed factor: hands move this many times farther a frame
   start: 0.0           # seconds of the motion (natural speed) before frame 0: mid-motion takes

@@ -234,3 +234,64 @@ def test_a_take_can_start_mid_motion_in_another_first_pose(tmp_path):
                 {"start": -1.0}):
         with pytest.raises(ConfigError):
             SynthConfig(**bad).validate()
+
+
+def _share(out, parts: list[str], label: int) -> float:
+    """Of the true points of frame 0 on the body parts ``parts`` (by their nearest body
+    vertex), the share labelled ``label``."""
+    from pykdtree.kdtree import KDTree
+
+    from clothcap_torch.body.parts import PART_INDEX
+
+    gt = _frame(out, 0)
+    _, nearest = KDTree(gt["body_vertices"].astype(np.float64)).query(
+        gt["clean_points"].astype(np.float64))
+    on = np.isin(load_body_model("open").data.part_labels[nearest],
+                 [PART_INDEX[p] for p in parts]) & (gt["labels"] >= 0)
+    return float((gt["labels"][on] == label).mean())
+
+
+# labels of tshirt_shorts: 0 skin, 1 shorts, 2 tshirt
+@pytest.mark.parametrize("cut, parts, label, before, after", [
+    ("cap_sleeves", ["upper_arm_l", "upper_arm_r"], 2, (0.55, 1.0), (0.0, 0.45)),
+    ("three_quarter_sleeves", ["forearm_l", "forearm_r"], 2, (0.0, 0.05), (0.3, 1.0)),
+    ("crop_top", ["torso"], 0, (0.0, 0.1), (0.2, 1.0)),
+    ("long_shorts", ["calf_l", "calf_r"], 1, (0.0, 0.05), (0.1, 1.0)),
+])
+def test_a_cut_moves_the_garment_edge_the_configuration_assumes(cut, parts, label, before,
+                                                                 after, tmp_path):
+    """The hard cases of segmentation: the same subject (seed) in the default cut and in
+    ``cut``; the share of the parts' points in the garment (or skin) moves as the cut says."""
+    shares = []
+    for name, cuts in (("plain", ()), ("cut", (cut,))):
+        synthesize(tmp_path / name, SynthConfig(garments="tshirt_shorts", frames=1,
+                                                points=6000, seed=4, cuts=cuts))
+        shares.append(_share(tmp_path / name, parts, label))
+    assert before[0] <= shares[0] <= before[1] and after[0] <= shares[1] <= after[1], shares
+
+
+def test_skin_like_and_chosen_colours_skin_tones_and_leggings(tmp_path):
+    from clothcap_torch.errors import ConfigError
+    from clothcap_torch.synth.generator import GARMENT_COLOURS, SKIN_TONES
+
+    settings = SynthConfig(garments="tshirt_longpants", frames=1, points=3000, seed=5,
+                           skin_like_garment="tshirt", skin_tone=5, cuts=("leggings",),
+                           garment_colours=("longpants=black",))
+    synthesize(tmp_path / "seq", settings)
+    info = json.loads((tmp_path / "seq" / "ground_truth" / "gt.json").read_text())
+    skin = np.array(info["skin_tone"])
+    assert np.all((skin >= 0.95 * SKIN_TONES[5] - 1e-6) & (skin <= 1.05 * SKIN_TONES[5] + 1e-6))
+    looks = {g["name"]: g for g in info["garments"]}
+    tshirt, pants = looks["tshirt"]["look"], looks["longpants"]["look"]
+    assert tshirt["pattern"] == "solid" and np.abs(np.array(tshirt["base"]) - skin).max() <= 0.02
+    assert pants["pattern"] == "solid" and pants["base"] == list(GARMENT_COLOURS["black"])
+    assert max(looks["longpants"]["hem_ease_m"]["ankle_l"],
+               looks["longpants"]["hem_ease_m"]["ankle_r"]) <= 0.003   # long pants: >= 0.015
+    for bad in ({"cuts": ("bell_bottoms",)}, {"skin_tone": 6},
+                {"garment_colours": ("tshirt=mauve",)}, {"garment_colours": ("black",)}):
+        with pytest.raises(ConfigError):
+            SynthConfig(**bad).validate()
+    for bad in ({"cuts": ("long_shorts",)}, {"garment_colours": ("skirt=red",)}):
+        with pytest.raises(ConfigError, match="synth"):     # not a garment of the configuration
+            synthesize(tmp_path / "bad", SynthConfig(garments="tshirt_longpants", frames=1,
+                                                     points=3000, **bad))

@@ -20,7 +20,7 @@ Every garment vertex is a fixed linear combination of body vertices (``embedding
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -162,6 +162,58 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                              thickness=0.0015, fold_amplitude=u(0.002, 0.005))
     raise ConfigError("garment type", expected=f"one of {list(GARMENT_TYPES)}",
                       got=repr(garment_type), fix="use a type the generator knows")
+
+
+def _cap_sleeves(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+    return replace(p, hem={**p.hem, **dict.fromkeys(("sleeve_l", "sleeve_r"),
+                                                     rng.uniform(0.03, 0.06))})
+
+
+def _three_quarter_sleeves(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+    return replace(p, hem={**p.hem, **dict.fromkeys(("sleeve_l", "sleeve_r"),
+                                                     rng.uniform(0.38, 0.45))})
+
+
+def _crop_top(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+    return replace(p, hem={**p.hem, "waist": rng.uniform(0.15, 0.21)})
+
+
+def _long_shorts(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+    length = rng.uniform(0.56, 0.64)
+    return replace(p, hem={**p.hem, "thigh_l": length, "thigh_r": length})
+
+
+def _leggings(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+    ease = rng.uniform(0.001, 0.003)
+    return replace(p, hem_ease={**p.hem_ease, "ankle_l": ease, "ankle_r": ease},
+                   base_ease=rng.uniform(0.0005, 0.0015), thickness=0.001,
+                   fold_amplitude=rng.uniform(0.0005, 0.001))
+
+
+#: Cuts other than the garment configurations assume (``synth.cuts``), for segmentation's hard
+#: cases: name -> (the garment types it applies to, what it changes). Sleeve lengths are metres
+#: along the arm from the shoulder joint (the default t-shirt's: 0.10-0.17, past the deltoid;
+#: the upper arm is about 0.28); leg lengths a fraction of hip to ankle (the knee at ~0.5; the
+#: default shorts: 0.35-0.45); the crop top's hem 0.15-0.21 m above the pelvis joint (the
+#: default: -0.03-0.05), above the navel; leggings: 1-3 mm of ease (long pants: 15-30 mm).
+CUTS = {
+    "cap_sleeves": (("tshirt", "jersey"), _cap_sleeves),
+    "three_quarter_sleeves": (("tshirt", "jersey"), _three_quarter_sleeves),
+    "crop_top": (("tshirt", "jersey"), _crop_top),
+    "long_shorts": (("shorts", "shortpants"), _long_shorts),
+    "leggings": (("longpants",), _leggings),
+}
+
+
+def apply_cuts(params: GarmentParams, cuts: tuple[str, ...], rng: np.random.Generator
+               ) -> GarmentParams:
+    """``params`` changed by every cut of ``cuts`` that applies to its type (see :data:`CUTS`);
+    draws from ``rng`` only for a cut that applies."""
+    for cut in cuts:
+        types, change = CUTS[cut]
+        if params.type in types:
+            params = change(params, rng)
+    return params
 
 
 def _axis_coordinate(points: np.ndarray, chain: list[np.ndarray]) -> np.ndarray:

@@ -37,8 +37,9 @@ from ..geometry.closest import closest_on_mesh, face_normals
 from ..geometry.topology import surface_face_mask
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
-from .garments import (GARMENT_TYPES, Garment, RestBody, garment_offsets, garment_rest_vertices,
-                       make_garment, make_skirt, rest_body, sample_garment_params)
+from .garments import (CUTS, GARMENT_TYPES, Garment, RestBody, apply_cuts, garment_offsets,
+                       garment_rest_vertices, make_garment, make_skirt, rest_body,
+                       sample_garment_params)
 from .motion import capture_motion
 from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
 
@@ -86,13 +87,16 @@ def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
                 rng: np.random.Generator) -> list[dict[str, Any]]:
     names = list(GARMENT_COLOURS)
     chosen = rng.choice(len(names), size=2 * len(config.garments), replace=False)
+    colours = dict(entry.split("=", 1) for entry in settings.garment_colours)
     out = []
     for k, g in enumerate(config.garments):
         base = np.array(GARMENT_COLOURS[names[chosen[2 * k]]])
         second = np.array(GARMENT_COLOURS[names[chosen[2 * k + 1]]])
-        if g.name == settings.skin_like_garment:
-            base = np.clip(skin * 1.03 + 0.02, 0, 1)
         pattern = str(rng.choice(["solid", "stripes", "print"], p=[0.4, 0.35, 0.25]))
+        if g.name == settings.skin_like_garment:   # one colour, about 5 RGB levels off the skin
+            base, pattern = np.clip(skin + rng.uniform(-0.02, 0.02, size=3), 0, 1), "solid"
+        if g.name in colours:
+            base, pattern = np.array(GARMENT_COLOURS[colours[g.name]]), "solid"
         out.append({"base": base, "second": second, "pattern": pattern,
                     "period": float(rng.uniform(0.03, 0.08)),
                     "print_radius": float(rng.uniform(0.06, 0.1)),
@@ -115,8 +119,11 @@ def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
     rest = rest_body(rest_vertices, data.faces, data.weights, joints, data.joint_names,
                      keep_faces=body_faces)
     garments = [(make_skirt if g.type == "skirt" else make_garment)(
-        g.name, rest, sample_garment_params(g.type, rng), rng) for g in config.garments]
-    skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.95, 1.05, size=3)
+        g.name, rest, apply_cuts(sample_garment_params(g.type, rng), settings.cuts, rng), rng)
+        for g in config.garments]
+    tone = rng.integers(len(SKIN_TONES))
+    skin = SKIN_TONES[tone if settings.skin_tone is None else settings.skin_tone] \
+        * rng.uniform(0.95, 1.05, size=3)
     appearance = _appearance(config, settings, skin, rng)
     return Subject(betas, detail, rest_vertices, data.faces[body_faces], rest, garments,
                    np.clip(skin, 0, 1), appearance)
@@ -169,6 +176,18 @@ class Generator:
             raise ConfigError("synth.skin_like_garment",
                               expected=str([g.name for g in garments.garments]),
                               got=repr(settings.skin_like_garment))
+        names = [g.name for g in garments.garments]
+        coloured = [e.split("=", 1)[0] for e in settings.garment_colours]
+        if not set(coloured) <= set(names):
+            raise ConfigError("synth.garment_colours", expected=f"garments of {names}",
+                              got=repr(sorted(set(coloured) - set(names))))
+        idle = [c for c in settings.cuts
+                if not any(g.type in CUTS[c][0] for g in garments.garments)]
+        if idle:
+            raise ConfigError(f"synth.cuts {idle}", expected="a cut for a garment type of "
+                              f"{garments.name}: {[g.type for g in garments.garments]}",
+                              got=str({c: list(CUTS[c][0]) for c in idle}),
+                              fix="choose a configuration with that garment type")
         unknown = [g.type for g in garments.garments if g.type not in GARMENT_TYPES]
         if unknown:
             raise ConfigError(f"garment configuration {garments.name}: the synthetic generator "
@@ -374,6 +393,7 @@ class Generator:
             "garments": [{"name": g.name, "type": g.params.type, "vertices": g.num_vertices,
                           "rings": sorted(g.rings), "thickness_m": g.params.thickness,
                           "base_ease_m": g.params.base_ease, "hem_ease_m": g.params.hem_ease,
+                          "hem": g.params.hem,
                           "look": {k: (v.round(4).tolist() if isinstance(v, np.ndarray) else v)
                                    for k, v in look.items()}}
                          for g, look in zip(s.garments, s.appearance)],
