@@ -164,23 +164,11 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                       got=repr(garment_type), fix="use a type the generator knows")
 
 
-def _cap_sleeves(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
-    return replace(p, hem={**p.hem, **dict.fromkeys(("sleeve_l", "sleeve_r"),
-                                                     rng.uniform(0.03, 0.06))})
-
-
-def _three_quarter_sleeves(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
-    return replace(p, hem={**p.hem, **dict.fromkeys(("sleeve_l", "sleeve_r"),
-                                                     rng.uniform(0.38, 0.45))})
-
-
-def _crop_top(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
-    return replace(p, hem={**p.hem, "waist": rng.uniform(0.15, 0.21)})
-
-
-def _long_shorts(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
-    length = rng.uniform(0.56, 0.64)
-    return replace(p, hem={**p.hem, "thigh_l": length, "thigh_r": length})
+def _hems(rings: tuple[str, ...], low: float, high: float):
+    """A cut that moves the hems ``rings`` to one length drawn in [low, high)."""
+    def change(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
+        return replace(p, hem={**p.hem, **dict.fromkeys(rings, rng.uniform(low, high))})
+    return change
 
 
 def _leggings(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
@@ -196,11 +184,12 @@ def _leggings(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
 #: the upper arm is about 0.28); leg lengths a fraction of hip to ankle (the knee at ~0.5; the
 #: default shorts: 0.35-0.45); the crop top's hem 0.15-0.21 m above the pelvis joint (the
 #: default: -0.03-0.05), above the navel; leggings: 1-3 mm of ease (long pants: 15-30 mm).
+_SLEEVES, _THIGHS = ("sleeve_l", "sleeve_r"), ("thigh_l", "thigh_r")
 CUTS = {
-    "cap_sleeves": (("tshirt", "jersey"), _cap_sleeves),
-    "three_quarter_sleeves": (("tshirt", "jersey"), _three_quarter_sleeves),
-    "crop_top": (("tshirt", "jersey"), _crop_top),
-    "long_shorts": (("shorts", "shortpants"), _long_shorts),
+    "cap_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.03, 0.06)),
+    "three_quarter_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.38, 0.45)),
+    "crop_top": (("tshirt", "jersey"), _hems(("waist",), 0.15, 0.21)),
+    "long_shorts": (("shorts", "shortpants"), _hems(_THIGHS, 0.56, 0.64)),
     "leggings": (("longpants",), _leggings),
 }
 
