@@ -150,6 +150,40 @@ def test_rings_are_named_from_the_parts_they_cross():
     assert found.named == {} and len(found.unnamed) == 2
 
 
+def _tube(rows: int = 31, around: int = 24) -> trimesh.Trimesh:
+    """An open tube of radius 0.1 m along z, from -0.15 to 0.15 m, ``rows`` rings of vertices."""
+    t = 2 * np.pi * np.arange(around) / around
+    vertices = np.stack([np.tile(0.1 * np.cos(t), rows), np.tile(0.1 * np.sin(t), rows),
+                         np.repeat(np.linspace(-0.15, 0.15, rows), around)], 1)
+    i, j = np.meshgrid(np.arange(rows - 1), np.arange(around), indexing="ij")
+    a, b = i * around + j, i * around + (j + 1) % around
+    faces = np.concatenate([np.stack([a, b, b + around], -1).reshape(-1, 3),
+                            np.stack([a, b + around, a + around], -1).reshape(-1, 3)])
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def test_a_hem_cut_off_its_configured_parts_is_named_by_where_it_lies():
+    """A crop top: the tube's lower loop lies on the torso, not the hips its waist ring lists.
+    By parts alone it stays unnamed; with the rest pose the two loops are the garment's two
+    openings and the lower one, nearer the waist's place, is the waist."""
+    mesh = _tube()
+    z = mesh.vertices[:, 2]
+    parts = np.where(z > 0.1, PART_INDEX["neck"], np.where(z > -0.1, PART_INDEX["torso"],
+                                                           PART_INDEX["hips"]))
+    loops = boundary_loops(mesh.faces[mesh.triangles_center[:, 2] > -0.05])
+    assert len(loops) == 2
+    rings = (("neck", ("neck", "head", "torso")), ("waist", ("hips", "thigh_l", "thigh_r")))
+    adjacency = vertex_adjacency(mesh.edges_unique, len(mesh.vertices))
+    by_parts = name_rings(loops, rings, parts, adjacency, band_hops=1, min_vertices=8,
+                          min_share=0.3)
+    assert "waist" not in by_parts.named
+    found = name_rings(loops, rings, parts, adjacency, band_hops=1, min_vertices=8,
+                       min_share=0.3, rest=mesh.vertices)
+    assert sorted(found.named) == ["neck", "waist"]
+    assert z[found.named["neck"]].min() > 0.1
+    assert z[found.named["waist"]].max() < 0.0
+
+
 def test_curve_distance_of_a_shifted_circle():
     t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
     circle = np.stack([np.cos(t), np.zeros_like(t), np.sin(t)], 1) * 0.1

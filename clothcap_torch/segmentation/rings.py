@@ -4,8 +4,9 @@ them (paper 5.2, last paragraph; the rings are the boundaries of the multi-cloth
 A garment's piece is the set of faces whose three vertices carry its label. Its boundary is
 the set of directed face edges whose twin is not in the piece, chained into closed loops. A loop
 is named after the garment ring (``rings`` in the garment configuration) whose body parts hold
-the largest share of the vertices near the loop; one loop per ring, assigned jointly
-(Hungarian), so two loops cannot take the same name.
+the largest share of the vertices near the loop and whose expected place in the rest pose lies
+nearest; one loop per ring, assigned jointly (Hungarian), so two loops cannot take the same
+name. A garment with as many loops as rings has all of them named (they are its openings).
 """
 
 from __future__ import annotations
@@ -81,9 +82,28 @@ def ring_band(loop: np.ndarray, adjacency: sp.csr_matrix, hops: int) -> np.ndarr
     return np.flatnonzero(mask)
 
 
+def ring_anchor(parts: tuple[str, ...], part_labels: np.ndarray, adjacency: sp.csr_matrix,
+                rest: np.ndarray) -> np.ndarray:
+    """``(3,)`` where a ring that crosses ``parts`` is expected in the rest pose: the centroid of
+    the vertices of those parts that border another of them (a sleeve's elbow, a neck's two
+    ends), or of the parts' vertices where they do not touch; NaN where the mesh has none."""
+    ids = [PART_INDEX[p] for p in parts]
+    inside = np.isin(part_labels, ids)
+    junction = np.zeros(len(part_labels), dtype=bool)
+    for i in ids:
+        own = (part_labels == i).astype(np.float64)
+        other = (inside & (part_labels != i)).astype(np.float64)
+        junction |= (own > 0) & (adjacency @ other > 0)
+    chosen = junction if junction.any() else inside
+    if not chosen.any():
+        return np.full(3, np.nan)
+    return np.asarray(rest, np.float64)[chosen].mean(0)
+
+
 def name_rings(loops: list[np.ndarray], rings: tuple[tuple[str, tuple[str, ...]], ...],
                part_labels: np.ndarray, adjacency: sp.csr_matrix, band_hops: int,
-               min_vertices: int, min_share: float) -> GarmentRings:
+               min_vertices: int, min_share: float, rest: np.ndarray | None = None
+               ) -> GarmentRings:
     """Give the garment's rings to its boundary loops.
 
     Args:
@@ -94,6 +114,14 @@ def name_rings(loops: list[np.ndarray], rings: tuple[tuple[str, tuple[str, ...]]
         min_vertices: shorter loops (holes, islands) are never named.
         min_share: a loop takes a name only if at least this share of its band lies in the
             ring's parts.
+        rest: ``(V, 3)`` the body model's rest vertices (metres), or None: where given, a loop
+            is also scored by how far (m) its rest-pose centroid lies from the ring's anchor
+            (:func:`ring_anchor`), and a garment with exactly as many loops as rings has every
+            loop named: they are its openings, even where a cut moved one off the parts the
+            configuration lists (a crop top's hem on the torso, not the hips).
+
+    Loops and rings are matched one to one for the largest total score (share, less the
+    distance where ``rest`` is given); of loops with equal shares the longer wins.
     """
     out = GarmentRings()
     candidates = [loop for loop in loops if len(loop) >= min_vertices]
@@ -105,10 +133,22 @@ def name_rings(loops: list[np.ndarray], rings: tuple[tuple[str, tuple[str, ...]]
         parts = part_labels[ring_band(loop, adjacency, band_hops)]
         for j, (_, ring_parts) in enumerate(rings):
             share[i, j] = np.isin(parts, [PART_INDEX[p] for p in ring_parts]).mean()
-    rows, cols = linear_sum_assignment(-share)
+    score = share.copy()
+    openings = False
+    if rest is not None:
+        anchors = np.stack([ring_anchor(parts, part_labels, adjacency, rest)
+                            for _, parts in rings])
+        centres = np.stack([np.asarray(rest, np.float64)[loop].mean(0) for loop in candidates])
+        distance = np.linalg.norm(centres[:, None] - anchors[None], axis=-1)
+        score -= np.nan_to_num(distance)      # a ring whose parts the mesh lacks: no anchor
+        openings = len(candidates) == len(rings)
+    # equal shares (a hole in the torso and the neckline both lie in a t-shirt neck's parts)
+    # go to the longer loop
+    lengths = np.array([len(loop) for loop in candidates], dtype=np.float64)
+    rows, cols = linear_sum_assignment(-(score + 1e-3 * (lengths / lengths.max())[:, None]))
     taken = set()
     for i, j in zip(rows, cols):
-        if share[i, j] >= min_share:
+        if share[i, j] >= min_share or openings:
             out.named[rings[j][0]] = candidates[i]
             out.scores[rings[j][0]] = float(share[i, j])
             taken.add(i)

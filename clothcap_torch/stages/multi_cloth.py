@@ -280,7 +280,7 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
             entry = garments.garments[label - 1]
             found = name_rings(loops, entry.rings, data.part_labels, adjacency,
                                segment.ring_band_hops, segment.ring_min_vertices,
-                               segment.ring_min_share)
+                               segment.ring_min_share, data.v_template)
             rings, other = found.named, [lp for lp in found.unnamed if len(lp) >= 3]
         used = np.unique(piece)
         local = -np.ones(data.num_vertices, dtype=np.int64)
