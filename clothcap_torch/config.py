@@ -218,12 +218,47 @@ class SegmentConfig:
     ring_min_share: float = 0.3       # share of the band in a ring's parts to take its name
     min_confidence: float = 0.85      # mean posterior of the chosen labels; below is flagged
     max_prior_violation: float = 0.01  # share of vertices labelled against an "unlikely" prior
+    # geometric evidence (segmentation/geometry.py): the offset of each scan point from the
+    # inner body; its cost for skin against garment g is weighted by w_geometry times the
+    # colour confusion of the pair over confusion_full (at most 1; 0 for colours apart) and by
+    # the garment's separability (its standoff from the body over twice the threshold)
+    w_geometry: float = 1.0
+    confusion_full: float = 0.25      # colour confusion (0..0.5) that gives geometry full weight
+    offset_threshold: float = 0.007   # m; skin lies within it of the inner body, cloth beyond
+    offset_width: float = 0.0015      # m; the softness of that threshold
+    tight_cloth_cost: float = 4.0     # the most a point on the body costs a garment (cloth can
+    #                                   touch the body; skin's cap is -log posterior_floor)
+    inner_sigma: float = 0.005        # m; Geman-McClure bandwidth of the inner body's fit
+    inner_inside_weight: float = 10.0  # scan points inside the body push this much harder
+    inner_pose_weight: float = 1.0    # per rad^2 of pose change from the stage-1 fit
+    inner_shape_weight: float = 0.001  # per unit beta^2
+    inner_rounds: int = 6             # correspondence updates of the inner body's fit
+    inner_iterations: int = 20        # LBFGS iterations per round
+    inner_points: int = 15000         # scan points the inner body's fit uses at most
+    geometry_points: int = 50000      # scan points per frame whose offset is measured at most
+    # boundary: the extra Potts weight on edges without a step in the offset, where colour is
+    # confused (0: plain Potts), and the step (m) across which the extra weight is gone
+    w_boundary: float = 2.0
+    boundary_step: float = 0.004      # m
+    # time: cost per vertex of a label other than the previous frame's (0: no time prior)
+    w_time: float = 1.0
 
     def validate(self) -> None:
         if len(self.prior_costs) != 3 or not (self.prior_costs[0] <= self.prior_costs[1]
                                                <= self.prior_costs[2]):
             raise ConfigError("segment.prior_costs", expected="three increasing costs for "
                               "likely, agnostic, unlikely", got=str(self.prior_costs))
+        if min(self.w_geometry, self.w_time, self.inner_inside_weight, self.w_boundary,
+               self.tight_cloth_cost) < 0 or not 0 < self.confusion_full <= 0.5 or \
+                min(self.boundary_step, self.offset_width, self.inner_sigma) <= 0 or \
+                self.inner_rounds < 1 or self.geometry_points < 1:
+            raise ConfigError(
+                "segment", expected="w_geometry, w_time, inner_inside_weight, w_boundary, "
+                "tight_cloth_cost >= 0; 0 < confusion_full <= 0.5; boundary_step, offset_width, "
+                "inner_sigma > 0; inner_rounds, geometry_points >= 1",
+                got=f"{self.w_geometry}, {self.w_time}, {self.inner_inside_weight}; "
+                f"{self.w_boundary}; {self.confusion_full}; {self.boundary_step}, "
+                f"{self.offset_width}, {self.inner_sigma}; {self.inner_rounds}")
         if not 0 < self.posterior_floor < 1 or self.gmm_components < 1 or self.history < 0:
             raise ConfigError("segment", expected="0 < posterior_floor < 1, gmm_components >= "
                               "1, history >= 0", got=f"{self.posterior_floor}, "

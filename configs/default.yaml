@@ -100,6 +100,24 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   min_confidence: 0.85   # mean colour posterior of the chosen labels; lower is flagged
   max_prior_violation: 0.01  # share of vertices whose label the prior calls unlikely; more is
                              # flagged (the configuration does not fit the subject)
+  # geometric evidence (issue 17): each scan point's offset from the inner body (the body
+  # model refitted to lie on the skin, under the cloth; segmentation/geometry.py)
+  w_geometry: 1.0      # weight of the offset costs where colour cannot tell skin from a garment
+  confusion_full: 0.25  # colour confusion (0 apart .. 0.5 same) at which geometry weighs fully
+  offset_threshold: 0.007  # m; skin lies within it of the inner body, cloth beyond
+  offset_width: 0.0015   # m; the softness of that threshold
+  tight_cloth_cost: 4.0  # the most a point on the body costs a garment (cloth can touch it)
+  inner_sigma: 0.005   # m; Geman-McClure bandwidth of the inner body's fit
+  inner_inside_weight: 10.0  # scan points inside the body push this much harder than outside
+  inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
+  inner_shape_weight: 0.001  # per unit beta^2
+  inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)
+  inner_iterations: 20  # LBFGS iterations per round
+  inner_points: 15000  # scan points the inner body's fit uses at most
+  geometry_points: 50000  # scan points per frame whose offset is measured (a random subset)
+  w_boundary: 2.0      # extra Potts weight where the offset has no step and colour is confused
+  boundary_step: 0.004  # m; an offset step across which the extra weight is gone
+  w_time: 1.0          # cost per vertex of a label other than the previous frame's
 multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights, for scans in mm:
                        # the data term sums Geman-McClure costs over scan points, boundary,
                        # coupling, Laplacian and ring terms sum squared lengths in mm^2

@@ -20,10 +20,12 @@ Rows so far:
   * robust pose: stage 1 from a non-A-pose first frame, and tracking per frame of an arm-raise
     motion at 1x and 4x speed (150k points), each against its floor, and 1x also with the
     previous release's tracker settings (its slow-motion cost baseline);
-  * garment segmentation (paper 5.2) at 150k points: the first frame (k-means voting, GMM fits,
-    refits) and later frames (GMM update + MRF), with the parts of a later frame timed alone
-    and the ratio of a later frame to its floor (the nearest-vertex query and the colour
-    posterior of every point, which any per-point labelling needs);
+  * garment segmentation (paper 5.2) at 150k points, with distinct colours and with a
+    skin-coloured t-shirt (the geometric evidence measured every frame): the first frame
+    (inner body, k-means voting, GMM fits, refits) and later frames (GMM update, offsets,
+    MRF), with the parts of a later frame timed alone and the ratio of a later frame to its
+    floor (the nearest-vertex query and the colour posterior of every point, which any
+    per-point labelling needs);
   * multi-cloth alignment (paper 5.3) at 150k points: the template frame (stage 1) and tracking
     per later frame, split like the single-mesh rows, ratio against the same floor;
   * undressing (paper 5.4) per frame, and retargeting a 100-frame new pose sequence to a new
@@ -182,7 +184,9 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
         with tempfile.TemporaryDirectory() as tmp:
             from clothcap_torch.synth import synthesize
 
-            synthesize(Path(tmp) / "seq", SynthConfig(frames=frames, points=points, seed=0))
+            synthesize(Path(tmp) / "seq", SynthConfig(
+            frames=frames, points=points, seed=0,
+            **({"skin_like_garment": "tshirt", "skin_tone": 0} if skin_like else {})))
             seq = load_sequence(Path(tmp) / "seq")
             scans = [torch.as_tensor(seq.read_frame(k).points) for k in range(frames)]
         aligner = SingleMeshAligner(model, load_config().align)
@@ -300,7 +304,10 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
     return rows
 
 
-def segment_rows(points: int, frames: int = 6) -> list[dict]:
+def segment_rows(points: int, frames: int = 6, skin_like: bool = False) -> list[dict]:
+    """Segmentation of a tshirt_longpants sequence; ``skin_like``: its t-shirt within about 5
+    RGB levels of light skin, so the geometric evidence is measured every frame (with distinct
+    colours it is skipped)."""
     import tempfile
 
     import numpy as np
@@ -308,6 +315,7 @@ def segment_rows(points: int, frames: int = 6) -> list[dict]:
     from clothcap_torch.config import SynthConfig, load_config, load_garment_config
     from clothcap_torch.io.sequence import load_sequence
     from clothcap_torch.segmentation.appearance import colour_features
+    from clothcap_torch.segmentation.geometry import BodyParameters
     from clothcap_torch.stages.segment import Segmenter
     from clothcap_torch.stages.single_mesh import SingleMeshAligner
     from clothcap_torch.synth import synthesize
@@ -315,24 +323,33 @@ def segment_rows(points: int, frames: int = 6) -> list[dict]:
     model = load_body_model("open")
     config = load_config()
     with tempfile.TemporaryDirectory() as tmp:
-        synthesize(Path(tmp) / "seq", SynthConfig(frames=frames, points=points, seed=0))
+        synthesize(Path(tmp) / "seq", SynthConfig(
+            frames=frames, points=points, seed=0,
+            **({"skin_like_garment": "tshirt", "skin_tone": 0} if skin_like else {})))
         seq = load_sequence(Path(tmp) / "seq")
         scans = [seq.read_frame(k) for k in range(frames)]
     aligner = SingleMeshAligner(model, config.align)
     state = aligner.fit_first_frame(torch.as_tensor(scans[0].points))
-    meshes = [aligner.cloth(state).detach()[0].numpy()]
+
+    def body(state) -> BodyParameters:
+        return BodyParameters(*(t.detach()[0].double().numpy() for t in
+                                (state.betas, state.pose, state.transl)))
+
+    meshes, bodies = [aligner.cloth(state).detach()[0].numpy()], [body(state)]
     for scan in scans[1:]:
         state = aligner.track_frame(torch.as_tensor(scan.points), state)
         meshes.append(aligner.cloth(state).detach()[0].numpy())
+        bodies.append(body(state))
     segmenter = Segmenter(model, load_garment_config("tshirt_longpants"), config.segment)
     start = time.perf_counter()
-    _, seg_state = segmenter.segment(meshes[0], scans[0].points, scans[0].colors, None, 0)
+    _, seg_state = segmenter.segment(meshes[0], scans[0].points, scans[0].colors, None, 0,
+                                     bodies[0])
     first = time.perf_counter() - start
     later = []
     for k in range(1, frames):
         start = time.perf_counter()
         _, seg_state = segmenter.segment(meshes[k], scans[k].points, scans[k].colors,
-                                         seg_state, k)
+                                         seg_state, k, bodies[k])
         later.append(time.perf_counter() - start)
     per_frame = statistics.median(later)
     mesh, scan = meshes[-1], scans[-1]
@@ -349,10 +366,18 @@ def segment_rows(points: int, frames: int = 6) -> list[dict]:
                                                                          near), 5),
         "rings_s": _median_seconds(lambda: segmenter.rings(labels), 5),
     }
+    if seg_state.inner is not None:   # the offsets' closest-point query, then the rest
+        inner = seg_state.inner.at(bodies[-1])
+        parts["offsets_s"] = _median_seconds(lambda: segmenter.measure_offsets(
+            scan.points, inner, frames - 1), 5)
+        measured = segmenter.measure_offsets(scan.points, inner, frames - 1)
+        parts["evidence_s"] = _median_seconds(lambda: segmenter.evidence(
+            features, lambda: measured, seg_state.gmms, near, len(mesh)), 5)
     floor = parts["attach_s"] + parts["posterior_s"]
-    return [{"case": f"segment first frame, {points} pts (s)", "seconds": first,
+    kind = ", skin-coloured top" if skin_like else ""
+    return [{"case": f"segment first frame{kind}, {points} pts (s)", "seconds": first,
              "baseline": "a later frame", "ratio": first / per_frame},
-            {"case": f"segment later frame, {points} pts (s/frame)", "seconds": per_frame,
+            {"case": f"segment later frame{kind}, {points} pts (s/frame)", "seconds": per_frame,
              "baseline": "floor: nearest vertex + posterior", "ratio": per_frame / floor,
              **parts, "vertices": int(len(mesh)), "frames": frames - 1,
              "max_s": float(np.max(later))}]
@@ -466,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.only == "segment":
-        rows = segment_rows(args.points)
+        rows = segment_rows(args.points) + segment_rows(args.points, skin_like=True)
     elif args.only == "multi_cloth":
         rows = multi_cloth_rows(args.points)
     elif args.only == "retarget":
@@ -479,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += synth_rows(args.points)
         rows += align_rows(args.align_points)
         rows += robust_pose_rows(args.points)
-        rows += segment_rows(args.points)
+        rows += segment_rows(args.points) + segment_rows(args.points, skin_like=True)
         rows += multi_cloth_rows(args.points)
         rows += retarget_rows(args.points)
     width = max(len(r["case"]) for r in rows)

@@ -1,17 +1,26 @@
-"""Garment segmentation on the alignment's mesh graph (paper 5.2, Eq. 11-14).
+"""Garment segmentation on the alignment's mesh graph (paper 5.2, Eq. 11-14), with evidence
+beyond colour (issue 17).
 
-Per frame k, with the aligned mesh A_k (model topology) and the scan S_k:
+Per frame k, with the aligned mesh A_k (model topology), its stage-1 body fit and the scan S_k:
 
 1. every scan point is attached to its nearest vertex of A_k (points farther than
    ``segment.assign_radius`` are left unlabelled, -1);
 2. appearance (Eq. 12): one colour GMM per class gives each point -log p(class | colour),
    floored; a vertex's unary is the sum over its points divided by the mean number of points per
    vertex, so weights do not depend on the scan density;
-3. the garment prior (Eq. 13) adds a cost per vertex from its body part's level for the class;
-4. Potts on mesh edges (Eq. 14); alpha-expansion with PyMaxflow minimises the sum (Eq. 11);
-5. scan points take the label of their nearest vertex; where the few nearest vertices
-   disagree (a boundary) the point takes the one of those labels its colour favours most;
-6. each garment's piece is cut out, its boundary loops found and named (segmentation/rings.py);
+3. geometry (segmentation/geometry.py): each point's signed offset from the inner body (the body
+   model refitted on the first frame to lie on the skin, under the cloth; later frames pose it
+   with their own stage-1 fit) costs skin where it stands off and a garment where it lies on the
+   body, weighted by how much colour confuses the pair and by how far the garment stands off;
+4. the garment prior (Eq. 13) adds a cost per vertex from its body part's level for the class,
+   and the time prior ``segment.w_time`` for a label other than the previous frame's;
+5. Potts on mesh edges (Eq. 14), contrast-sensitive where colour is confused: the weight is
+   raised where the offset is smooth and stays plain across an offset step (a hem);
+   alpha-expansion with PyMaxflow minimises the sum (Eq. 11);
+6. scan points take the label of their nearest vertex; where the few nearest vertices
+   disagree (a boundary) the point takes the one of those labels its own evidence (colour and
+   offset) favours most;
+7. each garment's piece is cut out, its boundary loops found and named (segmentation/rings.py);
    points near a ring vertex carry that ring's id.
 
 The first frame's GMMs come from k-means voting and are refit from its own MRF labels
@@ -22,9 +31,10 @@ the previous ``segment.history`` frames plus the first frame (segmentation/appea
 from __future__ import annotations
 
 import json
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from pykdtree.kdtree import KDTree
@@ -40,6 +50,9 @@ from ..io.writer import locks_output, write_json, write_npz, write_ply
 from ..viz.preview import label_colours
 from ..segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
+from ..segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
+                                     colour_confusion, fit_inner_body, offset_costs,
+                                     signed_offsets)
 from ..segmentation.mrf import alpha_expansion
 from ..segmentation.prior import prior_cost, prior_levels, prior_vote_weight
 from ..segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
@@ -48,12 +61,14 @@ from ..segmentation.rings import GarmentRings, boundary_loops, name_rings, verte
 @dataclass
 class SegmentState:
     """What one frame hands the next: the appearance pool, the first frame's GMMs (the drift
-    reference), the current GMMs and the vertex labels (the MRF's warm start)."""
+    reference), the current GMMs, the vertex labels (the MRF's warm start and the time prior)
+    and the inner body (fitted on the first frame)."""
 
     pool: AppearancePool
     reference: ClassGMMs
     gmms: ClassGMMs
     vertex_labels: np.ndarray
+    inner: InnerBody | None = None
 
 
 @dataclass
@@ -71,12 +86,41 @@ class FrameSegmentation:
     vertex_labels: np.ndarray          # (V,) int64 class per vertex (0 skin)
     point_labels: np.ndarray           # (N,) int64 class per scan point, file order; -1 none
     vertex_probabilities: np.ndarray   # (V, C) softmax of the vertex unaries
-    point_probabilities: np.ndarray    # (N, C) colour posterior of each scan point
+    point_probabilities: np.ndarray    # (N, C) posterior of each scan point from its own
+    #                                    evidence: colour, and its offset with geometry on
     rings: list[GarmentRings]          # per garment, innermost first
     point_ring: np.ndarray             # (N,) int64 ring id (GarmentConfig.ring_table) or -1
     energy: float
     metrics: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Offsets:
+    """The scan points whose offset from the inner body was measured: ``rows (M,)`` into the
+    scan, ``values (M,)`` signed offsets (m, positive outside)."""
+
+    rows: np.ndarray
+    values: np.ndarray
+
+
+@dataclass
+class Evidence:
+    """What a frame's scan says: the ``(N, C)`` colour posterior and, with geometry, the
+    ``(N, C)`` offset costs of each point (0 where not measured), their ``(V, C)`` vertex
+    unary and the ``(E,)`` Potts weights."""
+
+    posterior: np.ndarray
+    point_cost: np.ndarray | None = None
+    vertex_cost: np.ndarray | None = None
+    pair_weights: np.ndarray | None = None
+
+    def scores(self) -> np.ndarray:
+        """``(N, C)`` what each point's own evidence says of its class: the colour posterior
+        times exp(-offset cost), renormalised."""
+        if self.point_cost is None:
+            return self.posterior
+        return _softmax_neg(self.point_cost - np.log(np.maximum(self.posterior, 1e-300)))
 
 
 def _softmax_neg(cost: np.ndarray) -> np.ndarray:
@@ -91,11 +135,13 @@ class Segmenter:
     def __init__(self, model: BodyModel, garments: GarmentConfig, config: SegmentConfig,
                  seed: int = 0) -> None:
         data = model.data
+        self.model = model
         self.garments = garments
         self.config = config
         self.seed = seed
         self.num_classes = len(garments.label_names)
         self.part_labels = data.part_labels
+        self.rest = np.asarray(data.v_template, np.float64)   # where rings are expected
         levels = prior_levels(garments, data.part_labels)
         self.unlikely = levels == 2
         self.likely = levels == 0
@@ -121,25 +167,142 @@ class Segmenter:
         as -log p(class | body part)), or None when ``segment.prior_in_posterior`` is off."""
         return -self.prior[near.vertex] if self.config.prior_in_posterior else None
 
-    def appearance_unary(self, posterior: np.ndarray, near: "Attachment",
-                         num_vertices: int) -> np.ndarray:
-        """Eq. 12: ``(V, C)`` summed -log posterior of each vertex's points over the mean point
-        count per vertex (vertices without points cost nothing)."""
-        cost = -np.log(np.maximum(posterior[near.attached], self.config.posterior_floor))
-        vid = near.vertex[near.attached]
+    def appearance_cost(self, posterior: np.ndarray) -> np.ndarray:
+        """Eq. 12 per point: ``(N, C)`` -log posterior, capped at -log(posterior_floor)."""
+        return -np.log(np.maximum(posterior, self.config.posterior_floor))
+
+    def vertex_unary(self, cost: np.ndarray, vertex: np.ndarray, attached: np.ndarray,
+                     num_vertices: int) -> np.ndarray:
+        """``(M, C)`` per-point costs of points on ``vertex (M,)`` -> ``(V, C)``: summed over each
+        vertex's ``attached`` points, over the mean count of those per vertex (vertices without
+        points cost nothing), so the weights do not depend on how many points were used."""
+        vid = vertex[attached]
+        cost = cost[attached]
         unary = np.stack([np.bincount(vid, weights=cost[:, c], minlength=num_vertices)
                           for c in range(self.num_classes)], axis=1)
         counts = np.bincount(vid, minlength=num_vertices)
         per_vertex = counts[counts > 0].mean() if (counts > 0).any() else 1.0
         return unary / per_vertex
 
+    def time_cost(self, previous: np.ndarray | None) -> np.ndarray | None:
+        """``(V, C)`` cost ``w_time`` of every label but the previous frame's (the alignments
+        share one topology, so vertex v is the same point of the body in both frames); None
+        without a previous frame or with ``w_time`` 0."""
+        if previous is None or self.config.w_time == 0:
+            return None
+        cost = np.full((len(previous), self.num_classes), float(self.config.w_time))
+        cost[np.arange(len(previous)), previous] = 0.0
+        return cost
+
     def solve(self, posterior: np.ndarray, near: "Attachment", num_vertices: int,
-              init: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
-        """Eq. 11: labels, unaries and energy of the MRF for one frame."""
-        unary = (self.config.w_appearance
-                 * self.appearance_unary(posterior, near, num_vertices) + self.prior)
-        labels, value, _ = alpha_expansion(unary, self.edges, self.pair_weights, init=init)
+              init: np.ndarray | None, *vertex_costs: np.ndarray | None,
+              pair_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+        """Eq. 11: labels, unaries and energy of the MRF for one frame; ``vertex_costs``
+        (``(V, C)`` each, or None: the geometric evidence, the time prior) join the appearance
+        and the garment prior; ``pair_weights (E,)`` replace the plain Potts weights (the
+        boundary evidence)."""
+        cost = self.config.w_appearance * self.appearance_cost(posterior)
+        unary = self.vertex_unary(cost, near.vertex, near.attached, num_vertices) + self.prior
+        for extra in vertex_costs:
+            if extra is not None:
+                unary = unary + extra
+        weights = self.pair_weights if pair_weights is None else pair_weights
+        labels, value, _ = alpha_expansion(unary, self.edges, weights, init=init)
         return labels, unary, value
+
+    def boundary_weights(self, offsets: "Offsets", near: "Attachment", num_vertices: int,
+                         confusion: np.ndarray) -> np.ndarray:
+        """``(E,)`` contrast-sensitive Potts weights from the scan's offset from the inner body:
+        a hem stands off the skin by the cloth's thickness, so labels should change across a
+        step in the offset and not where it is smooth. ``w_pairwise (1 + b exp(-delta^2 /
+        (2 step^2)))`` with delta the difference of the two vertices' offsets (the mean over
+        each vertex's points and its neighbours') and b = ``w_boundary`` times the largest
+        colour confusion over ``confusion_full``, at most 1 (where colours differ, their own
+        edges separate the classes and the plain Potts weight stays)."""
+        cfg = self.config
+        keep = near.attached[offsets.rows]
+        vid = near.vertex[offsets.rows][keep]
+        counts = np.bincount(vid, minlength=num_vertices).astype(np.float64)
+        sums = np.bincount(vid, weights=offsets.values[keep], minlength=num_vertices)
+        counts, sums = counts + self.adjacency @ counts, sums + self.adjacency @ sums
+        mean = sums / np.maximum(counts, 1.0)
+        a, b = self.edges[:, 0], self.edges[:, 1]
+        seen = (counts[a] > 0) & (counts[b] > 0)
+        step = np.where(seen, mean[a] - mean[b], 0.0)
+        strength = cfg.w_boundary * min(1.0, float(confusion[0]) / cfg.confusion_full)
+        return self.pair_weights * (1.0 + strength * np.exp(
+            -0.5 * (step / cfg.boundary_step) ** 2))
+
+    # ----- geometric evidence -------------------------------------------------------------
+    def inner_body(self, points: np.ndarray, body: BodyParameters, frame_id: int
+                   ) -> BodyParameters:
+        """The body under the cloth of the first frame, from its stage-1 fit
+        (segmentation/geometry.py)."""
+        cfg = self.config
+        return fit_inner_body(self.model, points, body, self.surface_faces, cfg.inner_sigma,
+                              cfg.inner_inside_weight, cfg.inner_pose_weight,
+                              cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
+                              cfg.inner_points, seed=self.seed + frame_id)
+
+    def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int
+                        ) -> "Offsets":
+        """Signed offsets (m) from the inner body of at most ``segment.geometry_points`` scan
+        points (a random subset, drawn with the frame's seed: the closest-point query is the
+        geometric evidence's main cost)."""
+        n = len(points)
+        rows = np.arange(n) if n <= self.config.geometry_points else np.sort(
+            np.random.default_rng(self.seed + frame_id).choice(
+                n, self.config.geometry_points, replace=False))
+        values = signed_offsets(points[rows], body_vertices(self.model, inner),
+                                self.surface_faces)
+        return Offsets(rows, values)
+
+    def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
+                 gmms: ClassGMMs, near: "Attachment", num_vertices: int,
+                 metrics: dict | None = None) -> "Evidence":
+        """A frame's evidence: the colour posterior and, with an inner body (``offsets`` gives
+        its measured offsets, on demand), the geometric costs and Potts weights; ``metrics``
+        receives the geometry's record.
+
+        Colour keeps its full say even where its confusion with skin is high: a colour a few
+        RGB levels off the skin is a weak cue per point but, summed over a vertex's points
+        and the MRF, still a real one (measured on the generator's hard cases, 4 frames, 30k
+        points, seeds 0 and 1: taking colour's say, and the prior's share in the posterior,
+        away where the confusion exceeded ``confusion_full`` cost 3-5 points of accuracy on
+        the skin-coloured tops and 33 on the nude leggings). Where no garment's colour is
+        confused with skin, the offsets are not measured at all."""
+        cfg = self.config
+        posterior = gmms.posterior(features, self._log_prior(near))
+        if offsets is None:
+            return Evidence(posterior)
+        confusion = colour_confusion(gmms, seed=self.seed)
+        if metrics is not None:
+            for c, name in enumerate(self.garments.label_names[1:], start=1):
+                metrics[f"colour_confusion_{name}"] = float(confusion[c])
+        trust = cfg.w_geometry * np.minimum(1.0, confusion / cfg.confusion_full)
+        if trust[1:].max(initial=0.0) < 1e-3:
+            return Evidence(posterior)
+        measured = offsets()
+        vertex, attached = near.vertex[measured.rows], near.attached[measured.rows]
+        standoff = np.zeros(self.num_classes)
+        for g in range(1, self.num_classes):
+            on = attached & self.likely[vertex, g]
+            standoff[g] = float(np.median(measured.values[on])) if on.any() else 0.0
+        weights = trust * np.clip(standoff / (2.0 * cfg.offset_threshold), 0.0, 1.0)
+        weights[0] = weights[1:].max(initial=0.0)
+        cost = offset_costs(measured.values, cfg.offset_threshold, cfg.offset_width, weights,
+                            -np.log(cfg.posterior_floor), cfg.tight_cloth_cost)
+        point_cost = np.zeros_like(posterior)
+        point_cost[measured.rows] = cost
+        pairs = self.boundary_weights(measured, near, num_vertices, confusion) \
+            if cfg.w_boundary > 0 else None
+        if metrics is not None:
+            metrics["offset_median_mm"] = float(1e3 * np.median(measured.values[attached])) \
+                if attached.any() else 0.0
+            for c, name in enumerate(self.garments.label_names[1:], start=1):
+                metrics[f"standoff_mm_{name}"] = float(1e3 * standoff[c])
+        return Evidence(posterior, point_cost,
+                        self.vertex_unary(cost, vertex, attached, num_vertices), pairs)
 
     def point_labels(self, vertex_labels: np.ndarray, posterior: np.ndarray,
                      near: "Attachment") -> np.ndarray:
@@ -169,7 +332,8 @@ class Segmenter:
             piece = self.surface_faces[(vertex_labels[self.surface_faces] == g).all(1)]
             out.append(name_rings(boundary_loops(piece), garment.rings, self.part_labels,
                                   self.adjacency, self.config.ring_band_hops,
-                                  self.config.ring_min_vertices, self.config.ring_min_share))
+                                  self.config.ring_min_vertices, self.config.ring_min_share,
+                                  self.rest))
         return out
 
     def _samples(self, features: np.ndarray, labels: np.ndarray, posterior: np.ndarray,
@@ -204,36 +368,58 @@ class Segmenter:
         return ClassGMMs.fit(samples, self.config.gmm_components, self.seed)
 
     def segment(self, vertices: np.ndarray, points: np.ndarray, colors: np.ndarray | None,
-                state: SegmentState | None, frame_id: int = 0
-                ) -> tuple[FrameSegmentation, SegmentState]:
+                state: SegmentState | None, frame_id: int = 0,
+                body: BodyParameters | None = None) -> tuple[FrameSegmentation, SegmentState]:
         """Segment one frame. ``vertices (V, 3)`` of A_k, ``points (N, 3)`` and ``colors (N, 3)``
-        of the scan (metres); ``state`` None for the first frame."""
+        of the scan (metres), ``body`` the frame's stage-1 body fit (needed for the geometric
+        evidence, ``segment.w_geometry`` > 0); ``state`` None for the first frame."""
         if colors is None:
             raise SegmentationError(f"frame {frame_id}: the scan has no colours",
                                     expected="per-point or texture colours",
                                     fix="segmentation needs appearance; re-export with colours")
         cfg = self.config
+        if cfg.w_geometry > 0 and body is None:
+            raise SegmentationError(f"frame {frame_id}: no body fit for the geometric evidence",
+                                    expected="the frame's stage-1 betas, pose and transl",
+                                    fix="pass body=BodyParameters.of(alignment arrays), or "
+                                        "set segment.w_geometry=0")
         rng = np.random.default_rng(self.seed + frame_id)
         features = colour_features(colors)
         near = self.attach(vertices, points)
         num_vertices = len(vertices)
         warnings: list[str] = []
         metrics: dict[str, float] = {}
+        inner = None
+        if cfg.w_geometry > 0:
+            if state is not None and state.inner is None:
+                raise SegmentationError(f"frame {frame_id}: the previous frames were segmented "
+                                        "without geometric evidence", expected="an inner body "
+                                        "shape in the state", got="none (segment.w_geometry "
+                                        "was 0)", fix="segment again with --force")
+            carried = InnerBody.between(self.inner_body(points, body, frame_id), body) \
+                if state is None else state.inner
+            inner = carried.at(body)
+        offsets = None if inner is None else \
+            functools.cache(lambda: self.measure_offsets(points, inner, frame_id))
         if state is None:
             gmms = self.first_appearance(features, near)
             init = None
             for _ in range(cfg.first_frame_rounds):
-                posterior = gmms.posterior(features, self._log_prior(near))
-                labels, _, _ = self.solve(posterior, near, num_vertices, init)
-                plabels = self.point_labels(labels, posterior, near)
-                gmms = ClassGMMs.fit(self._samples(features, plabels, posterior, near, rng),
+                seen = self.evidence(features, offsets, gmms, near, num_vertices)
+                labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
+                                          seen.vertex_cost, pair_weights=seen.pair_weights)
+                plabels = self.point_labels(labels, seen.scores(), near)
+                gmms = ClassGMMs.fit(self._samples(features, plabels, seen.posterior, near,
+                                                   rng),
                                      cfg.gmm_components, self.seed)
                 init = labels
             reference = gmms
             pool = None
+            previous = None
         else:
             gmms, reference, pool, init = state.gmms, state.reference, state.pool, \
                 state.vertex_labels
+            previous = state.vertex_labels
             if pool.recent:
                 candidate = ClassGMMs.fit(pool.samples(), cfg.gmm_components, self.seed,
                                           init=gmms)
@@ -247,9 +433,13 @@ class Segmenter:
                 else:
                     gmms = candidate
                     metrics["appearance_updated"] = 1.0
-        posterior = gmms.posterior(features, self._log_prior(near))
-        labels, unary, value = self.solve(posterior, near, num_vertices, init)
-        plabels = self.point_labels(labels, posterior, near)
+        seen = self.evidence(features, offsets, gmms, near, num_vertices, metrics)
+        posterior = seen.posterior
+        labels, unary, value = self.solve(posterior, near, num_vertices, init, seen.vertex_cost,
+                                          self.time_cost(previous),
+                                          pair_weights=seen.pair_weights)
+        scores = seen.scores()
+        plabels = self.point_labels(labels, scores, near)
         rings = self.rings(labels)
         ring_of_vertex = np.full(num_vertices, -1, dtype=np.int64)
         table = self.garments.ring_table
@@ -262,14 +452,15 @@ class Segmenter:
             pool = AppearancePool(samples, history=cfg.history)
         else:
             pool.add(samples)
-        metrics.update(self._quality(labels, plabels, posterior, rings, near.attached,
+        metrics.update(self._quality(labels, plabels, scores, rings, near.attached,
                                      warnings))
         metrics["energy"] = value
-        result = FrameSegmentation(labels, plabels, _softmax_neg(unary), posterior, rings,
+        result = FrameSegmentation(labels, plabels, _softmax_neg(unary), scores, rings,
                                    point_ring, value, metrics, warnings)
         if state is None:
             self._check_first_frame(result)
-        return result, SegmentState(pool, reference, gmms, labels)
+        return result, SegmentState(pool, reference, gmms, labels,
+                                    None if inner is None else carried)
 
     def _quality(self, labels: np.ndarray, plabels: np.ndarray, posterior: np.ndarray,
                  rings: list[GarmentRings], attached: np.ndarray, warnings: list[str]
@@ -298,7 +489,8 @@ class Segmenter:
                 warnings.append(f"class {self.garments.label_names[c]} holds only "
                                 f"{100 * share:.2f}% of the scan points")
         if confidence < cfg.min_confidence:
-            warnings.append(f"low confidence: mean colour posterior {confidence:.3f} < "
+            warnings.append(f"low confidence: mean posterior of the chosen labels (colour, "
+                            f"and offset where geometry is on) {confidence:.3f} < "
                             f"{cfg.min_confidence}")
         metrics = {"confidence": confidence, "prior_violation": violation,
                    "rings_found": float(found),
@@ -365,7 +557,8 @@ ARTIFACTS: dict[str, dict[str, Any]] = {
     "segmented_mesh": {"path": f"segmentation/frames/{FRAME}.ply", "format": "ply",
                        "description": "the alignment A_k coloured by vertex label"},
     "state": {"path": "segmentation/state.npz", "format": "npz",
-              "description": "the appearance state after the last finished frame (resume)"},
+              "description": "the appearance state and the inner body's shape after the "
+                             "last finished frame (resume)"},
 }
 
 
@@ -379,6 +572,8 @@ def _state_arrays(state: SegmentState, frame_id: int) -> dict[str, np.ndarray]:
               **state.gmms.to_arrays("gmm_"),
               "vertex_labels": state.vertex_labels.astype(np.int16),
               "frame_id": np.int64(frame_id)}
+    if state.inner is not None:
+        arrays.update(state.inner.to_arrays())
     return arrays
 
 
@@ -388,7 +583,7 @@ def _load_state(path: Path) -> tuple[SegmentState, int]:
     state = SegmentState(AppearancePool.from_arrays(arrays),
                          ClassGMMs.from_arrays(arrays, "reference_"),
                          ClassGMMs.from_arrays(arrays, "gmm_"),
-                         arrays["vertex_labels"].astype(np.int64))
+                         arrays["vertex_labels"].astype(np.int64), InnerBody.from_arrays(arrays))
     return state, int(arrays["frame_id"])
 
 
@@ -455,12 +650,13 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
             raise ClothCapError(f"frame {frame_id} has no alignment",
                                 got=f"alignment status {status.get(frame_id)}",
                                 fix="rerun `clothcap align` for it")
-        vertices = read_arrays(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz",
-                               ("vertices",), f"clothcap align SCAN_DIR --out {out}"
-                               )["vertices"].astype(np.float64)
+        fit = read_arrays(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz",
+                          ("vertices", "betas", "pose", "transl"),
+                          f"clothcap align SCAN_DIR --out {out}")
+        vertices = fit["vertices"].astype(np.float64)
         colors = item["colors"].numpy() if "colors" in item else None
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
-                                              state, frame_id)
+                                              state, frame_id, BodyParameters.of(fit))
         _write_frame(out, frame_id, result, vertices, faces, config_garments)
         write_npz(state_path, **_state_arrays(new_state, frame_id))
         entry: dict[str, Any] = {"metrics": result.metrics}

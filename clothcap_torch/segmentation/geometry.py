@@ -1,0 +1,222 @@
+"""Geometric evidence of the garment MRF: how far each scan point stands off the body beneath.
+
+Skin lies on the body's surface; cloth stands off it by its thickness and ease. Colour cannot
+tell a beige top from light skin, but the offset can (issue 17).
+
+The body beneath has to be found first. The stage-1 body M_k is fitted to the clothed scan,
+so it lies between skin and cloth (on our generator, skin 2-8 mm inside it, cloth 1-9 mm
+outside). The *inner body* is the body model refitted to the first frame so that it lies on
+the skin and under the cloth (:func:`inner_body_energy`): scan points close outside it pull it
+out, robustly (cloth farther out hardly pulls), and scan points inside it push it in, more
+strongly (a scan cannot be inside the body it was taken of). Later frames pose the inner shape
+with their own stage-1 pose.
+
+Every scan point then has a signed offset from the inner body (:func:`signed_offsets`, metres,
+positive outside), which :func:`offset_costs` turns into per-class costs, and
+:func:`colour_confusion` says how much the colour models leave to geometry: the weight of the
+offset costs for skin against a garment is that pair's measured colour confusion, so distinct
+colours keep deciding where they separate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry.closest import MeshIndex, SurfaceIndex, closest_point_on_triangles
+from .appearance import ClassGMMs
+
+
+@dataclass
+class BodyParameters:
+    """One frame's body fit: ``betas (S,)``, ``pose (P,)``, ``transl (3,)`` (metres)."""
+
+    betas: np.ndarray
+    pose: np.ndarray
+    transl: np.ndarray
+
+    @classmethod
+    def of(cls, arrays) -> "BodyParameters":
+        """From the arrays of an alignment frame (``betas``, ``pose``, ``transl``)."""
+        return cls(*(np.asarray(arrays[k], dtype=np.float64) for k in ("betas", "pose",
+                                                                       "transl")))
+
+
+@dataclass
+class InnerBody:
+    """The first frame's inner body as a change of that frame's stage-1 fit: the shape
+    ``betas (S,)`` and the pose and translation corrections ``pose_delta (P,)``,
+    ``transl_delta (3,)``. A later frame's inner body is its own stage-1 fit, corrected alike
+    (its stage-1 pose is as biased by the cloth as the first frame's was)."""
+
+    betas: np.ndarray
+    pose_delta: np.ndarray
+    transl_delta: np.ndarray
+
+    @classmethod
+    def between(cls, inner: BodyParameters, stage1: BodyParameters) -> "InnerBody":
+        return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl)
+
+    def at(self, stage1: BodyParameters) -> BodyParameters:
+        """The inner body of a frame whose stage-1 fit is ``stage1``."""
+        return BodyParameters(self.betas, stage1.pose + self.pose_delta,
+                              stage1.transl + self.transl_delta)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"inner_betas": self.betas, "inner_pose_delta": self.pose_delta,
+                "inner_transl_delta": self.transl_delta}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "InnerBody | None":
+        if "inner_betas" not in arrays:
+            return None
+        return cls(*(np.asarray(arrays[k], np.float64) for k in
+                     ("inner_betas", "inner_pose_delta", "inner_transl_delta")))
+
+
+def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
+                     face_ids: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """Signed distances ``(s - A(f, b)) . n_f`` of scan points from their corresponding surface
+    points along the face normal (positive outside a closed, outward-oriented mesh).
+
+    Args:
+        points: (N, 3) scan points, metres; vertices: (V, 3); faces: (F, 3);
+        face_ids: (N,) nearest face of each point; bary: (N, 3) its barycentrics (fixed).
+    Returns:
+        (N,) metres, differentiable in ``vertices``.
+    """
+    tri = vertices[faces[face_ids]]
+    surface = (bary[..., None] * tri).sum(1)
+    normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
+    normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-12)
+    return ((points - surface) * normal).sum(1)
+
+
+def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: float
+                      ) -> torch.Tensor:
+    """The inner body's data term: mean over scan points of
+    ``rho(max(r, 0)) + w_in rho(max(-r, 0))`` with the Geman-McClure ``rho`` of bandwidth
+    ``sigma`` (paper Eq. 4's robustifier).
+
+    Points just outside pull the surface out to them; cloth far outside hardly pulls; points
+    inside push it in, ``inside_weight`` times as hard, and robustly, so that the few places the
+    model's shape cannot follow (a face's features) do not shrink the whole body.
+
+    Args:
+        residuals: (N,) signed distances (m, positive outside); sigma: metres.
+    Returns:
+        a scalar in [0, 1 + w_in).
+    """
+    outside = torch.relu(residuals) ** 2
+    inside = torch.relu(-residuals) ** 2
+    s2 = sigma * sigma
+    return (outside / (outside + s2) + inside_weight * inside / (inside + s2)).mean()
+
+
+def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.ndarray,
+                   sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
+                   rounds: int, iterations: int, max_points: int, seed: int = 0
+                   ) -> BodyParameters:
+    """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
+    fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
+    ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
+    on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface."""
+    dev, dtype = model.v_template.device, model.v_template.dtype
+    pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
+    if len(pts) > max_points:
+        gen = torch.Generator().manual_seed(seed)
+        pts = pts[torch.randperm(len(pts), generator=gen)[:max_points].to(dev)]
+    faces_t = torch.as_tensor(faces, dtype=torch.int64, device=dev)
+    betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None].clone()
+                           for a in (start.betas, start.pose, start.transl))
+    pose0 = pose.clone()
+    params = [betas, pose, transl]
+    for p in params:
+        p.requires_grad_(True)
+    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations,
+                                  line_search_fn="strong_wolfe")
+    for _ in range(rounds):
+        with torch.no_grad():
+            current = model(betas, pose, transl).vertices[0]
+            ids = torch.as_tensor(MeshIndex(current.cpu(), faces_t.cpu()).nearest_faces(
+                pts.cpu()), dtype=torch.int64, device=dev)
+            _, bary = closest_point_on_triangles(pts, current[faces_t[ids]])
+
+        def closure() -> torch.Tensor:
+            optimizer.zero_grad()
+            verts = model(betas, pose, transl).vertices[0]
+            energy = (inner_body_energy(signed_residuals(pts, verts, faces_t, ids, bary),
+                                        sigma, inside_weight)
+                      + pose_weight * ((pose - pose0) ** 2).sum()
+                      + shape_weight * (betas ** 2).sum())
+            energy.backward()
+            return energy
+
+        optimizer.step(closure)
+    return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in params))
+
+
+def body_vertices(model, body: BodyParameters) -> np.ndarray:
+    """``(V, 3)`` float64 vertices of the body model at ``body``."""
+    dev, dtype = model.v_template.device, model.v_template.dtype
+    with torch.no_grad():
+        out = model(*(torch.as_tensor(a, dtype=dtype, device=dev)[None]
+                      for a in (body.betas, body.pose, body.transl)))
+    return out.vertices[0].cpu().double().numpy()
+
+
+def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(N,)`` signed distance (m, positive outside) of each point of ``points (N, 3)`` from
+    the closed mesh ``vertices (V, 3)``, ``faces (F, 3)``, along its nearest face's normal."""
+    index = SurfaceIndex(vertices, faces)
+    face, _, _, closest = index.closest(points)
+    return ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
+
+
+def offset_costs(offsets: np.ndarray, threshold: float, width: float, weights: np.ndarray,
+                 skin_cap: float, cloth_cap: float) -> np.ndarray:
+    """``(N,)`` offsets -> ``(N, C)`` costs ``-log p`` of a logistic ``p(cloth | d) =
+    sigmoid((d - tau) / width)``, each capped: skin ``w_0 min(softplus((d - tau) / width),
+    skin_cap)`` (a point well outside the body is not skin, unless the model cannot follow the
+    body there), garment c ``w_c min(softplus((tau - d) / width), cloth_cap)`` (a point on the
+    body is not cloth, but cloth can touch the body, so ``cloth_cap`` is the smaller);
+    ``weights (C,)`` per class, ``threshold`` tau and ``width`` in metres. Between two
+    garments the offset says nothing (layers)."""
+    z = (np.asarray(offsets, np.float64) - threshold) / width
+    skin = np.minimum(np.logaddexp(0.0, z), skin_cap)
+    cloth = np.minimum(np.logaddexp(0.0, -z), cloth_cap)
+    cost = np.repeat(cloth[:, None], len(weights), axis=1)
+    cost[:, 0] = skin
+    return cost * np.asarray(weights, np.float64)[None]
+
+
+def colour_confusion(gmms: ClassGMMs, samples: int = 2000, seed: int = 0) -> np.ndarray:
+    """``(C,)`` how often colour alone would confuse each garment with skin: for class c the mean,
+    over samples drawn from the skin and the garment GMMs, of the two-class posterior of the
+    other class (0 for colours apart, 0.5 for the same colour); entry 0 (skin) is the largest
+    garment's."""
+    rng = np.random.default_rng(seed)
+    drawn = [_sample(gmms, c, samples, rng) for c in range(len(gmms.weights))]
+    confusion = np.zeros(len(drawn))
+    for c in range(1, len(drawn)):
+        pair = []
+        for own, other, x in ((0, c, drawn[0]), (c, 0, drawn[c])):
+            logp = gmms.log_likelihood(x)[:, [own, other]]
+            pair.append(1.0 / (1.0 + np.exp(np.clip(logp[:, 0] - logp[:, 1], -50, 50))))
+        confusion[c] = 0.5 * (pair[0].mean() + pair[1].mean())
+    confusion[0] = confusion[1:].max(initial=0.0)
+    return confusion
+
+
+def _sample(gmms: ClassGMMs, c: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``(n, 3)`` draws from class c's mixture (precision Cholesky L: x = mu + L^-T z)."""
+    comp = rng.choice(len(gmms.weights[c]), size=n, p=gmms.weights[c] / gmms.weights[c].sum())
+    z = rng.standard_normal((n, gmms.means.shape[-1]))
+    out = np.empty_like(z)
+    for k in np.unique(comp):
+        rows = comp == k
+        out[rows] = gmms.means[c, k] + np.linalg.solve(gmms.precision_chol[c, k].T,
+                                                       z[rows].T).T
+    return out

@@ -1,0 +1,189 @@
+"""Geometric evidence of the garment MRF (issue 17): signed offsets against a sphere, the inner
+body's energy by gradcheck, its fit recovering a body under synthetic cloth, the colour
+confusion of identical and distinct GMMs, and the stage on a skin-coloured top."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from clothcap_torch.body.parts import PART_INDEX
+from clothcap_torch.config import SynthConfig, load_config, load_garment_config
+from clothcap_torch.geometry.topology import surface_face_mask
+from clothcap_torch.io.sequence import load_sequence
+from clothcap_torch.segmentation.appearance import ClassGMMs, SegmentationError
+from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
+                                                  colour_confusion, fit_inner_body,
+                                                  inner_body_energy, offset_costs,
+                                                  signed_offsets, signed_residuals)
+from clothcap_torch.stages.segment import Offsets, Segmenter
+
+
+def test_signed_offsets_of_points_around_a_sphere():
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.1)
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(500, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    depth = rng.uniform(-0.02, 0.03, 500)
+    offsets = signed_offsets(directions * (0.1 + depth)[:, None], sphere.vertices, sphere.faces)
+    # the polyhedron lies inside the sphere by at most its sagitta (~0.02 mm here)
+    np.testing.assert_allclose(offsets, depth, atol=1e-4)
+
+
+def test_inner_body_energy_and_signed_residuals_gradcheck():
+    rng = np.random.default_rng(1)
+    vertices = torch.tensor(rng.normal(size=(6, 3)), dtype=torch.float64, requires_grad=True)
+    faces = torch.tensor([[0, 1, 2], [3, 4, 5], [0, 2, 4]])
+    points = torch.tensor(rng.normal(size=(9, 3)), dtype=torch.float64)
+    ids = torch.tensor(rng.integers(0, 3, 9))
+    bary = torch.tensor(rng.dirichlet(np.ones(3), 9), dtype=torch.float64)
+
+    def energy(v):
+        return inner_body_energy(signed_residuals(points, v, faces, ids, bary), 0.3, 4.0)
+
+    assert torch.autograd.gradcheck(energy, (vertices,))
+    # the robustifier's values: outside rho(r), inside w rho(r), zero on the surface
+    r = torch.tensor([0.0, 0.5, -0.5], dtype=torch.float64)
+    rho = 0.25 / (0.25 + 0.09)
+    assert inner_body_energy(r, 0.3, 4.0).item() == pytest.approx((rho + 4 * rho) / 3)
+
+
+def test_offset_costs_prefer_skin_on_the_body_and_cloth_off_it():
+    cost = offset_costs(np.array([0.0, 0.02, 0.007]), 0.007, 0.0015,
+                        np.array([1.0, 1.0, 0.0]), 6.9, 2.0)
+    assert cost.shape == (3, 3)
+    assert cost[0, 0] < 0.01 and cost[0, 1] == 2.0      # on the body: skin (cloth capped)
+    assert cost[1, 1] < 0.01 and cost[1, 0] == 6.9      # 2 cm out: cloth (skin capped)
+    np.testing.assert_allclose(cost[2, :2], np.log(2))  # at the threshold: undecided
+    assert np.all(cost[:, 2] == 0)                       # weight 0: no say
+
+
+def _gmms(centres):
+    rng = np.random.default_rng(2)
+    samples = [c + 0.02 * rng.normal(size=(600, 3)) for c in centres]
+    return ClassGMMs.fit(samples, 2, seed=0)
+
+
+def test_colour_confusion_is_a_half_for_the_same_colour_and_zero_for_colours_apart():
+    beige, navy = np.array([0.1, 0.05, 0.8]), np.array([-0.1, -0.3, 0.3])
+    confusion = colour_confusion(_gmms([beige, beige + 0.002, navy]))
+    assert confusion[1] == pytest.approx(0.5, abs=0.03)
+    assert confusion[2] < 1e-3
+    assert confusion[0] == confusion[1]
+
+
+def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
+    """Scan points on a known body, those of the torso and upper arms 12 mm out (a top); the
+    fit starts from another shape and a shifted body, and must come back onto the skin
+    without being pulled out to the cloth."""
+    data = open_model.data
+    faces = data.faces.astype(np.int64)
+    surface = faces[surface_face_mask(faces, data.interior_mask)]
+    rng = np.random.default_rng(3)
+    betas = np.zeros(open_model.num_betas)
+    betas[:4] = rng.normal(0, 0.5, 4)
+    pose = np.zeros(open_model.num_joints * 3)
+    mesh = trimesh.Trimesh(body_vertices(open_model, BodyParameters(betas, pose, np.zeros(3))),
+                           surface, process=False)
+    points, face = trimesh.sample.sample_surface_even(mesh, 12000, seed=3)
+    top = np.isin(data.part_labels[surface[face, 0]],
+                  [PART_INDEX[p] for p in ("torso", "upper_arm_l", "upper_arm_r")])
+    points = points + mesh.face_normals[face] * np.where(top, 0.012, 0.0)[:, None]
+    start_betas = betas.copy()
+    start_betas[:4] += rng.normal(0, 0.2, 4)
+    start = BodyParameters(start_betas, pose, np.array([0.004, -0.003, 0.002]))
+    before = signed_offsets(points, body_vertices(open_model, start), surface)
+    fit = fit_inner_body(open_model, points, start, surface, sigma=0.005, inside_weight=10.0,
+                         pose_weight=1.0, shape_weight=1e-3, rounds=6, iterations=20,
+                         max_points=8000)
+    after = signed_offsets(points, body_vertices(open_model, fit), surface)
+    skin = ~top
+    assert np.median(np.abs(before[skin])) > 0.002
+    assert np.median(np.abs(after[skin])) < 0.001
+    assert np.median(after[top]) > 0.010
+
+
+def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
+    """A beige top with cap sleeves on light skin (seed 2, not one the weights were chosen on),
+    fitted by stage 1 (A-pose) and segmented with colour and prior only, then with the
+    geometric evidence (offset unary and offset-sensitive Potts): measured 0.931 -> 0.985 of
+    the points labelled right (seeds 3, 5, 6: 0.916 -> 0.959, 0.901 -> 0.916, 0.943 -> 0.978)."""
+    import dataclasses
+
+    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.synth import synthesize
+
+    seq_dir = tmp_path / "seq"
+    synthesize(seq_dir, SynthConfig(garments="tshirt_shorts", frames=1, points=15000, seed=2,
+                                    skin_like_garment="tshirt", skin_tone=0,
+                                    cuts=("cap_sleeves",)))
+    scan = load_sequence(seq_dir).read_frame(0)
+    with np.load(seq_dir / "ground_truth" / "frames" / "frame_000000.npz") as gt:
+        labels = gt["labels"]
+    config = load_config()
+    aligner = SingleMeshAligner(open_model, dataclasses.replace(config.align, any_pose=False))
+    fit = aligner.fit_first_frame(torch.as_tensor(scan.points))
+    vertices = aligner.cloth(fit).detach()[0].double().numpy()
+    body = BodyParameters(*(t.detach()[0].double().numpy() for t in
+                            (fit.betas, fit.pose, fit.transl)))
+    garments = load_garment_config("tshirt_shorts")
+    keep = labels >= 0
+    accuracy = {}
+    for name, weight in (("colour", 0.0), ("geometry", config.segment.w_geometry)):
+        segmenter = Segmenter(open_model, garments,
+                              dataclasses.replace(config.segment, w_geometry=weight))
+        result, state = segmenter.segment(vertices, scan.points, scan.colors, None, 0, body)
+        accuracy[name] = float((result.point_labels[keep] == labels[keep]).mean())
+    assert accuracy["geometry"] > accuracy["colour"] + 0.03, accuracy
+    assert accuracy["geometry"] > 0.96, accuracy
+    assert result.metrics["colour_confusion_tshirt"] > 0.3
+    assert result.metrics["colour_confusion_shorts"] < 0.05
+    assert state.inner is not None
+    with pytest.raises(SegmentationError, match="no body fit"):
+        segmenter.segment(vertices, scan.points, scan.colors, None, 0, None)
+
+
+def test_potts_weights_drop_across_an_offset_step_and_the_time_prior(open_model):
+    """Scan points on the mesh's vertices, the upper half standing 10 mm off: edges far
+    from the step cost w_pairwise (1 + w_boundary) where colour is confused, edges across it
+    less; with colours apart the plain weight stays."""
+    config = load_config().segment
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"), config)
+    vertices = body_vertices(open_model, BodyParameters(np.zeros(open_model.num_betas),
+                                                        np.zeros(open_model.num_joints * 3),
+                                                        np.zeros(3)))
+    near = segmenter.attach(vertices, vertices)
+    high = vertices[:, 1] > np.median(vertices[:, 1])
+    offsets = Offsets(np.arange(len(vertices)), np.where(high, 0.010, 0.0))
+    confused = np.array([0.4, 0.0, 0.4])
+    weights = segmenter.boundary_weights(offsets, near, len(vertices), confused)
+    a, b = segmenter.edges.T
+    across = high[a] != high[b]
+    hops = segmenter.adjacency @ segmenter.adjacency @ high.astype(float)
+    far = (hops[a] == 0) & (hops[b] == 0) & ~high[a]
+    full = config.w_pairwise * (1 + config.w_boundary)
+    np.testing.assert_allclose(weights[far], full)
+    # each vertex's offset is averaged with its neighbours', so the step is spread over two
+    # rings and the edges across it lose only part of the extra weight
+    assert weights[across].mean() < 0.8 * full
+    assert weights.min() >= config.w_pairwise
+    apart = segmenter.boundary_weights(offsets, near, len(vertices), np.zeros(3))
+    np.testing.assert_allclose(apart, config.w_pairwise)
+    previous = np.array([0, 2, 1])
+    cost = segmenter.time_cost(previous)
+    np.testing.assert_allclose(cost, config.w_time * np.array([[0, 1, 1], [1, 1, 0],
+                                                                [1, 0, 1]]))
+    assert segmenter.time_cost(None) is None
+
+
+def test_geometry_settings_are_checked():
+    import dataclasses
+
+    from clothcap_torch.errors import ConfigError
+    base = load_config().segment
+    for bad in ({"w_boundary": -1.0}, {"confusion_full": 0.0}, {"offset_width": 0.0},
+                {"inner_rounds": 0}, {"w_time": -0.5}):
+        with pytest.raises(ConfigError):
+            dataclasses.replace(base, **bad).validate()
