@@ -187,3 +187,21 @@ def test_geometry_settings_are_checked():
                 {"inner_rounds": 0}, {"w_time": -0.5}):
         with pytest.raises(ConfigError):
             dataclasses.replace(base, **bad).validate()
+
+
+def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keeps_it():
+    from clothcap_torch.segmentation.geometry import InnerBody
+
+    rng = np.random.default_rng(4)
+    inner = InnerBody(np.zeros(4), np.zeros(6), np.zeros(3))
+    first = rng.normal(0.004, 0.002, 300)
+    sure = np.zeros(300, dtype=bool)
+    sure[:100] = True
+    np.testing.assert_array_equal(inner.levelled(first, sure), first)   # sets the level
+    assert inner.skin_level == pytest.approx(np.median(first[:100]))
+    drifted = first + 0.003            # the posed inner body 3 mm too deep everywhere
+    np.testing.assert_allclose(inner.levelled(drifted, sure), first)
+    np.testing.assert_array_equal(inner.levelled(drifted, np.zeros(300, bool)), drifted)
+    again = InnerBody.from_arrays(inner.to_arrays())
+    assert again.skin_level == inner.skin_level
+    np.testing.assert_allclose(again.levelled(drifted, sure), first)

@@ -9,7 +9,8 @@ outside). The *inner body* is the body model refitted to the first frame so that
 the skin and under the cloth (:func:`inner_body_energy`): scan points close outside it pull it
 out, robustly (cloth farther out hardly pulls), and scan points inside it push it in, more
 strongly (a scan cannot be inside the body it was taken of). Later frames pose the inner shape
-with their own stage-1 pose.
+with their own stage-1 fit, corrected as the first frame's was (:class:`InnerBody`), and level
+their offsets by the sure skin's (:meth:`InnerBody.levelled`).
 
 Every scan point then has a signed offset from the inner body (:func:`signed_offsets`, metres,
 positive outside), which :func:`offset_costs` turns into per-class costs, and
@@ -54,10 +55,23 @@ class InnerBody:
     betas: np.ndarray
     pose_delta: np.ndarray
     transl_delta: np.ndarray
+    skin_level: float = float("nan")   # m; the first frame's median offset of sure skin
 
     @classmethod
     def between(cls, inner: BodyParameters, stage1: BodyParameters) -> "InnerBody":
         return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl)
+
+    def levelled(self, offsets: np.ndarray, sure_skin: np.ndarray) -> np.ndarray:
+        """``offsets (M,)`` less the drift of the sure-skin points' median offset (the parts no
+        garment can cover) since the first frame, which sets that level: a later frame's
+        stage-1 fit drifts against the scan, and with it the posed inner body."""
+        if not sure_skin.any():
+            return offsets
+        level = float(np.median(offsets[sure_skin]))
+        if np.isnan(self.skin_level):
+            self.skin_level = level
+            return offsets
+        return offsets - (level - self.skin_level)
 
     def at(self, stage1: BodyParameters) -> BodyParameters:
         """The inner body of a frame whose stage-1 fit is ``stage1``."""
@@ -66,14 +80,16 @@ class InnerBody:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"inner_betas": self.betas, "inner_pose_delta": self.pose_delta,
-                "inner_transl_delta": self.transl_delta}
+                "inner_transl_delta": self.transl_delta,
+                "inner_skin_level": np.float64(self.skin_level)}
 
     @classmethod
     def from_arrays(cls, arrays) -> "InnerBody | None":
         if "inner_betas" not in arrays:
             return None
         return cls(*(np.asarray(arrays[k], np.float64) for k in
-                     ("inner_betas", "inner_pose_delta", "inner_transl_delta")))
+                     ("inner_betas", "inner_pose_delta", "inner_transl_delta")),
+                   float(arrays["inner_skin_level"]))
 
 
 def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,

@@ -145,6 +145,7 @@ class Segmenter:
         levels = prior_levels(garments, data.part_labels)
         self.unlikely = levels == 2
         self.likely = levels == 0
+        self.sure_skin = self.likely[:, 0] & self.unlikely[:, 1:].all(axis=1)
         self.prior = prior_cost(levels, config.prior_costs)
         self.vote_weight = prior_vote_weight(levels)
         faces = data.faces.astype(np.int64)
@@ -244,18 +245,20 @@ class Segmenter:
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
                               cfg.inner_points, seed=self.seed + frame_id)
 
-    def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int
-                        ) -> "Offsets":
+    def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
+                        carried: InnerBody, near: "Attachment") -> "Offsets":
         """Signed offsets (m) from the inner body of at most ``segment.geometry_points`` scan
         points (a random subset, drawn with the frame's seed: the closest-point query is the
-        geometric evidence's main cost)."""
+        geometric evidence's main cost), levelled by the sure skin's drift
+        (:meth:`InnerBody.levelled`)."""
         n = len(points)
         rows = np.arange(n) if n <= self.config.geometry_points else np.sort(
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
         values = signed_offsets(points[rows], body_vertices(self.model, inner),
                                 self.surface_faces)
-        return Offsets(rows, values)
+        sure = near.attached[rows] & self.sure_skin[near.vertex[rows]]
+        return Offsets(rows, carried.levelled(values, sure))
 
     def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
                  gmms: ClassGMMs, near: "Attachment", num_vertices: int,
@@ -400,7 +403,8 @@ class Segmenter:
                 if state is None else state.inner
             inner = carried.at(body)
         offsets = None if inner is None else \
-            functools.cache(lambda: self.measure_offsets(points, inner, frame_id))
+            functools.cache(lambda: self.measure_offsets(points, inner, frame_id, carried,
+                                                         near))
         if state is None:
             gmms = self.first_appearance(features, near)
             init = None
