@@ -194,6 +194,8 @@ def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keep
 
     rng = np.random.default_rng(4)
     inner = InnerBody(np.zeros(4), np.zeros(6), np.zeros(3))
+    assert "inner_skin_level" not in inner.to_arrays()   # unset: no NaN in the state file
+    assert np.isnan(InnerBody.from_arrays(inner.to_arrays()).skin_level)
     first = rng.normal(0.004, 0.002, 300)
     sure = np.zeros(300, dtype=bool)
     sure[:100] = True

@@ -79,9 +79,11 @@ class InnerBody:
                               stage1.transl + self.transl_delta)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"inner_betas": self.betas, "inner_pose_delta": self.pose_delta,
-                "inner_transl_delta": self.transl_delta,
-                "inner_skin_level": np.float64(self.skin_level)}
+        arrays = {"inner_betas": self.betas, "inner_pose_delta": self.pose_delta,
+                  "inner_transl_delta": self.transl_delta}
+        if not np.isnan(self.skin_level):   # unset until offsets are measured
+            arrays["inner_skin_level"] = np.float64(self.skin_level)
+        return arrays
 
     @classmethod
     def from_arrays(cls, arrays) -> "InnerBody | None":
@@ -89,7 +91,8 @@ class InnerBody:
             return None
         return cls(*(np.asarray(arrays[k], np.float64) for k in
                      ("inner_betas", "inner_pose_delta", "inner_transl_delta")),
-                   float(arrays["inner_skin_level"]))
+                   float(arrays["inner_skin_level"]) if "inner_skin_level" in arrays
+                   else float("nan"))
 
 
 def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
