@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.closest import MeshIndex, SurfaceIndex, closest_point_on_triangles
+from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points
 from .appearance import ClassGMMs
 
 
@@ -159,9 +159,7 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
     for _ in range(rounds):
         with torch.no_grad():
             current = model(betas, pose, transl).vertices[0]
-            ids = torch.as_tensor(MeshIndex(current.cpu(), faces_t.cpu()).nearest_faces(
-                pts.cpu()), dtype=torch.int64, device=dev)
-            _, bary = closest_point_on_triangles(pts, current[faces_t[ids]])
+            ids, _, bary = closest_points(MeshIndex(current, faces_t), current, faces_t, pts)
 
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
