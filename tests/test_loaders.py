@@ -215,7 +215,7 @@ def test_truncated_pickle_and_unknown_suffix(tmp_path, smpl_files):
     _, pkl, _ = smpl_files
     broken = tmp_path / "truncated.pkl"
     broken.write_bytes(pkl.read_bytes()[:500])
-    with pytest.raises(BodyModelFileError, match="not a readable SMPL pickle"):
+    with pytest.raises(BodyModelFileError, match="SMPL body model .* is not a readable pickle"):
         read_body_model(broken)
     other = tmp_path / "model.obj"
     other.write_text("v 0 0 0\n")

@@ -5,8 +5,9 @@ Three kinds of file are read:
 * ``"open"``: the licence-free default model shipped in this package (exported from anny by
   ``scripts/build_open_body_model.py``; see ``clothcap_torch/body/data/NOTICE``).
 * SMPL-family ``.pkl`` files as distributed (``basicmodel_*_lbs_10_207_0_v1.*.pkl``,
-  ``SMPL_NEUTRAL.pkl``, SMPL+H / SMPL-X pkls). They are chumpy pickles; they are read with a stub
-  unpickler, so chumpy need not (and on current numpy cannot) be installed.
+  ``SMPL_NEUTRAL.pkl``, SMPL+H / SMPL-X pkls). They are chumpy pickles; they are read by the
+  restricted unpickler of :mod:`clothcap_torch.io.pickles` (plain data and chumpy stubs only,
+  so a file cannot run code, and chumpy need not be installed).
 * SMPL-family ``.npz`` files (``SMPL_NEUTRAL.npz``, ``SMPLX_NEUTRAL.npz``) with the same keys,
   and npz files in this package's own format (key ``clothcap_format``).
 """
@@ -17,7 +18,6 @@ import functools
 import importlib.resources
 import json
 import os
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ import scipy.sparse
 import torch
 
 from ..errors import BodyModelFileError
+from ..io.pickles import ChumpyStub, load_npz, load_pickle
 from .model import BodyModel, BodyModelData
 from .parts import JOINT_NAMES_BY_COUNT, part_labels_from_weights
 from .priors import GaussianPrior, a_pose_prior
@@ -101,33 +102,8 @@ def _truncate_betas(data: BodyModelData, num_betas: int) -> BodyModelData:
 
 
 # ----- chumpy-free pickles ---------------------------------------------------------------
-class _ChumpyStub:
-    """Stands in for every chumpy class; a ``Ch`` keeps its value in ``x``."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def __setstate__(self, state: Any) -> None:
-        if isinstance(state, dict):
-            self.__dict__.update(state)
-        else:
-            self.__dict__["x"] = state
-
-
-class _SmplUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> Any:
-        if module == "chumpy" or module.startswith("chumpy."):
-            return _ChumpyStub
-        if module.startswith("scipy.sparse"):
-            # scipy.sparse.csc / scipy.sparse.compressed (old layout) -> scipy.sparse (>= 1.8)
-            return getattr(scipy.sparse, name)
-        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core"):]
-        return super().find_class(module, name)
-
-
 def _plain(value: Any, key: str, path: Path) -> Any:
-    if isinstance(value, _ChumpyStub):
+    if isinstance(value, ChumpyStub):
         if "x" not in value.__dict__:
             raise BodyModelFileError(
                 f"{path}: chumpy object '{key}' holds no array",
@@ -143,13 +119,7 @@ def _plain(value: Any, key: str, path: Path) -> Any:
 def read_smpl_pkl(path: str | os.PathLike) -> dict[str, Any]:
     """The arrays of an SMPL-family pickle, chumpy objects and sparse matrices made plain."""
     path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            raw = _SmplUnpickler(handle, encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as exc:
-        raise BodyModelFileError(f"{path} is not a readable SMPL pickle",
-                                 expected="an SMPL-family .pkl", got=f"{type(exc).__name__}: "
-                                 f"{exc}", fix="check that the download is complete") from exc
+    raw = load_pickle(path, "SMPL body model", BodyModelFileError, allow_chumpy=True)
     if not isinstance(raw, dict):
         raise BodyModelFileError(f"{path}: SMPL pickle", expected="a dict of arrays",
                                  got=type(raw).__name__)
@@ -157,12 +127,7 @@ def read_smpl_pkl(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _read_npz(path: Path) -> dict[str, Any]:
-    try:
-        with np.load(path, allow_pickle=True) as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise BodyModelFileError(f"{path} is not a readable npz", got=str(exc),
-                                 fix="check that the file is complete") from exc
+    arrays = load_npz(path, "body model", BodyModelFileError)
     for key, value in arrays.items():
         if value.dtype == object and value.shape == () and scipy.sparse.issparse(value.item()):
             arrays[key] = value.item().toarray()

@@ -19,7 +19,6 @@ Every reader keeps the file's vertex order (labels index the file's vertices) an
 from __future__ import annotations
 
 import os
-import pickle
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ClothCapError
+from .pickles import load_pickle
 from .writer import atomic_path
 
 SCAN_FORMATS = ("ply", "obj", "npz", "pkl-4ddress", "pkl-xhumans")
@@ -177,7 +177,7 @@ def read_scan_raw(path: str | os.PathLike, fmt: str | None = None,
                         got=repr(fmt))
     try:
         scan = readers[fmt](path)
-    except ScanError:
+    except ClothCapError:   # typed already (ScanError, UntrustedPickleError)
         raise
     except Exception as exc:  # any parser failure of a damaged file
         raise ScanError(f"scan {path} could not be read as {fmt}",
@@ -298,8 +298,7 @@ def load_texture(path: Path, origin: str = "top-left") -> np.ndarray:
     if not path.is_file():
         raise ScanError(f"texture {path} does not exist", fix="copy it next to the scan")
     if path.suffix.lower() == ".pkl":
-        with open(path, "rb") as handle:
-            image = np.asarray(pickle.load(handle))
+        image = np.asarray(load_pickle(path, "texture atlas", ScanError))
     else:
         from PIL import Image
 
@@ -355,8 +354,7 @@ def _read_obj(path: Path, texture: str | os.PathLike | None = None,
 
 
 def _read_4ddress_pkl(path: Path) -> Scan:
-    with open(path, "rb") as handle:
-        data = pickle.load(handle)
+    data = load_pickle(path, "4D-DRESS scan", ScanError)
     if not isinstance(data, dict) or "vertices" not in data:
         raise ScanError(f"4D-DRESS scan {path}", expected="a dict with 'vertices', 'faces'",
                         got=type(data).__name__ if not isinstance(data, dict)

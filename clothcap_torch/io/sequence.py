@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from ..errors import ClothCapError
 from .scans import (SCAN_FORMATS, Scan, ScanError, check_scan, guess_units, read_scan,
                     read_scan_raw, scan_format_of)
+from .pickles import load_pickle
 from .schema import SchemaError, validate
 from .writer import write_json
 
@@ -112,14 +112,44 @@ def read_labels(path: Path, num_points: int) -> np.ndarray:
         with np.load(path) as data:
             labels = data["labels"]
     else:
-        with open(path, "rb") as handle:
-            labels = np.asarray(pickle.load(handle)["scan_labels"])
+        data = load_pickle(path, "label file", SequenceError)
+        if not isinstance(data, dict) or "scan_labels" not in data:
+            raise SequenceError(f"label file {path}", expected="a dict with 'scan_labels'",
+                                got=type(data).__name__ if not isinstance(data, dict)
+                                else f"keys {sorted(data)}")
+        labels = data["scan_labels"]
     labels = np.asarray(labels).astype(np.int32).reshape(-1)
     if len(labels) != num_points:
         raise SequenceError(f"labels {path} do not match their scan",
                             expected=f"{num_points} labels (one per scan point)",
                             got=f"{len(labels)}")
     return labels
+
+
+#: folders (os.pathsep-separated) a manifest's ``root`` may point into besides its own folder
+DATA_ROOTS_VARIABLE = "CLOTHCAP_DATA_ROOTS"
+
+
+def manifest_root(manifest: Path, root: str) -> Path:
+    """The folder a manifest's relative paths start from: ``root`` (relative to the manifest's
+    folder, or absolute). A manifest is data, perhaps from elsewhere: its ``root`` may only lie
+    inside the manifest's own folder or inside a folder listed in ``$CLOTHCAP_DATA_ROOTS``, so
+    that a manifest cannot make the pipeline read (and copy into its outputs) files elsewhere.
+    """
+    path = Path(root)
+    path = path if path.is_absolute() else manifest.parent / path
+    resolved = path.resolve()
+    allowed = [manifest.parent.resolve()] + [
+        Path(p).resolve() for p in os.environ.get(DATA_ROOTS_VARIABLE, "").split(os.pathsep)
+        if p.strip()]
+    if not any(resolved == a or resolved.is_relative_to(a) for a in allowed):
+        raise SequenceError(
+            f"{manifest}: its root {root!r} lies outside the manifest's folder",
+            expected=f"a root inside {manifest.parent} or inside a folder of "
+                     f"${DATA_ROOTS_VARIABLE}", got=str(resolved),
+            fix=f"if you trust this manifest, allow the dataset folder: export "
+                f"{DATA_ROOTS_VARIABLE}={resolved}")
+    return path
 
 
 def load_sequence(path: str | os.PathLike) -> Sequence:
@@ -134,8 +164,7 @@ def load_sequence(path: str | os.PathLike) -> Sequence:
     except json.JSONDecodeError as exc:
         raise SequenceError(f"{manifest} is not valid JSON", got=str(exc)) from exc
     validate(raw, "sequence", str(manifest))
-    root = Path(raw.get("root", "."))
-    root = root if root.is_absolute() else manifest.parent / root
+    root = manifest_root(manifest, raw.get("root", "."))
     fps = float(raw["fps"])
     def entry(index: int, frame_id: int, time: float, scan: dict[str, Any],
               item: dict[str, Any]) -> FrameEntry:
@@ -204,8 +233,8 @@ def import_folder(folder: str | os.PathLike, units: str | None = None, fps: floa
         units, up_axis = units or "m", up_axis or "+y"
         info = folder / "basic_info.pkl"
         if info.is_file():
-            with open(info, "rb") as handle:
-                rotation = pickle.load(handle).get("rotation")
+            data = load_pickle(info, "take information", SequenceError)
+            rotation = data.get("rotation") if isinstance(data, dict) else None
             if rotation is not None:
                 matrix = np.eye(4)
                 matrix[:3, :3] = np.asarray(rotation)
@@ -290,7 +319,7 @@ def validate_sequence(path: str | os.PathLike) -> list[Problem]:
             check_scan(scan, seq.units)
             if entry.labels is not None:
                 read_labels(entry.labels, scan.num_points)
-        except (ScanError, SequenceError) as exc:
+        except ClothCapError as exc:   # ScanError, SequenceError, UntrustedPickleError
             problems.append(Problem(where, exc.what + (f"; got {exc.got}" if exc.got else ""),
                                     exc.fix or "re-export the frame"))
     return problems
