@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -142,19 +143,44 @@ def plan_entry(plan: str | Path, index: int | None) -> PlanEntry:
 
 
 # ----- Slurm -------------------------------------------------------------------------------
+#: what sbatch accepts for the values written into #SBATCH lines (nothing else: a line break
+#: in one would add a directive or a command to the script)
+_SLURM_PARTITION = re.compile(r"[A-Za-z0-9_.\-]+(,[A-Za-z0-9_.\-]+)*")
+_SLURM_TIME = re.compile(r"(\d+-)?\d+(:\d{1,2}){0,2}|\d+-\d+")
+_SLURM_MEM = re.compile(r"\d+[KMGT]?")
+
+
+def _check_sbatch_value(flag: str, value: str, pattern: re.Pattern) -> None:
+    if not pattern.fullmatch(str(value)):
+        raise PlanError(f"sbatch {flag} {value!r}", expected=f"a value matching "
+                        f"{pattern.pattern}", got=repr(value),
+                        fix="pass a plain Slurm value (e.g. --partition cpu, --time 04:00:00, "
+                            "--mem 8G)")
+
+
 def sbatch_script(plan: Path, count: int, partition: str | None, time_limit: str, cpus: int,
                   mem: str | None, max_parallel: int | None, extra: list[str]) -> str:
     """The sbatch array script that runs entry ``$SLURM_ARRAY_TASK_ID`` of ``plan`` with this
     very Python (its virtual environment), one task per sequence."""
     root = plan.parent
     throttle = f"%{max_parallel}" if max_parallel else ""
+    _check_sbatch_value("--time", time_limit, _SLURM_TIME)
+    if partition:
+        _check_sbatch_value("--partition", partition, _SLURM_PARTITION)
+    if mem:
+        _check_sbatch_value("--mem", mem, _SLURM_MEM)
+    log = str(root / "logs" / "%A_%a.out")
+    if any(c in log for c in '"\n\r\\'):
+        raise PlanError(f"output folder {root!r} cannot be named in an sbatch script",
+                        expected="a path without quotes, backslashes or line breaks",
+                        fix="choose another --out")
     lines = ["#!/bin/bash",
              "#SBATCH --job-name=clothcap",
              f"#SBATCH --array=0-{count - 1}{throttle}",
              "#SBATCH --ntasks=1",
-             f"#SBATCH --cpus-per-task={cpus}",
+             f"#SBATCH --cpus-per-task={int(cpus)}",
              f"#SBATCH --time={time_limit}",
-             f"#SBATCH --output={root / 'logs' / '%A_%a.out'}"]
+             f'#SBATCH --output="{log}"']     # sbatch reads quoted #SBATCH values
     if partition:
         lines.append(f"#SBATCH --partition={partition}")
     if mem:

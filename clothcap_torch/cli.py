@@ -142,6 +142,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
 def _cmd_validate(args: argparse.Namespace) -> int:
     from .io.sequence import validate_sequence
 
+    _config(args)   # a bad --config or --set is an error here too
     problems = validate_sequence(args.dir)
     for problem in problems:
         print(problem)
@@ -302,6 +303,43 @@ def _cmd_reshape(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the command that makes each stage's outputs, for the messages of ``clothcap evaluate``
+_STAGE_COMMANDS = {"align": "clothcap align SCAN_DIR --out OUT",
+                   "segment": "clothcap segment OUT --garments CONFIG",
+                   "track_garments": "clothcap track-garments OUT",
+                   "undress": "clothcap undress OUT"}
+
+
+def _evaluate_stage(out: Path, stage: str, evaluate) -> dict:
+    """``evaluate()`` of one stage's outputs; a stage with no finished frame, or whose files
+    are partly missing (a run stopped or cleaned up midway), is a typed error naming it."""
+    from .stages.sequence import stage_manifest
+
+    manifest = stage_manifest(out, stage)
+    if not manifest.is_file():
+        raise ClothCapError(f"no {stage} outputs in {out} ({manifest} is missing)",
+                            fix=f"run `{_STAGE_COMMANDS[stage]}` first")
+    try:
+        doc = json.loads(manifest.read_text())
+        done = [f for f in doc["frames"] if f["status"] == "done"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ClothCapError(f"{manifest} is not a readable stage manifest",
+                            got=f"{type(exc).__name__}: {exc}",
+                            fix=f"run `{_STAGE_COMMANDS[stage]}` again") from exc
+    if not done:
+        raise ClothCapError(f"stage {stage} of {out} has no finished frame to evaluate",
+                            got=f"{len(doc['frames'])} frames, none done",
+                            fix=f"run `{_STAGE_COMMANDS[stage]}` (its frames' errors are in "
+                                f"{manifest})")
+    try:
+        return evaluate()
+    except (FileNotFoundError, KeyError, IndexError) as exc:
+        raise ClothCapError(f"stage {stage} of {out} is incomplete: it cannot be evaluated",
+                            got=f"{type(exc).__name__}: {exc}",
+                            fix=f"finish it with `{_STAGE_COMMANDS[stage]}` (or --force it)"
+                            ) from exc
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .body import load_body_model
     from .eval.alignment import evaluate_alignment
@@ -312,18 +350,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = _config(args)
     config.runtime.apply()
     model = load_body_model(config.body.model, num_betas=config.body.num_betas)
-    metrics = {"alignment": evaluate_alignment(args.out, args.truth, model)}
-    if stage_manifest(args.out, "segment").is_file():
-        metrics["segmentation"] = evaluate_segmentation(args.out, args.truth)
-    if stage_manifest(args.out, "track_garments").is_file():
+    out = Path(args.out)
+    metrics = {"alignment": _evaluate_stage(
+        out, "align", lambda: evaluate_alignment(out, args.truth, model))}
+    if stage_manifest(out, "segment").is_file():
+        metrics["segmentation"] = _evaluate_stage(
+            out, "segment", lambda: evaluate_segmentation(out, args.truth))
+    if stage_manifest(out, "track_garments").is_file():
         from .eval.garments import evaluate_garments
 
-        metrics["garments"] = evaluate_garments(args.out, args.truth, model)
-    if stage_manifest(args.out, "undress").is_file():
+        metrics["garments"] = _evaluate_stage(
+            out, "track_garments", lambda: evaluate_garments(out, args.truth, model))
+    if stage_manifest(out, "undress").is_file():
         from .eval.retarget import evaluate_undress
 
-        metrics["undress"] = evaluate_undress(args.out, args.truth, model)
-    write_json(Path(args.out) / "metrics.json", metrics)
+        metrics["undress"] = _evaluate_stage(
+            out, "undress", lambda: evaluate_undress(out, args.truth, model))
+    write_json(out / "metrics.json", metrics)
     print(json.dumps({stage: m["summary"] for stage, m in metrics.items()}, indent=2))
     return 0
 
@@ -484,6 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     val = sub.add_parser("validate", help="check a scan folder and its files")
     val.add_argument("dir", type=Path)
+    _common(val)
     val.set_defaults(func=_cmd_validate)
 
     prev = sub.add_parser("preview", help="render one frame to a PNG (front and side)")
@@ -625,16 +669,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Stopped(BaseException):
+    """SIGTERM (what Slurm sends at its time limit) as an exception, like SIGINT's
+    KeyboardInterrupt: it unwinds the run (atomic writes leave no partial file) to one line."""
+
+
+def _raise_stopped(signum: int, frame: object) -> None:
+    raise Stopped(signum)
+
+
+def _stopped_line(args: argparse.Namespace, what: str) -> str:
+    out = next((getattr(args, k) for k in ("out", "dir", "scan_dir") if getattr(args, k, None)),
+               None)
+    where = f" in {out}" if out is not None else ""
+    return (f"clothcap: stopped by {what}; every frame finished{where} is kept (written "
+            "atomically): run the same command again to resume")
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_stopped) if in_main_thread else None
     try:
         return args.func(args)
     except ClothCapError as exc:
         print(f"clothcap: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(_stopped_line(args, "SIGINT (Ctrl-C)"), file=sys.stderr)
+        return 128 + signal.SIGINT
+    except Stopped:
+        print(_stopped_line(args, "SIGTERM"), file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":

@@ -12,12 +12,46 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, ClassVar, Iterable
 
 import torch
 import yaml
 
 from .errors import ConfigError
+
+
+#: the kinds of range a numeric setting has (each section's ``RANGES`` names one per numeric
+#: field; a list is checked item by item). Every number must also be finite.
+RANGE_KINDS: dict[str, tuple[Any, str]] = {
+    "positive": (lambda v: v > 0, "a finite number > 0"),
+    "non_negative": (lambda v: v >= 0, "a finite number >= 0"),
+    "count": (lambda v: v >= 1, "an integer >= 1"),
+    "count_or_zero": (lambda v: v >= 0, "an integer >= 0"),
+    "share": (lambda v: 0 <= v <= 1, "a share in [0, 1]"),
+    "open_share": (lambda v: 0 < v < 1, "a number in (0, 1)"),
+    "cosine": (lambda v: -1 <= v <= 1, "a cosine in [-1, 1]"),
+}
+
+
+def check_ranges(section: str, obj: Any) -> None:
+    """Raise :class:`ConfigError` for a numeric setting of ``obj`` (a section's dataclass)
+    that is NaN, infinite or outside the range its ``RANGES`` entry names."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        numbers = [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        if not numbers:
+            continue
+        kind = obj.RANGES.get(f.name)
+        if kind is None:   # a programming error: every numeric setting has a range
+            raise ConfigError(f"config key '{section}.{f.name}' has no range",
+                              fix=f"add it to {type(obj).__name__}.RANGES")
+        ok, text = RANGE_KINDS[kind]
+        bad = [v for v in numbers if not (math.isfinite(v) and ok(v))]
+        if bad:
+            raise ConfigError(f"config key '{section}.{f.name}'", expected=text,
+                              got=repr(value), fix="see configs/default.yaml for its meaning "
+                              "and default")
 
 
 @dataclass(frozen=True)
@@ -26,6 +60,8 @@ class RuntimeConfig:
     dtype: str = "float32"
     threads: int = 1
     flush_denormal: bool = True
+
+    RANGES: ClassVar[dict[str, str]] = {"threads": "count"}
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -60,6 +96,8 @@ class BodyConfig:
     model: str = "open"
     num_betas: int | None = None
 
+    RANGES: ClassVar[dict[str, str]] = {"num_betas": "count"}
+
     def validate(self) -> None:
         if self.num_betas is not None and self.num_betas < 1:
             raise ConfigError("body.num_betas", expected="null or an integer >= 1",
@@ -86,6 +124,11 @@ class SynthConfig:
     speed: float = 1.0                # motion speed factor (hands move this much farther a frame)
     start: float = 0.0                # seconds of the motion (natural speed) before frame 0
     first_pose: str = "a_pose"        # the stance the motion starts from and moves about
+
+    RANGES: ClassVar[dict[str, str]] = {"frames": "count", "points": "count",
+        "seed": "count_or_zero", "fps": "positive", "noise_sigma": "non_negative",
+        "outlier_fraction": "share", "skin_tone": "count_or_zero", "speed": "positive",
+        "start": "non_negative"}
 
     def validate(self) -> None:
         from .synth.motion import FIRST_POSES, MOTIONS
@@ -170,6 +213,22 @@ class AlignConfig:
                                       # while one lowers the data term by > 1%
     # sanity
     max_mean_residual: float = 0.02   # a fit whose mean scan-to-mesh distance exceeds this fails
+    max_body_residual: float = 0.06   # ... or the body model's own (it is under the cloth)
+    min_coverage: float = 0.5         # ... or whose body surface has scan points near less of it
+
+    RANGES: ClassVar[dict[str, str]] = {"max_points": "count", "min_points": "count",
+        "correspondence_radius": "positive", "yaw_candidates": "count", "init_sigmas": "positive",
+        "model_sigmas": "positive", "model_rounds": "count", "model_iterations": "count",
+        "beta_scale": "positive", "w_pose_prior": "non_negative", "w_shape_prior": "non_negative",
+        "free_sigmas": "positive", "free_couplings": "non_negative", "free_iterations": "count",
+        "coupling_extremity_weight": "non_negative", "w_laplacian": "non_negative",
+        "track_sigmas": "positive", "track_pose_iterations": "count",
+        "track_free_iterations": "count", "track_coupling": "non_negative",
+        "search_candidates": "count", "w_model_to_scan": "non_negative",
+        "search_sigma": "positive", "lost_far": "positive", "lost_far_share": "share",
+        "search_far_share": "share", "lost_vertex_gap": "positive", "lost_p95_margin": "positive",
+        "lost_max_joint_step": "positive", "search_pose_passes": "count", "min_coverage": "share",
+        "max_body_residual": "positive", "max_mean_residual": "positive"}
 
     def validate(self) -> None:
         if len(self.free_sigmas) != len(self.free_couplings):
@@ -242,6 +301,21 @@ class SegmentConfig:
     boundary_step: float = 0.004      # m
     # time: cost per vertex of a label other than the previous frame's (0: no time prior)
     w_time: float = 1.0
+
+    RANGES: ClassVar[dict[str, str]] = {"assign_radius": "positive",
+        "boundary_neighbours": "count", "clusters_per_class": "count", "gmm_components": "count",
+        "gmm_samples": "count", "posterior_floor": "open_share", "w_appearance": "non_negative",
+        "prior_costs": "non_negative", "w_pairwise": "non_negative",
+        "first_frame_rounds": "count_or_zero", "history": "count_or_zero",
+        "drift_tolerance": "positive", "min_class_fraction": "share",
+        "ring_min_vertices": "count", "ring_band_hops": "count", "ring_min_share": "share",
+        "min_confidence": "share", "max_prior_violation": "share", "w_geometry": "non_negative",
+        "confusion_full": "positive", "offset_threshold": "positive", "offset_width": "positive",
+        "tight_cloth_cost": "non_negative", "inner_sigma": "positive",
+        "inner_inside_weight": "non_negative", "inner_pose_weight": "non_negative",
+        "inner_shape_weight": "non_negative", "inner_rounds": "count",
+        "inner_iterations": "count", "inner_points": "count", "geometry_points": "count",
+        "w_boundary": "non_negative", "boundary_step": "positive", "w_time": "non_negative"}
 
     def validate(self) -> None:
         if len(self.prior_costs) != 3 or not (self.prior_costs[0] <= self.prior_costs[1]
@@ -336,6 +410,24 @@ class MultiClothConfig:
     rebind_rounds: int = 2            # L_bar's skinning weights from the body beneath it
     max_mean_residual: float = 0.02   # a part with a larger mean scan-to-mesh distance fails
 
+    RANGES: ClassVar[dict[str, str]] = {"max_points": "count", "reference_points": "count",
+        "correspondence_radius": "positive", "w_data": "non_negative",
+        "w_boundary": "non_negative", "w_boundary_template": "non_negative",
+        "w_coupling": "non_negative", "extremity_weight": "non_negative",
+        "w_laplacian": "non_negative", "w_laplacian_template": "non_negative",
+        "w_ring_smoothness": "non_negative", "w_flip": "non_negative",
+        "single_mesh_start_tolerance": "positive", "template_sigmas": "positive",
+        "template_boundary_radii": "positive", "template_iterations": "count",
+        "track_pose_sigmas": "positive", "track_pose_iterations": "count",
+        "track_velocity": "share", "w_spine_evenness": "non_negative", "track_sigmas": "positive",
+        "track_boundary_radii": "positive", "track_iterations": "count",
+        "boundary_radius": "positive", "boundary_neighbours": "count",
+        "boundary_offset": "non_negative", "boundary_reach": "positive",
+        "hem_confidence": "share", "hem_opening_cosine": "cosine",
+        "min_colour_agreement": "share", "relabel_confidence": "share",
+        "min_island_faces": "count_or_zero", "garment_opening_rings": "count_or_zero",
+        "rebind_rounds": "count_or_zero", "max_mean_residual": "positive"}
+
     def validate(self) -> None:
         for a, b in (("template_sigmas", "template_boundary_radii"),
                      ("track_sigmas", "track_boundary_radii")):
@@ -384,6 +476,15 @@ class RetargetConfig:
     resolve_rounds: int = 3         # passes of the interpenetration resolution
     uv_resolution: int = 1024       # texels per side of a displacement map
 
+    RANGES: ClassVar[dict[str, str]] = {"mcs_frames": "count", "mcs_sigmas": "positive",
+        "mcs_iterations": "count", "undress_sigmas": "positive", "undress_iterations": "count",
+        "skin_points": "count", "w_skin": "non_negative", "w_skin_reverse": "non_negative",
+        "w_outside": "non_negative", "w_tight": "non_negative", "tight_sigma": "positive",
+        "w_mcs": "non_negative", "w_pose": "non_negative", "w_detail": "non_negative",
+        "w_laplacian": "non_negative", "w_shape_prior": "non_negative",
+        "cloth_radius": "positive", "margin": "non_negative", "resolve_rounds": "count",
+        "uv_resolution": "count"}
+
     def validate(self) -> None:
         if min(self.mcs_frames, len(self.mcs_sigmas), self.mcs_iterations,
                len(self.undress_sigmas),
@@ -411,6 +512,9 @@ class DemoConfig:
     points: int = 150_000
     garments: str = "tshirt_longpants"
     seed: int = 0
+
+    RANGES: ClassVar[dict[str, str]] = {"frames": "count", "points": "count",
+        "seed": "count_or_zero"}
 
     def validate(self) -> None:
         if self.frames < 1:
@@ -504,6 +608,12 @@ def _build(values: dict[str, Any]) -> Config:
                     raise ConfigError(f"config key '{section.name}.{f.name}'",
                                       expected=f"a list of {item.__name__}s",
                                       got=repr(value)) from None
+            if default is None and value is not None:   # an optional setting: its annotation
+                kind = next((t for t in (int, float, str) if str(f.type).startswith(
+                    t.__name__)), None)
+                if kind is not None and (not isinstance(value, kind) or isinstance(value, bool)):
+                    raise ConfigError(f"config key '{section.name}.{f.name}'",
+                                      expected=f"null or a {kind.__name__}", got=repr(value))
             wrong_type = (value is not None and default is not None
                           and not isinstance(value, type(default)))
             if wrong_type or isinstance(value, bool) != isinstance(default, bool):
@@ -513,6 +623,7 @@ def _build(values: dict[str, Any]) -> Config:
                                   expected=type(default).__name__ if default is not None
                                   else "null or a value", got=repr(value))
         obj = cls(**values[section.name])
+        check_ranges(section.name, obj)
         obj.validate()
         sections[section.name] = obj
     return Config(**sections)

@@ -193,11 +193,14 @@ def dress_population(out: str | Path, n: int = 50, seed: int = 0,
     return {**result, "contact_sheet": str(root / "contact_sheet.png")}
 
 
-def _frame_status(docs: dict[str, dict[str, Any]], stages: list[str]) -> list[dict[str, Any]]:
+def _frame_status(docs: dict[str, dict[str, Any]], stages: tuple[str, ...] = STAGES
+                  ) -> list[dict[str, Any]]:
     """Per frame of the stages' manifests ``docs``: done when every stage in ``stages``
-    finished it, else failed (the first stage that failed it and why) or pending; the seconds
-    summed and the metrics prefixed."""
-    by_id = {stage: {f["frame_id"]: f for f in docs[stage]["frames"]} for stage in stages}
+    finished it, else failed (the first stage that failed it and why) or pending (also where
+    a stage has no manifest yet: it has not run); the seconds summed and the metrics
+    prefixed."""
+    by_id = {stage: {f["frame_id"]: f for f in docs[stage]["frames"]} if stage in docs else {}
+             for stage in stages}
     frames = []
     for entry in docs["align"]["frames"]:
         frame_id = entry["frame_id"]
@@ -224,14 +227,18 @@ def _frame_status(docs: dict[str, dict[str, Any]], stages: list[str]) -> list[di
 
 
 def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
-                    config: Config, stages: list[StageResult], began: float) -> RunResult:
-    names = [s.stage for s in stages]
+                    config: Config, stages: list[StageResult], attempted: list[str],
+                    began: float) -> RunResult:
+    """``OUT/run.json`` from the manifests of the ``attempted`` stages (those that finished,
+    ``stages``, and one that raised); a frame is done only when every stage of the pipeline
+    finished it."""
+    names = [s for s in attempted if stage_manifest(out, s).is_file()]
     docs = {s: json.loads(stage_manifest(out, s).read_text()) for s in names}
     base = docs["align"]
     artifacts: dict[str, Any] = {}
     for stage in names:
         artifacts.update({f"{stage}.{k}": v for k, v in docs[stage]["artifacts"].items()})
-    frames = _frame_status(docs, names)
+    frames = _frame_status(docs)
     doc = {"schema_version": "1.0", "software": base["software"],
            "input": {**base["input"], "scan_dir": str(scan_dir.resolve()),
                      "garments": garments},
@@ -247,6 +254,21 @@ def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
     return RunResult(out, stages, frames)
 
 
+def _check_colours(seq: Any) -> None:
+    """Segmentation needs colours: a sequence whose first frame has none fails before the
+    alignment spends its time (the first frame read as stored, without the scan checks)."""
+    from .segmentation.appearance import SegmentationError
+
+    scan = seq.read_frame(0, check=False)
+    if scan.colors is None:
+        raise SegmentationError(f"{seq.manifest}: frame {seq.frames[0].frame_id} has no "
+                                "colours", expected="per-point or texture colours (the "
+                                "segmentation's appearance model needs them)",
+                                got=f"{scan.path}: points without colours",
+                                fix="re-export the scans with colours, or run `clothcap "
+                                    "align` alone")
+
+
 @locks_output
 def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         config: Config | None = None, model: BodyModel | None = None, force: bool = False,
@@ -260,6 +282,7 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
     scan_dir, out = Path(scan_dir), Path(out)
     load_garment_config(garments)          # an unknown configuration fails before any work
     seq = load_sequence(scan_dir)
+    _check_colours(seq)
     manifest = out / "run.json"
     if manifest.is_file() and not force:
         existing = json.loads(manifest.read_text())
@@ -273,14 +296,16 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         lambda: track_garments(out, config, model, force, workers, fail_fast),
         lambda: undress(out, config, model, mcs_scan, force, workers, fail_fast)]
     results: list[StageResult] = []
+    attempted: list[str] = []
     written: RunResult | None = None
-    for step in steps:
+    for stage, step in zip(STAGES, steps):
+        attempted.append(stage)
         try:
             results.append(step())
         finally:   # also when a stage raises (--fail-fast): the stages that finished count
-            if results:
+            if stage_manifest(out, "align").is_file():
                 written = _write_manifest(out, scan_dir, str(garments), model, config,
-                                          results, began)
+                                          results, attempted, began)
         if progress is not None:
             progress(results[-1])
     return written   # set: align either returned or raised

@@ -231,8 +231,7 @@ def _first_p95(aligner, state, scan) -> float:
     gives tracking (its residual-jump check)."""
     from clothcap_torch.stages.single_mesh import fit_summary
 
-    return fit_summary(state, scan, aligner.topology,
-                       aligner.cloth(state).detach())["scan_to_mesh_p95_mm"]
+    return fit_summary(aligner, state, scan)["scan_to_mesh_p95_mm"]
 
 
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:

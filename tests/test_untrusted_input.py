@@ -148,3 +148,130 @@ def test_manifest_root_must_stay_inside_its_folder(tmp_path, monkeypatch):
     (outside / "sequence.json").write_text(json.dumps({**manifest, "root": "sub"}))
     monkeypatch.delenv("CLOTHCAP_DATA_ROOTS")
     assert load_sequence(outside).root == outside / "sub"
+
+
+# ----- settings: every number has a checked range -----------------------------------------
+def _numeric_fields():
+    import dataclasses
+
+    from clothcap_torch.config import Config
+
+    config = Config()
+    for section in dataclasses.fields(Config):
+        obj = getattr(config, section.name)
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            items = value if isinstance(value, tuple) else (value,)
+            if f.name in obj.RANGES or any(isinstance(v, (int, float)) and not isinstance(
+                    v, bool) for v in items):
+                yield section.name, f.name, value, obj.RANGES.get(f.name)
+
+
+def test_every_numeric_setting_has_a_range():
+    missing = [f"{s}.{k}" for s, k, _, kind in _numeric_fields() if kind is None]
+    assert not missing
+
+
+@pytest.mark.parametrize("bad", ["nan", "-inf", "-2"])
+def test_every_numeric_setting_refuses_nan_inf_and_negative(bad):
+    from clothcap_torch.config import ConfigError, load_config
+
+    accepted = []
+    for section, key, value, _ in _numeric_fields():
+        text = f"[{bad}]" if isinstance(value, tuple) else bad
+        if isinstance(value, int) and not isinstance(value, bool) and bad != "-2":
+            continue   # an integer setting given NaN is a type error (tested below)
+        try:
+            load_config(overrides=[f"{section}.{key}={text}"])
+        except ConfigError:
+            continue
+        accepted.append(f"{section}.{key}={text}")
+    assert not accepted
+
+
+def test_zero_where_meaningless_is_refused():
+    from clothcap_torch.config import ConfigError, load_config
+
+    for override in ("align.model_rounds=0", "align.model_iterations=0",
+                     "align.free_iterations=0", "align.track_pose_iterations=0",
+                     "multi_cloth.template_iterations=0", "segment.inner_iterations=0",
+                     "retarget.undress_iterations=0", "align.max_mean_residual=0",
+                     "multi_cloth.track_sigmas=[0.003, 0]", "runtime.threads=0",
+                     "align.model_rounds=nan"):
+        with pytest.raises(ConfigError):
+            load_config(overrides=[override])
+    # zero where it means "off" stays allowed
+    load_config(overrides=["segment.w_geometry=0", "segment.first_frame_rounds=0",
+                           "align.w_pose_prior=0"])
+
+
+@pytest.mark.parametrize("override", ["align.w_pose_prior=-1", "align.max_mean_residual=nan"])
+def test_cli_refuses_bad_settings_before_any_work(tmp_path, capsys, override):
+    out = tmp_path / "out"
+    assert main(["align", str(tmp_path), "--out", str(out), "--set", override]) == 2
+    assert "config key" in capsys.readouterr().err and not out.exists()
+
+
+# ----- a frame's fit is judged on the body model and on coverage, NaN failing -------------
+@pytest.fixture(scope="module")
+def rest_fit():
+    """The open model in its rest pose as a "fit", and scan points on its surface."""
+    import torch
+    import trimesh
+
+    from clothcap_torch.body import load_body_model
+    from clothcap_torch.config import AlignConfig
+    from clothcap_torch.stages.single_mesh import FitState, SingleMeshAligner
+
+    model = load_body_model("open")
+    aligner = SingleMeshAligner(model, AlignConfig())
+    P = model.num_joints * 3
+    state = FitState.from_betas(torch.zeros(1, model.num_betas), torch.zeros(1, P),
+                                torch.zeros(1, 3))
+    with torch.no_grad():
+        state.free = model(state.betas, state.pose, state.transl).vertices.clone()
+    aligner.template = state.free.clone()
+    aligner.betas = state.betas
+    mesh = trimesh.Trimesh(state.free[0].numpy(), model.data.faces, process=False)
+    points, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    return aligner, state, torch.as_tensor(points, dtype=torch.float32)
+
+
+def test_fit_checks_pass_a_good_fit(rest_fit):
+    from clothcap_torch.config import AlignConfig
+    from clothcap_torch.stages.single_mesh import fit_summary, implausible_fit
+
+    aligner, state, points = rest_fit
+    stats = fit_summary(aligner, state, points)
+    assert stats["coverage"] > 0.95 and stats["scan_to_body_mean_mm"] < 1.0
+    assert implausible_fit(stats, state, AlignConfig()) == []
+
+
+def test_fit_checks_fail_a_few_points_nan_and_a_far_body(rest_fit):
+    import copy
+
+    import torch
+
+    from clothcap_torch.config import AlignConfig
+    from clothcap_torch.stages.single_mesh import fit_summary, implausible_fit
+
+    aligner, state, points = rest_fit
+    config = AlignConfig()
+    # ten points, fitted exactly by the mesh: the coverage gives it away
+    head = points[points[:, 1].argsort(descending=True)[:10]]
+    stats = fit_summary(aligner, state, head)
+    reasons = implausible_fit(stats, state, config)
+    assert stats["scan_to_mesh_mean_mm"] < 1.0 and any("% of the mesh" in r for r in reasons)
+    # the free-form mesh on the scan, the body model 20 cm away from it
+    shifted = copy.copy(state)
+    shifted.transl = state.transl + torch.tensor([[0.2, 0.0, 0.0]])
+    reasons = implausible_fit(fit_summary(aligner, shifted, points), shifted, config)
+    assert any("body-model" in r for r in reasons)
+    # NaN anywhere fails, whatever the thresholds
+    broken = copy.copy(state)
+    broken.free = state.free.clone()
+    broken.free[0, 0, 0] = float("nan")
+    stats = fit_summary(aligner, broken, points)
+    assert any("non-finite vertices" in r for r in implausible_fit(stats, broken, config))
+    nan_stats = {**fit_summary(aligner, state, points), "scan_to_mesh_mean_mm": float("nan")}
+    assert implausible_fit(nan_stats, state, config)

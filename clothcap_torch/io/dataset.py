@@ -6,7 +6,10 @@ optimised the workers read and convert the next ones.
 
 from __future__ import annotations
 
+import functools
 import os
+import signal
+import sys
 from typing import Any
 
 import torch
@@ -58,6 +61,19 @@ def _identity(item: dict[str, Any]) -> dict[str, Any]:
     return item
 
 
+def _die_with_parent(parent: int, worker_id: int) -> None:
+    """A worker's init: on Linux the kernel kills it the moment the process that started it
+    dies, SIGKILL included (``PR_SET_PDEATHSIG``), instead of the seconds torch's watchdog
+    takes to notice; a parent already gone ends it at once."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:
+        os._exit(0)
+
+
 def frame_loader(dataset: ScanSequence, workers: int = 2, prefetch: int = 2,
                  start: int = 0) -> DataLoader:
     """Frames from ``start`` on, in order, prefetched by ``workers`` processes (0: in the
@@ -65,6 +81,7 @@ def frame_loader(dataset: ScanSequence, workers: int = 2, prefetch: int = 2,
     indices = list(range(start, len(dataset)))
     kwargs: dict[str, Any] = {}
     if workers > 0:
-        kwargs.update(prefetch_factor=prefetch, persistent_workers=False)
+        kwargs.update(prefetch_factor=prefetch, persistent_workers=False,
+                      worker_init_fn=functools.partial(_die_with_parent, os.getpid()))
     return DataLoader(dataset, batch_size=None, shuffle=False, sampler=indices,
                       num_workers=workers, collate_fn=_identity, **kwargs)

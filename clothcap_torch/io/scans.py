@@ -165,6 +165,11 @@ def read_scan_raw(path: str | os.PathLike, fmt: str | None = None,
                   texture_origin: str = "top-left") -> Scan:
     """Read a scan file as stored (file units and axes), vertex order kept."""
     path = Path(path)
+    if path.is_dir():
+        raise ScanError(f"scan {path} is a folder, not a file",
+                        expected="a .ply, .obj, .npz or .pkl scan file",
+                        fix="point the frame at the scan file inside it (sequence.json), or "
+                            "run `clothcap import` on that folder")
     if not path.is_file():
         raise ScanError(f"scan file {path} does not exist", fix="check the frame list in "
                         "sequence.json, or run `clothcap import` again")
@@ -289,7 +294,7 @@ def _mtl_texture(obj_path: Path, mtllib: str | None) -> Path | None:
                         fix="copy the .mtl (and its texture) next to the .obj")
     for line in mtl.read_text(errors="replace").splitlines():
         if line.strip().startswith("map_Kd"):
-            return obj_path.parent / line.split(maxsplit=1)[1].strip()
+            return mtl.parent / line.split(maxsplit=1)[1].strip()   # relative to the .mtl
     return None
 
 
@@ -343,8 +348,6 @@ def _read_obj(path: Path, texture: str | os.PathLike | None = None,
     colors = None
     tex_path = Path(texture) if texture is not None else _mtl_texture(path, obj["mtllib"])
     if tex_path is not None and len(obj["vt"]) and len(obj["f"]):
-        if not tex_path.is_absolute() and texture is None:
-            tex_path = tex_path if tex_path.exists() else path.parent / tex_path
         image = load_texture(tex_path, texture_origin)
         colors = corner_colors_per_vertex(len(obj["v"]), obj["f"], obj["ft"], obj["vt"], image)
     elif obj["rgb"] is not None:

@@ -36,9 +36,10 @@ from ..config import Config
 from ..errors import ClothCapError
 from ..io.dataset import ScanSequence, frame_loader
 from ..io.schema import validate
-from ..io.sequence import load_sequence
-from ..io.writer import locks_output, write_json, write_npz, write_ply
-from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner, fit_summary
+from ..io.sequence import FrameEntry, load_sequence
+from ..io.writer import OutputError, locks_output, write_json, write_npz, write_ply
+from .single_mesh import (AlignmentError, FitState, LostFrame, SingleMeshAligner, fit_summary,
+                          implausible_fit)
 
 FRAME = "frame_{frame:06d}"
 ARTIFACTS: dict[str, dict[str, Any]] = {
@@ -114,7 +115,68 @@ def refuse_other_run(path: Path, existing: dict[str, Any], inputs: dict[str, Any
 
 
 def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _frame_files(entry: FrameEntry) -> dict[str, Path]:
+    files = {"scan": entry.scan, "texture": entry.texture, "labels": entry.labels}
+    return {role: path for role, path in files.items() if path is not None}
+
+
+def frame_fingerprint(entry: FrameEntry) -> dict[str, dict[str, Any]]:
+    """What a frame's outputs were made from: size, mtime and SHA-256 of each of its input
+    files (scan, texture, labels; ``{"missing": true}`` for one that is not there)."""
+    record: dict[str, dict[str, Any]] = {}
+    for role, path in _frame_files(entry).items():
+        try:
+            stat = path.stat()
+            record[role] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
+                            "sha256": file_sha256(path)}
+        except OSError:
+            record[role] = {"missing": True}
+    return record
+
+
+def inputs_changed(recorded: dict[str, dict[str, Any]], entry: FrameEntry) -> list[str]:
+    """The input files of ``entry`` that differ from ``recorded`` (:func:`frame_fingerprint`).
+    A file of the same size and mtime is taken as unchanged without reading it; otherwise its
+    SHA-256 decides (a copied dataset has new mtimes and the same contents)."""
+    files = _frame_files(entry)
+    changed = sorted(set(files) ^ set(recorded))
+    for role in set(files) & set(recorded):
+        old = recorded[role]
+        try:
+            stat = files[role].stat()
+        except OSError:
+            if not old.get("missing"):
+                changed.append(role)
+            continue
+        if old.get("missing") or old.get("size") != stat.st_size:
+            changed.append(role)
+        elif old.get("mtime_ns") != stat.st_mtime_ns and \
+                old.get("sha256") != file_sha256(files[role]):
+            changed.append(role)
+    return changed
+
+
+def refuse_changed_inputs(run: RunManifest, frames: Any) -> None:
+    """Raise if a frame that ``run`` records as finished or failed was made from input files
+    that have changed since: its outputs (and every later tracked frame's) would be stale."""
+    changed = []
+    for entry in frames:
+        record = run.frame(entry.frame_id)
+        if record["status"] in ("done", "failed") and "input" in record:
+            roles = inputs_changed(record["input"], entry)
+            if roles:
+                changed.append(f"frame {entry.frame_id} ({', '.join(roles)})")
+    if changed:
+        raise ClothCapError(f"{run.path}: input files changed since their frames were made",
+                            expected="the scans, textures and labels the outputs came from",
+                            got="changed: " + ", ".join(changed[:8])
+                            + (" ..." if len(changed) > 8 else ""),
+                            fix="put the original files back, or pass --force to redo the "
+                                "stage from the new files")
 
 
 def _path(out: Path, artifact: str, frame_id: int | None = None) -> Path:
@@ -180,10 +242,14 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     loader, one progress bar, ``process(item) -> (entry, postfix)`` per frame recorded in
     ``run`` as done (with its seconds and ``entry``: metrics, warnings) or, on a
     ``ClothCapError``, as failed with the reason. A failure is raised on when ``fail_fast`` or
-    ``cannot_go_on()`` (no template to track from yet); otherwise the loop goes on. Frame ids
+    ``cannot_go_on()`` (no template to track from yet); otherwise the loop goes on. An output
+    that cannot be written (:class:`OutputError`: a full disk, a read-only folder) is never a
+    frame's failure: it stops the run, and a rerun resumes at that frame. Frame ids
     are appended to ``results["done"]`` / ``["failed"]`` (and ``["flagged"]``, if the stage
     keeps one, for entries with warnings)."""
     total = len(sequence.frames)
+    refuse_changed_inputs(run, sequence.frames)
+    entries = {entry.frame_id: entry for entry in sequence.frames}
     bar = tqdm(total=total, initial=start, desc=stage.replace("_", "-"), unit="frame")
     loader = frame_loader(ScanSequence(sequence, keep_going=True), workers=workers,
                           start=start) \
@@ -196,15 +262,19 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
                 if "error" in item:         # the scan could not be read
                     raise ClothCapError(item["error"])
                 entry, postfix = process(item)
+            except OutputError:
+                raise
             except ClothCapError as exc:
                 run.set(frame_id, status="failed", stage=stage, error=str(exc),
+                        input=frame_fingerprint(entries[frame_id]),
                         **getattr(exc, "record", {}))
                 results["failed"].append(frame_id)
                 if fail_fast or cannot_go_on():
                     raise
             else:
                 run.set(frame_id, status="done", stage=stage,
-                        seconds=round(time.perf_counter() - began, 3), **entry)
+                        seconds=round(time.perf_counter() - began, 3),
+                        input=frame_fingerprint(entries[frame_id]), **entry)
                 results["done"].append(frame_id)
                 if "warnings" in entry and "flagged" in results:
                     results["flagged"].append(frame_id)
@@ -299,7 +369,12 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
                 break
             start_index += 1
         good = [i for i in ids[:start_index] if i in done]
-        if good:
+        if not good:
+            # the template was written but its frame not (a run killed, or a disk that filled
+            # up, in between): the template is unfinished work, made again from that frame
+            aligner.template = aligner.betas = None
+            reference_p95, start_index = float("nan"), 0
+        else:
             previous = _load_state(out, good[-1], model)
             previous_index = ids.index(good[-1])
             if len(good) > 1 and ids.index(good[-2]) == previous_index - 1:
@@ -311,6 +386,11 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         frame_id = item["frame_id"]
         index = ids.index(frame_id)
         points = item["points"].to(device=device, dtype=model.v_template.dtype)
+        if len(points) < config.align.min_points:
+            raise AlignmentError(f"frame {frame_id}: too few scan points",
+                                 expected=f"at least align.min_points = "
+                                 f"{config.align.min_points}", got=str(len(points)),
+                                 fix="check the scan (a partial export?)")
         first = aligner.template is None
         if first:
             state = aligner.fit_first_frame(points)
@@ -320,14 +400,17 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
             state = aligner.track_frame(points, previous, seed=frame_id, before=before,
                                         latest=latest, frames_since=index - previous_index,
                                         reference_p95_mm=reference_p95)
-        stats = fit_summary(state, points, aligner.topology, aligner.cloth(state).detach())
-        if stats["scan_to_mesh_mean_mm"] > 1e3 * config.align.max_mean_residual:
+        stats = fit_summary(aligner, state, points)
+        reasons = implausible_fit(stats, state, config.align)
+        if reasons:
             if first:  # no cloth template from an implausible fit
                 aligner.template = aligner.betas = None
             raise AlignmentError(
-                f"frame {frame_id}: implausible fit", expected="a mean scan-to-mesh "
-                f"distance below {1e3 * config.align.max_mean_residual:.0f} mm",
-                got=f"{stats['scan_to_mesh_mean_mm']:.1f} mm",
+                f"frame {frame_id}: implausible fit", expected="finite parameters, mean "
+                f"scan-to-mesh distances below {1e3 * config.align.max_mean_residual:.0f} mm "
+                f"(mesh) and {1e3 * config.align.max_body_residual:.0f} mm (body model), scan "
+                f"points near at least {100 * config.align.min_coverage:.0f}% of the mesh",
+                got="; ".join(reasons),
                 fix="check that the scan holds one whole person and that units and up axis "
                 "are right" if first else "the body was lost in tracking: look at the frames "
                 "before it (recorded lost) for a motion faster than the tracker holds")
@@ -341,7 +424,8 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
         _write_frame(out, frame_id, model, aligner, state, stats)
         metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm",
                                                 "scan_to_mesh_median_mm",
-                                                "scan_to_mesh_p95_mm", "flipped_faces")}
+                                                "scan_to_mesh_p95_mm", "scan_to_body_mean_mm",
+                                                "coverage", "flipped_faces")}
         if state.report is not None:
             metrics["far_share"] = float(state.report.far_share_all)
         if first:

@@ -810,17 +810,65 @@ def flipped_faces(vertices: torch.Tensor, reference: torch.Tensor, faces: torch.
         return int((((cross(vertices) * ref).sum(1) < 0) & counted).sum())
 
 
-def fit_summary(state: FitState, scan_points: torch.Tensor, topology: Topology,
-                reference: torch.Tensor) -> dict[str, Any]:
-    """Scan-to-alignment statistics (mm) and the energies of the last round."""
+#: a vertex of A_k with a scan point within this distance (m) counts as covered
+COVERAGE_RADIUS = 0.03
+
+
+def fit_summary(aligner: SingleMeshAligner, state: FitState, scan_points: torch.Tensor
+                ) -> dict[str, Any]:
+    """Scan-to-alignment statistics (mm) and the energies of the last round.
+
+    Besides the free-form mesh A_k's distances: ``scan_to_body_mean_mm``, the scan's mean
+    distance to the posed body model M(beta, theta), which A_k cannot hide, and ``coverage``,
+    the share of A_k's vertices with a scan point within :data:`COVERAGE_RADIUS` (a frame of a
+    few points fits them exactly and covers nothing); ``flipped_faces`` against C(A_bar,
+    theta)."""
+    topology = aligner.topology
+    with torch.no_grad():
+        body = aligner.model(state.betas, state.pose, state.transl).vertices[0]
     dist = scan_to_mesh(scan_points, state.free[0].detach(), topology.surface_faces) * 1e3
+    to_body = scan_to_mesh(scan_points, body, topology.surface_faces) * 1e3
+    free = state.free[0].detach().cpu().numpy().astype(np.float32)
+    if np.isfinite(free).all():
+        near, _ = KDTree(scan_points.detach().cpu().numpy().astype(np.float32)).query(
+            free, k=1, distance_upper_bound=COVERAGE_RADIUS)
+        coverage = float(np.isfinite(near).mean())
+    else:
+        coverage = float("nan")
     return {"scan_to_mesh_mean_mm": float(dist.mean()),
             "scan_to_mesh_median_mm": float(np.median(dist)),
             "scan_to_mesh_p95_mm": float(np.quantile(dist, 0.95)),
-            "flipped_faces": flipped_faces(state.free[0], reference[0], topology.faces),
-            "energies": state.history[-1].energies,
+            "scan_to_body_mean_mm": float(to_body.mean()),
+            "coverage": coverage,
+            "flipped_faces": flipped_faces(state.free[0], aligner.cloth(state).detach()[0],
+                                           topology.faces),
+            "energies": state.history[-1].energies if state.history else {},
             "seconds": float(sum(r.seconds for r in state.history))}
 
 
+def implausible_fit(stats: dict[str, Any], state: FitState, config: AlignConfig) -> list[str]:
+    """Why a fit cannot be trusted (empty if it can): non-finite parameters or vertices, a mean
+    scan-to-mesh distance of A_k above ``align.max_mean_residual``, of the body model above
+    ``align.max_body_residual``, or a coverage below ``align.min_coverage``. Written as
+    ``not value <= limit`` so that a NaN fails every check."""
+    reasons = []
+    tensors = {"betas": state.betas, "pose": state.pose, "transl": state.transl,
+               "vertices": state.free}
+    bad = [name for name, t in tensors.items() if not bool(torch.isfinite(t).all())]
+    if bad:
+        reasons.append(f"non-finite {', '.join(bad)}")
+    mean, body = stats["scan_to_mesh_mean_mm"], stats["scan_to_body_mean_mm"]
+    if not mean <= 1e3 * config.max_mean_residual:
+        reasons.append(f"mean scan-to-mesh distance {mean:.1f} mm above "
+                       f"{1e3 * config.max_mean_residual:.0f} mm")
+    if not body <= 1e3 * config.max_body_residual:
+        reasons.append(f"mean scan-to-body-model distance {body:.1f} mm above "
+                       f"{1e3 * config.max_body_residual:.0f} mm")
+    if not stats["coverage"] >= config.min_coverage:
+        reasons.append(f"scan points near {100 * stats['coverage']:.0f}% of the mesh, below "
+                       f"{100 * config.min_coverage:.0f}%")
+    return reasons
+
+
 __all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner", "Topology", "fit_summary",
-           "scan_to_mesh"]
+           "implausible_fit", "scan_to_mesh"]
