@@ -389,3 +389,143 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     assert drawn.mean() > 0.05, f"the 3D view is empty ({drawn.mean():.3f} of it drawn)"
     coloured = (view.max(-1) - view.min(-1)) > 60     # garments in their part colours
     assert coloured.mean() > 0.01
+
+
+# ----- issue 18: a full disk, changed inputs, signals, no colours ------------------------
+def _mount_tmpfs(where: Path, size: int) -> bool:
+    """A tmpfs of ``size`` bytes at ``where``; False where mounting is not allowed (not root,
+    no CAP_SYS_ADMIN), unless CLOTHCAP_REQUIRE_TMPFS=1 (.ci/run) makes that a failure."""
+    where.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+                          capture_output=True, text=True) if shutil.which("mount") else None
+    if done is not None and done.returncode == 0:
+        return True
+    if os.environ.get("CLOTHCAP_REQUIRE_TMPFS") == "1":
+        pytest.fail(f"cannot mount a tmpfs: {done.stderr if done else 'no mount command'}")
+    return False
+
+
+@pytest.mark.xdist_group("finished")
+def test_a_run_on_a_disk_that_fills_up_stops_with_the_reason_and_resumes(sequences, finished,
+                                                                         tmp_path):
+    seq, garments = sequences["b"]
+    total = sum(p.stat().st_size for p in finished[0].rglob("*") if p.is_file())
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, total // 2):
+        pytest.skip("mounting a tmpfs is not allowed here")
+    try:
+        out = disk / "out"
+        args = ["run", str(seq), "--garments", garments, "--threads", "1", *A_POSE,
+                "--out", str(out)]
+        full = _cli(*args)
+        assert full.returncode == 2, full.stderr[-2000:]
+        last = full.stderr.strip().splitlines()[-1]
+        assert "the disk is full" in last and "Traceback" not in full.stderr, full.stderr
+        rerun = _cli(*args)            # still full: the same clear stop, no crash
+        assert rerun.returncode == 2 and "the disk is full" in rerun.stderr, rerun.stderr
+        subprocess.run(["mount", "-o", f"remount,size={4 * total}", str(disk)], check=True)
+        resumed = _cli(*args)
+        assert resumed.returncode == 0, resumed.stderr[-2000:]
+        assert not list(out.rglob("*.tmp"))
+        assert _same(_outputs(finished[0]), _outputs(out)) == []
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+@pytest.mark.xdist_group("finished")
+def test_a_changed_scan_is_refused_not_skipped(sequences, finished, tmp_path, capsys):
+    seq, garments = sequences["b"]
+    copy = tmp_path / "seq"
+    shutil.copytree(seq, copy)
+    out = _copy(finished, tmp_path)
+    align = ["align", str(copy), "--out", str(out), "--threads", "1", *A_POSE]
+    frames = json.loads((copy / "sequence.json").read_text())["frames"]
+    scan = copy / frames[1]["scan"]["path"]
+    os.utime(scan)                                 # touched, same bytes: still the same input
+    assert main(align) == 0                        # (a copied sequence: its manifest moved)
+    capsys.readouterr()
+    scan.write_bytes(bytes(len(scan.read_bytes())))     # zeroed, same size
+    before = _outputs(out)
+    assert main(align) == 2
+    err = capsys.readouterr().err
+    assert "input files changed" in err and "frame 1 (scan)" in err and "--force" in err
+    assert _same(before, _outputs(out)) == []
+
+
+@pytest.mark.parametrize("sig, code, name", [(signal.SIGTERM, 143, "SIGTERM"),
+                                             (signal.SIGINT, 130, "SIGINT")])
+def test_a_signal_ends_a_run_in_one_line(sequences, tmp_path, sig, code, name):
+    seq, garments = sequences["a"]
+    out = tmp_path / "out"
+    proc = subprocess.Popen(CLI + ["align", str(seq), "--out", str(out), "--threads", "1",
+                                   *A_POSE], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    marker = out / "alignment" / "run.json"
+    end = time.monotonic() + 120
+    while not marker.exists() and proc.poll() is None and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(1.0)                           # inside stage 1
+    assert proc.poll() is None
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    lines = [line for line in err.splitlines() if line.strip() and "align:" not in line]
+    assert proc.returncode == code, err[-2000:]
+    assert "Traceback" not in err and lines[-1].startswith(f"clothcap: stopped by {name}")
+    assert "run the same command again to resume" in lines[-1]
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_prefetch_workers_die_with_their_parent(sequences, tmp_path):
+    seq, _ = sequences["a"]
+    script = (
+        "import multiprocessing, sys, time\n"
+        "from clothcap_torch.io.dataset import ScanSequence, frame_loader\n"
+        f"loader = iter(frame_loader(ScanSequence({str(seq)!r}), workers=1))\n"
+        "next(loader)\n"
+        "print(' '.join(str(p.pid) for p in multiprocessing.active_children()), flush=True)\n"
+        "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    workers = [int(p) for p in proc.stdout.readline().split()]
+    assert workers
+    proc.kill()
+    proc.wait()
+    end = time.monotonic() + 1.5             # torch's own watchdog takes about 5 s
+    while time.monotonic() < end:
+        alive = [p for p in workers if Path(f"/proc/{p}").exists() and
+                 "Z" not in Path(f"/proc/{p}/stat").read_text().split()[2]]
+        if not alive:
+            break
+        time.sleep(0.05)
+    assert not alive
+
+
+def test_a_scan_without_colours_fails_before_the_alignment(tmp_path, capsys):
+    from clothcap_torch.io.scans import Scan, write_scan_ply
+    from clothcap_torch.io.sequence import import_folder
+
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "nocolour"
+    folder.mkdir()
+    for k in range(2):
+        points = (rng.uniform(-1, 1, (3000, 3)) * [0.2, 0.85, 0.1] + [0, 0.9, 0])
+        write_scan_ply(folder / f"frame_{k:06d}.ply", Scan(points=points.astype(np.float32)))
+    import_folder(folder, units="m")
+    out = tmp_path / "out"
+    assert main(["run", str(folder), "--garments", "tshirt_longpants", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "has no colours" in err and "clothcap align" in err
+    assert not (out / "alignment").exists()
+
+
+def test_run_json_calls_a_frame_done_only_when_every_stage_finished_it():
+    from clothcap_torch.pipeline import _frame_status
+
+    align = {"frames": [{"frame_id": 0, "status": "done", "seconds": 1.0, "metrics": {}},
+                        {"frame_id": 1, "status": "failed", "error": "lost"}]}
+    segment = {"frames": [{"frame_id": 0, "status": "failed", "error": "no colours"},
+                          {"frame_id": 1, "status": "pending"}]}
+    frames = _frame_status({"align": align})
+    assert [f["status"] for f in frames] == ["pending", "failed"]
+    frames = _frame_status({"align": align, "segment": segment})
+    assert [f["status"] for f in frames] == ["failed", "failed"]
+    assert frames[0]["stage"] == "segment" and frames[1]["stage"] == "align"

@@ -8,6 +8,7 @@ channel is made a contiguous float32 array here. Writes are atomic.
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 
@@ -38,7 +39,11 @@ def write_vector_map(path: str | os.PathLike, image: np.ndarray,
                 for i, name in enumerate(CHANNELS)}
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, channels) as handle:
-            handle.write(str(tmp))
+            try:
+                handle.write(str(tmp))
+            except RuntimeError as exc:   # the binding's way of saying what errno says
+                code = errno.ENOSPC if "No space left" in str(exc) else errno.EIO
+                raise OSError(code, str(exc)) from exc
 
 
 def read_vector_map(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, str]]:
