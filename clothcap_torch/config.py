@@ -176,7 +176,7 @@ class AlignConfig:
     or edges, so weights do not depend on the point count (see energies/terms.py)."""
 
     max_points: int = 30_000          # scan points used by the optimiser (random subset)
-    min_points: int = 1_000           # fewer points in the first frame is an error
+    min_points: int = 1_000           # a frame with fewer points fails
     correspondence_radius: float = 0.08  # BVH search radius; points farther are ignored
     # stage 1 (A-pose frame)
     yaw_candidates: int = 4           # facings tried by the global alignment

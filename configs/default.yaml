@@ -29,7 +29,7 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   first_pose: a_pose   # a_pose, t_pose, arms_down, mid_step: the stance the motion moves about
 align:                 # single-mesh alignment (paper 5.1); metres; energies are means
   max_points: 30000    # scan points the optimiser uses (random subset; all are evaluated)
-  min_points: 1000     # a first frame with fewer points is an error
+  min_points: 1000     # a frame with fewer points fails (the first: the run stops)
   correspondence_radius: 0.08  # BVH search radius (m); farther points are ignored
   yaw_candidates: 4    # facings tried by the global alignment
   init_sigmas: [0.3, 0.1, 0.1, 0.05]  # model-only rounds per facing candidate (no shape)
@@ -78,6 +78,12 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # frame is not converged after one: 4x walk-turn frame
                                       # 29, p95 11.6 -> 7.9 mm)
   max_mean_residual: 0.02             # a fit with a larger mean scan-to-mesh distance fails
+  max_body_residual: 0.06             # ... or a larger mean scan-to-body-model distance (the
+                                      # free-form mesh can hide a body off the scan; generator:
+                                      # 5-6 mm tight clothes, 15 mm a skirt)
+  min_coverage: 0.5                   # ... or scan points within 3 cm of less of the mesh's
+                                      # vertices (a frame of a few points fits them exactly;
+                                      # generator: 0.97 skirt - 0.995)
 segment:               # garment segmentation (paper 5.2); unary costs are per vertex
   assign_radius: 0.05  # scan points farther than this (m) from the alignment get label -1
   boundary_neighbours: 6  # a point chooses by colour among the labels of its k nearest vertices

@@ -275,3 +275,144 @@ def test_fit_checks_fail_a_few_points_nan_and_a_far_body(rest_fit):
     assert any("non-finite vertices" in r for r in implausible_fit(stats, broken, config))
     nan_stats = {**fit_summary(aligner, state, points), "scan_to_mesh_mean_mm": float("nan")}
     assert implausible_fit(nan_stats, state, config)
+
+
+# ----- degenerate frames and failed template frames in a run ------------------------------
+def test_a_frame_of_ten_points_fails_instead_of_fitting_them(aligned, tmp_path):
+    import shutil
+
+    from clothcap_torch.io.scans import read_scan_raw
+
+    seq, out, model, _ = aligned
+    seq_copy, out_copy = tmp_path / "seq", tmp_path / "out"
+    shutil.copytree(seq, seq_copy)
+    shutil.copytree(out, out_copy)
+    frames = json.loads((seq_copy / "sequence.json").read_text())["frames"]
+    last = frames[-1]
+    scan_path = seq_copy / last["scan"]["path"]
+    scan = read_scan_raw(scan_path)
+    write_scan_ply(scan_path, Scan(points=scan.points[:10], colors=scan.colors[:10]))
+    run_path = out_copy / "alignment" / "run.json"
+    doc = json.loads(run_path.read_text())
+    doc["frames"][-1] = {"frame_id": last["frame_id"], "status": "pending"}
+    run_path.write_text(json.dumps(doc))
+    (out_copy / "alignment" / "frames" / f"frame_{last['frame_id']:06d}.npz").unlink()
+    assert main(["align", str(seq_copy), "--out", str(out_copy)]) == 3
+    entry = json.loads(run_path.read_text())["frames"][-1]
+    assert entry["status"] == "failed" and "too few scan points" in entry["error"]
+    assert "got 10" in entry["error"]
+
+
+def test_a_failed_template_frame_stops_multi_cloth_with_a_typed_error(segmented, tmp_path,
+                                                                      capsys):
+    import shutil
+
+    _, out, _ = segmented
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    assert main(["track-garments", str(copy), "--set",
+                 "multi_cloth.max_mean_residual=0.0001"]) == 2
+    err = capsys.readouterr().err
+    assert "template frame" in err and "Traceback" not in err
+    doc = json.loads((copy / "garments" / "run.json").read_text())
+    assert doc["frames"][0]["status"] == "failed"
+    assert all(f["status"] == "pending" for f in doc["frames"][1:])
+    assert not (copy / "garments" / "template.npz").exists()
+
+
+# ----- smaller ones ----------------------------------------------------------------------
+def test_sbatch_values_cannot_inject_lines_and_paths_are_quoted(tmp_path):
+    from pathlib import Path
+
+    from clothcap_torch.batch import PlanError, sbatch_script
+
+    plan = Path(tmp_path / "with space" / "plan.json")
+    text = sbatch_script(plan, 2, "cpu,long", "1-04:00:00", 2, "8G", None, [])
+    assert f'#SBATCH --output="{plan.parent}/logs/%A_%a.out"' in text
+    assert "#SBATCH --partition=cpu,long" in text
+    for partition, time_limit, mem in (("cpu\n#SBATCH --uid=0", "04:00:00", None),
+                                       ("cpu", "04:00:00\nrm -rf ~", None),
+                                       ("cpu", "04:00:00", "8G; touch x")):
+        with pytest.raises(PlanError, match="expected a value matching"):
+            sbatch_script(plan, 2, partition, time_limit, 2, mem, None, [])
+    with pytest.raises(PlanError, match="line breaks"):
+        sbatch_script(Path(tmp_path / 'a"b' / "plan.json"), 2, None, "04:00:00", 2, None,
+                      None, [])
+
+
+def test_evaluate_names_the_incomplete_stage(aligned, tmp_path, capsys):
+    import shutil
+
+    seq, out, _, _ = aligned
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    (copy / "alignment" / "frames" / "frame_000001.npz").unlink()
+    assert main(["evaluate", str(copy), "--truth", str(seq)]) == 2
+    err = capsys.readouterr().err
+    assert "stage align of" in err and "incomplete" in err and "clothcap align" in err
+    shutil.copytree(out, tmp_path / "out2")
+    segment = tmp_path / "out2" / "segmentation" / "run.json"
+    doc = json.loads((tmp_path / "out2" / "alignment" / "run.json").read_text())
+    doc["frames"] = [{"frame_id": f["frame_id"], "status": "pending"} for f in doc["frames"]]
+    segment.parent.mkdir(exist_ok=True)
+    segment.write_text(json.dumps(doc))
+    assert main(["evaluate", str(tmp_path / "out2"), "--truth", str(seq)]) == 2
+    assert "stage segment of" in capsys.readouterr().err
+
+
+def test_missing_obj_texture_and_a_folder_as_a_scan_are_named(tmp_path):
+    from clothcap_torch.io.scans import ScanError
+
+    scans = tmp_path / "objnotex" / "scans"
+    scans.mkdir(parents=True)
+    (scans / "m.mtl").write_text("newmtl mat0\nmap_Kd tex.png\n")
+    (scans / "m.obj").write_text("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\n"
+                                 "vt 0 1\nf 1/1 2/2 3/3\n")
+    with pytest.raises(ScanError) as err:
+        read_scan_raw(scans / "m.obj")
+    assert f"texture {scans / 'tex.png'} does not exist" in str(err.value)
+    assert "objnotex/scans/objnotex" not in str(err.value)
+    (scans / "frame_000002.ply").mkdir()
+    with pytest.raises(ScanError, match="is a folder, not a file"):
+        read_scan_raw(scans / "frame_000002.ply")
+
+
+def test_validate_takes_config_and_set(tmp_path, capsys):
+    take = _take(tmp_path)
+    import_folder(take)
+    assert main(["validate", str(take), "--set", "align.max_points=5000"]) == 0
+    assert main(["validate", str(take), "--set", "align.w_pose_prior=-1"]) == 2
+    assert "align.w_pose_prior" in capsys.readouterr().err
+
+
+_JACKET = """  - name: jacket
+    type: tshirt
+    prior:
+      likely: [torso, upper_arm_l, upper_arm_r, forearm_l, forearm_r]
+      agnostic: [neck, hips]
+    rings:
+      neck: [neck, head, torso]
+      waist: [hips, thigh_l, thigh_r]
+      sleeve_l: [forearm_l, hand_l]
+      sleeve_r: [forearm_r, hand_r]
+"""
+
+
+def test_a_garment_the_scan_lacks_is_named_and_force_keeps_the_earlier_run(segmented,
+                                                                           tmp_path, capsys):
+    import importlib.resources
+    import shutil
+
+    _, out, _ = segmented
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    packaged = importlib.resources.files("clothcap_torch.configs") / "garments"
+    text = (packaged / "tshirt_longpants.yaml").read_text()
+    config = tmp_path / "with_jacket.yaml"
+    config.write_text(text.replace("name: tshirt_longpants", "name: with_jacket") + _JACKET)
+    kept = {p: p.read_bytes() for p in (copy / "segmentation").rglob("*") if p.is_file()}
+    assert main(["segment", str(copy), "--garments", str(config), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "jacket" in err.split("got", 1)[1] and "may not be worn" in err
+    assert {p: p.read_bytes() for p in (copy / "segmentation").rglob("*") if p.is_file()} \
+        == kept

@@ -189,7 +189,35 @@ def read_scan_raw(path: str | os.PathLike, fmt: str | None = None,
                         got=f"{type(exc).__name__}: {exc}",
                         fix="check that the file is complete (re-copy or re-export it)") from exc
     scan.path = str(path)
+    _check_consistent(scan)
     return scan
+
+
+def _check_consistent(scan: Scan) -> None:
+    """A scan's arrays agree with each other (a damaged file can parse into ones that do
+    not): points (N, 3), colours, normals and labels one per point, faces indices into the
+    points."""
+    n = len(scan.points) if scan.points.ndim == 2 and scan.points.shape[1] == 3 else -1
+    problems = []
+    if n < 0:
+        problems.append(f"points of shape {scan.points.shape}")
+    for name in ("colors", "normals"):
+        value = getattr(scan, name)
+        if value is not None and value.shape != (n, 3):
+            problems.append(f"{name} of shape {value.shape} for {n} points")
+    if scan.labels is not None and scan.labels.shape != (n,):
+        problems.append(f"labels of shape {scan.labels.shape} for {n} points")
+    if scan.faces is not None:
+        if scan.faces.ndim != 2 or scan.faces.shape[1] != 3:
+            problems.append(f"faces of shape {scan.faces.shape}")
+        elif len(scan.faces) and (scan.faces.min() < 0 or scan.faces.max() >= n):
+            problems.append(f"face indices {scan.faces.min()}..{scan.faces.max()} for {n} "
+                            "points")
+    if problems:
+        raise ScanError(f"scan {scan.path} is inconsistent", expected="points (N, 3) with one "
+                        "colour, normal and label per point and faces indexing the points",
+                        got="; ".join(problems),
+                        fix="re-export the frame (the file may be damaged)")
 
 
 def _colors_u8(colors: np.ndarray | None) -> np.ndarray | None:

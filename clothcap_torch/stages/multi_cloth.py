@@ -956,7 +956,9 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     Writes ``OUT/garments/`` (see :data:`ARTIFACTS`) and its manifest ``OUT/garments/run.json``;
     a rerun resumes after the last finished frame. A frame without segmentation, whose scan
     cannot be read, or where a part's mean scan-to-mesh distance exceeds
-    ``multi_cloth.max_mean_residual`` fails; tracking goes on from the last good frame.
+    ``multi_cloth.max_mean_residual`` fails; tracking goes on from the last good frame. The
+    template frame (the first) failing stops the stage with that error: no frame is ever
+    tracked from a template that does not exist.
     """
     from .segment import segment_run
     from .sequence import RunManifest, drive_frames, stage_manifest
@@ -1007,40 +1009,45 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
         vertex_labels = seg["vertex_labels"].astype(np.int64)
         probabilities = seg["point_probabilities"].astype(np.float32)
         points = item["points"].numpy()
-        if aligner is None:
+        templating = aligner is None
+        if templating:
             if frame_id != first_id:
                 raise MultiClothError("the multi-cloth template needs the first frame",
                                       got=f"frame {frame_id}",
                                       fix="rerun from the first frame (--force)")
-            aligner = _template_aligner(out, frame_id, vertex_labels, model, garments, config,
+            current = _template_aligner(out, frame_id, vertex_labels, model, garments, config,
                                         points, cloth_labels(labels, probabilities,
                                                              config.multi_cloth))
             fit = _first_fit(out, frame_id, model)
-            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
-                                       surface=aligner.initial_vertices(*fit))
-            state = aligner.fit_template(frame, *fit)
+            frame = current.frame_data(points, labels, probabilities, seed=frame_id,
+                                       surface=current.initial_vertices(*fit))
+            state = current.fit_template(frame, *fit)
         else:
-            frame = aligner.frame_data(points, labels, probabilities, seed=frame_id,
+            current = aligner
+            frame = current.frame_data(points, labels, probabilities, seed=frame_id,
                                        previous=previous)
             _, pose, transl = _first_fit(out, frame_id, model)
-            state = aligner.track_frame(frame, previous, before, proposal=(pose, transl))
+            state = current.track_frame(frame, previous, before, proposal=(pose, transl))
         if not (torch.isfinite(state.vertices).all() and torch.isfinite(state.pose).all()):
             raise MultiClothError(f"frame {frame_id}: the multi-cloth fit is not finite",
                                   expected="finite vertices and pose", got="NaN or inf",
                                   fix="check the frame's scan and segmentation")
-        stats = aligner.summary(state, frame)
-        worst = max(p.get("scan_to_mesh_mean_mm", 0.0) for p in stats["parts"].values())
-        if worst > 1e3 * config.multi_cloth.max_mean_residual:
-            raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit",
+        stats = current.summary(state, frame)
+        worst = max(p.get("scan_to_mesh_mean_mm", float("nan")) for p in stats["parts"].values())
+        if not worst <= 1e3 * config.multi_cloth.max_mean_residual:
+            raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit"
+                                  + (" of the template frame: no frame can be tracked"
+                                     if templating else ""),
                                   expected="every part's mean scan-to-mesh distance below "
                                   f"{1e3 * config.multi_cloth.max_mean_residual:.0f} mm",
                                   got=f"{worst:.1f} mm", fix="check the segmentation")
-        if frame_id == first_id:
+        if templating:   # the template only from a frame that passed the checks
             write_npz(template_path, **template_arrays(
-                aligner.parts, aligner.betas[0].cpu().numpy(), frame_id))
-            for part in aligner.parts:
+                current.parts, current.betas[0].cpu().numpy(), frame_id))
+            for part in current.parts:
                 write_ply(_path(out, "template_mesh", part=part.name), part.rest, part.faces)
-        _write_frame(out, frame_id, aligner, state)
+        _write_frame(out, frame_id, current, state)
+        aligner = current
         metrics = {f"{name}__{key}": float(value) for name, entry in stats["parts"].items()
                    for key, value in entry.items()}
         metrics["pose_start_single_mesh"] = float(state.start == "single_mesh")

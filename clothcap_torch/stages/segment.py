@@ -359,16 +359,41 @@ class Segmenter:
         rng = np.random.default_rng(self.seed)
         samples = balanced_samples(features, seeds, self.num_classes, self.config.gmm_samples,
                                    rng)
-        short = [self.garments.label_names[c] for c, s in enumerate(samples)
-                 if len(s) < 10 * self.config.gmm_components]
+        short = [c for c, s in enumerate(samples) if len(s) < 10 * self.config.gmm_components]
         if short:
+            names = [self.garments.label_names[c] for c in short]
             raise SegmentationError(
-                f"garment configuration {self.garments.name}: no colour cluster of the first "
-                f"frame belongs to {short}", expected=f"{self.num_classes} distinguishable "
-                f"classes {list(self.garments.label_names)}",
-                got=f"too few samples for {short}",
-                fix="check that the configuration lists the garments the subject wears")
+                f"garment configuration {self.garments.name}: no colour of the first frame "
+                f"is left to {names}", expected=f"{self.num_classes} distinguishable classes "
+                f"{list(self.garments.label_names)}", got=self._why_short(weight, short),
+                fix="check that the configuration lists the garments the subject wears, "
+                    "and no other")
         return ClassGMMs.fit(samples, self.config.gmm_components, self.seed)
+
+    def _why_short(self, weight: np.ndarray, short: list[int]) -> str:
+        """Why classes ``short`` got no first-frame samples, naming the classes they compete
+        with (so that the message points at the pair one of which the subject may not wear,
+        not only at the one that lost). ``weight (N, C)``: the points' prior vote weights."""
+        names = self.garments.label_names
+        top = weight.max(axis=1)
+        alone = ((weight == top[:, None]).sum(axis=1) == 1) & (top > 0)
+        reasons = []
+        for c in short:
+            likely = weight[:, c] >= 1.0
+            voters = int((alone & (weight.argmax(axis=1) == c)).sum())
+            share = {names[d]: float((weight[likely, d] >= 1.0).mean())
+                     for d in range(self.num_classes) if d != c and likely.any()}
+            rivals = sorted((k for k, v in share.items() if v > 0.2), key=lambda k: -share[k])
+            also = ", ".join(f"{k} on {100 * share[k]:.0f}%" for k in rivals)
+            if voters < 10 * self.config.gmm_components:
+                reasons.append(f"{names[c]} is the only likely class nowhere (also likely where "
+                               f"it is: {also or 'none'}): one of {[names[c]] + rivals[:1]} "
+                               "may not be worn")
+            else:
+                reasons.append(f"the colours where {names[c]} alone is likely cluster with "
+                               f"those of other classes ({also or 'none'} of its likely "
+                               "parts)")
+        return "; ".join(reasons)
 
     def segment(self, vertices: np.ndarray, points: np.ndarray, colors: np.ndarray | None,
                 state: SegmentState | None, frame_id: int = 0,
@@ -634,7 +659,6 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     run = RunManifest(stage_manifest(out, "segment"), seq.manifest, ids, seq.fps,
                       config_garments.label_names, model, config, force, stage="segment",
                       artifacts=ARTIFACTS, inputs={"garments": config_doc})
-    write_json(_path(out, "garments"), {**config_doc, "source": str(garments)})
     segmenter = Segmenter(model, config_garments, config.segment)
     state: SegmentState | None = None
     start = 0
@@ -661,6 +685,8 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
         colors = item["colors"].numpy() if "colors" in item else None
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
                                               state, frame_id, BodyParameters.of(fit))
+        if state is None:   # the configuration with the first frame that fits it
+            write_json(_path(out, "garments"), {**config_doc, "source": str(garments)})
         _write_frame(out, frame_id, result, vertices, faces, config_garments)
         write_npz(state_path, **_state_arrays(new_state, frame_id))
         entry: dict[str, Any] = {"metrics": result.metrics}

@@ -221,17 +221,29 @@ class RunManifest:
         if label_names:
             self.doc["label_set"] = {"names": list(label_names)}
         self.index = {f["frame_id"]: k for k, f in enumerate(self.doc["frames"])}
+        # --force over an earlier run: its manifest is replaced only once a frame of this
+        # run is recorded, so a restart that stops at once (a configuration that does not
+        # fit the scans) leaves the earlier run as it was
+        self.replacing = force and existing is not None
+        self.recorded = False
 
     def frame(self, frame_id: int) -> dict[str, Any]:
         return self.doc["frames"][self.index[frame_id]]
 
     def set(self, frame_id: int, **entry: Any) -> None:
         self.doc["frames"][self.index[frame_id]] = {"frame_id": frame_id, **entry}
+        self.recorded = True
         self.write()
+
+    @property
+    def untouched(self) -> bool:
+        """Nothing of this run is on disk yet (a --force restart before its first frame)."""
+        return self.replacing and not self.recorded
 
     def write(self) -> None:
         validate(self.doc, "run", str(self.path))
-        write_json(self.path, self.doc)
+        if not self.untouched:
+            write_json(self.path, self.doc)
 
 
 def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
@@ -265,6 +277,8 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
             except OutputError:
                 raise
             except ClothCapError as exc:
+                if run.untouched and (fail_fast or cannot_go_on()):
+                    raise      # the earlier run's outputs stay as they were
                 run.set(frame_id, status="failed", stage=stage, error=str(exc),
                         input=frame_fingerprint(entries[frame_id]),
                         **getattr(exc, "record", {}))
