@@ -35,9 +35,15 @@ RANGE_KINDS: dict[str, tuple[Any, str]] = {
 
 def check_ranges(section: str, obj: Any) -> None:
     """Raise :class:`ConfigError` for a numeric setting of ``obj`` (a section's dataclass)
-    that is NaN, infinite or outside the range its ``RANGES`` entry names."""
+    that is NaN, infinite or outside the range its ``RANGES`` entry names, or a list of
+    numbers (bandwidths, couplings) left empty."""
+    defaults = type(obj)()
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        if isinstance(value, tuple) and not value and getattr(defaults, f.name) and \
+                f.name in obj.RANGES:
+            raise ConfigError(f"config key '{section}.{f.name}'", expected="at least one value",
+                              got="[]", fix="see configs/default.yaml")
         items = value if isinstance(value, tuple) else (value,)
         numbers = [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
         if not numbers:
@@ -70,8 +76,6 @@ class RuntimeConfig:
     def validate(self) -> None:
         if self.dtype not in ("float32", "float64"):
             raise ConfigError("runtime.dtype", expected="float32 or float64", got=repr(self.dtype))
-        if self.threads < 1:
-            raise ConfigError("runtime.threads", expected="an integer >= 1", got=str(self.threads))
         try:
             torch.device(self.device)
         except (RuntimeError, TypeError) as exc:
@@ -99,9 +103,7 @@ class BodyConfig:
     RANGES: ClassVar[dict[str, str]] = {"num_betas": "count"}
 
     def validate(self) -> None:
-        if self.num_betas is not None and self.num_betas < 1:
-            raise ConfigError("body.num_betas", expected="null or an integer >= 1",
-                              got=str(self.num_betas))
+        pass   # num_betas: RANGES
 
 
 @dataclass(frozen=True)
@@ -235,21 +237,9 @@ class AlignConfig:
             raise ConfigError("align.free_sigmas / align.free_couplings",
                               expected="lists of the same length",
                               got=f"{len(self.free_sigmas)} and {len(self.free_couplings)}")
-        if self.max_points < 100 or self.yaw_candidates < 1:
-            raise ConfigError("align", expected="max_points >= 100, yaw_candidates >= 1",
-                              got=f"{self.max_points}, {self.yaw_candidates}")
-        robust = {k: getattr(self, k) for k in (
-            "search_sigma", "lost_far", "lost_far_share", "search_far_share", "lost_vertex_gap",
-            "lost_p95_margin", "lost_max_joint_step")}
-        bad = {k: v for k, v in robust.items() if not (math.isfinite(v) and v > 0)}
-        weight_ok = math.isfinite(self.w_model_to_scan) and self.w_model_to_scan >= 0
-        if bad or self.search_candidates < 1 or self.search_pose_passes < 1 or not weight_ok:
-            raise ConfigError("align (robust pose)", expected="positive finite thresholds, "
-                              "search_candidates >= 1, search_pose_passes >= 1, "
-                              "w_model_to_scan >= 0",
-                              got=str({**bad, "search_candidates": self.search_candidates,
-                                       "search_pose_passes": self.search_pose_passes,
-                                       "w_model_to_scan": self.w_model_to_scan}))
+        if self.max_points < 100:
+            raise ConfigError("align.max_points", expected="at least 100",
+                              got=str(self.max_points))
 
 
 @dataclass(frozen=True)
@@ -322,21 +312,9 @@ class SegmentConfig:
                                                <= self.prior_costs[2]):
             raise ConfigError("segment.prior_costs", expected="three increasing costs for "
                               "likely, agnostic, unlikely", got=str(self.prior_costs))
-        if min(self.w_geometry, self.w_time, self.inner_inside_weight, self.w_boundary,
-               self.tight_cloth_cost) < 0 or not 0 < self.confusion_full <= 0.5 or \
-                min(self.boundary_step, self.offset_width, self.inner_sigma) <= 0 or \
-                self.inner_rounds < 1 or self.geometry_points < 1:
-            raise ConfigError(
-                "segment", expected="w_geometry, w_time, inner_inside_weight, w_boundary, "
-                "tight_cloth_cost >= 0; 0 < confusion_full <= 0.5; boundary_step, offset_width, "
-                "inner_sigma > 0; inner_rounds, geometry_points >= 1",
-                got=f"{self.w_geometry}, {self.w_time}, {self.inner_inside_weight}; "
-                f"{self.w_boundary}; {self.confusion_full}; {self.boundary_step}, "
-                f"{self.offset_width}, {self.inner_sigma}; {self.inner_rounds}")
-        if not 0 < self.posterior_floor < 1 or self.gmm_components < 1 or self.history < 0:
-            raise ConfigError("segment", expected="0 < posterior_floor < 1, gmm_components >= "
-                              "1, history >= 0", got=f"{self.posterior_floor}, "
-                              f"{self.gmm_components}, {self.history}")
+        if not self.confusion_full <= 0.5:
+            raise ConfigError("segment.confusion_full", expected="at most 0.5 (the confusion "
+                              "of two equal colours)", got=str(self.confusion_full))
 
 
 @dataclass(frozen=True)
@@ -435,15 +413,9 @@ class MultiClothConfig:
                 raise ConfigError(f"multi_cloth.{a} / multi_cloth.{b}",
                                   expected="lists of the same length",
                                   got=f"{len(getattr(self, a))} and {len(getattr(self, b))}")
-        if not 0.0 <= self.track_velocity <= 1.0:
-            raise ConfigError("multi_cloth.track_velocity", expected="a share in [0, 1]",
-                              got=str(self.track_velocity))
-        if self.max_points < 100 or min(self.w_data, self.w_boundary, self.w_coupling,
-                                        self.w_laplacian, self.w_ring_smoothness,
-                                        self.w_boundary_template,
-                                        self.w_laplacian_template, self.w_spine_evenness) < 0:
-            raise ConfigError("multi_cloth", expected="max_points >= 100, weights >= 0",
-                              got=f"{self.max_points}, w_data {self.w_data}")
+        if self.max_points < 100:
+            raise ConfigError("multi_cloth.max_points", expected="at least 100",
+                              got=str(self.max_points))
 
 
 @dataclass(frozen=True)
@@ -486,19 +458,6 @@ class RetargetConfig:
         "uv_resolution": "count"}
 
     def validate(self) -> None:
-        if min(self.mcs_frames, len(self.mcs_sigmas), self.mcs_iterations,
-               len(self.undress_sigmas),
-               self.undress_iterations, self.skin_points, self.resolve_rounds) < 1:
-            raise ConfigError("retarget", expected="frames, rounds, iterations and points >= 1",
-                              got=f"mcs_frames {self.mcs_frames}, "
-                                  f"mcs_sigmas {self.mcs_sigmas}")
-        if min(self.w_skin, self.w_skin_reverse, self.w_outside, self.w_tight, self.w_mcs,
-               self.w_detail, self.w_pose,
-               self.w_laplacian, self.w_shape_prior, self.margin) < 0 or min(
-                   self.tight_sigma, self.cloth_radius, *self.mcs_sigmas,
-                   *self.undress_sigmas) <= 0:
-            raise ConfigError("retarget", expected="weights and margin >= 0, sigmas and radius "
-                              "> 0", got=f"w_skin {self.w_skin}, mcs_sigmas {self.mcs_sigmas}")
         if self.uv_resolution < 64 or self.uv_resolution > 8192:
             raise ConfigError("retarget.uv_resolution", expected="64 to 8192 texels",
                               got=str(self.uv_resolution))
@@ -517,8 +476,7 @@ class DemoConfig:
         "seed": "count_or_zero"}
 
     def validate(self) -> None:
-        if self.frames < 1:
-            raise ConfigError("demo.frames", expected="an integer >= 1", got=str(self.frames))
+        pass   # frames, points, seed: RANGES
 
 
 @dataclass(frozen=True)

@@ -366,6 +366,6 @@ def test_the_whole_pipeline_runs_from_a_t_pose_first_frame(tmp_path):
 def test_a_robust_pose_setting_out_of_range_is_a_config_error(setting):
     from clothcap_torch.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="robust pose") as error:
+    with pytest.raises(ConfigError, match=r"config key 'align\.") as error:
         load_config(overrides=[setting])
     assert setting.split(".")[1].split("=")[0] in str(error.value)

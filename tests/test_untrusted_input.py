@@ -197,6 +197,7 @@ def test_zero_where_meaningless_is_refused():
                      "multi_cloth.template_iterations=0", "segment.inner_iterations=0",
                      "retarget.undress_iterations=0", "align.max_mean_residual=0",
                      "multi_cloth.track_sigmas=[0.003, 0]", "runtime.threads=0",
+                     "align.model_sigmas=[]", "retarget.undress_sigmas=[]",
                      "align.model_rounds=nan"):
         with pytest.raises(ConfigError):
             load_config(overrides=[override])

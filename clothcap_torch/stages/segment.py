@@ -454,7 +454,7 @@ class Segmenter:
                                           init=gmms)
                 lost = drift(reference, candidate, pool.anchor)
                 metrics["appearance_drift_nats"] = float(lost.max())
-                if lost.max() > cfg.drift_tolerance:
+                if not lost.max() <= cfg.drift_tolerance:   # NaN: refused too
                     warnings.append(f"appearance update refused: class "
                                     f"{self.garments.label_names[int(lost.argmax())]} would "
                                     f"drift by {lost.max():.2f} nats")
@@ -497,7 +497,7 @@ class Segmenter:
         cfg = self.config
         against = self.unlikely[np.arange(len(labels)), labels]
         violation = float(against.mean())
-        if violation > cfg.max_prior_violation:
+        if not violation <= cfg.max_prior_violation:
             parts = np.bincount(self.part_labels[against], minlength=len(PART_NAMES))
             worst = [PART_NAMES[i] for i in np.argsort(-parts)[:3] if parts[i]]
             warnings.append(f"the labels contradict the garment prior on {100 * violation:.1f}%"
@@ -514,10 +514,10 @@ class Segmenter:
             if missing:
                 warnings.append(f"{garment.name}: rings {missing} not found")
         for c, share in enumerate(fractions):
-            if share < cfg.min_class_fraction:
+            if not share >= cfg.min_class_fraction:
                 warnings.append(f"class {self.garments.label_names[c]} holds only "
                                 f"{100 * share:.2f}% of the scan points")
-        if confidence < cfg.min_confidence:
+        if not confidence >= cfg.min_confidence:   # NaN flagged
             warnings.append(f"low confidence: mean posterior of the chosen labels (colour, "
                             f"and offset where geometry is on) {confidence:.3f} < "
                             f"{cfg.min_confidence}")
