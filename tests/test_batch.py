@@ -457,9 +457,11 @@ def test_a_changed_scan_is_refused_not_skipped(sequences, finished, tmp_path, ca
 def test_a_signal_ends_a_run_in_one_line(sequences, tmp_path, sig, code, name):
     seq, garments = sequences["a"]
     out = tmp_path / "out"
+    # (a job started in the background may inherit SIGINT ignored: the child gets it back)
     proc = subprocess.Popen(CLI + ["align", str(seq), "--out", str(out), "--threads", "1",
                                    *A_POSE], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     marker = out / "alignment" / "run.json"
     end = time.monotonic() + 120
     while not marker.exists() and proc.poll() is None and time.monotonic() < end:
