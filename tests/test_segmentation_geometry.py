@@ -179,14 +179,12 @@ def test_potts_weights_drop_across_an_offset_step_and_the_time_prior(open_model)
 
 
 def test_geometry_settings_are_checked():
-    import dataclasses
-
     from clothcap_torch.errors import ConfigError
-    base = load_config().segment
-    for bad in ({"w_boundary": -1.0}, {"confusion_full": 0.0}, {"offset_width": 0.0},
-                {"inner_rounds": 0}, {"w_time": -0.5}):
+
+    for bad in ("w_boundary=-1.0", "confusion_full=0.0", "confusion_full=0.6",
+                "offset_width=0.0", "inner_rounds=0", "w_time=-0.5"):
         with pytest.raises(ConfigError):
-            dataclasses.replace(base, **bad).validate()
+            load_config(overrides=[f"segment.{bad}"])
 
 
 def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keeps_it():
