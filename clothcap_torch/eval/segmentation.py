@@ -77,6 +77,22 @@ def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
     return curves, hidden
 
 
+def label_scores(labels: np.ndarray, truth: np.ndarray, names: list[str]) -> dict[str, float]:
+    """``accuracy`` (the share of points whose label is right; an unlabelled point, -1, is
+    wrong), ``iou_<name>`` per class (1 for a class absent from both) and ``mean_iou``, over
+    the points whose true label is not -1 (outliers). ``labels``, ``truth``: (N,) ints."""
+    keep = truth >= 0
+    scores = {"accuracy": float((labels[keep] == truth[keep]).mean())}
+    ious = []
+    for c, name in enumerate(names):
+        inter = ((labels == c) & (truth == c) & keep).sum()
+        union = (((labels == c) | (truth == c)) & keep).sum()
+        scores[f"iou_{name}"] = float(inter / union) if union else 1.0
+        ious.append(scores[f"iou_{name}"])
+    scores["mean_iou"] = float(np.mean(ious))
+    return scores
+
+
 def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
     run_path = stage_manifest(out, "segment")
@@ -112,15 +128,7 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
         points = seq.read_frame(index).points
         keep = gt_labels >= 0
         record: dict[str, Any] = {"frame_id": frame_id,
-                                  "accuracy": float((labels[keep] == gt_labels[keep]).mean())}
-        ious = []
-        for c, name in enumerate(names):
-            inter = ((labels == c) & (gt_labels == c) & keep).sum()
-            union = (((labels == c) | (gt_labels == c)) & keep).sum()
-            iou = float(inter / union) if union else 1.0
-            record[f"iou_{name}"] = iou
-            ious.append(iou)
-        record["mean_iou"] = float(np.mean(ious))
+                                  **label_scores(labels, gt_labels, names)}
         curves, _ = true_hems(names, true_rings, garment_vertices, points[keep], gt_labels[keep])
         found, errors = 0, []
         for (g, r), curve in curves.items():

@@ -1,0 +1,134 @@
+"""Known answers for the evaluators every ground-truth test relies on (issue 19): a shifted
+body gives its shift, a known tangential slide gives its drift, a ring moved by 5 mm gives
+5 mm, a hand-labelled cloud gives its accuracy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from clothcap_torch.eval.alignment import evaluate_alignment
+from clothcap_torch.eval.garments import tangential_drift_mm
+from clothcap_torch.eval.segmentation import curve_distance_mm, label_scores, true_hems
+from clothcap_torch.io.scans import Scan, write_scan_ply
+from clothcap_torch.io.sequence import import_folder
+from clothcap_torch.io.writer import write_json, write_npz
+
+
+def _plane(n=11, size=1.0):
+    """A flat square mesh in z = 0: vertices (n*n, 3), faces."""
+    xs = np.linspace(0, size, n)
+    grid = np.stack(np.meshgrid(xs, xs, indexing="ij"), -1).reshape(-1, 2)
+    vertices = np.concatenate([grid, np.zeros((len(grid), 1))], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return vertices, faces
+
+
+def test_tangential_drift_is_the_slide_along_the_surface_not_the_lift_off_it():
+    vertices, faces = _plane()
+    rng = np.random.default_rng(0)
+    face = rng.integers(0, len(faces), 200)
+    bary = rng.dirichlet(np.ones(3), 200)
+    material = np.einsum("nk,nkj->nj", bary, vertices[faces[face]])
+    slide, lift = np.array([0.003, 0.004, 0.0]), np.array([0.0, 0.0, 0.02])   # 5 mm, 20 mm
+    assert tangential_drift_mm(material + slide + lift, face, bary, vertices, faces) == \
+        pytest.approx(5.0, abs=1e-9)
+    assert tangential_drift_mm(material + lift, face, bary, vertices, faces) == \
+        pytest.approx(0.0, abs=1e-9)
+    # the same material points on a moved surface: no drift when the cloth moves with them
+    moved = vertices + [0.1, -0.2, 0.3]
+    assert tangential_drift_mm(material + [0.1, -0.2, 0.3], face, bary, moved, faces) == \
+        pytest.approx(0.0, abs=1e-9)
+
+
+def _circle(radius, z=0.0, n=90, phase=0.0):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False) + phase
+    return np.stack([radius * np.cos(t), radius * np.sin(t), np.full(n, z)], 1)
+
+
+def test_a_ring_moved_by_5_mm_is_5_mm_from_its_hem():
+    hem = _circle(0.15)
+    assert curve_distance_mm(hem + [0, 0, 0.005], hem) == pytest.approx(5.0, abs=0.01)
+    assert curve_distance_mm(_circle(0.155, phase=0.3, n=720), _circle(0.15, n=720)) == \
+        pytest.approx(5.0, abs=0.01)
+    assert curve_distance_mm(hem, hem) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_hidden_hem_is_measured_against_the_outer_garments_hem():
+    names = ["skin", "pants", "shirt"]
+    waist = _circle(0.15, z=1.0)          # the pants' waist, under the shirt
+    hem = _circle(0.17, z=0.9)            # the shirt's hem, the boundary the scan shows
+    rings = {("pants", "waist"): np.arange(90), ("shirt", "waist"): np.arange(90, 180)}
+    vertices = {"pants": np.concatenate([waist, hem]), "shirt": np.concatenate([waist, hem])}
+    near_hem = hem + [0, 0, 0.001]
+    # scan points at the shirt's hem labelled shirt; at the pants' waist also shirt (hidden)
+    points = np.concatenate([near_hem, waist + [0.005, 0, 0]])
+    labels = np.concatenate([np.full(90, 2), np.full(90, 2)])
+    curves, hidden = true_hems(names, rings, vertices, points, labels)
+    assert hidden[("pants", "waist")] and not hidden[("shirt", "waist")]
+    assert np.array_equal(curves[("pants", "waist")], hem)
+    assert np.array_equal(curves[("shirt", "waist")], hem)
+    # the pants' waist seen as pants: it is its own curve again
+    labels[90:] = 1
+    curves, hidden = true_hems(names, rings, vertices, points, labels)
+    assert not hidden[("pants", "waist")] and np.array_equal(curves[("pants", "waist")], waist)
+
+
+def test_a_hand_labelled_cloud_gives_its_accuracy_and_iou():
+    truth = np.array([0, 0, 0, 1, 1, 1, 2, 2, -1, -1])      # the last two are outliers
+    labels = np.array([0, 0, 1, 1, 1, -1, 2, 2, 0, 0])
+    scores = label_scores(labels, truth, ["skin", "shirt", "pants"])
+    assert scores["accuracy"] == pytest.approx(6 / 8)
+    assert scores["iou_skin"] == pytest.approx(2 / 3)       # {0, 1} of {0, 1, 2}
+    assert scores["iou_shirt"] == pytest.approx(2 / 4)      # {3, 4} of {2, 3, 4, 5}
+    assert scores["iou_pants"] == pytest.approx(1.0)
+    assert scores["mean_iou"] == pytest.approx((2 / 3 + 0.5 + 1.0) / 3)
+
+
+def test_a_shifted_body_gives_its_shift(tmp_path, open_model):
+    """A one-frame "sequence" of points on the rest-pose body, its ground truth, and a fit
+    whose body is the truth moved 5 mm and whose free-form mesh is the true surface: MPJPE
+    and body v2v 5 mm, scan-to-alignment 0 mm."""
+    model = open_model
+    P = model.num_joints * 3
+    zeros = torch.zeros(1, model.num_betas), torch.zeros(1, P), torch.zeros(1, 3)
+    with torch.no_grad():
+        rest = model(*zeros).vertices[0].numpy().astype(np.float64)
+    from clothcap_torch.geometry.topology import surface_face_mask
+
+    data = model.data    # (scans see the outer surface: not the mouth and eye sockets)
+    surface = data.faces[surface_face_mask(data.faces, data.interior_mask)]
+    mesh = trimesh.Trimesh(rest, surface, process=False)
+    points, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    seq = tmp_path / "seq"
+    (seq / "scans").mkdir(parents=True)
+    write_scan_ply(seq / "scans" / "frame_000000.ply", Scan(points=points.astype(np.float32)))
+    import_folder(seq, units="m")
+    truth = tmp_path / "truth"
+    write_npz(truth / "subject.npz", betas=np.zeros(model.num_betas, np.float32))
+    write_npz(truth / "frames" / "frame_000000.npz", pose=np.zeros(P, np.float32),
+              transl=np.zeros(3, np.float32), body_vertices=rest.astype(np.float32),
+              outlier=np.zeros(len(points), bool))
+    out = tmp_path / "out"
+    write_npz(out / "alignment" / "frames" / "frame_000000.npz",
+              betas=np.zeros(model.num_betas, np.float32), pose=np.zeros(P, np.float32),
+              transl=np.array([0.003, 0.004, 0.0], np.float32),
+              vertices=rest.astype(np.float32))
+    write_json(out / "alignment" / "run.json",
+               {"input": {"manifest": str(seq / "sequence.json")},
+                "frames": [{"frame_id": 0, "status": "done"}]})
+    result = evaluate_alignment(out, truth, model)
+    frame = result["frames"][0]
+    assert frame["mpjpe_mm"] == pytest.approx(5.0, abs=1e-3)
+    assert frame["body_v2v_mean_mm"] == pytest.approx(5.0, abs=1e-3)
+    assert frame["scan_to_alignment_mean_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert frame["scan_to_alignment_p95_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert result["summary"]["mpjpe_mm"]["max"] == pytest.approx(5.0, abs=1e-3)
+    assert json.loads((out / "alignment" / "run.json").read_text())["frames"][0]["status"] \
+        == "done"
