@@ -157,7 +157,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .io.sequence import load_sequence
-    from .viz.preview import label_colours, preview_image, save_png
+    from .segmentation.palette import label_colours
+    from .viz.preview import preview_image, save_png
 
     seq = load_sequence(args.dir)
     ids = [f.frame_id for f in seq.frames]
@@ -214,7 +215,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
 def _cmd_segment(args: argparse.Namespace) -> int:
     from .stages.segment import segment_sequence
-    from .stages.sequence import stage_manifest
+    from .io.layout import stage_manifest
 
     config = _config(args)
     model = _body_model(config)
@@ -313,7 +314,7 @@ _STAGE_COMMANDS = {"align": "clothcap align SCAN_DIR --out OUT",
 def _evaluate_stage(out: Path, stage: str, evaluate) -> dict:
     """``evaluate()`` of one stage's outputs; a stage with no finished frame, or whose files
     are partly missing (a run stopped or cleaned up midway), is a typed error naming it."""
-    from .stages.sequence import stage_manifest
+    from .io.layout import stage_manifest
 
     manifest = stage_manifest(out, stage)
     if not manifest.is_file():
@@ -345,7 +346,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .eval.alignment import evaluate_alignment
     from .eval.segmentation import evaluate_segmentation
     from .io.writer import write_json
-    from .stages.sequence import stage_manifest
+    from .io.layout import stage_manifest
 
     config = _config(args)
     config.runtime.apply()

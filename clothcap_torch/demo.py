@@ -45,8 +45,9 @@ from .eval.segmentation import evaluate_segmentation
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
 from .pipeline import dress_population, run
+from .segmentation.palette import label_colours
 from .synth import synthesize
-from .viz.preview import label_colours, parts_over_scan, preview_image, save_png
+from .viz.preview import parts_over_scan, preview_image, save_png
 from .viz.report import write_report
 
 

@@ -31,8 +31,8 @@ from .config import Config, load_config, load_garment_config
 from .io.schema import validate
 from .io.sequence import load_sequence
 from .io.writer import locks_output, write_json
-from .stages.sequence import (STAGE_CONFIG, STAGE_MANIFESTS, align_sequence, file_sha256,
-                              refuse_other_run, stage_manifest)
+from .io.layout import STAGE_MANIFESTS, stage_manifest
+from .stages.sequence import STAGE_CONFIG, align_sequence, file_sha256, refuse_other_run
 
 #: The stages ``run`` chains, in order.
 STAGES = ("align", "segment", "track_garments", "undress")

@@ -49,7 +49,7 @@ import torch
 
 from clothcap_torch import __version__
 from clothcap_torch.body import load_body_model
-from clothcap_torch.stages.sequence import stage_manifest
+from clothcap_torch.io.layout import stage_manifest
 
 
 def _median_seconds(fn, repeats: int) -> float:

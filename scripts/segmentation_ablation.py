@@ -37,7 +37,7 @@ from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import colour_features
 from clothcap_torch.segmentation.geometry import BodyParameters
 from clothcap_torch.stages.segment import Segmenter
-from clothcap_torch.stages.sequence import stage_manifest
+from clothcap_torch.io.layout import stage_manifest
 
 
 def _scores(labels: np.ndarray, truth: np.ndarray, classes: int) -> tuple[float, float]:

@@ -16,7 +16,8 @@ from clothcap_torch.eval.alignment import evaluate_alignment
 from clothcap_torch.io.scans import Scan, write_scan_ply
 from clothcap_torch.io.schema import check_arrays, validate
 from clothcap_torch.io.sequence import import_folder
-from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence, stage_manifest
+from clothcap_torch.io.layout import stage_manifest
+from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence
 from clothcap_torch.stages.single_mesh import AlignmentError, SingleMeshAligner
 from clothcap_torch.synth import synthesize
 from clothcap_torch.synth.scanner import Surface, sample_surfaces

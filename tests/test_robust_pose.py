@@ -305,7 +305,8 @@ def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, op
     as well as the frames before."""
     from clothcap_torch.io.scans import write_scan_ply
     from clothcap_torch.io.sequence import load_sequence
-    from clothcap_torch.stages.sequence import align_sequence, stage_manifest
+    from clothcap_torch.io.layout import stage_manifest
+    from clothcap_torch.stages.sequence import align_sequence
     from clothcap_torch.synth import synthesize
 
     model = open_model

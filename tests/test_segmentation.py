@@ -27,7 +27,7 @@ from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_
 from clothcap_torch.segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 from clothcap_torch.stages import segment as segment_stage
 from clothcap_torch.stages.segment import ARTIFACTS, segment_sequence
-from clothcap_torch.stages.sequence import stage_manifest
+from clothcap_torch.io.layout import stage_manifest
 
 
 # ----- MRF ---------------------------------------------------------------------------------------

@@ -18,10 +18,10 @@ import torch
 
 from ..body import BodyModel
 from ..errors import ClothCapError
+from ..geometry.metrics import scan_to_mesh
 from ..geometry.topology import surface_face_mask
+from ..io.layout import stage_manifest
 from ..io.sequence import load_sequence
-from ..stages.sequence import stage_manifest
-from ..stages.single_mesh import scan_to_mesh
 
 
 def evaluate_alignment(out: str | Path, truth: str | Path, model: BodyModel) -> dict[str, Any]:

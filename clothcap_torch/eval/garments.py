@@ -33,10 +33,10 @@ import torch
 from ..body import BodyModel
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh, face_normals, penetration_depth
+from ..geometry.metrics import scan_to_mesh
 from ..geometry.topology import surface_face_mask
+from ..io.layout import stage_manifest
 from ..io.sequence import load_sequence
-from ..stages.sequence import stage_manifest
-from ..stages.single_mesh import scan_to_mesh
 from .segmentation import curve_distance_mm, true_hems
 
 TIE_RADIUS = 0.01          # m: part vertices farther from the true garment are not tied

@@ -34,7 +34,7 @@ from ..body import BodyModel
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask
-from ..stages.sequence import stage_manifest
+from ..io.layout import stage_manifest
 
 
 def body_regions(subject: dict[str, np.ndarray], names: list[str], model: BodyModel

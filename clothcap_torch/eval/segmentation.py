@@ -25,8 +25,8 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from ..errors import ClothCapError
+from ..io.layout import stage_manifest
 from ..io.sequence import load_sequence
-from ..stages.sequence import stage_manifest
 
 
 def _densify(curve: np.ndarray, step: float = 0.001) -> np.ndarray:

@@ -77,13 +77,13 @@ from ..energies.cloth import (boundary_term, closest_on_segments, edge_differenc
 from ..energies.terms import chain_unevenness
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh
+from ..geometry.metrics import flipped_faces, scan_to_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
 from ..geometry.tube import radial_envelope, tube_mesh
 from ..io.schema import read_arrays
 from ..io.writer import locks_output, write_json, write_npz, write_ply
 from ..segmentation.rings import boundary_loops, name_rings, vertex_adjacency
-from .single_mesh import (RoundRecord, _lbfgs, find_correspondences, flipped_faces, make_lbfgs,
-                          scan_to_mesh)
+from .single_mesh import RoundRecord, _lbfgs, find_correspondences, make_lbfgs
 
 MM2 = 1e6   # (1000 mm / m)^2: the paper's weights of squared lengths are per mm^2
 
@@ -961,7 +961,8 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     tracked from a template that does not exist.
     """
     from .segment import segment_run
-    from .sequence import RunManifest, drive_frames, stage_manifest
+    from ..io.layout import stage_manifest
+    from .sequence import RunManifest, drive_frames
 
     out = Path(out)
     spine_chain(model, config.multi_cloth)   # a model without those joints: before any write

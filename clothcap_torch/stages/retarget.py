@@ -329,7 +329,8 @@ def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
     fit (global alignment, then pose and shape, paper 5.1) starts ``T(beta) + D`` on every
     scan point (:meth:`Undresser.mcs_from_frames` with one frame, no cloth). Returns the rest
     vertices (1, V, 3), betas (1, S) and statistics."""
-    from .single_mesh import SingleMeshAligner, scan_to_mesh
+    from ..geometry.metrics import scan_to_mesh
+    from .single_mesh import SingleMeshAligner
 
     ref = model.v_template
     pts = torch.as_tensor(points, dtype=ref.dtype, device=ref.device)
@@ -481,7 +482,7 @@ def read_cloth_displacements(out: str | Path, garment: str, frame_id: int) -> np
 
 def _tracked(out: Path, model: BodyModel) -> tuple[Any, list[Part], np.ndarray, dict[int, str]]:
     """The sequence, the multi-cloth parts, the tracking's betas and each frame's status."""
-    from .sequence import load_stage_run, stage_manifest
+    from ..io.layout import load_stage_run, stage_manifest
 
     run = load_stage_run(stage_manifest(out, "track_garments"), model,
                          f"clothcap track-garments {out}")
@@ -528,7 +529,8 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     every tracked frame's undressed shape and the displacements D_dyna and D_cloth (see the
     module docstring)."""
     from ..io.scans import read_scan
-    from .sequence import RunManifest, drive_frames, stage_manifest
+    from ..io.layout import stage_manifest
+    from .sequence import RunManifest, drive_frames
 
     out = Path(out)
     seq, parts, track_betas, status = _tracked(out, model)
@@ -860,7 +862,7 @@ class Dresser:
     """Everything ``clothcap retarget`` needs of one undressed capture ``OUT/undress``."""
 
     def __init__(self, out: str | Path, model: BodyModel, config: Config) -> None:
-        from .sequence import load_stage_run, stage_manifest
+        from ..io.layout import load_stage_run, stage_manifest
 
         out = Path(out)
         self.out, self.model, self.config = out, model, config

@@ -47,7 +47,7 @@ from ..geometry.topology import surface_face_mask, unique_edges
 from ..io.schema import read_arrays
 from ..io.sequence import load_sequence
 from ..io.writer import locks_output, write_json, write_npz, write_ply
-from ..viz.preview import label_colours
+from ..segmentation.palette import label_colours
 from ..segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
 from ..segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
@@ -551,7 +551,7 @@ def segment_run(out: str | Path, model: BodyModel) -> tuple[Any, GarmentConfig, 
                                                              dict[str, Any]]:
     """What a later stage needs of ``clothcap segment``'s output in ``out``: the scan sequence,
     the garment configuration, the status of every frame and the segmentation's run.json."""
-    from .sequence import load_stage_run, stage_manifest
+    from ..io.layout import load_stage_run, stage_manifest
 
     out = Path(out)
     doc = load_stage_run(stage_manifest(out, "segment"), model,
@@ -643,7 +643,8 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     result is doubtful (a ring not found, a class almost absent, low colour confidence) is done
     but carries ``warnings``; a frame that was not aligned, or whose scan cannot be read, fails.
     """
-    from .sequence import RunManifest, drive_frames, load_stage_run, stage_manifest
+    from ..io.layout import load_stage_run, stage_manifest
+    from .sequence import RunManifest, drive_frames
 
     out = Path(out)
     aligned = load_stage_run(stage_manifest(out, "align"), model,

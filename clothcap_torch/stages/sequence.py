@@ -35,6 +35,7 @@ from ..body import BodyModel
 from ..config import Config
 from ..errors import ClothCapError
 from ..io.dataset import ScanSequence, frame_loader
+from ..io.layout import stage_manifest
 from ..io.schema import validate
 from ..io.sequence import FrameEntry, load_sequence
 from ..io.writer import OutputError, locks_output, write_json, write_npz, write_ply
@@ -65,17 +66,6 @@ ARTIFACTS: dict[str, dict[str, Any]] = {
     "body_mesh": {"path": f"body/frames/{FRAME}.ply", "format": "ply",
                   "description": "the posed body model M(beta, theta_k)"},
 }
-
-
-#: Where each stage keeps its manifest, relative to the output folder (``clothcap run`` writes
-#: the whole pipeline's into ``OUT/run.json``).
-STAGE_MANIFESTS = {"align": "alignment/run.json", "segment": "segmentation/run.json",
-                   "track_garments": "garments/run.json", "undress": "undress/run.json"}
-
-
-def stage_manifest(out: str | Path, stage: str) -> Path:
-    """The ``run.json`` of ``stage`` (a key of :data:`STAGE_MANIFESTS`) under ``out``."""
-    return Path(out) / STAGE_MANIFESTS[stage]
 
 
 #: The configuration sections whose values each stage's outputs depend on: resuming a stage
@@ -297,22 +287,6 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     finally:
         bar.close()
     return results
-
-
-def load_stage_run(path: Path, model: BodyModel, command: str) -> dict[str, Any]:
-    """The ``run.json`` of an earlier stage, checked: it exists and was made with ``model``."""
-    if not path.is_file():
-        raise ClothCapError(f"no {path.name} in {path.parent}",
-                            expected=f"the output of `{command}`", fix=f"run `{command}` first")
-    doc = json.loads(path.read_text())
-    fingerprint = model.data.fingerprint()
-    if doc["body_model"]["fingerprint"] != fingerprint:
-        raise ClothCapError(f"{path} was made with another body model",
-                            expected=f"fingerprint {doc['body_model']['fingerprint'][:12]}"
-                            f"... ({doc['body_model']['name']})",
-                            got=f"{fingerprint[:12]}... ({model.name})",
-                            fix="use the body model of that run (--set body.model=...)")
-    return doc
 
 
 def _frame_done(out: Path, frame_id: int) -> bool:

@@ -41,6 +41,7 @@ from ..config import AlignConfig
 from ..energies.terms import data_term, displacement_laplacian, edge_coupling, model_to_scan
 from ..errors import ClothCapError
 from ..geometry.closest import MeshIndex, closest_point_on_triangles
+from ..geometry.metrics import flipped_faces, scan_to_mesh
 from ..geometry.topology import surface_face_mask, unique_edges
 from .robust_pose import (LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs,
                           search_root)
@@ -784,32 +785,6 @@ def surface_centroid(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tenso
     area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1)
     return (area[:, None] * tri.mean(1)).sum(0) / area.sum()
 
-def scan_to_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor
-                 ) -> np.ndarray:
-    """Distance (N,) of every scan point to the mesh, metres (exact, via the BVH)."""
-    with torch.no_grad():
-        index = MeshIndex(vertices.cpu(), faces.cpu())
-        ids = torch.as_tensor(index.nearest_faces(points.cpu()), device=points.device)
-        closest, _ = closest_point_on_triangles(points, vertices[faces[ids]])
-        return (closest - points).norm(dim=1).cpu().numpy()
-
-
-def flipped_faces(vertices: torch.Tensor, reference: torch.Tensor, faces: torch.Tensor,
-                  sliver: float = 0.05) -> int:
-    """Faces whose normal turned by more than 90 degrees from the reference mesh's. Slivers
-    (reference area below ``sliver`` times the median face area) are not counted: their normals
-    are numerically undefined."""
-    def cross(v: torch.Tensor) -> torch.Tensor:
-        tri = v[faces]
-        return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-
-    with torch.no_grad():
-        ref = cross(reference)
-        area = ref.norm(dim=1)
-        counted = area > sliver * area.median()
-        return int((((cross(vertices) * ref).sum(1) < 0) & counted).sum())
-
-
 #: a vertex of A_k with a scan point within this distance (m) counts as covered
 COVERAGE_RADIUS = 0.03
 
@@ -871,4 +846,4 @@ def implausible_fit(stats: dict[str, Any], state: FitState, config: AlignConfig)
 
 
 __all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner", "Topology", "fit_summary",
-           "implausible_fit", "scan_to_mesh"]
+           "implausible_fit"]

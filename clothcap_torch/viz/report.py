@@ -32,10 +32,11 @@ import numpy as np
 
 from ..body import BodyModel
 from ..errors import ClothCapError
+from ..io.layout import STAGE_MANIFESTS, load_stage_run, stage_manifest
 from ..io.sequence import load_sequence
 from ..io.writer import atomic_path
-from ..stages.sequence import STAGE_MANIFESTS, stage_manifest
-from .preview import label_colours, parts_over_scan, preview_image, save_png
+from ..segmentation.palette import label_colours
+from .preview import parts_over_scan, preview_image, save_png
 
 VIEWER_JS = "model-viewer-umd.min.js"
 GREY = np.array([200, 200, 208], dtype=np.uint8)
@@ -276,7 +277,6 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     """Write ``OUT/report/`` (see the module docstring) and describe it; ``model`` is the run's
     body model, ``frame_id`` the frame shown in 3D (default: the last one with garments, else
     the last aligned one)."""
-    from ..stages.sequence import load_stage_run
 
     out = Path(out)
     docs = _manifests(out)
