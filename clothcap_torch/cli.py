@@ -703,6 +703,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clothcap: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second one during the shutdown
         print(_stopped_line(args, "SIGINT (Ctrl-C)"), file=sys.stderr)
         return 128 + signal.SIGINT
     except Stopped:
