@@ -170,8 +170,10 @@ def synth_rows(points: int) -> list[dict]:
 
 
 def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
+    """Stage 1 and tracking per point count, and the per-frame fit checks (``fit_summary``:
+    distances to A_k and to the body model, coverage, flipped faces) against their floor, one
+    scan-to-mesh distance of every point."""
     import tempfile
-
 
     from clothcap_torch.body import load_body_model
     from clothcap_torch.config import SynthConfig, load_config
@@ -184,9 +186,7 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
         with tempfile.TemporaryDirectory() as tmp:
             from clothcap_torch.synth import synthesize
 
-            synthesize(Path(tmp) / "seq", SynthConfig(
-            frames=frames, points=points, seed=0,
-            **({"skin_like_garment": "tshirt", "skin_tone": 0} if skin_like else {})))
+            synthesize(Path(tmp) / "seq", SynthConfig(frames=frames, points=points, seed=0))
             seq = load_sequence(Path(tmp) / "seq")
             scans = [torch.as_tensor(seq.read_frame(k).points) for k in range(frames)]
         aligner = SingleMeshAligner(model, load_config().align)
@@ -207,7 +207,27 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
                     before, prev = prev, state
             total = (time.perf_counter() - start) / len(states)
             rows.append(_fit_row(f"align {stage}, {points} pts (s/frame)", states, total))
+        rows.append(_checks_row(aligner, states[-1], scans[-1], points))
     return rows
+
+
+def _checks_row(aligner, state, scan, points: int, repeats: int = 5) -> dict:
+    from clothcap_torch.geometry.metrics import scan_to_mesh
+    from clothcap_torch.stages.single_mesh import fit_summary
+
+    def median(call) -> float:
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+        return float(np.median(times))
+
+    checks = median(lambda: fit_summary(aligner, state, scan))
+    floor = median(lambda: scan_to_mesh(scan, state.free[0].detach(),
+                                        aligner.topology.surface_faces))
+    return {"case": f"align frame checks, {points} pts (s/frame)", "seconds": checks,
+            "baseline": "floor: one scan-to-mesh of every point", "ratio": checks / floor}
 
 
 def _fit_row(case: str, states: list, total: float) -> dict:
@@ -485,12 +505,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
-    parser.add_argument("--only", choices=["segment", "multi_cloth", "retarget", "robust_pose"],
+    parser.add_argument("--only", choices=["align", "segment", "multi_cloth", "retarget",
+                                           "robust_pose"],
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.only == "segment":
+    if args.only == "align":
+        rows = align_rows(args.align_points)
+    elif args.only == "segment":
         rows = segment_rows(args.points) + segment_rows(args.points, skin_like=True)
     elif args.only == "multi_cloth":
         rows = multi_cloth_rows(args.points)

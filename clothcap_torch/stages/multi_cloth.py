@@ -1034,7 +1034,9 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
                                   expected="finite vertices and pose", got="NaN or inf",
                                   fix="check the frame's scan and segmentation")
         stats = current.summary(state, frame)
-        worst = max(p.get("scan_to_mesh_mean_mm", float("nan")) for p in stats["parts"].values())
+        means = [p["scan_to_mesh_mean_mm"] for p in stats["parts"].values()
+                 if "scan_to_mesh_mean_mm" in p]       # (a part without points has none)
+        worst = float(np.max(means)) if means else 0.0   # np.max keeps a NaN
         if not worst <= 1e3 * config.multi_cloth.max_mean_residual:
             raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit"
                                   + (" of the template frame: no frame can be tracked"

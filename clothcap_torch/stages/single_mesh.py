@@ -797,15 +797,17 @@ def fit_summary(aligner: SingleMeshAligner, state: FitState, scan_points: torch.
     distance to the posed body model M(beta, theta), which A_k cannot hide, and ``coverage``,
     the share of A_k's vertices with a scan point within :data:`COVERAGE_RADIUS` (a frame of a
     few points fits them exactly and covers nothing); ``flipped_faces`` against C(A_bar,
-    theta)."""
+    theta). The two checks use the optimiser's subset of the points (``align.max_points``):
+    a mean and a share, they need no more (at 150k points they cost 0.3 s a frame on all)."""
     topology = aligner.topology
     with torch.no_grad():
         body = aligner.model(state.betas, state.pose, state.transl).vertices[0]
     dist = scan_to_mesh(scan_points, state.free[0].detach(), topology.surface_faces) * 1e3
-    to_body = scan_to_mesh(scan_points, body, topology.surface_faces) * 1e3
+    some = aligner.subset(scan_points)
+    to_body = scan_to_mesh(some, body, topology.surface_faces) * 1e3
     free = state.free[0].detach().cpu().numpy().astype(np.float32)
     if np.isfinite(free).all():
-        near, _ = KDTree(scan_points.detach().cpu().numpy().astype(np.float32)).query(
+        near, _ = KDTree(some.detach().cpu().numpy().astype(np.float32)).query(
             free, k=1, distance_upper_bound=COVERAGE_RADIUS)
         coverage = float(np.isfinite(near).mean())
     else:
