@@ -40,8 +40,9 @@ from .config import Config
 from .errors import ClothCapError
 from .eval.alignment import evaluate_alignment
 from .eval.garments import evaluate_garments
-from .eval.retarget import evaluate_undress
+from .eval.undress import evaluate_undress
 from .eval.segmentation import evaluate_segmentation
+from .io.layout import artifact_path, ground_truth_path
 from .io.sequence import load_sequence, validate_sequence
 from .io.writer import write_json
 from .pipeline import dress_population, run
@@ -72,14 +73,15 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
                             got="; ".join(map(str, problems[:5])))
     seq = load_sequence(seq_dir)
     scan = seq.read_frame(0)
-    with np.load(seq.ground_truth / "frames" / "frame_000000.npz") as gt:
+    with np.load(ground_truth_path(seq.ground_truth, seq.frames[0].frame_id)) as gt:
         labels = gt["labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_scan.png", preview_image(scan.points, scan.colors))
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
     result = run(seq_dir, demo.garments, out / "align", config, model, force=force)
     aligned, segmented, tracked, undressed = result.stages
-    with np.load(out / "align" / "segmentation" / "frames" / "frame_000000.npz") as seg:
+    with np.load(artifact_path(out / "align", "segment", "segmentation",
+                               seq.frames[0].frame_id)) as seg:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
              preview_image(scan.points, label_colours(found)))

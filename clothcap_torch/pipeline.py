@@ -32,10 +32,11 @@ from .io.schema import validate
 from .io.sequence import load_sequence
 from .io.writer import locks_output, write_json
 from .io.layout import STAGE_MANIFESTS, stage_manifest
-from .stages.sequence import STAGE_CONFIG, align_sequence, file_sha256, refuse_other_run
+from .io.layout import STAGES as LAYOUT
+from .stages.runner import file_sha256, refuse_other_run
 
-#: The stages ``run`` chains, in order.
-STAGES = ("align", "segment", "track_garments", "undress")
+#: The stages ``run`` chains, in order: every registered stage with a manifest.
+STAGES = tuple(name for name, layout in LAYOUT.items() if layout.manifest is not None)
 
 
 @dataclass
@@ -110,6 +111,8 @@ def align(scan_dir: str | Path, out: str | Path, config: Config | None = None,
           model: BodyModel | None = None, force: bool = False, workers: int = 1,
           fail_fast: bool = False) -> StageResult:
     """Single-mesh alignment and tracking of the scan folder ``scan_dir`` (paper 5.1)."""
+    from .stages.align.driver import align_sequence
+
     config, model = _setup(config, model)
     out = Path(out)
     return _stage("align", out, lambda: align_sequence(scan_dir, out, model, config, force,
@@ -121,7 +124,7 @@ def segment(out: str | Path, garments: str | Path, config: Config | None = None,
             fail_fast: bool = False) -> StageResult:
     """Garment segmentation of the aligned sequence in ``out`` (paper 5.2); ``garments`` is a
     packaged configuration name or a YAML file."""
-    from .stages.segment import segment_sequence
+    from .stages.segment.driver import segment_sequence
 
     config, model = _setup(config, model)
     out = Path(out)
@@ -133,7 +136,7 @@ def track_garments(out: str | Path, config: Config | None = None,
                    model: BodyModel | None = None, force: bool = False, workers: int = 1,
                    fail_fast: bool = False) -> StageResult:
     """Multi-cloth alignment of the segmented sequence in ``out`` (paper 5.3)."""
-    from .stages.multi_cloth import track_garments_sequence
+    from .stages.garments.driver import track_garments_sequence
 
     config, model = _setup(config, model)
     out = Path(out)
@@ -147,7 +150,7 @@ def undress(out: str | Path, config: Config | None = None, model: BodyModel | No
     """Minimally clothed and undressed shapes, D_dyna and D_cloth of the multi-cloth alignment
     in ``out`` (paper 5.4); the MCS from ``mcs_scan``, else the sequence's ``minimal_scan``,
     else estimated from the sequence."""
-    from .stages.retarget import undress_sequence
+    from .stages.undress import undress_sequence
 
     config, model = _setup(config, model)
     out = Path(out)
@@ -162,8 +165,8 @@ def retarget(out: str | Path, target: str = "self", poses: str = "captured",
              force: bool = False) -> dict[str, Any]:
     """Dress ``target`` (``self``, ``random:N``, a betas ``.npz`` or a body mesh) in the
     garments captured in ``out`` (after ``undress``; paper Eq. 24-25), with the captured poses
-    or a pose file; see :func:`clothcap_torch.stages.retarget.retarget`."""
-    from .stages.retarget import retarget as dress
+    or a pose file; see :func:`clothcap_torch.stages.dress.retarget`."""
+    from .stages.dress import retarget as dress
 
     config, model = _setup(config, model)
     return dress(out, model, config, target=target, poses=poses, name=name, seed=seed,
@@ -177,20 +180,23 @@ def dress_population(out: str | Path, n: int = 50, seed: int = 0,
     """Dress ``n`` sampled adult bodies in the garments captured in ``out`` (paper Fig. 15) at
     the captured ``frames`` (default: the first undressed one), into
     ``OUT/retarget/<name>/`` with a front-view ``contact_sheet.png`` of the first frame."""
-    from .stages.retarget import Dresser
-    from .stages.retarget import retarget as dress
+    from .io.layout import artifact_path
+    from .stages.dress import Dresser
+    from .stages.dress import retarget as dress
     from .viz.preview import contact_sheet, save_png
 
     config, model = _setup(config, model)
     if frames is None:
         frames = Dresser(out, model, config).frame_ids[:1]
-    result = dress(out, model, config, target=f"random:{n}", name=name or f"population_{n}",
-                   seed=seed, force=force, frames=frames)
-    root = Path(result["out"])
-    garments = json.loads((root / "retarget.json").read_text())["garments"]
-    save_png(root / "contact_sheet.png", contact_sheet(root, result["targets"], frames[0],
-                                                       garments, columns=min(n, 10)))
-    return {**result, "contact_sheet": str(root / "contact_sheet.png")}
+    name = name or f"population_{n}"
+    result = dress(out, model, config, target=f"random:{n}", name=name, seed=seed, force=force,
+                   frames=frames)
+    garments = json.loads(artifact_path(out, "retarget", "summary", name=name).read_text()
+                          )["garments"]
+    sheet = artifact_path(out, "retarget", "contact_sheet", name=name)
+    save_png(sheet, contact_sheet(Path(out), name, result["targets"], frames[0], garments,
+                                  columns=min(n, 10)))
+    return {**result, "contact_sheet": str(sheet)}
 
 
 def _frame_status(docs: dict[str, dict[str, Any]], stages: tuple[str, ...] = STAGES
@@ -288,20 +294,22 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         existing = json.loads(manifest.read_text())
         refuse_other_run(manifest, existing, {"sha256": file_sha256(seq.manifest),
                                               "garments": str(garments)}, model,
-                         config.to_dict(), tuple(s for st in STAGES for s in STAGE_CONFIG[st]))
+                         config.to_dict(),
+                         tuple(s for st in STAGES for s in LAYOUT[st].config_sections))
     began = time.perf_counter()
-    steps: list[Callable[[], StageResult]] = [
-        lambda: align(scan_dir, out, config, model, force, workers, fail_fast),
-        lambda: segment(out, garments, config, model, force, workers, fail_fast),
-        lambda: track_garments(out, config, model, force, workers, fail_fast),
-        lambda: undress(out, config, model, mcs_scan, force, workers, fail_fast)]
+    steps: dict[str, Callable[[], StageResult]] = {
+        "align": lambda: align(scan_dir, out, config, model, force, workers, fail_fast),
+        "segment": lambda: segment(out, garments, config, model, force, workers, fail_fast),
+        "track_garments": lambda: track_garments(out, config, model, force, workers,
+                                                 fail_fast),
+        "undress": lambda: undress(out, config, model, mcs_scan, force, workers, fail_fast)}
     results: list[StageResult] = []
     attempted: list[str] = []
     written: RunResult | None = None
-    for stage, step in zip(STAGES, steps):
+    for stage in STAGES:
         attempted.append(stage)
         try:
-            results.append(step())
+            results.append(steps[stage]())
         finally:   # also when a stage raises (--fail-fast): the stages that finished count
             if stage_manifest(out, "align").is_file():
                 written = _write_manifest(out, scan_dir, str(garments), model, config,

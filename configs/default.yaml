@@ -165,8 +165,7 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   w_spine_evenness: 1.0  # the pose rounds' cost of the spine joints turning against each other
                          # (energies/terms.chain_unevenness), per rad^2 against the mean data
                          # cost per point: the parts' data hardly see it, and the torso's cloth
-                         # slides with it (measured, 30 frames, 150k points: jersey drift 2.87
-                         # -> 1.96 mm, single mesh 2.82; see stages/multi_cloth.py)
+                         # slides with it (jersey drift 2.87 -> 1.96 mm: docs/decisions.md)
   spine_joints: [spine1, spine2, spine3]   # parent first; the body model's names
   track_sigmas: [0.003, 0.003]      # then free rounds
   track_boundary_radii: [0.02, 0.015]

@@ -178,7 +178,7 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
     from clothcap_torch.body import load_body_model
     from clothcap_torch.config import SynthConfig, load_config
     from clothcap_torch.io.sequence import load_sequence
-    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
 
     model = load_body_model("open")
     rows = []
@@ -213,7 +213,7 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
 
 def _checks_row(aligner, state, scan, points: int, repeats: int = 5) -> dict:
     from clothcap_torch.geometry.metrics import scan_to_mesh
-    from clothcap_torch.stages.single_mesh import fit_summary
+    from clothcap_torch.stages.align.checks import fit_summary
 
     def median(call) -> float:
         times = []
@@ -249,13 +249,13 @@ def _fit_row(case: str, states: list, total: float) -> dict:
 def _first_p95(aligner, state, scan) -> float:
     """The stage-1 frame's p95 scan-to-mesh distance (mm): the reference the sequence driver
     gives tracking (its residual-jump check)."""
-    from clothcap_torch.stages.single_mesh import fit_summary
+    from clothcap_torch.stages.align.checks import fit_summary
 
     return fit_summary(aligner, state, scan)["scan_to_mesh_p95_mm"]
 
 
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
-    """Robust pose (stages/robust_pose.py): stage 1 from two non-A-pose first frames (a T-pose
+    """Robust pose (stages/align/robust_pose.py): stage 1 from two non-A-pose first frames (a T-pose
     mid jumping jack, which needs the limb search, and arms half raised mid arm raise, which
     the A-pose fit passes), and tracking per frame of the arm-raise motion at 1x and 4x speed,
     each against its floor; tracking at 1x is also timed with the previous release's tracker
@@ -265,7 +265,7 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
 
     from clothcap_torch.config import SynthConfig, load_config
     from clothcap_torch.io.sequence import load_sequence
-    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
     from clothcap_torch.synth import synthesize
 
     model = load_body_model("open")
@@ -335,8 +335,8 @@ def segment_rows(points: int, frames: int = 6, skin_like: bool = False) -> list[
     from clothcap_torch.io.sequence import load_sequence
     from clothcap_torch.segmentation.appearance import colour_features
     from clothcap_torch.segmentation.geometry import BodyParameters
-    from clothcap_torch.stages.segment import Segmenter
-    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.stages.segment.segmenter import Segmenter
+    from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
     from clothcap_torch.synth import synthesize
 
     model = load_body_model("open")
@@ -406,9 +406,9 @@ def segment_rows(points: int, frames: int = 6, skin_like: bool = False) -> list[
 def _tracked_sequence(root: Path, points: int, frames: int, model) -> Path:
     """A synthetic tshirt_longpants sequence through align, segment and track-garments."""
     from clothcap_torch.config import SynthConfig, load_config
-    from clothcap_torch.stages.multi_cloth import track_garments_sequence
-    from clothcap_torch.stages.segment import segment_sequence
-    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.stages.garments.driver import track_garments_sequence
+    from clothcap_torch.stages.segment.driver import segment_sequence
+    from clothcap_torch.stages.align.driver import align_sequence
     from clothcap_torch.synth import synthesize
 
     config = load_config()
@@ -457,8 +457,8 @@ def retarget_rows(points: int, frames: int = 4, new_frames: int = 100) -> list[d
     import tempfile
 
     from clothcap_torch.config import load_config
-    from clothcap_torch.stages.retarget import (Dresser, load_targets, retarget,
-                                                undress_sequence)
+    from clothcap_torch.stages.dress import Dresser, load_targets, retarget
+    from clothcap_torch.stages.undress import undress_sequence
     from clothcap_torch.synth.motion import capture_motion
 
     model = load_body_model("open")

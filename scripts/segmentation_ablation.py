@@ -36,7 +36,7 @@ from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import colour_features
 from clothcap_torch.segmentation.geometry import BodyParameters
-from clothcap_torch.stages.segment import Segmenter
+from clothcap_torch.stages.segment.segmenter import Segmenter
 from clothcap_torch.io.layout import stage_manifest
 
 

@@ -41,7 +41,7 @@ def aligned(tmp_path_factory):
     """A 4-frame synthetic tshirt_longpants sequence (30k points) and its alignment:
     ``(sequence folder, alignment output folder, model, align result)``."""
     from clothcap_torch.config import SynthConfig, load_config
-    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.stages.align.driver import align_sequence
     from clothcap_torch.synth import synthesize
 
     root = tmp_path_factory.mktemp("align")

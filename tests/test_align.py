@@ -17,10 +17,13 @@ from clothcap_torch.io.scans import Scan, write_scan_ply
 from clothcap_torch.io.schema import check_arrays, validate
 from clothcap_torch.io.sequence import import_folder
 from clothcap_torch.io.layout import stage_manifest
-from clothcap_torch.stages.sequence import ARTIFACTS, align_sequence
-from clothcap_torch.stages.single_mesh import AlignmentError, SingleMeshAligner
+from clothcap_torch.io.layout import STAGES
+from clothcap_torch.stages.align.driver import align_sequence
+from clothcap_torch.stages.align.single_mesh import AlignmentError, SingleMeshAligner
 from clothcap_torch.synth import synthesize
 from clothcap_torch.synth.scanner import Surface, sample_surfaces
+
+ARTIFACTS = STAGES["align"].artifacts
 
 
 def _model_scan(model, betas, pose, transl, n=15_000, seed=0):
@@ -145,11 +148,11 @@ def test_far_from_origin_is_handled_and_upside_down_is_refused(tmp_path):
 def test_lbfgs_rounds_undo_a_step_into_nan():
     """An energy undefined past x = 1.2 with its minimum beyond: the line search runs into
     NaN; the round gives back the start, finite, instead of NaN parameters."""
-    from clothcap_torch.stages.single_mesh import _lbfgs, make_lbfgs
+    from clothcap_torch.optim import make_lbfgs, run_lbfgs
 
     x = torch.tensor([0.5], dtype=torch.float64, requires_grad=True)
     optimizer = make_lbfgs([x], 20)
-    terms, _, _ = _lbfgs(optimizer, lambda: {"e": ((x - 3.0) ** 2).sum()
+    terms, _, _ = run_lbfgs(optimizer, lambda: {"e": ((x - 3.0) ** 2).sum()
                                              + torch.log(1.2 - x).sum()})
     assert torch.isfinite(x).all() and math.isfinite(terms["e"])
     assert x.item() <= 1.2

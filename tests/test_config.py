@@ -10,7 +10,7 @@ from clothcap_torch.cli import main
 
 
 def test_the_yaml_defaults_are_the_dataclass_defaults():
-    """configs/default.yaml and the dataclasses in config.py hold every default twice (the
+    """configs/default.yaml and the dataclasses in config/sections.py hold every default twice (the
     YAML documents them): they must agree key for key."""
     from clothcap_torch.config import Config, default_config_path
 
@@ -26,7 +26,8 @@ def test_the_yaml_defaults_are_the_dataclass_defaults():
             if isinstance(there, str) and isinstance(value, float):
                 there = float(there)      # YAML 1.1 reads 1e5 as a string
             if there != value:
-                differ.append(f"{section}.{key}: {value!r} in config.py, {there!r} in YAML")
+                differ.append(f"{section}.{key}: {value!r} in config/sections.py, "
+                              f"{there!r} in YAML")
     assert not differ
 
 

@@ -132,3 +132,124 @@ def test_a_shifted_body_gives_its_shift(tmp_path, open_model):
     assert result["summary"]["mpjpe_mm"]["max"] == pytest.approx(5.0, abs=1e-3)
     assert json.loads((out / "alignment" / "run.json").read_text())["frames"][0]["status"] \
         == "done"
+
+
+def _one_part_run(tmp_path, model, frames):
+    """A sequence of scan points on the centre of a flat 1 m "garment" and, for each of
+    ``frames`` (the tracked garment's vertices per frame), a multi-cloth output of one part
+    ``tshirt`` whose template is that plane in the rest pose (skinned to the root, so the posed
+    template is the plane itself at the zero pose); the truth's garment stays where it is."""
+    vertices, faces = _plane(21)
+    rng = np.random.default_rng(1)
+    points = np.concatenate([rng.uniform(0.1, 0.9, (4000, 2)), np.zeros((4000, 1))], 1)
+    labels = np.ones(len(points), np.int64)
+    seq = tmp_path / "seq"
+    (seq / "scans").mkdir(parents=True)
+    for k in range(len(frames)):
+        write_scan_ply(seq / "scans" / f"frame_{k:06d}.ply", Scan(points=points.astype(
+            np.float32)))
+    import_folder(seq, units="m")
+    hem = np.flatnonzero(np.isclose(vertices[:, 1], 0.5))     # a row across the middle
+    P = model.num_joints * 3
+    with torch.no_grad():
+        body = model(torch.zeros(1, model.num_betas), torch.zeros(1, P),
+                     torch.zeros(1, 3)).vertices[0].numpy().astype(np.float64)
+    body = body + [5.0, 0.0, 0.0]     # far from the garment: nothing inside it
+    truth = tmp_path / "truth"
+    write_npz(truth / "subject.npz", garment_tshirt_faces=faces.astype(np.int32),
+              garment_tshirt_sheet=np.zeros(len(faces), np.int8),
+              garment_tshirt_ring_hem=hem.astype(np.int32))
+    out = tmp_path / "out"
+    weights = np.zeros((len(vertices), model.num_joints), np.float32)
+    weights[:, 0] = 1.0
+    write_npz(out / "garments" / "template.npz", part_names=np.array(["tshirt"]),
+              part_labels=np.array([1]), tshirt__faces=faces.astype(np.int32),
+              tshirt__rest=vertices.astype(np.float32), tshirt__weights=weights,
+              tshirt__source=np.full(len(vertices), -1, np.int32),
+              tshirt__ring__hem=hem.astype(np.int32),
+              betas=np.zeros(model.num_betas, np.float32))
+    single = np.concatenate([rng.uniform(0.2, 0.8, (model.num_vertices, 2)),
+                             np.zeros((model.num_vertices, 1))], 1)
+    write_npz(out / "segmentation" / "frames" / "frame_000000.npz",
+              vertex_labels=np.ones(model.num_vertices, np.int16))
+    for k, tracked in enumerate(frames):
+        write_npz(truth / "frames" / f"frame_{k:06d}.npz", labels=labels,
+                  garment_tshirt=vertices.astype(np.float32), body_vertices=body)
+        write_npz(out / "garments" / "frames" / f"frame_{k:06d}.npz",
+                  tshirt__vertices=tracked.astype(np.float32), pose=np.zeros(P, np.float32),
+                  transl=np.zeros(3, np.float32))
+        write_npz(out / "alignment" / "frames" / f"frame_{k:06d}.npz",
+                  vertices=(single + [0.0, 0.002 * k, 0.0]).astype(np.float32))
+    write_json(out / "garments" / "run.json",
+               {"input": {"manifest": str(seq / "sequence.json")},
+                "label_set": {"names": ["skin", "tshirt"]},
+                "frames": [{"frame_id": k, "status": "done", "metrics": {}}
+                           for k in range(len(frames))]})
+    return out, truth, vertices, faces
+
+
+def test_a_garment_slid_5_mm_and_lifted_2_mm_gives_those_numbers(tmp_path, open_model):
+    """Frame 0 tracked exactly; frame 1 slid 5 mm along the garment (and the single mesh 2 mm)
+    and lifted 2 mm off it; frame 2 mirrored, every triangle flipped: the evaluator reports
+    drift 5 mm (single mesh 2 mm), scan-to-mesh 2 mm, the hem sqrt(5^2 + 2^2) mm off, no
+    penetration, and the flips counted from the meshes (the run records none)."""
+    from clothcap_torch.eval.garments import evaluate_garments
+
+    vertices, faces = _plane(21)
+    moved = vertices + [0.0, 0.005, 0.002]
+    mirrored = vertices * [-1.0, 1.0, 1.0] + [1.0, 0.0, 0.0]
+    out, truth, _, _ = _one_part_run(tmp_path, open_model, [vertices, moved, mirrored])
+    result = evaluate_garments(out, truth, open_model)
+    first, slid, flipped = result["frames"]
+    assert first["drift_mm_tshirt"] == pytest.approx(0.0, abs=1e-3)
+    assert first["scan_to_mesh_mm_tshirt"] == pytest.approx(0.0, abs=1e-3)
+    assert first["flipped_faces_tshirt"] == 0
+    assert slid["drift_mm_tshirt"] == pytest.approx(5.0, abs=1e-3)
+    assert slid["single_mesh_drift_mm_tshirt"] == pytest.approx(2.0, abs=1e-3)
+    assert slid["scan_to_mesh_mm_tshirt"] == pytest.approx(2.0, abs=1e-3)
+    assert slid["ring_error_mm_tshirt__hem"] == pytest.approx(np.hypot(5.0, 2.0), abs=0.01)
+    assert slid["ring_hidden_tshirt__hem"] is False
+    assert slid["penetration_ok_tshirt"] == 1.0
+    assert slid["flipped_faces_tshirt"] == 0
+    assert flipped["flipped_faces_tshirt"] == len(faces)
+    assert result["summary"]["drift_mm_tshirt"]["max"] >= 5.0 - 1e-3
+
+
+def test_an_undressed_shape_5_mm_off_gives_5_mm(tmp_path, open_model):
+    """The truth is the model's rest body; the MCS and the single-mesh body are that body, the
+    undressed shape is it moved by 5 mm: the MCS and single-mesh errors are 0, the undressed
+    vertex-to-vertex error 5 mm on covered and skin vertices, its surface error at most 5."""
+    from clothcap_torch.eval.undress import evaluate_undress
+
+    model = open_model
+    P = model.num_joints * 3
+    with torch.no_grad():
+        rest = model(torch.zeros(1, model.num_betas), torch.zeros(1, P),
+                     torch.zeros(1, 3)).vertices[0].numpy().astype(np.float64)
+    covered = np.arange(0, model.num_vertices, 2)
+    truth = tmp_path / "truth"
+    write_npz(truth / "subject.npz", rest_vertices=rest.astype(np.float32),
+              garment_tshirt_embedding=np.stack([covered, covered]).astype(np.int64))
+    write_json(truth / "gt.json", {"label_names": ["skin", "tshirt"]})
+    write_npz(truth / "frames" / "frame_000000.npz", body_vertices=rest.astype(np.float32),
+              clean_points=rest[1::2].astype(np.float32),
+              labels=np.zeros(len(rest[1::2]), np.int64),
+              outlier=np.zeros(len(rest[1::2]), bool))
+    out = tmp_path / "out"
+    zeros = {"pose": np.zeros(P, np.float32), "transl": np.zeros(3, np.float32)}
+    write_npz(out / "undress" / "mcs.npz", vertices=rest.astype(np.float32),
+              betas=np.zeros(model.num_betas, np.float32), source=np.array("scan"))
+    write_npz(out / "undress" / "frames" / "frame_000000.npz",
+              undressed=(rest + [0.003, 0.004, 0.0]).astype(np.float32), **zeros)
+    write_npz(out / "alignment" / "frames" / "frame_000000.npz",
+              betas=np.zeros(model.num_betas, np.float32), **zeros)
+    write_json(out / "undress" / "run.json", {"frames": [{"frame_id": 0, "status": "done"}]})
+    summary = evaluate_undress(out, truth, model)["summary"]
+    for region in ("covered", "skin"):
+        assert summary[f"mcs_rest_{region}_v2v_mm"] == pytest.approx(0.0, abs=1e-3)
+        assert summary[f"single_mesh_rest_{region}_v2v_mm"] == pytest.approx(0.0, abs=1e-3)
+        assert summary[f"single_mesh_model_{region}_v2v_mm"]["max"] == pytest.approx(
+            0.0, abs=1e-3)
+        assert summary[f"undressed_{region}_v2v_mm"]["max"] == pytest.approx(5.0, abs=1e-3)
+        assert 0.5 < summary[f"undressed_{region}_mm"]["max"] <= 5.0 + 1e-3
+    assert summary["visible_skin_vertices"]["max"] > 0

@@ -21,11 +21,14 @@ from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
-from clothcap_torch.stages.multi_cloth import (ARTIFACTS, cloth_labels, colour_sure,
-                                               face_labels, ring_openings,
-                                               parts_from_arrays,
-                                               scan_boundary_points, skirt_template,
-                                               template_arrays, track_garments_sequence)
+from clothcap_torch.io.layout import STAGES
+from clothcap_torch.stages.garments.driver import track_garments_sequence
+from clothcap_torch.stages.garments.hems import (cloth_labels, colour_sure, ring_openings,
+                                                scan_boundary_points)
+from clothcap_torch.stages.garments.template import (face_labels, parts_from_arrays,
+                                                    skirt_template, template_arrays)
+
+ARTIFACTS = STAGES["track_garments"].artifacts
 
 f64 = torch.float64
 
@@ -156,7 +159,7 @@ def test_boundary_pulls_every_ring_vertex_near_a_hem_point_only_both_ways(open_m
     radius is pulled to its nearest hem point (weight 1 / boundary_scale)."""
     import dataclasses
 
-    from clothcap_torch.stages.multi_cloth import MultiClothAligner
+    from clothcap_torch.stages.garments.aligner import MultiClothAligner
 
     rng = np.random.default_rng(3)
     phi = rng.uniform(-np.pi, np.pi, 4000)
@@ -270,7 +273,7 @@ def tracked_100k(open_model, tmp_path_factory):
     scans; on the 30k-point sequence of the other tests the hem test finds ~5 hem points along
     an ankle, too few to place a ring within 8 mm (measured 8.8-10.8 mm there)."""
     from clothcap_torch.config import SynthConfig
-    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.stages.align.driver import align_sequence
     from clothcap_torch.synth import synthesize
 
     root = tmp_path_factory.mktemp("dense")
@@ -355,8 +358,8 @@ def test_the_spine_evenness_removes_a_twist_the_parts_data_leave_free(tracked):
     come back alike either way."""
     from dataclasses import replace
 
-    from clothcap_torch.stages.multi_cloth import (ClothState, FrameData, MultiClothAligner,
-                                                   _load_state)
+    from clothcap_torch.stages.garments.aligner import ClothState, FrameData, MultiClothAligner
+    from clothcap_torch.stages.garments.driver import _load_state
 
     _, out, model = tracked
     with np.load(out / ARTIFACTS["template"]["path"]) as data:
@@ -410,7 +413,8 @@ def test_spine_joints_the_model_lacks_stop_the_run_before_it_writes(tracked, tmp
 def test_spine_joints_the_model_lacks_are_an_error(open_model):
     from dataclasses import replace
 
-    from clothcap_torch.stages.multi_cloth import MultiClothError, spine_chain
+    from clothcap_torch.stages.garments.aligner import spine_chain
+    from clothcap_torch.stages.garments.template import MultiClothError
 
     config = load_config().multi_cloth
     chain = spine_chain(open_model, config)

@@ -15,10 +15,11 @@ import trimesh
 from clothcap_torch.cli import main
 from clothcap_torch.energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
                                            signed_cloth_distance, tight_to_cloth)
-from clothcap_torch.eval.retarget import evaluate_undress
+from clothcap_torch.eval.undress import evaluate_undress
 from clothcap_torch.geometry.closest import penetration_depth
-from clothcap_torch.stages.retarget import (RetargetError, dressing_metrics, load_targets,
-                                            read_pose_file, resolve_interpenetration)
+from clothcap_torch.stages.captured import RetargetError
+from clothcap_torch.stages.dress import (dressing_metrics, load_targets, read_pose_file,
+                                         resolve_interpenetration)
 
 
 # ----- energies ---------------------------------------------------------------------------------
@@ -258,10 +259,10 @@ def test_uv_maps_hold_vertex_values_exactly_and_interpolate_linearly(tmp_path):
 
 
 def test_exr_displacement_maps_round_trip_to_the_garments(undressed):
-    from clothcap_torch.stages.retarget import read_cloth_displacements
+    from clothcap_torch.stages.captured import read_cloth_displacements
 
     seq, out, model = undressed
-    from clothcap_torch.stages.single_mesh import Topology
+    from clothcap_torch.stages.align.correspondences import Topology
 
     garments = np.load(out / "undress" / "garments.npz")
     faces = Topology.of(model, 1.0).surface_faces.numpy()

@@ -1,4 +1,4 @@
-"""Robust pose (stages/robust_pose.py): the two-way chamfer against a slow reference, the limb
+"""Robust pose (stages/align/robust_pose.py): the two-way chamfer against a slow reference, the limb
 search recovering known limb poses from body-model scans, the per-region judgement, and lost
 frames in a sequence found again when their points return."""
 
@@ -15,9 +15,9 @@ from pykdtree.kdtree import KDTree
 from clothcap_torch.body import load_body_model
 from clothcap_torch.body.parts import PART_INDEX
 from clothcap_torch.config import SynthConfig, load_config
-from clothcap_torch.stages.robust_pose import (LIMBS, ScanMatch, limbs_of, part_report,
-                                               search_limbs)
-from clothcap_torch.stages.single_mesh import FitState, SingleMeshAligner
+from clothcap_torch.stages.align.robust_pose import (LIMBS, ScanMatch, limbs_of, part_report,
+                                                    search_limbs)
+from clothcap_torch.stages.align.single_mesh import FitState, SingleMeshAligner
 
 
 def _posed(model, pose, transl=None, betas=None):
@@ -276,7 +276,7 @@ def test_a_frame_whose_whole_body_was_left_behind_is_fitted_again_from_no_pose(o
     """Tracking from a previous frame 40 cm away and turned 1.5 rad (a squat or turn faster
     than the tracker): the trunk is lost after the pose rounds and the limb search, and the
     frame is re-initialised as stage 1 would fit it, within the issue's 30 mm MPJPE."""
-    from clothcap_torch.stages.single_mesh import FitState
+    from clothcap_torch.stages.align.single_mesh import FitState
 
     model = open_model
     gen = torch.Generator().manual_seed(4)
@@ -306,7 +306,7 @@ def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, op
     from clothcap_torch.io.scans import write_scan_ply
     from clothcap_torch.io.sequence import load_sequence
     from clothcap_torch.io.layout import stage_manifest
-    from clothcap_torch.stages.sequence import align_sequence
+    from clothcap_torch.stages.align.driver import align_sequence
     from clothcap_torch.synth import synthesize
 
     model = open_model

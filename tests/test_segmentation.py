@@ -25,9 +25,12 @@ from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError
 from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
                                              solve_exhaustive)
 from clothcap_torch.segmentation.rings import boundary_loops, name_rings, vertex_adjacency
-from clothcap_torch.stages import segment as segment_stage
-from clothcap_torch.stages.segment import ARTIFACTS, segment_sequence
+from clothcap_torch.stages.segment import driver as segment_stage
+from clothcap_torch.io.layout import STAGES
+from clothcap_torch.stages.segment.driver import segment_sequence
 from clothcap_torch.io.layout import stage_manifest
+
+ARTIFACTS = STAGES["segment"].artifacts
 
 
 # ----- MRF ---------------------------------------------------------------------------------------
@@ -371,7 +374,7 @@ def test_preview_by_predicted_labels_and_evaluate_cli(segmented, tmp_path):
 def test_a_scan_without_colours_is_a_clear_error_and_keeps_earlier_outputs(segmented, open_model):
     _, out, _ = segmented
     from clothcap_torch.config import load_garment_config as garments_of
-    from clothcap_torch.stages.segment import Segmenter
+    from clothcap_torch.stages.segment.segmenter import Segmenter
 
     segmenter = Segmenter(open_model, garments_of("tshirt_longpants"), load_config().segment)
     with np.load(out / "alignment" / "frames" / "frame_000000.npz") as fit:

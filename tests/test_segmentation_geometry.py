@@ -18,7 +18,7 @@ from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
                                                   colour_confusion, fit_inner_body,
                                                   inner_body_energy, offset_costs,
                                                   signed_offsets, signed_residuals)
-from clothcap_torch.stages.segment import Offsets, Segmenter
+from clothcap_torch.stages.segment.segmenter import Offsets, Segmenter
 
 
 def test_signed_offsets_of_points_around_a_sphere():
@@ -112,7 +112,7 @@ def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
     the points labelled right (seeds 3, 5, 6: 0.916 -> 0.959, 0.901 -> 0.916, 0.943 -> 0.978)."""
     import dataclasses
 
-    from clothcap_torch.stages.single_mesh import SingleMeshAligner
+    from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
     from clothcap_torch.synth import synthesize
 
     seq_dir = tmp_path / "seq"

@@ -220,6 +220,7 @@ def test_every_motion_moves_and_speed_scales_it(motion):
 
 def test_a_take_can_start_mid_motion_in_another_first_pose(tmp_path):
     from clothcap_torch.errors import ConfigError
+    from clothcap_torch.synth.generator import check_names
 
     model = load_body_model("open")
     settings = SynthConfig(garments="tshirt_shorts", frames=1, points=5000, seed=4,
@@ -233,7 +234,9 @@ def test_a_take_can_start_mid_motion_in_another_first_pose(tmp_path):
     for bad in ({"motion": "moonwalk"}, {"first_pose": "handstand"}, {"speed": 0.0},
                 {"start": -1.0}):
         with pytest.raises(ConfigError):
-            SynthConfig(**bad).validate()
+            settings = SynthConfig(**bad)
+            settings.validate()          # ranges
+            check_names(settings)        # the generator's names
 
 
 def _share(out, parts: list[str], label: int) -> float:
@@ -272,7 +275,7 @@ def test_a_cut_moves_the_garment_edge_the_configuration_assumes(cut, parts, labe
 
 def test_skin_like_and_chosen_colours_skin_tones_and_leggings(tmp_path):
     from clothcap_torch.errors import ConfigError
-    from clothcap_torch.synth.generator import GARMENT_COLOURS, SKIN_TONES
+    from clothcap_torch.synth.generator import GARMENT_COLOURS, SKIN_TONES, check_names
 
     settings = SynthConfig(garments="tshirt_longpants", frames=1, points=3000, seed=5,
                            skin_like_garment="tshirt", skin_tone=5, cuts=("leggings",),
@@ -290,7 +293,7 @@ def test_skin_like_and_chosen_colours_skin_tones_and_leggings(tmp_path):
     for bad in ({"cuts": ("bell_bottoms",)}, {"skin_tone": 6},
                 {"garment_colours": ("tshirt=mauve",)}, {"garment_colours": ("black",)}):
         with pytest.raises(ConfigError):
-            SynthConfig(**bad).validate()
+            check_names(SynthConfig(**bad))
     for bad in ({"cuts": ("long_shorts",)}, {"garment_colours": ("skirt=red",)}):
         with pytest.raises(ConfigError, match="synth"):     # not a garment of the configuration
             synthesize(tmp_path / "bad", SynthConfig(garments="tshirt_longpants", frames=1,

@@ -159,7 +159,7 @@ def rest_fit():
 
     from clothcap_torch.body import load_body_model
     from clothcap_torch.config import AlignConfig
-    from clothcap_torch.stages.single_mesh import FitState, SingleMeshAligner
+    from clothcap_torch.stages.align.single_mesh import FitState, SingleMeshAligner
 
     model = load_body_model("open")
     aligner = SingleMeshAligner(model, AlignConfig())
@@ -177,7 +177,7 @@ def rest_fit():
 
 def test_fit_checks_pass_a_good_fit(rest_fit):
     from clothcap_torch.config import AlignConfig
-    from clothcap_torch.stages.single_mesh import fit_summary, implausible_fit
+    from clothcap_torch.stages.align.checks import fit_summary, implausible_fit
 
     aligner, state, points = rest_fit
     stats = fit_summary(aligner, state, points)
@@ -191,7 +191,7 @@ def test_fit_checks_fail_a_few_points_nan_and_a_far_body(rest_fit):
     import torch
 
     from clothcap_torch.config import AlignConfig
-    from clothcap_torch.stages.single_mesh import fit_summary, implausible_fit
+    from clothcap_torch.stages.align.checks import fit_summary, implausible_fit
 
     aligner, state, points = rest_fit
     config = AlignConfig()

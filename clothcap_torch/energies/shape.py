@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import torch
 
+from . import MM2
 from .cloth import uniform_laplacian
 from .terms import geman_mcclure
-
-MM2 = 1e6   # m^2 -> mm^2
 
 
 def signed_cloth_distance(body: torch.Tensor, closest: torch.Tensor, normals: torch.Tensor

@@ -20,7 +20,8 @@ from ..body import BodyModel
 from ..errors import ClothCapError
 from ..geometry.metrics import scan_to_mesh
 from ..geometry.topology import surface_face_mask
-from ..io.layout import stage_manifest
+from ..io.layout import (GROUND_TRUTH, artifact_path, ground_truth_dir, ground_truth_path,
+                         stage_manifest)
 from ..io.sequence import load_sequence
 
 
@@ -32,11 +33,11 @@ def evaluate_alignment(out: str | Path, truth: str | Path, model: BodyModel) -> 
                             fix="run `clothcap align` first")
     run = json.loads(run_path.read_text())
     seq = load_sequence(run["input"]["manifest"])
-    gt_dir = truth if (truth / "subject.npz").is_file() else truth / "ground_truth"
-    if not (gt_dir / "subject.npz").is_file():
+    gt_dir = ground_truth_dir(truth)
+    if not (gt_dir / GROUND_TRUTH["subject"]).is_file():
         raise ClothCapError(f"{truth} holds no synthetic ground truth",
                             expected="a folder with subject.npz and frames/ (clothcap synth)")
-    with np.load(gt_dir / "subject.npz") as subject:
+    with np.load(gt_dir / GROUND_TRUTH["subject"]) as subject:
         true_betas = torch.as_tensor(subject["betas"], dtype=torch.float32)[None]
     data = model.data
     visible = np.ones(data.num_vertices, bool) if data.interior_mask is None else \
@@ -47,12 +48,12 @@ def evaluate_alignment(out: str | Path, truth: str | Path, model: BodyModel) -> 
         status = next((f for f in run["frames"] if f["frame_id"] == entry.frame_id), None)
         if status is None or status["status"] != "done":
             continue
-        with np.load(gt_dir / "frames" / f"frame_{entry.frame_id:06d}.npz") as gt:
+        with np.load(ground_truth_path(gt_dir, entry.frame_id)) as gt:
             true_pose = torch.as_tensor(gt["pose"])[None]
             true_transl = torch.as_tensor(gt["transl"])[None]
             true_body = torch.as_tensor(gt["body_vertices"])
             keep = ~gt["outlier"]
-        with np.load(out / "alignment" / "frames" / f"frame_{entry.frame_id:06d}.npz") as fit:
+        with np.load(artifact_path(out, "align", "alignment", entry.frame_id)) as fit:
             betas = torch.as_tensor(fit["betas"])[None]
             pose = torch.as_tensor(fit["pose"])[None]
             transl = torch.as_tensor(fit["transl"])[None]

@@ -25,7 +25,8 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from ..errors import ClothCapError
-from ..io.layout import stage_manifest
+from ..io.layout import (GROUND_TRUTH, artifact_path, ground_truth_dir, ground_truth_path,
+                         stage_manifest)
 from ..io.sequence import load_sequence
 
 
@@ -99,16 +100,16 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     if not run_path.is_file():
         raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
     run = json.loads(run_path.read_text())
-    garments = json.loads((out / "segmentation" / "garments.json").read_text())
+    garments = json.loads(artifact_path(out, "segment", "garments").read_text())
     names = garments["labels"]
     seq = load_sequence(run["input"]["manifest"])
-    gt_dir = truth if (truth / "subject.npz").is_file() else truth / "ground_truth"
+    gt_dir = ground_truth_dir(truth)
     gt_info = json.loads((gt_dir / "gt.json").read_text())
     if list(gt_info["label_names"]) != list(names):
         raise ClothCapError("segmentation and ground truth label different classes",
                             expected=str(gt_info["label_names"]), got=str(names),
                             fix="segment with the configuration the sequence was made with")
-    with np.load(gt_dir / "subject.npz") as subject:
+    with np.load(gt_dir / GROUND_TRUTH["subject"]) as subject:
         true_rings = {(g, r): subject[f"garment_{g}_ring_{r}"] for g, r in garments["ring_table"]
                       if f"garment_{g}_ring_{r}" in subject}
     frames = []
@@ -117,13 +118,13 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
         status = next((f for f in run["frames"] if f["frame_id"] == frame_id), None)
         if status is None or status["status"] != "done":
             continue
-        with np.load(gt_dir / "frames" / f"frame_{frame_id:06d}.npz") as gt:
+        with np.load(ground_truth_path(gt_dir, frame_id)) as gt:
             gt_labels = gt["labels"].astype(np.int64)
             garment_vertices = {g: gt[f"garment_{g}"] for g in names[1:]}
-        with np.load(out / "segmentation" / "frames" / f"frame_{frame_id:06d}.npz") as seg:
+        with np.load(artifact_path(out, "segment", "segmentation", frame_id)) as seg:
             labels = seg["point_labels"].astype(np.int64)
             rings = {k[5:]: seg[k] for k in seg.files if k.startswith("ring_")}
-        with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as fit:
+        with np.load(artifact_path(out, "align", "alignment", frame_id)) as fit:
             aligned = fit["vertices"]
         points = seq.read_frame(index).points
         keep = gt_labels >= 0

@@ -35,12 +35,13 @@ from ..config import GarmentConfig, SynthConfig, load_garment_config
 from ..errors import ConfigError
 from ..geometry.closest import closest_on_mesh, face_normals
 from ..geometry.topology import surface_face_mask
+from ..io.layout import GROUND_TRUTH, frame_name, ground_truth_path
 from ..io.scans import UNIT_SCALE, Scan, write_scan_ply
 from ..io.writer import write_json, write_npz
 from .garments import (CUTS, GARMENT_TYPES, Garment, RestBody, apply_cuts, garment_offsets,
                        garment_rest_vertices, make_garment, make_skirt, rest_body,
                        sample_garment_params)
-from .motion import capture_motion
+from .motion import FIRST_POSES, MOTIONS, capture_motion
 from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
 
 SKIN_TONES = np.array([[0.93, 0.80, 0.70], [0.87, 0.72, 0.60], [0.76, 0.57, 0.45],
@@ -65,6 +66,28 @@ class Subject:
     garments: list[Garment]
     skin_tone: np.ndarray
     appearance: list[dict[str, Any]]
+
+
+def check_names(settings: SynthConfig) -> None:
+    """The names in ``settings`` that only the generator knows: a motion and first pose of
+    :mod:`.motion`, cuts of :mod:`.garments`, a skin tone and garment colours of this module."""
+    if settings.motion not in MOTIONS:
+        raise ConfigError("synth.motion", expected=f"one of {list(MOTIONS)}",
+                          got=repr(settings.motion))
+    if settings.first_pose not in FIRST_POSES:
+        raise ConfigError("synth.first_pose", expected=f"one of {list(FIRST_POSES)}",
+                          got=repr(settings.first_pose))
+    if settings.skin_tone is not None and not 0 <= settings.skin_tone < len(SKIN_TONES):
+        raise ConfigError("synth.skin_tone", expected=f"null or 0..{len(SKIN_TONES) - 1}",
+                          got=repr(settings.skin_tone))
+    unknown = [c for c in settings.cuts if c not in CUTS]
+    if unknown:
+        raise ConfigError("synth.cuts", expected=f"names of {sorted(CUTS)}", got=repr(unknown))
+    for entry in settings.garment_colours:
+        name, _, colour = entry.partition("=")
+        if not name or colour not in GARMENT_COLOURS:
+            raise ConfigError("synth.garment_colours", expected="garment=colour with a "
+                              f"colour of {sorted(GARMENT_COLOURS)}", got=repr(entry))
 
 
 def detail_field(model: BodyModel, rest: np.ndarray, normals: np.ndarray,
@@ -171,6 +194,7 @@ class Generator:
     def __init__(self, garments: GarmentConfig, settings: SynthConfig,
                  model: BodyModel | None = None) -> None:
         settings.validate()
+        check_names(settings)
         if settings.skin_like_garment is not None and settings.skin_like_garment not in [
                 g.name for g in garments.garments]:
             raise ConfigError("synth.skin_like_garment",
@@ -400,7 +424,7 @@ class Generator:
             "scanner": {"cameras": 24, "noise_sigma_m": self.settings.noise_sigma,
                         "outlier_fraction": self.settings.outlier_fraction},
             "detail_rms_m": float(np.sqrt((s.detail ** 2).sum(1).mean())),
-            "files": {"subject": "subject.npz", "frames": "frames/frame_{frame:06d}.npz"},
+            "files": dict(GROUND_TRUTH),
         }
 
 
@@ -414,14 +438,13 @@ def synthesize(out: str | Path, settings: SynthConfig | None = None, force: bool
     gen = Generator(config, settings)
     gt_dir = out / "ground_truth"
     write_json(gt_dir / "gt.json", gen.description())
-    write_npz(gt_dir / "subject.npz", **gen.subject_arrays())
+    write_npz(gt_dir / GROUND_TRUTH["subject"], **gen.subject_arrays())
     scale = UNIT_SCALE[settings.units]
     frames, written = [], []
     for k in range(settings.frames):
-        scan_path = out / "scans" / f"frame_{k:06d}.ply"
-        gt_path = gt_dir / "frames" / f"frame_{k:06d}.npz"
-        frames.append({"frame_id": k, "scan": {"path": f"scans/frame_{k:06d}.ply",
-                                               "format": "ply"}})
+        scan_name = f"scans/{frame_name(k)}.ply"
+        scan_path, gt_path = out / scan_name, ground_truth_path(gt_dir, k)
+        frames.append({"frame_id": k, "scan": {"path": scan_name, "format": "ply"}})
         if not force and scan_path.exists() and gt_path.exists():
             continue
         scan, gt = gen.scan_frame(k)

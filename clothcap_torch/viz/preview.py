@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ClothCapError
+from ..io.layout import artifact_path
 from ..io.writer import atomic_path
 from ..segmentation.palette import label_colours
 
@@ -66,21 +67,25 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
         Image.fromarray(image).save(tmp, format="PNG")
 
 
-def contact_sheet(folder: Path, names: list[str], frame_id: int, garments: list[str],
-                  columns: int = 10, size: int = 160) -> np.ndarray:
-    """(rows size, columns size, 3) uint8: each dressed body of ``folder/<name>`` at
-    ``frame_id``, front view, garments in their captured colours over a grey body."""
+def contact_sheet(out: Path, retargeting: str, names: list[str], frame_id: int,
+                  garments: list[str], columns: int = 10, size: int = 160) -> np.ndarray:
+    """(rows size, columns size, 3) uint8: each dressed body ``names`` of the retargeting
+    ``retargeting`` in ``out`` at ``frame_id``, front view, garments in their captured colours
+    over a grey body."""
     import trimesh
 
     tiles = []
     for name in names:
         pts, cols = [], []
-        body = trimesh.load(folder / name / f"frame_{frame_id:06d}_body.ply", process=False)
+        where = {"name": retargeting, "target": name}
+        body = trimesh.load(artifact_path(out, "retarget", "dressed_body", frame_id, **where),
+                            process=False)
         p, _ = trimesh.sample.sample_surface(body, 12000, seed=0)
         pts.append(p)
         cols.append(np.full((len(p), 3), 200.0))
         for g in garments:
-            mesh = trimesh.load(folder / name / f"frame_{frame_id:06d}_{g}.ply", process=False)
+            mesh = trimesh.load(artifact_path(out, "retarget", "dressed_garment", frame_id,
+                                              garment=g, **where), process=False)
             p, face = trimesh.sample.sample_surface(mesh, 24000, seed=0)
             pts.append(p)
             colours = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64)
@@ -101,12 +106,11 @@ def parts_over_scan(scan_points, garments_out, frame_id: int):
     if garments_out is None:
         raise ClothCapError("--color parts needs --garments OUT",
                             fix="pass the output folder of clothcap track-garments")
-    root = Path(garments_out) / "garments"
-    path = root / "frames" / f"frame_{frame_id:06d}.npz"
+    path = artifact_path(garments_out, "track_garments", "garments", frame_id)
     if not path.is_file():
         raise ClothCapError(f"no multi-cloth alignment of frame {frame_id} in {garments_out}",
                             fix="run `clothcap track-garments` first")
-    with np.load(root / "template.npz") as template:
+    with np.load(artifact_path(garments_out, "track_garments", "template")) as template:
         names = [str(n) for n in template["part_names"]]
         labels = template["part_labels"]
     with np.load(path) as data:

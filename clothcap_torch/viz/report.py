@@ -32,7 +32,8 @@ import numpy as np
 
 from ..body import BodyModel
 from ..errors import ClothCapError
-from ..io.layout import STAGE_MANIFESTS, load_stage_run, stage_manifest
+from ..io.layout import STAGE_MANIFESTS, artifact_path, frame_name, load_stage_run, stage_manifest
+from ..io.layout import STAGES as LAYOUT
 from ..io.sequence import load_sequence
 from ..io.writer import atomic_path
 from ..segmentation.palette import label_colours
@@ -79,7 +80,6 @@ def _series(out: Path, docs: dict[str, dict[str, Any]]) -> dict[str, dict[str, l
     """Per plot, per line: (frame ids, values) of every finished frame."""
     plots: dict[str, dict[str, list]] = {"residual": {}, "energy": {}, "confidence": {}}
     for stage, doc in docs.items():
-        folder = Path(STAGE_MANIFESTS[stage]).parent
         for f in doc["frames"]:
             if f["status"] != "done":
                 continue
@@ -94,9 +94,8 @@ def _series(out: Path, docs: dict[str, dict[str, Any]]) -> dict[str, dict[str, l
                 plots["confidence"].setdefault("segmentation", [[], []])
                 plots["confidence"]["segmentation"][0].append(f["frame_id"])
                 plots["confidence"]["segmentation"][1].append(metrics["confidence"])
-            if stage != "segment":
-                energy = _final_energy(out / folder / "frames"
-                                       / f"frame_{f['frame_id']:06d}_energies.json")
+            if "energies" in LAYOUT[stage].artifacts:
+                energy = _final_energy(artifact_path(out, stage, "energies", f["frame_id"]))
                 if energy is not None:
                     name = {"align": "single mesh", "track_garments": "multi-cloth"}[stage]
                     plots["energy"].setdefault(name, [[], []])
@@ -143,9 +142,8 @@ def _mesh_points(vertices: np.ndarray, faces: np.ndarray, count: int = 60_000) -
 
 def _parts(out: Path, frame_id: int) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
     """(name, label, vertices, faces) of every tracked part of a frame."""
-    root = out / "garments"
-    with np.load(root / "template.npz") as template, \
-            np.load(root / "frames" / f"frame_{frame_id:06d}.npz") as frame:
+    with np.load(artifact_path(out, "track_garments", "template")) as template, \
+            np.load(artifact_path(out, "track_garments", "garments", frame_id)) as frame:
         return [(str(n), int(lab), frame[f"{n}__vertices"], template[f"{n}__faces"])
                 for n, lab in zip(template["part_names"], template["part_labels"])]
 
@@ -161,7 +159,7 @@ def _glb(out: Path, frame_id: int, faces: np.ndarray, garments: bool) -> bytes:
             mesh = trimesh.Trimesh(vertices, part_faces, vertex_colors=colours, process=False)
             scene.add_geometry(mesh, node_name=name, geom_name=name)
     else:
-        with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as data:
+        with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
             vertices = data["vertices"]
         colours = np.tile(np.r_[GREY, 255].astype(np.uint8), (len(vertices), 1))
         scene.add_geometry(trimesh.Trimesh(vertices, faces, vertex_colors=colours,
@@ -174,7 +172,7 @@ def _previews(out: Path, seq, frame_id: int, faces: np.ndarray, garments: bool
     """scan | single mesh | garments (front and side each) of one frame, one image."""
     index = [f.frame_id for f in seq.frames].index(frame_id)
     scan = seq.read_frame(index)
-    with np.load(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz") as data:
+    with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
         vertices, yaw = data["vertices"], _facing(data["pose"][:3])
     colours = scan.colors if scan.colors is not None else np.tile(GREY, (scan.num_points, 1))
     panels = [preview_image(scan.points, colours, yaw, size=320)]
@@ -193,7 +191,7 @@ def _gif(path: Path, out: Path, seq, frame_ids: list[int], garments: bool,
     picked = [frame_ids[i] for i in np.unique(np.linspace(
         0, len(frame_ids) - 1, min(max_frames, len(frame_ids))).round().astype(int))]
     ids = [f.frame_id for f in seq.frames]
-    with np.load(out / "alignment" / "frames" / f"frame_{picked[0]:06d}.npz") as data:
+    with np.load(artifact_path(out, "align", "alignment", picked[0])) as data:
         yaw = _facing(data["pose"][:3])
     images = []
     for frame_id in picked:
@@ -294,7 +292,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     faces = model.data.faces
     report = out / "report"
     glb = _glb(out, frame_id, faces, garments)
-    glb_name = f"garments_{frame_id:06d}.glb"
+    glb_name = frame_name(frame_id, "garments") + ".glb"
     with atomic_path(report / glb_name) as tmp:
         tmp.write_bytes(glb)
     source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
@@ -303,7 +301,8 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     _metrics_png(report / "metrics.png", _series(out, docs))
     preview_ids = sorted({shown[0], frame_id})
     for k in preview_ids:
-        save_png(report / f"preview_{k:06d}.png", _previews(out, seq, k, faces, garments))
+        save_png(report / (frame_name(k, "preview") + ".png"),
+                 _previews(out, seq, k, faces, garments))
     gif_count = _gif(report / "sequence.gif", out, seq, shown, garments, gif_frames, gif_fps)
     frames = len(docs["align"]["frames"])
     summary = (f"{html.escape(str(seq.root))}: {frames} frames at {docs['align']['fps']:g} fps; "
@@ -313,13 +312,13 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
         view_what="the tracked garments" if garments else "the single-mesh alignment",
         frame_id=frame_id, summary=summary, status=_status_table(docs),
-        previews="".join(f"<h3>frame {k}</h3><img src=\"preview_{k:06d}.png\" "
+        previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))
     with atomic_path(report / "index.html") as tmp:
         tmp.write_text(page)
     return {"html": str(report / "index.html"), "glb": str(report / glb_name),
             "frame": frame_id, "garments": garments, "gif_frames": gif_count,
-            "previews": [str(report / f"preview_{k:06d}.png") for k in preview_ids]}
+            "previews": [str(report / (frame_name(k, "preview") + ".png")) for k in preview_ids]}
 
 
 __all__ = ["write_report"]

@@ -30,32 +30,25 @@ the previous ``segment.history`` frames plus the first frame (segmentation/appea
 
 from __future__ import annotations
 
-import json
 import functools
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 from pykdtree.kdtree import KDTree
 
-from ..body import BodyModel
-from ..body.parts import PART_NAMES
-from ..config import Config, GarmentConfig, SegmentConfig, load_garment_config
-from ..errors import ClothCapError
-from ..geometry.topology import surface_face_mask, unique_edges
-from ..io.schema import read_arrays
-from ..io.sequence import load_sequence
-from ..io.writer import locks_output, write_json, write_npz, write_ply
-from ..segmentation.palette import label_colours
-from ..segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
+from ...body import BodyModel
+from ...body.parts import PART_NAMES
+from ...config import GarmentConfig, SegmentConfig
+from ...geometry.topology import surface_face_mask, unique_edges
+from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
-from ..segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
+from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
                                      colour_confusion, fit_inner_body, offset_costs,
                                      signed_offsets)
-from ..segmentation.mrf import alpha_expansion
-from ..segmentation.prior import prior_cost, prior_levels, prior_vote_weight
-from ..segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
+from ...segmentation.mrf import alpha_expansion
+from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
+from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
 
 
 @dataclass
@@ -269,10 +262,7 @@ class Segmenter:
 
         Colour keeps its full say even where its confusion with skin is high: a colour a few
         RGB levels off the skin is a weak cue per point but, summed over a vertex's points
-        and the MRF, still a real one (measured on the generator's hard cases, 4 frames, 30k
-        points, seeds 0 and 1: taking colour's say, and the prior's share in the posterior,
-        away where the confusion exceeded ``confusion_full`` cost 3-5 points of accuracy on
-        the skin-coloured tops and 33 on the nude leggings). Where no garment's colour is
+        and the MRF, still a real one (docs/decisions.md). Where no garment's colour is
         confused with skin, the offsets are not measured at all."""
         cfg = self.config
         posterior = gmms.posterior(features, self._log_prior(near))
@@ -395,6 +385,68 @@ class Segmenter:
                                "parts)")
         return "; ".join(reasons)
 
+    def _inner(self, points: np.ndarray, body: BodyParameters | None,
+               state: SegmentState | None, frame_id: int) -> InnerBody | None:
+        """The inner body carried from frame to frame (fitted on the first frame), or None
+        without geometric evidence."""
+        if self.config.w_geometry <= 0:
+            return None
+        if state is not None and state.inner is None:
+            raise SegmentationError(f"frame {frame_id}: the previous frames were segmented "
+                                    "without geometric evidence", expected="an inner body "
+                                    "shape in the state", got="none (segment.w_geometry "
+                                    "was 0)", fix="segment again with --force")
+        return InnerBody.between(self.inner_body(points, body, frame_id), body) \
+            if state is None else state.inner
+
+    def _first_gmms(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
+                    near: Attachment, num_vertices: int, rng: np.random.Generator
+                    ) -> tuple[ClassGMMs, np.ndarray | None]:
+        """The first frame's GMMs: from k-means voting, refit from the frame's own MRF labels
+        ``segment.first_frame_rounds`` times; and the last labels (the MRF's warm start)."""
+        cfg = self.config
+        gmms = self.first_appearance(features, near)
+        init = None
+        for _ in range(cfg.first_frame_rounds):
+            seen = self.evidence(features, offsets, gmms, near, num_vertices)
+            labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
+                                      seen.vertex_cost, pair_weights=seen.pair_weights)
+            plabels = self.point_labels(labels, seen.scores(), near)
+            gmms = ClassGMMs.fit(self._samples(features, plabels, seen.posterior, near, rng),
+                                 cfg.gmm_components, self.seed)
+            init = labels
+        return gmms, init
+
+    def _updated_gmms(self, state: SegmentState, metrics: dict[str, float],
+                      warnings: list[str]) -> ClassGMMs:
+        """A later frame's GMMs: refit from the pool of recent confident samples unless a
+        class would drift from the first frame's by more than ``segment.drift_tolerance``."""
+        cfg, gmms, pool = self.config, state.gmms, state.pool
+        if not pool.recent:
+            return gmms
+        candidate = ClassGMMs.fit(pool.samples(), cfg.gmm_components, self.seed, init=gmms)
+        lost = drift(state.reference, candidate, pool.anchor)
+        metrics["appearance_drift_nats"] = float(lost.max())
+        if not lost.max() <= cfg.drift_tolerance:   # NaN: refused too
+            warnings.append(f"appearance update refused: class "
+                            f"{self.garments.label_names[int(lost.argmax())]} would "
+                            f"drift by {lost.max():.2f} nats")
+            metrics["appearance_updated"] = 0.0
+            return gmms
+        metrics["appearance_updated"] = 1.0
+        return candidate
+
+    def _point_rings(self, rings: list[GarmentRings], near: Attachment, num_vertices: int
+                     ) -> np.ndarray:
+        """(N,) the ring id (``GarmentConfig.ring_table``) of each scan point attached to a
+        ring vertex, else -1."""
+        ring_of_vertex = np.full(num_vertices, -1, dtype=np.int64)
+        table = self.garments.ring_table
+        for garment, found in zip(self.garments.garments, rings):
+            for name, loop in found.named.items():
+                ring_of_vertex[loop] = table.index((garment.name, name))
+        return np.where(near.attached, ring_of_vertex[near.vertex], -1)
+
     def segment(self, vertices: np.ndarray, points: np.ndarray, colors: np.ndarray | None,
                 state: SegmentState | None, frame_id: int = 0,
                 body: BodyParameters | None = None) -> tuple[FrameSegmentation, SegmentState]:
@@ -417,51 +469,18 @@ class Segmenter:
         num_vertices = len(vertices)
         warnings: list[str] = []
         metrics: dict[str, float] = {}
-        inner = None
-        if cfg.w_geometry > 0:
-            if state is not None and state.inner is None:
-                raise SegmentationError(f"frame {frame_id}: the previous frames were segmented "
-                                        "without geometric evidence", expected="an inner body "
-                                        "shape in the state", got="none (segment.w_geometry "
-                                        "was 0)", fix="segment again with --force")
-            carried = InnerBody.between(self.inner_body(points, body, frame_id), body) \
-                if state is None else state.inner
-            inner = carried.at(body)
+        carried = self._inner(points, body, state, frame_id)
+        inner = None if carried is None else carried.at(body)
         offsets = None if inner is None else \
             functools.cache(lambda: self.measure_offsets(points, inner, frame_id, carried,
                                                          near))
         if state is None:
-            gmms = self.first_appearance(features, near)
-            init = None
-            for _ in range(cfg.first_frame_rounds):
-                seen = self.evidence(features, offsets, gmms, near, num_vertices)
-                labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
-                                          seen.vertex_cost, pair_weights=seen.pair_weights)
-                plabels = self.point_labels(labels, seen.scores(), near)
-                gmms = ClassGMMs.fit(self._samples(features, plabels, seen.posterior, near,
-                                                   rng),
-                                     cfg.gmm_components, self.seed)
-                init = labels
-            reference = gmms
-            pool = None
-            previous = None
+            gmms, init = self._first_gmms(features, offsets, near, num_vertices, rng)
+            reference, pool, previous = gmms, None, None
         else:
-            gmms, reference, pool, init = state.gmms, state.reference, state.pool, \
-                state.vertex_labels
+            gmms = self._updated_gmms(state, metrics, warnings)
+            reference, pool, init = state.reference, state.pool, state.vertex_labels
             previous = state.vertex_labels
-            if pool.recent:
-                candidate = ClassGMMs.fit(pool.samples(), cfg.gmm_components, self.seed,
-                                          init=gmms)
-                lost = drift(reference, candidate, pool.anchor)
-                metrics["appearance_drift_nats"] = float(lost.max())
-                if not lost.max() <= cfg.drift_tolerance:   # NaN: refused too
-                    warnings.append(f"appearance update refused: class "
-                                    f"{self.garments.label_names[int(lost.argmax())]} would "
-                                    f"drift by {lost.max():.2f} nats")
-                    metrics["appearance_updated"] = 0.0
-                else:
-                    gmms = candidate
-                    metrics["appearance_updated"] = 1.0
         seen = self.evidence(features, offsets, gmms, near, num_vertices, metrics)
         posterior = seen.posterior
         labels, unary, value = self.solve(posterior, near, num_vertices, init, seen.vertex_cost,
@@ -470,12 +489,7 @@ class Segmenter:
         scores = seen.scores()
         plabels = self.point_labels(labels, scores, near)
         rings = self.rings(labels)
-        ring_of_vertex = np.full(num_vertices, -1, dtype=np.int64)
-        table = self.garments.ring_table
-        for garment, found in zip(self.garments.garments, rings):
-            for name, loop in found.named.items():
-                ring_of_vertex[loop] = table.index((garment.name, name))
-        point_ring = np.where(near.attached, ring_of_vertex[near.vertex], -1)
+        point_ring = self._point_rings(rings, near, num_vertices)
         samples = self._samples(features, plabels, posterior, near, rng)
         if pool is None:
             pool = AppearancePool(samples, history=cfg.history)
@@ -488,8 +502,7 @@ class Segmenter:
                                    point_ring, value, metrics, warnings)
         if state is None:
             self._check_first_frame(result)
-        return result, SegmentState(pool, reference, gmms, labels,
-                                    None if inner is None else carried)
+        return result, SegmentState(pool, reference, gmms, labels, carried)
 
     def _quality(self, labels: np.ndarray, plabels: np.ndarray, posterior: np.ndarray,
                  rings: list[GarmentRings], attached: np.ndarray, warnings: list[str]
@@ -546,156 +559,3 @@ class Segmenter:
                 fix="choose the configuration of the garments the subject wears")
 
 
-# ----- the sequence driver (clothcap segment) -------------------------------------------------
-def segment_run(out: str | Path, model: BodyModel) -> tuple[Any, GarmentConfig, dict[int, str],
-                                                             dict[str, Any]]:
-    """What a later stage needs of ``clothcap segment``'s output in ``out``: the scan sequence,
-    the garment configuration, the status of every frame and the segmentation's run.json."""
-    from ..io.layout import load_stage_run, stage_manifest
-
-    out = Path(out)
-    doc = load_stage_run(stage_manifest(out, "segment"), model,
-                         f"clothcap segment {out} --garments CONFIG")
-    used = json.loads(_path(out, "garments").read_text())
-    garments = load_garment_config(used.get("source", used["name"]))
-    if list(garments.label_names) != used["labels"]:
-        raise ClothCapError(f"the garment configuration {used.get('source')} changed since "
-                            f"{out} was segmented", expected=str(used["labels"]),
-                            got=str(list(garments.label_names)),
-                            fix="segment again (clothcap segment --force)")
-    seq = load_sequence(doc["input"]["manifest"])
-    return seq, garments, {f["frame_id"]: f["status"] for f in doc["frames"]}, doc
-
-
-
-FRAME = "frame_{frame:06d}"
-ARTIFACTS: dict[str, dict[str, Any]] = {
-    "garments": {"path": "segmentation/garments.json", "format": "json",
-                 "description": "the garment configuration used: label names, ring table "
-                                "(ring id -> garment, ring), priors"},
-    "segmentation": {
-        "path": f"segmentation/frames/{FRAME}.npz", "format": "npz",
-        "description": "labels (0 skin, i garment i; -1 unlabelled), per-class probabilities, "
-                       "ring ids of the scan points and ring_<garment>__<ring> ordered vertex "
-                       "ids of every ring found",
-        "arrays": {"vertex_labels": {"dtype": "int16", "shape": ["V"]},
-                   "point_labels": {"dtype": "int16", "shape": ["N"]},
-                   "vertex_probabilities": {"dtype": "float32", "shape": ["V", "C"]},
-                   "point_probabilities": {"dtype": "float16", "shape": ["N", "C"]},
-                   "point_ring": {"dtype": "int16", "shape": ["N"]}}},
-    "segmented_mesh": {"path": f"segmentation/frames/{FRAME}.ply", "format": "ply",
-                       "description": "the alignment A_k coloured by vertex label"},
-    "state": {"path": "segmentation/state.npz", "format": "npz",
-              "description": "the appearance state and the inner body's shape after the "
-                             "last finished frame (resume)"},
-}
-
-
-def _path(out: Path, artifact: str, frame_id: int | None = None) -> Path:
-    pattern = ARTIFACTS[artifact]["path"]
-    return out / (pattern.format(frame=frame_id) if frame_id is not None else pattern)
-
-
-def _state_arrays(state: SegmentState, frame_id: int) -> dict[str, np.ndarray]:
-    arrays = {**state.pool.to_arrays(), **state.reference.to_arrays("reference_"),
-              **state.gmms.to_arrays("gmm_"),
-              "vertex_labels": state.vertex_labels.astype(np.int16),
-              "frame_id": np.int64(frame_id)}
-    if state.inner is not None:
-        arrays.update(state.inner.to_arrays())
-    return arrays
-
-
-def _load_state(path: Path) -> tuple[SegmentState, int]:
-    with np.load(path) as data:
-        arrays = dict(data)
-    state = SegmentState(AppearancePool.from_arrays(arrays),
-                         ClassGMMs.from_arrays(arrays, "reference_"),
-                         ClassGMMs.from_arrays(arrays, "gmm_"),
-                         arrays["vertex_labels"].astype(np.int64), InnerBody.from_arrays(arrays))
-    return state, int(arrays["frame_id"])
-
-
-def _write_frame(out: Path, frame_id: int, result: FrameSegmentation, vertices: np.ndarray,
-                 faces: np.ndarray, garments: GarmentConfig) -> None:
-    rings = {f"ring_{garment.name}__{name}": loop.astype(np.int32)
-             for garment, found in zip(garments.garments, result.rings)
-             for name, loop in found.named.items()}
-    write_ply(_path(out, "segmented_mesh", frame_id), vertices, faces,
-              vertex_colors=label_colours(result.vertex_labels))
-    write_npz(_path(out, "segmentation", frame_id),
-              vertex_labels=result.vertex_labels.astype(np.int16),
-              point_labels=result.point_labels.astype(np.int16),
-              vertex_probabilities=result.vertex_probabilities.astype(np.float32),
-              point_probabilities=result.point_probabilities.astype(np.float16),
-              point_ring=result.point_ring.astype(np.int16), **rings)
-
-
-@locks_output
-def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, config: Config,
-                     force: bool = False, workers: int = 1, fail_fast: bool = False
-                     ) -> dict[str, Any]:
-    """Segment every aligned frame of ``out`` (the folder of ``clothcap align``).
-
-    Writes ``OUT/segmentation/`` (see :data:`ARTIFACTS`) and its manifest
-    ``OUT/segmentation/run.json``. Frames run in order, since each frame's appearance model
-    comes from the earlier ones; a rerun resumes after the last finished frame. A frame whose
-    result is doubtful (a ring not found, a class almost absent, low colour confidence) is done
-    but carries ``warnings``; a frame that was not aligned, or whose scan cannot be read, fails.
-    """
-    from ..io.layout import load_stage_run, stage_manifest
-    from .sequence import RunManifest, drive_frames
-
-    out = Path(out)
-    aligned = load_stage_run(stage_manifest(out, "align"), model,
-                             f"clothcap align SCAN_DIR --out {out}")
-    config_garments = load_garment_config(garments)
-    seq = load_sequence(aligned["input"]["manifest"])
-    ids = [f.frame_id for f in seq.frames]
-    status = {f["frame_id"]: f["status"] for f in aligned["frames"]}
-    config_doc = {"name": config_garments.name, "labels": list(config_garments.label_names),
-                  "ring_table": [list(r) for r in config_garments.ring_table],
-                  "priors": {name: dict(prior.levels) for name, prior in
-                             zip(config_garments.label_names, config_garments.priors)}}
-    run = RunManifest(stage_manifest(out, "segment"), seq.manifest, ids, seq.fps,
-                      config_garments.label_names, model, config, force, stage="segment",
-                      artifacts=ARTIFACTS, inputs={"garments": config_doc})
-    segmenter = Segmenter(model, config_garments, config.segment)
-    state: SegmentState | None = None
-    start = 0
-    state_path = _path(out, "state")
-    if not force and state_path.is_file():  # resume after the frame the state belongs to
-        loaded, last = _load_state(state_path)
-        if last in ids and all(run.frame(i)["status"] in ("done", "failed")
-                               for i in ids[:ids.index(last) + 1]):
-            state, start = loaded, ids.index(last) + 1
-    run.write()
-    faces = model.data.faces
-
-    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        nonlocal state
-        frame_id = item["frame_id"]
-        if status.get(frame_id) != "done":
-            raise ClothCapError(f"frame {frame_id} has no alignment",
-                                got=f"alignment status {status.get(frame_id)}",
-                                fix="rerun `clothcap align` for it")
-        fit = read_arrays(out / "alignment" / "frames" / f"frame_{frame_id:06d}.npz",
-                          ("vertices", "betas", "pose", "transl"),
-                          f"clothcap align SCAN_DIR --out {out}")
-        vertices = fit["vertices"].astype(np.float64)
-        colors = item["colors"].numpy() if "colors" in item else None
-        result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
-                                              state, frame_id, BodyParameters.of(fit))
-        if state is None:   # the configuration with the first frame that fits it
-            write_json(_path(out, "garments"), {**config_doc, "source": str(garments)})
-        _write_frame(out, frame_id, result, vertices, faces, config_garments)
-        write_npz(state_path, **_state_arrays(new_state, frame_id))
-        entry: dict[str, Any] = {"metrics": result.metrics}
-        if result.warnings:
-            entry["warnings"] = result.warnings
-        state = new_state
-        return entry, {"confidence": f"{result.metrics['confidence']:.3f}"}
-
-    results: dict[str, Any] = {"done": [], "failed": [], "flagged": [], "skipped": ids[:start]}
-    return drive_frames(run, seq, start, "segment", process, results, workers, fail_fast,
-                        lambda: state is None)

@@ -34,7 +34,8 @@ from ..body import BodyModel
 from ..errors import ClothCapError
 from ..geometry.closest import closest_on_mesh
 from ..geometry.topology import surface_face_mask
-from ..io.layout import stage_manifest
+from ..io.layout import (GROUND_TRUTH, artifact_path, ground_truth_dir, ground_truth_path,
+                         stage_manifest)
 
 
 def body_regions(subject: dict[str, np.ndarray], names: list[str], model: BodyModel
@@ -78,8 +79,8 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
     if not run_path.is_file():
         raise ClothCapError(f"no undressed shapes in {out}", fix="run `clothcap undress` first")
     run = json.loads(run_path.read_text())
-    gt_dir = truth if (truth / "subject.npz").is_file() else truth / "ground_truth"
-    with np.load(gt_dir / "subject.npz") as data:
+    gt_dir = ground_truth_dir(truth)
+    with np.load(gt_dir / GROUND_TRUTH["subject"]) as data:
         subject = dict(data)
     names = json.loads((gt_dir / "gt.json").read_text())["label_names"][1:]
     regions = body_regions(subject, names, model)
@@ -87,7 +88,7 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
     faces = data.faces[surface_face_mask(data.faces, data.interior_mask)].astype(np.int64)
     ref = model.v_template
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=ref.dtype, device=ref.device)[None]  # noqa
-    with np.load(out / "undress" / "mcs.npz") as data:
+    with np.load(artifact_path(out, "undress", "mcs")) as data:
         mcs_rest, mcs_betas = data["vertices"].astype(np.float64), data["betas"]
     summary: dict[str, Any] = _errors(mcs_rest, subject["rest_vertices"], regions, "mcs_rest",
                                       faces)
@@ -97,14 +98,14 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
         if entry["status"] != "done":
             continue
         k = entry["frame_id"]
-        with np.load(gt_dir / "frames" / f"frame_{k:06d}.npz") as gt:
+        with np.load(ground_truth_path(gt_dir, k)) as gt:
             true_body = gt["body_vertices"].astype(np.float64)
             seen = {**regions, "visible_skin": visible_skin(regions, true_body, dict(gt))}
-        with np.load(out / "undress" / "frames" / f"frame_{k:06d}.npz") as data:
+        with np.load(artifact_path(out, "undress", "undressed", k)) as data:
             with torch.no_grad():
                 posed = model.pose_vertices(t(data["undressed"]), t(mcs_betas), t(data["pose"]),
                                             t(data["transl"]))[0].cpu().numpy()
-        with np.load(out / "alignment" / "frames" / f"frame_{k:06d}.npz") as fit:
+        with np.load(artifact_path(out, "align", "alignment", k)) as fit:
             single_betas = fit["betas"]
             with torch.no_grad():
                 single = model(t(fit["betas"]), t(fit["pose"]), t(fit["transl"])).vertices[0]
@@ -123,4 +124,4 @@ def evaluate_undress(out: str | Path, truth: str | Path, model: BodyModel) -> di
             values = [f[key] for f in frames]
             summary[key] = {"mean": float(np.mean(values)), "max": float(np.max(values))}
     return {"frames": frames, "summary": summary, "frames_evaluated": len(frames),
-            "mcs_source": str(np.load(out / "undress" / "mcs.npz")["source"])}
+            "mcs_source": str(np.load(artifact_path(out, "undress", "mcs"))["source"])}

@@ -26,7 +26,7 @@ import torch
 from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
-from ..body.parts import PART_INDEX
+from ...body.parts import PART_INDEX
 
 #: The chains placed by the search: (joint searched on a grid, joint bent after it, parts).
 LIMBS: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -133,18 +133,35 @@ def _pattern_search(scored: Callable[[np.ndarray], np.ndarray], start: np.ndarra
     return current, current_cost
 
 
+def _limb_candidates(joint: str, arm: bool, rest: torch.Tensor | None) -> np.ndarray:
+    """The candidates (n, 4) of one limb: every rotation of its grid (shoulder or hip,
+    mirrored for the right side) with every bend of the next joint; and, with ``rest`` (3,)
+    the rest pose's rotation of the joint (arms as in the A-pose), that rotation too: the
+    grid's nearest point to it sits a cell off, and a bent limb scores better there than a
+    straight one (a hanging arm searched from a bent one stayed bent, the wrist 4 cm off)."""
+    sign = 1.0 if joint.startswith("left") else -1.0
+    grid = SHOULDER_GRID.copy() if arm else HIP_GRID.copy()
+    grid[:, [1, 2]] *= sign
+    bends = np.asarray(ELBOW_BENDS) * sign if arm else np.asarray(KNEE_BENDS)
+    if rest is not None:
+        grid = np.concatenate([grid, rest.detach().cpu().numpy()[None].astype(np.float64)])
+    return np.concatenate([np.repeat(grid, len(bends), 0),
+                           np.tile(bends, len(grid))[:, None]], 1)
+
+
 def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
                  pose: torch.Tensor,
                  match: ScanMatch, joint_names: tuple[str, ...], vertex_part: np.ndarray,
                  limbs: tuple[str, ...] = tuple(LIMBS), passes: int = 2, batch: int = 64,
-                 reset: torch.Tensor | None = None, top: int = 2) -> tuple[torch.Tensor, dict[str, float]]:
+                 reset: torch.Tensor | None = None, top: int = 2
+                 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Place ``limbs`` one after another by grid search with the rest of the pose fixed.
 
     For each limb every pair of a rotation of its grid (shoulder or hip) and a bend of the next
     joint (elbow or knee) is scored by :meth:`ScanMatch.part_cost` at twice the bandwidth; the
     ``top`` best are refined by a pattern search of halving steps at the bandwidth, and the
-    best of those is kept if it beats the current pose. ``passes`` sweeps over the limbs let a limb placed while another
-    was still wrong be placed again.
+    best of those is kept if it beats the current pose. ``passes`` sweeps over the limbs let a
+    limb placed while another was still wrong be placed again.
 
     Args:
         surface: ``(pose (B, 3K), vertex ids (n,) or None) -> (B, n or V, 3)`` the posed
@@ -170,18 +187,8 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
             mine = np.isin(subset_part, [PART_INDEX[p] for p in parts])
             moving = torch.as_tensor(match.subset[mine], device=best.device)
             arm = joint.endswith("shoulder")
-            sign = 1.0 if joint.startswith("left") else -1.0
-            grid = SHOULDER_GRID.copy() if arm else HIP_GRID.copy()
-            grid[:, [1, 2]] *= sign   # mirrored for the right side
-            bends = np.asarray(ELBOW_BENDS) * sign if arm else np.asarray(KNEE_BENDS)
-            if reset is not None:   # the rest pose's limb (arms as in the A-pose) is a
-                # candidate too: the grid's nearest point to it sits a cell off, and a bent
-                # limb scores better there than a straight one (a hanging arm searched from
-                # a bent one stayed bent, the wrist 4 cm off)
-                grid = np.concatenate([grid, reset[0, 3 * index[joint]:3 * index[joint] + 3]
-                                       .detach().cpu().numpy()[None].astype(np.float64)])
-            values = np.concatenate([np.repeat(grid, len(bends), 0),
-                                     np.tile(bends, len(grid))[:, None]], 1)
+            values = _limb_candidates(joint, arm, None if reset is None else
+                                      reset[0, 3 * index[joint]:3 * index[joint] + 3])
             with torch.no_grad():
                 fixed = surface(best, None)[0].cpu().numpy()[match.subset[~mine]]
             j, k, axis = index[joint], index[bend], 1 if arm else 0

@@ -1,26 +1,5 @@
-"""Single-mesh alignment and sequence tracking (paper section 5.1, Eq. 3-10).
-
-Stage 1, the subject's cloth template from the A-pose frame (Eq. 3-8):
-
-1. global alignment: the model in the A-pose of the prior, beta = 0, stood on the scan's floor
-   and centred on it, turned to each of a few facings (the two directions perpendicular to the
-   scan's widest horizontal axis, and the two along it); a short model-only fit per facing, the
-   lowest data energy wins;
-2. model-only fit (A = M, the coupling infinite): shape beta, pose theta and translation against
-   the robust data term E_g, the pose prior E_theta and the shape prior E_beta, with the
-   Geman-McClure bandwidth annealed;
-3. free-form fit: A leaves the body to explain the cloth, held by the edge coupling E_c to
-   M(beta, theta) whose weight decreases round by round (larger on hands, feet and head);
-4. the cloth template A_bar = unpose(A) (Eq. 8), posable as C(A_bar, theta).
-
-Stage 2 tracks every later frame (Eq. 9-10): pose and translation warm-started from the
-previous frame with A = C(A_bar, theta), then A_k free with the coupling to C(A_bar, theta_k).
-
-Correspondences (the nearest face of each scan point on the current surface) come from a BVH
-query under no_grad at the start of every round; the distances stay differentiable through the
-barycentric points on the mesh. Each round is one ``torch.optim.LBFGS`` run (strong Wolfe) and
-records its per-term energies.
-"""
+"""The single-mesh aligner of paper 5.1: stage 1 (the cloth template from the first frame, any
+pose) and stage 2 (tracking), with the re-initialisation of a lost frame."""
 
 from __future__ import annotations
 
@@ -34,15 +13,14 @@ import torch
 from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
-from ..body import BodyModel
-from ..body import lbs
-from ..body.parts import PART_INDEX
-from ..config import AlignConfig
-from ..energies.terms import data_term, displacement_laplacian, edge_coupling, model_to_scan
-from ..errors import ClothCapError
-from ..geometry.closest import MeshIndex, closest_point_on_triangles
-from ..geometry.metrics import flipped_faces, scan_to_mesh
-from ..geometry.topology import surface_face_mask, unique_edges
+from ...body import BodyModel
+from ...body import lbs
+from ...config import AlignConfig
+from ...energies.terms import data_term, displacement_laplacian, edge_coupling, model_to_scan
+from ...errors import ClothCapError
+from ...optim import RoundRecord, make_lbfgs, run_round
+from .checks import surface_centroid
+from .correspondences import ReverseMatch, Topology, find_correspondences
 from .robust_pose import (LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs,
                           search_root)
 
@@ -66,98 +44,11 @@ class LostFrame(AlignmentError):
         self.record = {"lost": lost, "metrics": metrics}
 
 
-# ----- set-up shared by both stages --------------------------------------------------------
-@dataclass
-class Topology:
-    """What the energies need of the body model's mesh, built once."""
-
-    faces: torch.Tensor           # (F, 3) all faces
-    surface_faces: torch.Tensor   # faces a scan can see (no mouth / eye sockets)
-    edges: torch.Tensor           # (E, 2) unique edges
-    edge_weights: torch.Tensor    # (E,) coupling weight per edge
-    edge_scale: torch.Tensor      # (E,) squared rest edge lengths of the template, m^2
-    degree: torch.Tensor          # (V,) neighbours of each vertex
-
-    @classmethod
-    def of(cls, model: BodyModel, extremity_weight: float) -> "Topology":
-        data = model.data
-        faces = torch.as_tensor(data.faces)
-        keep = surface_face_mask(data.faces, data.interior_mask)
-        edges = unique_edges(data.faces)
-        parts = data.part_labels
-        extremity = np.isin(parts, [PART_INDEX[p] for p in ("head", "hand_l", "hand_r",
-                                                            "foot_l", "foot_r")])
-        vw = np.where(extremity, extremity_weight, 1.0)
-        ew = 0.5 * (vw[edges[:, 0]] + vw[edges[:, 1]])
-        scale = np.linalg.norm(data.v_template[edges[:, 0]]
-                               - data.v_template[edges[:, 1]], axis=1) ** 2
-        degree = np.bincount(edges.reshape(-1), minlength=data.num_vertices)
-        dtype, device = model.v_template.dtype, model.v_template.device
-        return cls(faces.to(device), torch.as_tensor(data.faces[keep]).to(device),
-                   torch.as_tensor(edges).to(device),
-                   torch.as_tensor(ew, dtype=dtype, device=device),
-                   torch.as_tensor(scale, dtype=dtype, device=device),
-                   torch.as_tensor(degree, dtype=dtype, device=device))
-
-
-@dataclass
-class Correspondences:
-    face_ids: torch.Tensor    # (N,) into Topology.surface_faces
-    bary: torch.Tensor        # (N, 3)
-    valid: torch.Tensor       # (N,) float, 0 for points beyond the search radius
-
-
-def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
-                         radius: float) -> Correspondences:
-    """Nearest face of every point on the mesh (BVH, no_grad) and the barycentric
-    coordinates of its closest point there."""
-    with torch.no_grad():
-        verts = vertices.detach()
-        index = MeshIndex(verts.cpu(), faces.cpu())
-        ids = torch.as_tensor(index.nearest_faces(points.cpu(), radius), device=points.device)
-        valid = ids >= 0
-        ids = ids.clamp(min=0)
-        _, bary = closest_point_on_triangles(points, verts[faces[ids]])
-    return Correspondences(ids, bary, valid.to(points.dtype))
-
-
-class ReverseMatch:
-    """The scan side of the reverse data term: a kd-tree over the scan points an optimiser
-    uses, and the surface vertices that take part (``subset``)."""
-
-    def __init__(self, points: torch.Tensor, subset: torch.Tensor) -> None:
-        self.points = points
-        self.tree = KDTree(np.ascontiguousarray(points.detach().cpu().numpy(),
-                                                dtype=np.float32))
-        self.subset = subset
-
-    def targets(self, vertices: torch.Tensor) -> torch.Tensor:
-        """(M, 3) the nearest scan point of each subset vertex of ``vertices`` (V, 3)."""
-        v = vertices.detach()[self.subset].cpu().numpy().astype(np.float32)
-        _, idx = self.tree.query(np.ascontiguousarray(v))
-        return self.points[torch.as_tensor(idx.astype(np.int64), device=self.points.device)]
-
-
 #: A searched frame's pose rounds are run again while a pass lowers their data term by more
 #: than this share (4x walk-turn frame 29 at 150k: 0.444, 0.398, 0.371 over three passes).
 CONVERGED = 0.01
 #: The spine's joints, which the root search also tries straight (the prior mean's).
 SPINE = ("spine1", "spine2", "spine3")
-
-
-@dataclass
-class RoundRecord:
-    """One round of a fit: its energies after LBFGS and where its time went (seconds:
-    the BVH correspondence query, the energy + gradient evaluations, and in all)."""
-
-    phase: str
-    sigma: float
-    iterations: int
-    energies: dict[str, float]
-    seconds: float
-    correspondence_seconds: float = 0.0
-    evaluation_seconds: float = 0.0
-    evaluations: int = 0
 
 
 @dataclass
@@ -184,54 +75,6 @@ class FitState:
     @property
     def betas(self) -> torch.Tensor:
         return self.shape * self.beta_scale
-
-
-def make_lbfgs(params: list[torch.Tensor], iterations: int) -> torch.optim.LBFGS:
-    """``torch.optim.LBFGS`` with strong-Wolfe line search. One optimiser is kept over all the
-    rounds of a phase: its curvature history survives the correspondence updates (which change
-    the energy only a little), and that is what lets it scale pose and shape steps."""
-    return torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, history_size=20,
-                             line_search_fn="strong_wolfe", tolerance_grad=1e-12,
-                             tolerance_change=1e-14)
-
-
-def _lbfgs(optimizer: torch.optim.LBFGS, energy: Callable[[], dict[str, torch.Tensor]]
-           ) -> tuple[dict[str, float], float, int]:
-    """``optimizer.max_iter`` LBFGS iterations on ``energy``'s total: the final terms, the
-    seconds spent evaluating energy and gradient, and the number of evaluations.
-
-    A step that leaves the parameters non-finite, or a line search that fails on a NaN energy
-    (one that overshot into a region where a term is undefined; seen in multi-cloth stage 1
-    on a 6k-point scan, which then tracked NaN vertices as done), is undone:
-    the parameters go back to where the call started and the optimiser's history is cleared,
-    so the next round starts afresh from finite values instead of carrying NaN on."""
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    saved = [p.detach().clone() for p in params]
-    spent = [0.0, 0]
-
-    def closure():
-        start = time.perf_counter()
-        optimizer.zero_grad()
-        terms = energy()
-        total = sum(terms.values())
-        total.backward()
-        spent[0] += time.perf_counter() - start
-        spent[1] += 1
-        return total
-
-    try:
-        optimizer.step(closure)
-        diverged = not all(bool(torch.isfinite(p).all()) for p in params)
-    except IndexError:   # torch's strong-Wolfe search fails so when the energy turns NaN
-        diverged = True
-    if diverged:
-        with torch.no_grad():
-            for p, before in zip(params, saved):
-                p.copy_(before)
-        optimizer.state.clear()
-    with torch.no_grad():
-        terms = energy()
-    return {k: float(v) for k, v in terms.items()}, spent[0], spent[1]
 
 
 # ----- stage 1 -----------------------------------------------------------------------------
@@ -279,35 +122,27 @@ class SingleMeshAligner:
         ``reverse``, of the surface's vertices on the scan), then LBFGS on the robust data
         term(s) plus ``extra(surface)`` over the optimiser's parameters; the energies are
         recorded."""
-        params = optimizer.param_groups[0]["params"]
-        start = time.perf_counter()
         faces = self.topology.surface_faces
-        with torch.no_grad():
+
+        def refresh() -> Callable[[], dict[str, torch.Tensor]]:
             current = surface()
             corr = find_correspondences(points, current, faces,
                                         self.config.correspondence_radius)
             targets = reverse.targets(current) if reverse is not None else None
-        query = time.perf_counter() - start
-        for p in params:
-            p.requires_grad_(True)
 
-        def energy() -> dict[str, torch.Tensor]:
-            verts = surface()
-            terms = {"data": data_term(points, verts, faces, corr.face_ids, corr.bary, sigma,
-                                       corr.valid)}
-            if targets is not None:
-                terms["model_to_scan"] = self.config.w_model_to_scan * model_to_scan(
-                    verts[reverse.subset], targets, sigma)
-            if extra is not None:
-                terms.update(extra(verts))
-            return terms
+            def energy() -> dict[str, torch.Tensor]:
+                verts = surface()
+                terms = {"data": data_term(points, verts, faces, corr.face_ids, corr.bary,
+                                           sigma, corr.valid)}
+                if targets is not None:
+                    terms["model_to_scan"] = self.config.w_model_to_scan * model_to_scan(
+                        verts[reverse.subset], targets, sigma)
+                if extra is not None:
+                    terms.update(extra(verts))
+                return terms
+            return energy
 
-        terms, evaluating, evaluations = _lbfgs(optimizer, energy)
-        for p in params:
-            p.requires_grad_(False)
-        state.history.append(RoundRecord(phase, sigma, optimizer.defaults["max_iter"], terms,
-                                         time.perf_counter() - start, query, evaluating,
-                                         evaluations))
+        state.history.append(run_round(optimizer, phase, sigma, refresh))
 
     def _model_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
                       rounds: int, iterations: int, phase: str, with_shape: bool = True,
@@ -579,37 +414,6 @@ class SingleMeshAligner:
         """C(A_bar, theta) + transl, (1, V, 3)."""
         return self.model.pose_vertices(self.template, self.betas, state.pose, state.transl)
 
-    def lost_reason(self, state: FitState, stats: dict[str, Any], reference_p95_mm: float
-                    ) -> dict[str, Any] | None:
-        """Why a tracked frame counts as lost (``{"reason", "parts", ...}``), or None: a body
-        part judged lost by :meth:`judge` after re-initialisation, a p95 scan-to-mesh
-        distance of A_k more than ``align.lost_p95_margin`` above ``reference_p95_mm`` (the
-        stage-1 frame's, mm), or a joint that moved farther than
-        ``align.lost_max_joint_step`` per frame since the frame tracking started from."""
-        c = self.config
-        parts = list(state.report.lost) if state.report is not None else []
-        p95 = stats["scan_to_mesh_p95_mm"]
-        reasons = []
-        if parts:
-            reasons.append(f"regions {', '.join(parts)} away from their scan points")
-        # (no reference only where a run was killed between writing the template and
-        # recording its frame: that frame is fitted again, and the check waits for it)
-        limit = reference_p95_mm + 1e3 * c.lost_p95_margin
-        if math.isfinite(reference_p95_mm) and not p95 <= limit:
-            reasons.append(f"p95 scan-to-mesh {p95:.1f} mm above {limit:.1f} mm (the first "
-                           f"frame's {reference_p95_mm:.1f} + {1e3 * c.lost_p95_margin:.1f})")
-        step = c.lost_max_joint_step * state.frames_since
-        if not state.joint_step <= step:   # a limb whose points vanished goes anywhere
-            reasons.append(f"a joint moved {1e3 * state.joint_step:.0f} mm in "
-                           f"{state.frames_since} frame(s), above {1e3 * step:.0f} mm")
-        if not reasons:
-            return None
-        report = state.report.as_dict() if state.report is not None else {}
-        return {"reason": "; ".join(reasons), "parts": parts,
-                "far_share": {p: report["far_share"][p] for p in parts} if parts else {},
-                "vertex_gap_mm": {p: report["vertex_gap_mm"][p] for p in parts}
-                if parts else {}}
-
     def cloth_poses(self, pose: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
         """C(A_bar, theta) + transl for a batch of poses (B, 3K), one translation (1, 3):
         (B, V, 3)."""
@@ -776,76 +580,4 @@ class SingleMeshAligner:
         return state
 
 
-# ----- measurements ------------------------------------------------------------------------
-def surface_centroid(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted centroid (3,) of a mesh surface: comparable to the centroid of scan
-    points, which sample the surface by area (a vertex mean would lean to the dense head and
-    hands)."""
-    tri = vertices[faces]
-    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1)
-    return (area[:, None] * tri.mean(1)).sum(0) / area.sum()
-
-#: a vertex of A_k with a scan point within this distance (m) counts as covered
-COVERAGE_RADIUS = 0.03
-
-
-def fit_summary(aligner: SingleMeshAligner, state: FitState, scan_points: torch.Tensor
-                ) -> dict[str, Any]:
-    """Scan-to-alignment statistics (mm) and the energies of the last round.
-
-    Besides the free-form mesh A_k's distances: ``scan_to_body_mean_mm``, the scan's mean
-    distance to the posed body model M(beta, theta), which A_k cannot hide, and ``coverage``,
-    the share of A_k's vertices with a scan point within :data:`COVERAGE_RADIUS` (a frame of a
-    few points fits them exactly and covers nothing); ``flipped_faces`` against C(A_bar,
-    theta). The two checks use the optimiser's subset of the points (``align.max_points``):
-    a mean and a share, they need no more (at 150k points they cost 0.3 s a frame on all)."""
-    topology = aligner.topology
-    with torch.no_grad():
-        body = aligner.model(state.betas, state.pose, state.transl).vertices[0]
-    dist = scan_to_mesh(scan_points, state.free[0].detach(), topology.surface_faces) * 1e3
-    some = aligner.subset(scan_points)
-    to_body = scan_to_mesh(some, body, topology.surface_faces) * 1e3
-    free = state.free[0].detach().cpu().numpy().astype(np.float32)
-    if np.isfinite(free).all():
-        near, _ = KDTree(some.detach().cpu().numpy().astype(np.float32)).query(
-            free, k=1, distance_upper_bound=COVERAGE_RADIUS)
-        coverage = float(np.isfinite(near).mean())
-    else:
-        coverage = float("nan")
-    return {"scan_to_mesh_mean_mm": float(dist.mean()),
-            "scan_to_mesh_median_mm": float(np.median(dist)),
-            "scan_to_mesh_p95_mm": float(np.quantile(dist, 0.95)),
-            "scan_to_body_mean_mm": float(to_body.mean()),
-            "coverage": coverage,
-            "flipped_faces": flipped_faces(state.free[0], aligner.cloth(state).detach()[0],
-                                           topology.faces),
-            "energies": state.history[-1].energies if state.history else {},
-            "seconds": float(sum(r.seconds for r in state.history))}
-
-
-def implausible_fit(stats: dict[str, Any], state: FitState, config: AlignConfig) -> list[str]:
-    """Why a fit cannot be trusted (empty if it can): non-finite parameters or vertices, a mean
-    scan-to-mesh distance of A_k above ``align.max_mean_residual``, of the body model above
-    ``align.max_body_residual``, or a coverage below ``align.min_coverage``. Written as
-    ``not value <= limit`` so that a NaN fails every check."""
-    reasons = []
-    tensors = {"betas": state.betas, "pose": state.pose, "transl": state.transl,
-               "vertices": state.free}
-    bad = [name for name, t in tensors.items() if not bool(torch.isfinite(t).all())]
-    if bad:
-        reasons.append(f"non-finite {', '.join(bad)}")
-    mean, body = stats["scan_to_mesh_mean_mm"], stats["scan_to_body_mean_mm"]
-    if not mean <= 1e3 * config.max_mean_residual:
-        reasons.append(f"mean scan-to-mesh distance {mean:.1f} mm above "
-                       f"{1e3 * config.max_mean_residual:.0f} mm")
-    if not body <= 1e3 * config.max_body_residual:
-        reasons.append(f"mean scan-to-body-model distance {body:.1f} mm above "
-                       f"{1e3 * config.max_body_residual:.0f} mm")
-    if not stats["coverage"] >= config.min_coverage:
-        reasons.append(f"scan points near {100 * stats['coverage']:.0f}% of the mesh, below "
-                       f"{100 * config.min_coverage:.0f}%")
-    return reasons
-
-
-__all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner", "Topology", "fit_summary",
-           "implausible_fit"]
+__all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner"]

@@ -1,63 +1,17 @@
-"""Configuration: frozen dataclasses loaded from YAML, unknown keys rejected, dotted overrides.
-
-``load_config()`` reads the packaged ``configs/default.yaml``, then an optional user file that
-overrides some of its keys, then ``section.key=value`` overrides (values parsed as YAML).
-"""
+"""The configuration's sections, one frozen dataclass per section of ``configs/default.yaml``,
+each with its defaults, the range of each numeric field (``RANGES``) and the checks that span
+fields (``validate``)."""
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.resources
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, ClassVar, Iterable
+from typing import Any, ClassVar
 
 import torch
-import yaml
 
-from .errors import ConfigError
-
-
-#: the kinds of range a numeric setting has (each section's ``RANGES`` names one per numeric
-#: field; a list is checked item by item). Every number must also be finite.
-RANGE_KINDS: dict[str, tuple[Any, str]] = {
-    "positive": (lambda v: v > 0, "a finite number > 0"),
-    "non_negative": (lambda v: v >= 0, "a finite number >= 0"),
-    "count": (lambda v: v >= 1, "an integer >= 1"),
-    "count_or_zero": (lambda v: v >= 0, "an integer >= 0"),
-    "share": (lambda v: 0 <= v <= 1, "a share in [0, 1]"),
-    "open_share": (lambda v: 0 < v < 1, "a number in (0, 1)"),
-    "cosine": (lambda v: -1 <= v <= 1, "a cosine in [-1, 1]"),
-}
-
-
-def check_ranges(section: str, obj: Any) -> None:
-    """Raise :class:`ConfigError` for a numeric setting of ``obj`` (a section's dataclass)
-    that is NaN, infinite or outside the range its ``RANGES`` entry names, or a list of
-    numbers (bandwidths, couplings) left empty."""
-    defaults = type(obj)()
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if isinstance(value, tuple) and not value and getattr(defaults, f.name) and \
-                f.name in obj.RANGES:
-            raise ConfigError(f"config key '{section}.{f.name}'", expected="at least one value",
-                              got="[]", fix="see configs/default.yaml")
-        items = value if isinstance(value, tuple) else (value,)
-        numbers = [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
-        if not numbers:
-            continue
-        kind = obj.RANGES.get(f.name)
-        if kind is None:   # a programming error: every numeric setting has a range
-            raise ConfigError(f"config key '{section}.{f.name}' has no range",
-                              fix=f"add it to {type(obj).__name__}.RANGES")
-        ok, text = RANGE_KINDS[kind]
-        bad = [v for v in numbers if not (math.isfinite(v) and ok(v))]
-        if bad:
-            raise ConfigError(f"config key '{section}.{f.name}'", expected=text,
-                              got=repr(value), fix="see configs/default.yaml for its meaning "
-                              "and default")
+from ..errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -133,14 +87,8 @@ class SynthConfig:
         "start": "non_negative"}
 
     def validate(self) -> None:
-        from .synth.motion import FIRST_POSES, MOTIONS
-
-        if self.motion not in MOTIONS:
-            raise ConfigError("synth.motion", expected=f"one of {list(MOTIONS)}",
-                              got=repr(self.motion))
-        if self.first_pose not in FIRST_POSES:
-            raise ConfigError("synth.first_pose", expected=f"one of {list(FIRST_POSES)}",
-                              got=repr(self.first_pose))
+        """Ranges across fields; the names (motion, first pose, cuts, colours, skin tone) are
+        the generator's, checked by ``clothcap_torch.synth.generator.check_names``."""
         if not (math.isfinite(self.speed) and 0 < self.speed <= 20) or not (
                 math.isfinite(self.start) and self.start >= 0) or not (
                 math.isfinite(self.fps) and self.fps > 0):
@@ -152,21 +100,6 @@ class SynthConfig:
                               got=f"frames {self.frames}, points {self.points}")
         if self.units not in ("m", "cm", "mm"):
             raise ConfigError("synth.units", expected="m, cm or mm", got=repr(self.units))
-        from .synth.garments import CUTS
-        from .synth.generator import GARMENT_COLOURS, SKIN_TONES
-
-        if self.skin_tone is not None and not 0 <= self.skin_tone < len(SKIN_TONES):
-            raise ConfigError("synth.skin_tone", expected=f"null or 0..{len(SKIN_TONES) - 1}",
-                              got=repr(self.skin_tone))
-        unknown = [c for c in self.cuts if c not in CUTS]
-        if unknown:
-            raise ConfigError("synth.cuts", expected=f"names of {sorted(CUTS)}",
-                              got=repr(unknown))
-        for entry in self.garment_colours:
-            name, _, colour = entry.partition("=")
-            if not name or colour not in GARMENT_COLOURS:
-                raise ConfigError("synth.garment_colours", expected="garment=colour with a "
-                                  f"colour of {sorted(GARMENT_COLOURS)}", got=repr(entry))
         if not 0 <= self.outlier_fraction < 0.5 or self.noise_sigma < 0:
             raise ConfigError("synth noise", expected="noise_sigma >= 0, outlier_fraction in "
                               "[0, 0.5)", got=f"{self.noise_sigma}, {self.outlier_fraction}")
@@ -199,7 +132,7 @@ class AlignConfig:
     track_pose_iterations: int = 20
     track_free_iterations: int = 20
     track_coupling: float = 0.5
-    # robust pose (stages/robust_pose.py; not in the paper)
+    # robust pose (stages/align/robust_pose.py; not in the paper)
     any_pose: bool = True             # stage 1 searches the limbs' poses (no A-pose needed)
     search_candidates: int = 2        # facing candidates (best by chamfer) whose limbs are searched
     predict_motion: bool = True       # tracking also starts from the constant-velocity pose
@@ -335,12 +268,8 @@ class MultiClothConfig:
     - the optimiser minimises the total divided by ``w_data`` times the number of scan points
       (a constant, for conditioning); energies are recorded in the paper's scale.
 
-    Two weights differ from the paper's, measured on three synthetic subjects (stage 1, ring
-    error of the loose hems): with w_s = 2000 on the template frame and w_b = 20 the rings
-    stayed near the single mesh's boundary on the bridge between cloth and body (sleeves 7-20
-    mm off); w_s = 200 (the paper's tracking value) and w_b = 200 brought every visible ring
-    within 3-9 mm at the same scan-to-mesh distance. Our mesh has twice SMPL's vertices and
-    our E_bound is one reading of Eq. 17, so the paper's values do not transfer exactly.
+    Two weights differ from the paper's (``w_boundary_template`` and ``w_laplacian_template``
+    on the template frame): see docs/decisions.md for what was measured.
     """
 
     max_points: int = 30_000          # scan points per frame the optimiser uses (random subset)
@@ -494,203 +423,3 @@ class Config:
         return dataclasses.asdict(self)
 
 
-def default_config_path() -> Path:
-    return Path(str(importlib.resources.files("clothcap_torch.configs") / "default.yaml"))
-
-
-def _read_yaml(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist", fix="check the --config path")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML", got=str(exc)) from exc
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {path}", expected="a mapping of sections",
-                          got=type(data).__name__)
-    return data
-
-
-def _merge(base: dict[str, Any], update: dict[str, Any], where: str) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in update.items():
-        if key not in base:
-            raise ConfigError(f"unknown config key '{where}{key}'",
-                              expected=f"one of {sorted(base)}", got=repr(key),
-                              fix="check the spelling against configs/default.yaml")
-        if isinstance(base[key], dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config section '{where}{key}'", expected="a mapping",
-                                  got=repr(value))
-            out[key] = _merge(base[key], value, f"{where}{key}.")
-        else:
-            out[key] = value
-    return out
-
-
-def _parse_override(text: str) -> dict[str, Any]:
-    if "=" not in text:
-        raise ConfigError("config override", expected="section.key=value", got=repr(text))
-    dotted, raw = text.split("=", 1)
-    value = yaml.safe_load(raw) if raw.strip() else None
-    nested: dict[str, Any] = {}
-    cursor = nested
-    parts = dotted.strip().split(".")
-    for part in parts[:-1]:
-        cursor = cursor.setdefault(part, {})
-    cursor[parts[-1]] = value
-    return nested
-
-
-def _build(values: dict[str, Any]) -> Config:
-    sections = {}
-    for section in dataclasses.fields(Config):
-        cls = section.default_factory
-        defaults = cls()
-        for f in dataclasses.fields(cls):
-            value, default = values[section.name][f.name], getattr(defaults, f.name)
-            if isinstance(default, float) and isinstance(value, int) and not isinstance(
-                    value, bool):
-                values[section.name][f.name] = value = float(value)
-            if isinstance(default, float) and isinstance(value, str):
-                try:   # YAML 1.1 reads 1e5 (no dot) as a string
-                    values[section.name][f.name] = value = float(value)
-                except ValueError:
-                    pass
-            if isinstance(default, tuple) and isinstance(value, list):
-                item = str if (default and isinstance(default[0], str)) or \
-                    "tuple[str" in str(f.type) else float
-                try:
-                    values[section.name][f.name] = value = tuple(item(x) for x in value)
-                except (TypeError, ValueError):
-                    raise ConfigError(f"config key '{section.name}.{f.name}'",
-                                      expected=f"a list of {item.__name__}s",
-                                      got=repr(value)) from None
-            if default is None and value is not None:   # an optional setting: its annotation
-                kind = next((t for t in (int, float, str) if str(f.type).startswith(
-                    t.__name__)), None)
-                if kind is not None and (not isinstance(value, kind) or isinstance(value, bool)):
-                    raise ConfigError(f"config key '{section.name}.{f.name}'",
-                                      expected=f"null or a {kind.__name__}", got=repr(value))
-            wrong_type = (value is not None and default is not None
-                          and not isinstance(value, type(default)))
-            if wrong_type or isinstance(value, bool) != isinstance(default, bool):
-                if value is None and default is None:
-                    continue
-                raise ConfigError(f"config key '{section.name}.{f.name}'",
-                                  expected=type(default).__name__ if default is not None
-                                  else "null or a value", got=repr(value))
-        obj = cls(**values[section.name])
-        check_ranges(section.name, obj)
-        obj.validate()
-        sections[section.name] = obj
-    return Config(**sections)
-
-
-def load_config(path: str | os.PathLike | None = None,
-                overrides: Iterable[str] = ()) -> Config:
-    """Defaults, then the file at ``path`` (if any), then ``section.key=value`` overrides."""
-    values = _merge(Config().to_dict(), _read_yaml(default_config_path()), "")
-    if path is not None:
-        values = _merge(values, _read_yaml(Path(path)), "")
-    for text in overrides:
-        values = _merge(values, _parse_override(text), "")
-    return _build(values)
-
-
-# ----- garment configurations ---------------------------------------------------------------
-PRIOR_LEVELS = ("likely", "agnostic", "unlikely")
-
-
-@dataclass(frozen=True)
-class ClassPrior:
-    """A class's garment prior (paper 5.2, Eq. 13): the level of every semantic body part."""
-
-    levels: tuple[tuple[str, str], ...]      # (part, level) for every part in PART_NAMES
-
-    def level(self, part: str) -> str:
-        return dict(self.levels)[part]
-
-
-@dataclass(frozen=True)
-class GarmentEntry:
-    name: str
-    type: str
-    prior: ClassPrior | None = None
-    rings: tuple[tuple[str, tuple[str, ...]], ...] = ()   # (ring name, parts it crosses)
-
-    @property
-    def ring_names(self) -> tuple[str, ...]:
-        return tuple(name for name, _ in self.rings)
-
-
-@dataclass(frozen=True)
-class GarmentConfig:
-    """A garment configuration: garments innermost first; label 0 is skin."""
-
-    name: str
-    garments: tuple[GarmentEntry, ...]
-    skin_prior: ClassPrior | None = None
-
-    @property
-    def label_names(self) -> tuple[str, ...]:
-        return ("skin",) + tuple(g.name for g in self.garments)
-
-    @property
-    def priors(self) -> tuple[ClassPrior, ...]:
-        """One prior per label (skin first)."""
-        return (self.skin_prior,) + tuple(g.prior for g in self.garments)
-
-    @property
-    def ring_table(self) -> tuple[tuple[str, str], ...]:
-        """Every (garment, ring) pair in configuration order; its index is the ring id."""
-        return tuple((g.name, ring) for g in self.garments for ring in g.ring_names)
-
-
-def garment_config_names() -> list[str]:
-    folder = importlib.resources.files("clothcap_torch.configs") / "garments"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
-
-
-def _class_prior(spec: dict[str, Any], who: str, path: Path) -> ClassPrior:
-    from .body.parts import PART_NAMES
-
-    level: dict[str, str] = {}
-    for name in PRIOR_LEVELS:
-        for part in spec.get(name, []):
-            if part in level:
-                raise ConfigError(f"garment configuration {path}: the prior of {who} gives "
-                                  f"part {part!r} twice", got=f"{level[part]} and {name}",
-                                  fix="list every body part at most once per class")
-            level[part] = name
-    return ClassPrior(tuple((part, level.get(part, "unlikely")) for part in PART_NAMES))
-
-
-def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
-    """A packaged configuration by name (``tshirt_longpants``) or a YAML file of one."""
-    from .io.schema import SchemaError, validate
-
-    text = str(name_or_path)
-    if text.endswith((".yaml", ".yml")) or os.sep in text:
-        path = Path(text)
-    else:
-        path = Path(str(importlib.resources.files("clothcap_torch.configs") / "garments"
-                        / f"{text}.yaml"))
-        if not path.is_file():
-            raise ConfigError(f"unknown garment configuration {text!r}",
-                              expected=f"one of {garment_config_names()} or a YAML file",
-                              got=repr(text), fix="add configs/garments/<name>.yaml")
-    data = _read_yaml(path)
-    try:
-        validate(data, "garments", str(path))
-    except SchemaError as exc:
-        raise ConfigError(exc.what, got=exc.got,
-                          fix="see data_schema/garments.schema.json") from exc
-    names = [g["name"] for g in data["garments"]]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"garment configuration {path}: garment names must be unique",
-                          got=str(names))
-    garments = tuple(GarmentEntry(g["name"], g["type"], _class_prior(g["prior"], g["name"], path),
-                                  tuple((ring, tuple(parts)) for ring, parts in g["rings"].items()))
-                     for g in data["garments"])
-    return GarmentConfig(data["name"], garments, _class_prior(data["skin"]["prior"], "skin", path))

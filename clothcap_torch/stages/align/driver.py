@@ -1,0 +1,210 @@
+"""The single-mesh alignment driver: a whole sequence, resumable (``clothcap align``).
+
+Frames come through the prefetching loader in order. The first frame (in any pose) runs stage 1
+and fixes the cloth template; every later frame is tracked from the previous good one. Per
+frame it writes (``data_schema/run.schema.json``, artifacts listed in ``run.json``)::
+
+    OUT/alignment/template.npz, template.ply          the cloth template A_bar (rest pose)
+    OUT/alignment/frames/frame_<id:06d>.ply          the aligned mesh A_k
+    OUT/alignment/frames/frame_<id:06d>.npz          betas, pose, transl, vertices, statistics
+    OUT/alignment/frames/frame_<id:06d>_energies.json  per-round energies
+    OUT/body/frames/frame_<id:06d>.ply               the posed body M(beta, theta_k)
+    OUT/alignment/run.json                           manifest with per-frame status and metrics
+
+Every file is written atomically and ``run.json`` after each frame, so a killed run resumes at
+the first unfinished frame. A frame whose scan cannot be read, or whose fit is implausible (mean
+scan-to-mesh distance above ``align.max_mean_residual``), is recorded as failed with the reason;
+tracking continues from the last good frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ...body import BodyModel
+from ...config import Config
+from ...io.layout import artifact_path
+from ...io.sequence import load_sequence
+from ...io.writer import locks_output, write_json, write_npz, write_ply
+from ...optim import records
+from ..runner import RunManifest, drive_frames, resume_walk
+from .checks import fit_summary, implausible_fit, lost_reason
+from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner
+
+#: The files that make a finished frame (the npz is written last).
+FRAME_FILES = ("aligned_mesh", "alignment", "body_mesh", "energies")
+
+
+def _frame_done(out: Path, frame_id: int) -> bool:
+    return all(artifact_path(out, "align", a, frame_id).is_file() for a in FRAME_FILES)
+
+
+def _write_frame(out: Path, frame_id: int, model: BodyModel, state: FitState,
+                 stats: dict[str, Any]) -> None:
+    faces = model.data.faces
+    free = state.free[0].detach().cpu().numpy()
+    with torch.no_grad():
+        body = model(state.betas, state.pose, state.transl).vertices[0].cpu().numpy()
+    write_ply(artifact_path(out, "align", "aligned_mesh", frame_id), free, faces)
+    write_ply(artifact_path(out, "align", "body_mesh", frame_id), body, faces)
+    write_json(artifact_path(out, "align", "energies", frame_id), records(state.history))
+    # the npz last: its presence marks the frame finished
+    write_npz(artifact_path(out, "align", "alignment", frame_id),
+              betas=state.betas[0].detach().cpu().numpy().astype(np.float32),
+              pose=state.pose[0].detach().cpu().numpy().astype(np.float32),
+              transl=state.transl[0].detach().cpu().numpy().astype(np.float32),
+              vertices=free.astype(np.float32),
+              scan_to_mesh_mean_mm=np.float64(stats["scan_to_mesh_mean_mm"]),
+              scan_to_mesh_p95_mm=np.float64(stats["scan_to_mesh_p95_mm"]),
+              flipped_faces=np.int64(stats["flipped_faces"]))
+
+
+def _write_template(out: Path, model: BodyModel, aligner: SingleMeshAligner,
+                    frame_id: int) -> None:
+    template = aligner.template[0].cpu().numpy()
+    write_npz(artifact_path(out, "align", "template"), vertices=template.astype(np.float32),
+              faces=model.data.faces.astype(np.int32),
+              betas=aligner.betas[0].cpu().numpy().astype(np.float32),
+              frame_id=np.int64(frame_id))
+    write_ply(artifact_path(out, "align", "template_mesh"), template, model.data.faces)
+
+
+def load_fit(out: Path, frame_id: int, model: BodyModel) -> FitState:
+    """The single-mesh fit of ``frame_id`` as written by ``clothcap align`` in ``out``."""
+    ref = model.v_template
+    with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
+        t = lambda k: torch.as_tensor(data[k], dtype=ref.dtype, device=ref.device)[None]  # noqa
+        return FitState.from_betas(t("betas"), t("pose"), t("transl"), free=t("vertices"))
+
+
+@dataclass
+class Tracking:
+    """What one frame of the sequence hands the next: the last good fit ``previous`` (at
+    index ``previous_index``), the good one before it if consecutive (``before``, for the
+    constant-velocity prediction), a lost frame tracked since (``latest``) and the stage-1
+    frame's p95 scan-to-mesh distance (mm), the reference of the lost check."""
+
+    previous: FitState | None = None
+    before: FitState | None = None
+    previous_index: int = -10
+    latest: FitState | None = None
+    reference_p95: float = float("nan")
+
+
+def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel,
+            aligner: SingleMeshAligner) -> tuple[int, Tracking]:
+    """Where an earlier run of the stage left off: the index to start at and the tracking
+    state there; the cloth template is loaded into ``aligner``."""
+    template = artifact_path(out, "align", "template")
+    ref = model.v_template
+    if not template.is_file():
+        return 0, Tracking()
+    with np.load(template) as data:
+        aligner.template = torch.as_tensor(data["vertices"], dtype=ref.dtype,
+                                           device=ref.device)[None]
+        aligner.betas = torch.as_tensor(data["betas"], dtype=ref.dtype, device=ref.device)[None]
+        template_frame = int(data["frame_id"])
+    start, good = resume_walk(run, ids, lambda i: _frame_done(out, i))
+    if not good:
+        # the template was written but its frame not (a run killed, or a disk that filled
+        # up, in between): the template is unfinished work, made again from that frame
+        aligner.template = aligner.betas = None
+        return 0, Tracking()
+    track = Tracking(load_fit(out, good[-1], model), previous_index=ids.index(good[-1]))
+    if template_frame in ids and "metrics" in run.frame(template_frame):
+        track.reference_p95 = run.frame(template_frame)["metrics"]["scan_to_mesh_p95_mm"]
+    if len(good) > 1 and ids.index(good[-2]) == track.previous_index - 1:
+        track.before = load_fit(out, good[-2], model)
+    return start, track
+
+
+def _implausible(frame_id: int, reasons: list[str], config: Config, first: bool
+                 ) -> AlignmentError:
+    c = config.align
+    return AlignmentError(
+        f"frame {frame_id}: implausible fit", expected="finite parameters, mean scan-to-mesh "
+        f"distances below {1e3 * c.max_mean_residual:.0f} mm (mesh) and "
+        f"{1e3 * c.max_body_residual:.0f} mm (body model), scan points near at least "
+        f"{100 * c.min_coverage:.0f}% of the mesh", got="; ".join(reasons),
+        fix="check that the scan holds one whole person and that units and up axis are right"
+        if first else "the body was lost in tracking: look at the frames before it (recorded "
+        "lost) for a motion faster than the tracker holds")
+
+
+def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, model: BodyModel,
+                config: Config, aligner: SingleMeshAligner, track: Tracking
+                ) -> dict[str, float]:
+    """One frame of ``clothcap align``: stage 1 if ``aligner`` has no cloth template yet, else
+    tracked from ``track``; judged, written, and ``track`` moved on. Returns the frame's
+    metrics; raises :class:`AlignmentError` (implausible) or :class:`LostFrame`."""
+    if len(points) < config.align.min_points:
+        raise AlignmentError(f"frame {frame_id}: too few scan points",
+                             expected=f"at least align.min_points = {config.align.min_points}",
+                             got=str(len(points)), fix="check the scan (a partial export?)")
+    first = aligner.template is None
+    if first:
+        state = aligner.fit_first_frame(points)
+    else:   # constant velocity from the last two good frames (consecutive ones), carried
+        # over the lost frames since the last (a squat at 4x speed: each lost frame's
+        # start fell farther behind)
+        state = aligner.track_frame(points, track.previous, seed=frame_id, before=track.before,
+                                    latest=track.latest,
+                                    frames_since=index - track.previous_index,
+                                    reference_p95_mm=track.reference_p95)
+    stats = fit_summary(aligner, state, points)
+    reasons = implausible_fit(stats, state, config.align)
+    if reasons:
+        if first:  # no cloth template from an implausible fit
+            aligner.template = aligner.betas = None
+        raise _implausible(frame_id, reasons, config, first)
+    if first:
+        _write_template(out, model, aligner, frame_id)
+    _write_frame(out, frame_id, model, state, stats)
+    metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm", "scan_to_mesh_median_mm",
+                                            "scan_to_mesh_p95_mm", "scan_to_body_mean_mm",
+                                            "coverage", "flipped_faces")}
+    if state.report is not None:
+        metrics["far_share"] = float(state.report.far_share_all)
+    if first:
+        track.reference_p95 = stats["scan_to_mesh_p95_mm"]
+    lost = lost_reason(config.align, state, stats, track.reference_p95)
+    track.latest = state if lost is not None else None
+    if lost is not None and not first:
+        # written for inspection, recorded failed: later stages skip it, and the next
+        # frame is tracked from the last good one
+        raise LostFrame(frame_id, lost, metrics)
+    track.before = track.previous if track.previous_index == index - 1 else None
+    track.previous, track.previous_index = state, index
+    return metrics
+
+
+@locks_output
+def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, config: Config,
+                   force: bool = False, workers: int = 1, fail_fast: bool = False
+                   ) -> dict[str, Any]:
+    """Run single-mesh alignment over a sequence folder (see the module docstring)."""
+    out = Path(out)
+    seq = load_sequence(scan_dir)
+    ids = [f.frame_id for f in seq.frames]
+    run = RunManifest(out, "align", seq, model, config, force, seq.label_names)
+    aligner = SingleMeshAligner(model, config.align)
+    start, track = (0, Tracking()) if force else _resume(out, run, ids, model, aligner)
+    run.write()
+
+    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        points = item["points"].to(device=model.v_template.device, dtype=model.v_template.dtype)
+        metrics = align_frame(out, item["frame_id"], ids.index(item["frame_id"]), points,
+                              model, config, aligner, track)
+        return {"metrics": metrics}, {"mean_mm": f"{metrics['scan_to_mesh_mean_mm']:.2f}"}
+
+    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
+    return drive_frames(run, seq, start, "align", process, results, workers, fail_fast,
+                        lambda: aligner.template is None)
+
+
+__all__ = ["Tracking", "align_frame", "align_sequence", "load_fit"]

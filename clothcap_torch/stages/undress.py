@@ -1,0 +1,531 @@
+"""Undressing and retargeting captured clothing (paper section 5.4, Eq. 22-25; 6.2-6.5).
+
+Every shape lives in the body model's rest pose and is posed by the body model's skinning
+(``C(., theta)``, Eq. 8) with the joints ``J(beta_mcs)`` of the minimally clothed shape:
+
+1. **Minimally clothed shape** ``N_bar_mcs = T(beta) + D`` (:meth:`Undresser.mcs_from_frames`):
+   on a minimally clothed scan (started from the single-mesh stage's model-only fit,
+   :func:`mcs_from_scan`), or, without one, over several tracked frames: on their visible skin,
+   inside the cloth and pulled out to where it is tight (:mod:`..energies.shape`).
+2. **Undressed shape per frame** ``N_bar_k = N_bar_mcs + D_dyna_k`` (Eq. 22,
+   :meth:`Undresser.undress_frame`): inside frame k's cloth, on its visible skin, close to the
+   MCS. ``D_dyna_k`` are the dynamic shape displacements.
+3. **Cloth displacements** ``D_cloth_k^g = G_bar_k^g - U^g N_bar_k`` (Eq. 23): ``G_bar_k^g``
+   is garment g of the multi-cloth alignment unposed with the MCS's joints, ``U^g`` the
+   garment-to-body association (each garment vertex's closest point on the MCS, barycentric).
+4. **Dressing** a target body ``N_bar_t`` (:func:`dress_frame`): ``N_bar_t + D_dyna_k``
+   (Eq. 24) and ``U^g (N_bar_t + D_dyna_k) + D_cloth_k^g`` (Eq. 25), posed with the captured
+   ``theta_k`` or a new pose, then interpenetrations resolved
+   (:func:`resolve_interpenetration`: garments out of the body, each outer garment outside the
+   ones beneath). Retargeting the subject onto itself gives back its multi-cloth alignment.
+
+Outputs of ``clothcap undress OUT`` (its manifest ``OUT/undress/run.json``)::
+
+    OUT/undress/mcs.npz, mcs.ply        the MCS in the rest pose (vertices, betas, how found)
+    OUT/undress/garments.npz            per garment: rest template, faces, weights, the
+                                        association U (face, barycentrics), vertex colours
+    OUT/undress/frames/frame_<id>.npz   pose, transl, undressed (N_bar_k), d_dyna,
+                                        <garment>__d_cloth, <garment>__rest (G_bar_k)
+    OUT/undress/frames/frame_<id>_body.ply  the posed undressed shape N_k
+    OUT/undress/uv/<garment>.npz, .obj      the garment's UV layout (xatlas, texel-centred)
+    OUT/undress/frames/frame_<id>_<garment>_d_cloth.exr  D_cloth baked into that layout
+                                        (float32 channels X, Y, Z, metres, rest pose)
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from pykdtree.kdtree import KDTree
+
+from ..body import BodyModel
+from ..config import Config, RetargetConfig
+from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
+                              signed_cloth_distance, tight_to_cloth)
+from ..energies.terms import data_term, geman_mcclure
+from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
+from ..geometry.uv import bake
+from ..io.exr import write_vector_map
+from ..io.schema import read_arrays
+from ..io.writer import locks_output, write_npz, write_ply
+from ..io.layout import artifact_path
+from ..optim import RoundRecord, make_lbfgs, run_round
+from .align.correspondences import Topology, find_correspondences
+from .captured import (CapturedGarment, RetargetError, covered_vertices, garment_layouts,
+                       load_captured_garments, save_captured_garments, tracked_garments,
+                       vertex_colours)
+from .garments.template import Part
+from .runner import RunManifest, drive_frames, resume_walk
+
+
+# ----- the undressed shapes ----------------------------------------------------------------
+@dataclass
+class ClothTarget:
+    """Frame k's cloth as seen by the covered body vertices: closest points ``closest``
+    (C, 3) on the garments, outward normals ``normals`` (C, 3) and which covered vertices are
+    near enough to count, ``near`` (C,) bool."""
+
+    closest: torch.Tensor
+    normals: torch.Tensor
+    near: torch.Tensor
+
+
+class Undresser:
+    """Minimally clothed and undressed shapes of one subject (paper 5.4)."""
+
+    def __init__(self, model: BodyModel, config: RetargetConfig, covered: np.ndarray) -> None:
+        config.validate()
+        self.model = model
+        self.config = config
+        self.topology = Topology.of(model, 1.0)
+        ref = model.v_template
+        self.covered = torch.as_tensor(np.flatnonzero(covered), device=ref.device)
+        usable = ~covered if model.data.interior_mask is None else (
+            ~covered & ~model.data.interior_mask)
+        self.skin_ids = torch.as_tensor(np.flatnonzero(usable), device=ref.device)
+
+    # ----- correspondences ---------------------------------------------------------------
+    def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
+                     ) -> ClothTarget | None:
+        """The closest points on the union of the posed garments ``[(vertices, faces)]`` of
+        the covered vertices of ``body`` (V, 3), normals oriented like the body's; None
+        without garments (a minimally clothed scan)."""
+        if not garments:
+            return None
+        ref = body
+        offset, verts, faces = 0, [], []
+        for v, f in garments:
+            verts.append(np.asarray(v, np.float64))
+            faces.append(np.asarray(f, np.int64) + offset)
+            offset += len(v)
+        cloth = torch.as_tensor(np.concatenate(verts), dtype=ref.dtype, device=ref.device)
+        cloth_faces = torch.as_tensor(np.concatenate(faces), device=ref.device)
+        with torch.no_grad():
+            mine = body.detach()[self.covered]
+            ids = torch.as_tensor(MeshIndex(cloth.cpu(), cloth_faces.cpu()).nearest_faces(
+                mine.cpu()), device=ref.device)
+            tri = cloth[cloth_faces[ids]]
+            closest, _ = closest_point_on_triangles(mine, tri)
+            normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-15)
+            own = _vertex_normals(body.detach(), self.topology.surface_faces)[self.covered]
+            normal = torch.where(((normal * own).sum(1) < 0)[:, None], -normal, normal)
+            near = (closest - mine).norm(dim=1) < self.config.cloth_radius
+        return ClothTarget(closest, normal, near)
+
+    def _terms(self, posed: torch.Tensor, skin: torch.Tensor | None, corr: Any,
+               cloth: ClothTarget | None, tight: bool, sigma: float,
+               reverse: tuple[torch.Tensor, torch.Tensor] | None = None
+               ) -> dict[str, torch.Tensor]:
+        c = self.config
+        terms: dict[str, torch.Tensor] = {}
+        if skin is not None and len(skin):
+            terms["skin"] = c.w_skin * data_term(skin, posed, self.topology.surface_faces,
+                                                 corr.face_ids, corr.bary, sigma, corr.valid)
+        if reverse is not None and c.w_skin_reverse > 0:
+            ids, targets = reverse
+            sq = ((posed[ids] - targets) ** 2).sum(-1)
+            terms["skin_reverse"] = c.w_skin_reverse * geman_mcclure(sq, sigma).mean()
+        if cloth is None:
+            return terms
+        body = posed[self.covered][cloth.near]
+        if len(body):
+            terms["outside"] = c.w_outside * outside_cloth(body, cloth.closest[cloth.near],
+                                                           cloth.normals[cloth.near])
+            if tight:
+                terms["tight"] = c.w_tight * tight_to_cloth(
+                    body, cloth.closest[cloth.near], cloth.normals[cloth.near], c.tight_sigma)
+        return terms
+
+    def _reverse(self, posed: torch.Tensor, skin: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The reverse skin correspondences: the uncovered vertices of ``posed`` (V, 3) and
+        their nearest skin scan points (no_grad); with the skin term they make the data term
+        two-sided, so the body cannot grow where the scan has no point (robust, with the
+        round's bandwidth: a sole on the floor, far from every point, costs little)."""
+        if not len(skin):
+            return None
+        ids = self.skin_ids
+        _, nearest = KDTree(skin.detach().cpu().numpy().astype(np.float64)).query(
+            posed.detach()[ids].cpu().numpy().astype(np.float64))
+        return ids, skin[torch.as_tensor(nearest.astype(np.int64), device=skin.device)]
+
+    def _skin_subset(self, skin: np.ndarray, seed: int) -> torch.Tensor:
+        ref = self.model.v_template
+        if len(skin) > self.config.skin_points:
+            skin = skin[np.random.default_rng(seed).choice(len(skin), self.config.skin_points,
+                                                           replace=False)]
+        return torch.as_tensor(skin, dtype=ref.dtype, device=ref.device)
+
+    # ----- the MCS from the sequence ---------------------------------------------------------
+    def mcs_from_frames(self, frames: list["FrameCloth"], betas: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, list[RoundRecord]]:
+        """The MCS ``T(beta) + D`` (1, V, 3) and ``beta`` (1, S), from ``betas`` (1, S): on the
+        skin points of ``frames``, inside their cloth and pulled out to where it is tight (a
+        minimally clothed scan is one frame with no garments, all of it skin). Each frame's
+        pose is refined with it, held near its start by ``w_pose``; one round per bandwidth of
+        ``mcs_sigmas``, coarse to fine."""
+        c, topo, model = self.config, self.topology, self.model
+        beta = betas.detach().clone().requires_grad_(True)
+        detail = torch.zeros_like(model.v_template)[None].requires_grad_(True)
+        poses = [f.pose.detach().clone().requires_grad_(True) for f in frames]
+        transls = [f.transl.detach().clone().requires_grad_(True) for f in frames]
+        skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
+        optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
+        history = []
+        for sigma in c.mcs_sigmas:
+            def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
+                rest = model.shape(beta)[0] + detail
+                posed = [model.pose_vertices(rest, beta, p, t)[0]
+                         for p, t in zip(poses, transls)]
+                corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
+                        for s, p in zip(skins, posed)]
+                cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
+                reverse = [self._reverse(p, s) for p, s in zip(posed, skins)]
+
+                def energy() -> dict[str, torch.Tensor]:
+                    rest = model.shape(beta)[0] + detail
+                    total: dict[str, torch.Tensor] = {}
+                    for f, p, t, s, co, cl, rv in zip(frames, poses, transls, skins, corr,
+                                                      cloth, reverse):
+                        posed = model.pose_vertices(rest, beta, p, t)[0]
+                        for k, v in self._terms(posed, s, co, cl, True, sigma, rv).items():
+                            total[k] = total.get(k, 0.0) + v / len(frames)
+                        total["pose"] = total.get("pose", 0.0) + c.w_pose * (
+                            (p - f.pose) ** 2).sum() / len(frames)
+                    total["detail"] = c.w_detail * offset_magnitude(detail[0])
+                    total["laplacian"] = c.w_laplacian * offset_laplacian(
+                        detail[0], topo.edges, topo.degree)
+                    total["shape_prior"] = c.w_shape_prior * (beta ** 2).sum()
+                    return total
+                return energy
+
+            history.append(run_round(optimizer, "mcs", sigma, refresh))
+        with torch.no_grad():
+            rest = model.shape(beta)[0] + detail
+        return rest.detach(), beta.detach(), history
+
+    # ----- one frame -------------------------------------------------------------------------
+    def undress_frame(self, mcs: torch.Tensor, betas: torch.Tensor, frame: "FrameCloth",
+                      start: torch.Tensor | None = None, seed: int = 0
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[RoundRecord]]:
+        """``N_bar_k`` (1, V, 3) in the rest pose: inside ``frame``'s cloth, on its skin, close
+        to the MCS ``mcs`` (1, V, 3) (Eq. 22: ``D_dyna_k = N_bar_k - N_bar_mcs``); warm
+        started from ``start`` (the previous frame's, or the MCS). The pose and translation
+        are refined with it, held near the tracking's by ``w_pose``: the tracking posed the
+        single-mesh fit's skeleton, and on the MCS's joints its hands and feet land a little
+        off (docs/decisions.md). Returns ``N_bar_k``,
+        the pose (1, P), the translation (1, 3) and the energies of every round."""
+        c, topo, model = self.config, self.topology, self.model
+        dyna = ((start - mcs) if start is not None else torch.zeros_like(mcs)).detach().clone()
+        pose, transl = frame.pose.detach().clone(), frame.transl.detach().clone()
+        for p in (dyna, pose, transl):
+            p.requires_grad_(True)
+        skin = self._skin_subset(frame.skin, seed)
+        optimizer = make_lbfgs([dyna, pose, transl], c.undress_iterations)
+        history = []
+        for sigma in c.undress_sigmas:
+            def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
+                posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
+                corr = find_correspondences(skin, posed, topo.surface_faces, 0.05)
+                cloth = self.cloth_target(posed, frame.garments)
+                reverse = self._reverse(posed, skin)
+
+                def energy() -> dict[str, torch.Tensor]:
+                    posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
+                    terms = self._terms(posed, skin, corr, cloth, False, sigma, reverse)
+                    terms["mcs"] = c.w_mcs * offset_magnitude(dyna[0])
+                    terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0], topo.edges,
+                                                                          topo.degree)
+                    terms["pose"] = c.w_pose * ((pose - frame.pose) ** 2).sum()
+                    return terms
+                return energy
+
+            history.append(run_round(optimizer, "undress", sigma, refresh))
+        return (mcs + dyna).detach(), pose.detach(), transl.detach(), history
+
+    def outside_share(self, posed: torch.Tensor, frame: "FrameCloth", tolerance: float = 0.002
+                      ) -> float:
+        """Share of the covered vertices near the cloth that lie outside it by more than
+        ``tolerance`` (m)."""
+        cloth = self.cloth_target(posed, frame.garments)
+        s = signed_cloth_distance(posed[self.covered], cloth.closest, cloth.normals)[cloth.near]
+        return float((s > tolerance).to(torch.float64).mean()) if len(s) else 0.0
+
+
+def _vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    tri = vertices[faces]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = torch.zeros_like(vertices)
+    for k in range(3):
+        normals.index_add_(0, faces[:, k], fn)
+    return normals / normals.norm(dim=1, keepdim=True).clamp(min=1e-15)
+
+
+@dataclass
+class FrameCloth:
+    """What undressing needs of one tracked frame: pose (1, P), transl (1, 3), the posed
+    garments ``[(vertices (Vg, 3), faces (Fg, 3))]`` and the skin's scan points (N, 3)."""
+
+    frame_id: int
+    pose: torch.Tensor
+    transl: torch.Tensor
+    garments: list[tuple[np.ndarray, np.ndarray]]
+    skin: np.ndarray
+
+
+# ----- the MCS from a minimally clothed scan -------------------------------------------------
+def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
+                  undresser: Undresser) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """The MCS of a minimally clothed scan (N, 3), metres: the single-mesh stage's model-only
+    fit (global alignment, then pose and shape, paper 5.1) starts ``T(beta) + D`` on every
+    scan point (:meth:`Undresser.mcs_from_frames` with one frame, no cloth). Returns the rest
+    vertices (1, V, 3), betas (1, S) and statistics."""
+    from ..geometry.metrics import scan_to_mesh
+    from .align.single_mesh import SingleMeshAligner
+
+    ref = model.v_template
+    pts = torch.as_tensor(points, dtype=ref.dtype, device=ref.device)
+    aligner = SingleMeshAligner(model, config.align)
+    state = aligner.fit_model(aligner.subset(pts))
+    frame = FrameCloth(-1, state.pose.detach(), state.transl.detach(), [], points)
+    rest, betas, history = undresser.mcs_from_frames([frame], state.betas.detach())
+    with torch.no_grad():
+        posed = model.pose_vertices(rest, betas, state.pose, state.transl)[0]
+    residual = scan_to_mesh(pts, posed, aligner.topology.surface_faces)
+    stats = {"scan_to_mesh_mean_mm": float(residual.mean() * 1e3),
+             "energies": [r.energies for r in history]}
+    return rest, betas, stats
+
+
+def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
+                model: BodyModel) -> FrameCloth:
+    """Frame ``frame_id``'s tracked garments, pose and skin points (``points`` its scan)."""
+    ref = model.v_template
+    data = read_arrays(artifact_path(out, "track_garments", "garments", frame_id),
+                       ("pose", "transl", *(f"{p.name}__vertices" for p in parts)),
+                       f"clothcap track-garments {out}")
+    seg = read_arrays(artifact_path(out, "segment", "segmentation", frame_id),
+                      ("point_labels",), f"clothcap segment {out}")
+    t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa: E731
+    garments = [(data[f"{p.name}__vertices"], p.faces) for p in parts if p.label > 0]
+    return FrameCloth(frame_id, t(data["pose"]), t(data["transl"]), garments,
+                      points[seg["point_labels"] == 0])
+
+
+def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> str:
+    """Where the MCS comes from: a scan's resolved path, or ``sequence`` (estimated)."""
+    if mcs_scan is not None and from_sequence:
+        raise RetargetError("a minimally clothed scan and an estimate from the sequence were "
+                            "both asked for", fix="pass --mcs-scan or --mcs-from-sequence")
+    if mcs_scan is not None:
+        if not Path(mcs_scan).is_file():
+            raise RetargetError(f"minimally clothed scan {mcs_scan} does not exist",
+                                expected="a PLY, OBJ or NPZ scan of the subject",
+                                fix="check the --mcs-scan path")
+        return str(Path(mcs_scan).resolve())
+    if seq.minimal_scan is not None and not from_sequence:
+        return str(seq.minimal_scan.scan)
+    return "sequence"
+
+
+def _make_mcs(out: Path, seq: Any, model: BodyModel, config: Config, undresser: Undresser,
+              source: str, mcs_scan: str | Path | None, parts: list[Part], done: list[int],
+              track_betas: np.ndarray) -> None:
+    """The MCS from its ``source``, written to ``OUT/undress/mcs.npz`` and ``mcs.ply``."""
+    from ..io.scans import read_scan
+
+    ref = model.v_template
+    ids = [f.frame_id for f in seq.frames]
+    if source != "sequence":
+        scan = (read_scan(mcs_scan, units=seq.units, up_axis=seq.up_axis)
+                if mcs_scan is not None else seq.read_minimal_scan())
+        mcs, betas, stats = mcs_from_scan(scan.points, model, config, undresser)
+    else:
+        chosen = np.unique(np.linspace(0, len(done) - 1, config.retarget.mcs_frames)
+                           .round().astype(int))
+        frames = [frame_cloth(out, done[i], parts, seq.read_frame(ids.index(done[i])).points,
+                              model) for i in chosen]
+        betas0 = torch.as_tensor(track_betas, dtype=ref.dtype, device=ref.device)[None]
+        mcs, betas, history = undresser.mcs_from_frames(frames, betas0)
+        stats = {"frames": [f.frame_id for f in frames],
+                 "energies": [r.energies for r in history]}
+    write_npz(artifact_path(out, "undress", "mcs"),
+              vertices=mcs[0].cpu().numpy().astype(np.float32),
+              faces=model.data.faces.astype(np.int32),
+              betas=betas[0].cpu().numpy().astype(np.float32), source=np.array(source),
+              stats=np.array(json.dumps(stats)))
+    write_ply(artifact_path(out, "undress", "mcs_mesh"), mcs[0].cpu().numpy(),
+              model.data.faces)
+
+
+def _capture_garments(out: Path, frame_id: int, item: dict[str, Any], frame: FrameCloth,
+                      garment_parts: list[Part], rest_garments: dict[str, torch.Tensor],
+                      mcs: torch.Tensor, body_faces: torch.Tensor) -> list[CapturedGarment]:
+    """The association U (each garment vertex's closest point on the MCS, in the rest pose)
+    and the garments' colours, from the first tracked frame; written to
+    ``OUT/undress/garments.npz``."""
+    seg = read_arrays(artifact_path(out, "segment", "segmentation", frame_id),
+                      ("point_labels",), f"clothcap segment {out}")
+    labels = seg["point_labels"]
+    points = item["points"].numpy()
+    colours = item.get("colors")
+    colours = colours.numpy() if torch.is_tensor(colours) else colours
+    captured = []
+    for p, (verts, _) in zip(garment_parts, frame.garments):
+        face, bary, _ = closest_on_mesh(rest_garments[p.name][0].cpu().numpy(),
+                                        mcs[0].cpu().numpy(), body_faces.cpu().numpy())
+        mine = labels == p.label
+        captured.append(CapturedGarment(p, face, bary, vertex_colours(
+            verts, points[mine], None if colours is None else colours[mine])))
+    save_captured_garments(artifact_path(out, "undress", "garments"), captured)
+    return captured
+
+
+@dataclass
+class Undressing:
+    """What the frames of ``clothcap undress`` share: the MCS and its betas (1, V, 3), (1, S),
+    the captured garments and their UV layouts (None until the first frame made them), and
+    the previous frame's undressed shape (the next one's start)."""
+
+    mcs: torch.Tensor
+    betas: torch.Tensor
+    captured: list[CapturedGarment] | None = None
+    layouts: dict[str, tuple[Any, Any]] | None = None
+    previous: torch.Tensor | None = None
+
+
+def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Config,
+                undresser: Undresser, parts: list[Part], shared: Undressing
+                ) -> dict[str, float]:
+    """One tracked frame: its undressed shape N_bar_k, D_dyna (Eq. 22) and every garment's
+    D_cloth (Eq. 23) with its displacement map, written; returns the frame's metrics."""
+    ref = model.v_template
+    frame_id = item["frame_id"]
+    garment_parts = [p for p in parts if p.label > 0]
+    body_faces = undresser.topology.surface_faces
+    frame = frame_cloth(out, frame_id, parts, item["points"].numpy(), model)
+    began = time.perf_counter()
+    mcs, betas = shared.mcs, shared.betas
+    undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame,
+                                                               shared.previous, frame_id)
+    if not (torch.isfinite(undressed).all() and torch.isfinite(pose).all()):
+        raise RetargetError(f"frame {frame_id}: the undressed shape is not finite",
+                            expected="finite vertices and pose", got="NaN or inf",
+                            fix="check the frame's multi-cloth alignment")
+    frame.pose, frame.transl = pose, transl
+    rest_garments = {}
+    with torch.no_grad():
+        for p, (verts, _) in zip(garment_parts, frame.garments):
+            g = torch.as_tensor(verts, dtype=ref.dtype, device=ref.device)[None]
+            rest_garments[p.name] = model.unpose_points(
+                g, torch.as_tensor(p.weights, dtype=ref.dtype, device=ref.device),
+                torch.as_tensor(p.source, device=ref.device), betas, frame.pose, frame.transl)
+    if shared.captured is None:   # the association U, from the first tracked frame
+        shared.captured = _capture_garments(out, frame_id, item, frame, garment_parts,
+                                            rest_garments, mcs, body_faces)
+        shared.layouts = garment_layouts(out, shared.captured, config.retarget.uv_resolution)
+    arrays: dict[str, np.ndarray] = {
+        "pose": frame.pose[0].cpu().numpy().astype(np.float32),
+        "transl": frame.transl[0].cpu().numpy().astype(np.float32),
+        "undressed": undressed[0].cpu().numpy().astype(np.float32),
+        "d_dyna": (undressed - mcs)[0].cpu().numpy().astype(np.float32)}
+    for g in shared.captured:
+        attached = g.attach(undressed, body_faces)
+        arrays[f"{g.name}__rest"] = rest_garments[g.name][0].cpu().numpy().astype(np.float32)
+        arrays[f"{g.name}__d_cloth"] = (rest_garments[g.name] - attached)[0].cpu().numpy(
+            ).astype(np.float32)
+    with torch.no_grad():
+        posed = model.pose_vertices(undressed, betas, frame.pose, frame.transl)[0]
+    for g in shared.captured:
+        layout, raster = shared.layouts[g.name]
+        write_vector_map(artifact_path(out, "undress", "displacement_map", frame_id,
+                                       garment=g.name),
+                         bake(layout, arrays[f"{g.name}__d_cloth"], raster),
+                         {"garment": g.name, "frame_id": str(frame_id), "units": "m",
+                          "quantity": "D_cloth (paper Eq. 23), rest pose",
+                          "uv_layout": f"undress/uv/{g.name}.npz"})
+    write_ply(artifact_path(out, "undress", "body_mesh", frame_id), posed.cpu().numpy(),
+              model.data.faces)
+    write_npz(artifact_path(out, "undress", "undressed", frame_id), **arrays)
+    metrics = {"outside_cloth_share": undresser.outside_share(posed, frame),
+               "d_dyna_mean_mm": float((undressed - mcs)[0].norm(dim=1).mean() * 1e3),
+               "seconds_optimising": time.perf_counter() - began}
+    for k, v in history[-1].energies.items():
+        metrics[f"energy_{k}"] = v
+    shared.previous = undressed
+    return metrics
+
+
+def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, config: Config,
+            parts: list[Part], force: bool) -> tuple[int, Undressing]:
+    """The MCS, the captured garments and their layouts where earlier work made them, and
+    where an earlier run of the stage left off."""
+    ref = model.v_template
+    t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa: E731
+    with np.load(artifact_path(out, "undress", "mcs")) as data:
+        shared = Undressing(t(data["vertices"]), t(data["betas"]))
+    garments_path = artifact_path(out, "undress", "garments")
+    if force:
+        return 0, shared
+    if garments_path.is_file():
+        shared.captured = load_captured_garments(garments_path, parts)
+        shared.layouts = garment_layouts(out, shared.captured, config.retarget.uv_resolution)
+    start, good = resume_walk(run, ids, lambda i: artifact_path(out, "undress", "undressed",
+                                                                i).is_file())
+    if good:
+        with np.load(artifact_path(out, "undress", "undressed", good[-1])) as data:
+            shared.previous = t(data["undressed"])
+    return start, shared
+
+
+@locks_output
+def undress_sequence(out: str | Path, model: BodyModel, config: Config,
+                     mcs_scan: str | Path | None = None, from_sequence: bool = False,
+                     force: bool = False, workers: int = 1, fail_fast: bool = False
+                     ) -> dict[str, Any]:
+    """``clothcap undress OUT``: the MCS (from ``mcs_scan``, else the sequence manifest's
+    ``minimal_scan``, else, or when ``from_sequence``, estimated from the tracked frames),
+    every tracked frame's undressed shape and the displacements D_dyna and D_cloth (see the
+    module docstring)."""
+    out = Path(out)
+    seq, parts, track_betas, status = tracked_garments(out, model)
+    if not any(p.label > 0 for p in parts):
+        raise RetargetError(f"{out}: the multi-cloth alignment has no garment",
+                            fix="track garments with a configuration that names some")
+    ids = [f.frame_id for f in seq.frames]
+    done = [i for i in ids if status.get(i) == "done"]
+    if not done:
+        raise RetargetError(f"{out}: no tracked frame", fix="run `clothcap track-garments`")
+    source = _mcs_source(seq, mcs_scan, from_sequence)
+    run = RunManifest(out, "undress", seq, model, config, force, seq.label_names,
+                      inputs={"mcs": source})
+    undresser = Undresser(model, config.retarget, covered_vertices(parts, model))
+    if force or not artifact_path(out, "undress", "mcs").is_file():
+        _make_mcs(out, seq, model, config, undresser, source, mcs_scan, parts, done,
+                  track_betas)
+    start, shared = _resume(out, run, ids, model, config, parts, force)
+    run.write()
+
+    def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        frame_id = item["frame_id"]
+        if status.get(frame_id) != "done":
+            raise RetargetError(f"frame {frame_id} has no multi-cloth alignment",
+                                got=f"track-garments status {status.get(frame_id)}",
+                                fix="rerun `clothcap track-garments` for it")
+        metrics = undress_one(out, item, model, config, undresser, parts, shared)
+        return {"metrics": metrics}, {"outside": f"{metrics['outside_cloth_share']:.3f}"}
+
+    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
+    return drive_frames(run, seq, start, "undress", process, results, workers, fail_fast,
+                        lambda: shared.layouts is None)   # no frame goes on without garments
+
+
+__all__ = ["ClothTarget", "FrameCloth", "Undresser", "Undressing", "frame_cloth",
+           "mcs_from_scan", "undress_one", "undress_sequence"]
