@@ -255,12 +255,13 @@ def _first_p95(aligner, state, scan) -> float:
 
 
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
-    """Robust pose (stages/align/robust_pose.py): stage 1 from two non-A-pose first frames (a T-pose
-    mid jumping jack, which needs the limb search, and arms half raised mid arm raise, which
-    the A-pose fit passes), and tracking per frame of the arm-raise motion at 1x and 4x speed,
-    each against its floor; tracking at 1x is also timed with the previous release's tracker
-    settings (three pose bandwidths from 3 cm, no prediction) as the baseline of the
-    robust tracker's cost on slow motion (the two in turn, twice, each its faster run)."""
+    """Robust pose (stages/align/robust_pose.py): stage 1 from two non-A-pose first frames
+    (a T-pose mid jumping jack, which needs the limb search, and arms half raised mid arm
+    raise, which the A-pose fit passes), and tracking per frame of the arm-raise motion at 1x
+    and 4x speed, each against its floor; tracking at 1x is also timed with the previous
+    release's tracker settings (three pose bandwidths from 3 cm, no prediction) as the
+    baseline of the robust tracker's cost on slow motion (the two in turn, twice, each its
+    faster run)."""
     import tempfile
 
     from clothcap_torch.config import SynthConfig, load_config

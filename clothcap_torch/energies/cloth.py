@@ -8,6 +8,9 @@ coupling (Eq. 18, 21), the garment Laplacian (Eq. 19) and the ring smoothness (E
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
 import torch
 
 from .terms import geman_mcclure, point_to_surface
@@ -126,3 +129,69 @@ def ring_triples(rings: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor,
     as ordered vertex ids."""
     return (torch.cat([torch.roll(r, 1) for r in rings]), torch.cat(list(rings)),
             torch.cat([torch.roll(r, -1) for r in rings]))
+
+
+class ClothTopology(Protocol):
+    """What the multi-cloth energy needs of all parts packed in one (P, 3) array: per-part
+    ``faces`` (Fp, 3) in packed ids, every part's ``edges`` (E, 2) with their coupling
+    ``edge_weights`` (E,), each vertex's ``degree`` (P,) and Laplacian ``vertex_weights``
+    (P,), and the ``ring_prev``, ``ring_centre``, ``ring_next`` triples along every loop."""
+
+    faces: list[torch.Tensor]
+    edges: torch.Tensor
+    edge_weights: torch.Tensor
+    degree: torch.Tensor
+    vertex_weights: torch.Tensor
+    ring_prev: torch.Tensor
+    ring_centre: torch.Tensor
+    ring_next: torch.Tensor
+
+
+@dataclass(frozen=True)
+class ClothWeights:
+    """The weights of Eq. 15 / 21 on the scale the terms are summed in: ``data`` w_g (times
+    the scan's point-count scale), ``boundary`` w_b (per mm^2, times the hem points' scale),
+    ``coupling`` w_c, ``laplacian`` w_s and ``ring_smoothness`` w_a (per mm^2: the paper's
+    weights times :data:`clothcap_torch.energies.MM2`), ``flip`` the flip barrier's (not in
+    the paper; 0 leaves it out)."""
+
+    data: float
+    boundary: float
+    coupling: float
+    laplacian: float
+    ring_smoothness: float
+    flip: float = 0.0
+
+
+def multi_cloth_energy(vertices: torch.Tensor, target: torch.Tensor | None,
+                       points: Sequence[torch.Tensor], correspondences: Sequence,
+                       matches: Sequence, mesh: ClothTopology, weights: ClothWeights,
+                       sigma: float) -> dict[str, torch.Tensor]:
+    """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
+    C(L_bar, theta_k)) of the packed parts ``vertices`` (P, 3), term by term: the data term
+    E'_g of every part's ``points`` with its ``correspondences`` (``face_ids``, ``bary``,
+    ``valid``; None for a part without points), E_bound of the hem ``matches`` ((points,
+    segment starts, ends, t, weights) or None), E''_c, E_lap, E_smth and the flip barrier.
+    Without a target (L = C(L_bar, theta) itself, the pose rounds) only the data term:
+    coupling and Laplacian vanish there."""
+    data = vertices.new_zeros(())
+    for faces, pts, corr in zip(mesh.faces, points, correspondences):
+        if corr is not None:
+            data = data + robust_point_to_surface_sum(pts, vertices, faces, corr.face_ids,
+                                                      corr.bary, sigma, corr.valid)
+    if target is None:
+        return {"data": weights.data * data}
+    bound = vertices.new_zeros(())
+    for match in matches:
+        if match is not None:
+            pts, a, b, tt, hem_weights = match
+            bound = bound + boundary_term(pts, vertices, a, b, tt, hem_weights)
+    lap = garment_laplacian(vertices, target, mesh.edges, mesh.degree, mesh.vertex_weights)
+    flip = {} if not weights.flip else {"flip": weights.flip * sum(
+        flip_barrier(vertices, target, faces) for faces in mesh.faces)}
+    return {**flip, "data": weights.data * data, "boundary": weights.boundary * bound,
+            "coupling": weights.coupling * edge_difference(vertices, target, mesh.edges,
+                                                           mesh.edge_weights),
+            "laplacian": weights.laplacian * lap,
+            "ring_smoothness": weights.ring_smoothness * ring_smoothness(
+                vertices, mesh.ring_prev, mesh.ring_centre, mesh.ring_next)}

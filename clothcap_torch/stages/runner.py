@@ -242,6 +242,24 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     return results
 
 
+#: How a stage's frames are named in the error of a later stage that needs them: (what the
+#: stage made, the name of its status).
+_UPSTREAM_NAMES = {"align": ("alignment", "alignment"),
+                   "segment": ("segmentation", "segmentation"),
+                   "track_garments": ("multi-cloth alignment", "track-garments")}
+
+
+def require_done(status: dict[int, str], frame_id: int, upstream: str,
+                 error: type[ClothCapError] = ClothCapError) -> None:
+    """Raise ``error`` unless frame ``frame_id`` is done in the earlier stage ``upstream``
+    (``status``: frame id -> status of that stage's manifest)."""
+    if status.get(frame_id) != "done":
+        made, named = _UPSTREAM_NAMES[upstream]
+        raise error(f"frame {frame_id} has no {made}",
+                    got=f"{named} status {status.get(frame_id)}",
+                    fix=f"rerun `clothcap {STAGES[upstream].command}` for it")
+
+
 def resume_walk(run: RunManifest, frame_ids: list[int], finished: Callable[[int], bool]
                 ) -> tuple[int, list[int]]:
     """Where a resumed stage starts: ``(start, good)``, with ``start`` the index of the first
@@ -260,4 +278,5 @@ def resume_walk(run: RunManifest, frame_ids: list[int], finished: Callable[[int]
 
 
 __all__ = ["RunManifest", "config_changes", "drive_frames", "file_sha256", "frame_fingerprint",
-           "inputs_changed", "refuse_changed_inputs", "refuse_other_run", "resume_walk"]
+           "inputs_changed", "refuse_changed_inputs", "refuse_other_run", "require_done",
+           "resume_walk"]

@@ -61,7 +61,7 @@ from .captured import (CapturedGarment, RetargetError, covered_vertices, garment
                        load_captured_garments, save_captured_garments, tracked_garments,
                        vertex_colours)
 from .garments.template import Part
-from .runner import RunManifest, drive_frames, resume_walk
+from .runner import RunManifest, drive_frames, require_done, resume_walk
 
 
 # ----- the undressed shapes ----------------------------------------------------------------
@@ -514,11 +514,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-        frame_id = item["frame_id"]
-        if status.get(frame_id) != "done":
-            raise RetargetError(f"frame {frame_id} has no multi-cloth alignment",
-                                got=f"track-garments status {status.get(frame_id)}",
-                                fix="rerun `clothcap track-garments` for it")
+        require_done(status, item["frame_id"], "track_garments", RetargetError)
         metrics = undress_one(out, item, model, config, undresser, parts, shared)
         return {"metrics": metrics}, {"outside": f"{metrics['outside_cloth_share']:.3f}"}
 

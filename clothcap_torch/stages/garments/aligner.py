@@ -13,10 +13,8 @@ import torch
 from ...body import BodyModel
 from ...body.parts import PART_INDEX
 from ...config import MultiClothConfig
-from ...energies.cloth import (boundary_term, closest_on_segments, edge_difference,
-                              flip_barrier, garment_laplacian, robust_point_to_surface_sum,
-                              ring_smoothness)
 from ...energies import MM2
+from ...energies.cloth import ClothWeights, closest_on_segments, multi_cloth_energy
 from ...energies.terms import chain_unevenness
 from ...geometry.closest import closest_on_mesh
 from ...geometry.metrics import flipped_faces, scan_to_mesh
@@ -254,35 +252,19 @@ class MultiClothAligner:
     def _energy(self, vertices: torch.Tensor, target: torch.Tensor | None, frame: FrameData,
                 correspondences: list, matches: list, sigma: float, template: bool
                 ) -> dict[str, torch.Tensor]:
-        """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
-        C(L_bar, theta_k)) in the paper's scale; ``vertices``, ``target`` (P, 3). Without a
-        target (L = C(L_bar, theta) itself, the pose rounds) only the data term: coupling and
-        Laplacian vanish there."""
-        c, pk = self.config, self.packed
-        data = vertices.new_zeros(())
-        for faces, pts, corr in zip(pk.faces, frame.points, correspondences):
-            if corr is not None:
-                data = data + robust_point_to_surface_sum(pts, vertices, faces, corr.face_ids,
-                                                          corr.bary, sigma, corr.valid)
-        if target is None:
-            return {"data": c.w_data * frame.scale * data}
-        bound = vertices.new_zeros(())
-        for match in matches:
-            if match is not None:
-                pts, a, b, tt, weights = match
-                bound = bound + boundary_term(pts, vertices, a, b, tt, weights)
-        lap = garment_laplacian(vertices, target, pk.edges, pk.degree, pk.vertex_weights)
-        flip = {} if not c.w_flip else {"flip": c.w_flip * sum(
-            flip_barrier(vertices, target, faces) for faces in pk.faces)}
-        return {**flip, "data": c.w_data * frame.scale * data,
-                "boundary": (c.w_boundary_template if template else c.w_boundary) * MM2
-                * frame.boundary_scale * bound,
-                "coupling": c.w_coupling * MM2 * edge_difference(vertices, target, pk.edges,
-                                                                 pk.edge_weights),
-                "laplacian": (c.w_laplacian_template if template else c.w_laplacian) * MM2
-                * lap,
-                "ring_smoothness": c.w_ring_smoothness * MM2 * ring_smoothness(
-                    vertices, pk.ring_prev, pk.ring_centre, pk.ring_next)}
+        """Eq. 15 (``template``) or Eq. 21 in the paper's scale
+        (:func:`~clothcap_torch.energies.cloth.multi_cloth_energy`); ``vertices``, ``target``
+        (P, 3)."""
+        c = self.config
+        weights = ClothWeights(
+            data=c.w_data * frame.scale,
+            boundary=(c.w_boundary_template if template else c.w_boundary) * MM2
+            * frame.boundary_scale,
+            coupling=c.w_coupling * MM2,
+            laplacian=(c.w_laplacian_template if template else c.w_laplacian) * MM2,
+            ring_smoothness=c.w_ring_smoothness * MM2, flip=c.w_flip)
+        return multi_cloth_energy(vertices, target, frame.points, correspondences, matches,
+                                  self.packed, weights, sigma)
 
     def _normaliser(self, frame: FrameData) -> float:
         return self.config.w_data * max(1.0, frame.scale * sum(len(p) for p in frame.points))

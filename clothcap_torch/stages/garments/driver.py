@@ -17,7 +17,7 @@ from ...io.layout import artifact_path
 from ...io.schema import read_arrays
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
-from ..runner import RunManifest, drive_frames, resume_walk
+from ..runner import RunManifest, drive_frames, require_done, resume_walk
 from ..align.driver import load_fit
 from ..segment.driver import segment_run
 from .aligner import ClothState, MultiClothAligner, spine_chain
@@ -186,10 +186,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
         frame_id = item["frame_id"]
-        if seg_status.get(frame_id) != "done":
-            raise MultiClothError(f"frame {frame_id} has no segmentation",
-                                  got=f"segmentation status {seg_status.get(frame_id)}",
-                                  fix="rerun `clothcap segment` for it")
+        require_done(seg_status, frame_id, "segment", MultiClothError)
         if track.aligner is None and frame_id != ids[0]:
             raise MultiClothError("the multi-cloth template needs the first frame",
                                   got=f"frame {frame_id}",

@@ -19,7 +19,7 @@ from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...segmentation.appearance import AppearancePool, ClassGMMs
 from ...segmentation.geometry import BodyParameters, InnerBody
 from ...segmentation.palette import label_colours
-from ..runner import RunManifest, drive_frames
+from ..runner import RunManifest, drive_frames, require_done
 from .segmenter import FrameSegmentation, Segmenter, SegmentState
 
 
@@ -116,10 +116,7 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
         nonlocal state
         frame_id = item["frame_id"]
-        if status.get(frame_id) != "done":
-            raise ClothCapError(f"frame {frame_id} has no alignment",
-                                got=f"alignment status {status.get(frame_id)}",
-                                fix="rerun `clothcap align` for it")
+        require_done(status, frame_id, "align")
         fit = read_arrays(artifact_path(out, "align", "alignment", frame_id),
                           ("vertices", "betas", "pose", "transl"),
                           f"clothcap align SCAN_DIR --out {out}")
