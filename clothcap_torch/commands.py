@@ -36,6 +36,12 @@ def _body_model(config):
                            dtype=config.runtime.torch_dtype, device=device)
 
 
+def _report(result: dict) -> int:
+    """A stage command's result on stdout; exit status 3 when a frame failed."""
+    print(json.dumps(result))
+    return 0 if not result["failed"] else 3
+
+
 def cmd_body_info(args: argparse.Namespace) -> int:
     from .body.info import body_info
 
@@ -161,8 +167,7 @@ def cmd_align(args: argparse.Namespace) -> int:
     model = _body_model(config)
     result = align_sequence(args.scan_dir, args.out, model, config, force=args.force,
                             workers=args.workers, fail_fast=args.fail_fast)
-    print(json.dumps(result))
-    return 0 if not result["failed"] else 3
+    return _report(result)
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
@@ -177,8 +182,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         log.warning("segment: %d frame(s) flagged low-confidence (see %s): %s",
                     len(result["flagged"]), stage_manifest(args.out, "segment"),
                     result["flagged"][:10])
-    print(json.dumps(result))
-    return 0 if not result["failed"] else 3
+    return _report(result)
 
 
 def cmd_track_garments(args: argparse.Namespace) -> int:
@@ -188,8 +192,7 @@ def cmd_track_garments(args: argparse.Namespace) -> int:
     model = _body_model(config)
     result = track_garments_sequence(args.out, model, config, force=args.force,
                                      workers=args.workers, fail_fast=args.fail_fast)
-    print(json.dumps(result))
-    return 0 if not result["failed"] else 3
+    return _report(result)
 
 
 def cmd_undress(args: argparse.Namespace) -> int:
@@ -200,8 +203,7 @@ def cmd_undress(args: argparse.Namespace) -> int:
     result = undress_sequence(args.out, model, config, mcs_scan=args.mcs_scan,
                               from_sequence=args.mcs_from_sequence, force=args.force,
                               workers=args.workers, fail_fast=args.fail_fast)
-    print(json.dumps(result))
-    return 0 if not result["failed"] else 3
+    return _report(result)
 
 
 def _frames_arg(text: str | None) -> list[int] | None:

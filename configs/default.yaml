@@ -127,11 +127,13 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
 multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights, for scans in mm:
                        # the data term sums Geman-McClure costs over scan points, boundary,
                        # coupling, Laplacian and ring terms sum squared lengths in mm^2
+  # -- the scan's points
   max_points: 30000    # scan points per frame the optimiser uses (data sum scaled to all)
   reference_points: 150000  # data and boundary sums are scaled to a scan of this many points,
                             # so the paper's weights balance alike on sparse and dense scans
                             # (0: the scan's own count)
   correspondence_radius: 0.05  # m; scan points farther from their part are ignored
+  # -- weights of Eq. 15 / 21 (per mm^2 where a term is a squared length)
   w_data: 1000.0       # w_g
   w_boundary: 20.0     # w_b when tracking
   w_boundary_template: 200.0  # w_b on the template (A-pose) frame (the paper: 20, which left
@@ -148,10 +150,12 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                        # from the previous frame (the single mesh lost the body)
   w_flip: 100000.0     # barrier on triangles turning over against C(L_bar, theta) (not in the
                        # paper; energies/cloth.flip_barrier)
+  # -- stage 1, the template frame
   template_sigmas: [0.01, 0.005, 0.003, 0.003, 0.003]  # stage 1 rounds: data bandwidths (m)
   template_boundary_radii: [0.05, 0.03, 0.02, 0.015, 0.015]  # hem points farther from their
                                       # ring are left out of E_bound (m)
   template_iterations: 30
+  # -- stage 2, tracking: pose rounds, then free rounds
   track_pose_sigmas: [0.03, 0.01, 0.005]  # stage 2 per frame: pose-only rounds
   track_pose_iterations: 40  # LBFGS iterations per pose round: the pose was not converged at
                              # 20, and the cloth drifts along its unconverged directions
@@ -170,6 +174,7 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   track_sigmas: [0.003, 0.003]      # then free rounds
   track_boundary_radii: [0.02, 0.015]
   track_iterations: 20
+  # -- the scan's hems (E_bound, Eq. 17)
   boundary_both_ways: true # E_bound from each hem point to its ring, and from each ring vertex
                            # to its nearest hem point (within the round's radius): where the
                            # first frame's cut left a stretch of ring centimetres from the hem
@@ -188,12 +193,14 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                            # arm. Measured, 150k points, 30 frames, worst visible ring of the
                            # four configurations: 0.0 -> 9.7 mm (jersey's left sleeve), 0.3 ->
                            # 8.8, 0.5 -> 7.5 (hem points > 15 mm from a true hem: 9% -> 2%)
+  # -- which points each part's data term sees
   min_colour_agreement: 0.5  # points whose colour posterior (segmentation) of their own label
                              # is lower are relabelled: arm skin under a loose sleeve, labelled
                              # as the sleeve by its nearest vertex, would pull the sleeve in
   relabel_confidence: 0.9    # ... to the label their colour gives at least this posterior, or
                              # left out; unlabelled points too (a skirt's cloth, too far from
                              # the single mesh)
+  # -- the cut template
   rebind_rounds: 2         # L_bar takes the skinning weights of the body surface beneath it
                            # (0: those of the body vertex each part vertex was cut from)
   min_island_faces: 30     # label islands of the template smaller than this are merged away
@@ -201,6 +208,7 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                             # this many rings of faces: tongues of a garment's label up to
                             # ~4 faces wide go (a loose sleeve's label run 14 cm down the arm
                             # left its ring 24 mm from the hem; opened: see the issue notes)
+  # -- sanity
   max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
 retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); energies are means of
                        # squared lengths in mm^2 (Geman-McClure costs for scan points)

@@ -48,3 +48,20 @@ def check_ranges(section: str, obj: Any) -> None:
             raise ConfigError(f"config key '{section}.{f.name}'", expected=text,
                               got=repr(value), fix="see configs/default.yaml for its meaning "
                               "and default")
+
+
+def check_same_lengths(section: str, obj: Any, *pairs: tuple[str, str]) -> None:
+    """Each pair of list fields of ``obj`` (a ``section``) has the same length: one value per
+    round of a schedule."""
+    for a, b in pairs:
+        if len(getattr(obj, a)) != len(getattr(obj, b)):
+            raise ConfigError(f"{section}.{a} / {section}.{b}",
+                              expected="lists of the same length",
+                              got=f"{len(getattr(obj, a))} and {len(getattr(obj, b))}")
+
+
+def check_at_least(section: str, obj: Any, name: str, minimum: float) -> None:
+    """A bound tighter than the field's range kind."""
+    value = getattr(obj, name)
+    if value < minimum:
+        raise ConfigError(f"{section}.{name}", expected=f"at least {minimum}", got=str(value))

@@ -12,6 +12,7 @@ from typing import Any, ClassVar
 import torch
 
 from ..errors import ConfigError
+from .ranges import check_at_least, check_same_lengths
 
 
 @dataclass(frozen=True)
@@ -166,13 +167,8 @@ class AlignConfig:
         "max_body_residual": "positive", "max_mean_residual": "positive"}
 
     def validate(self) -> None:
-        if len(self.free_sigmas) != len(self.free_couplings):
-            raise ConfigError("align.free_sigmas / align.free_couplings",
-                              expected="lists of the same length",
-                              got=f"{len(self.free_sigmas)} and {len(self.free_couplings)}")
-        if self.max_points < 100:
-            raise ConfigError("align.max_points", expected="at least 100",
-                              got=str(self.max_points))
+        check_same_lengths("align", self, ("free_sigmas", "free_couplings"))
+        check_at_least("align", self, "max_points", 100)
 
 
 @dataclass(frozen=True)
@@ -336,15 +332,9 @@ class MultiClothConfig:
         "rebind_rounds": "count_or_zero", "max_mean_residual": "positive"}
 
     def validate(self) -> None:
-        for a, b in (("template_sigmas", "template_boundary_radii"),
-                     ("track_sigmas", "track_boundary_radii")):
-            if len(getattr(self, a)) != len(getattr(self, b)):
-                raise ConfigError(f"multi_cloth.{a} / multi_cloth.{b}",
-                                  expected="lists of the same length",
-                                  got=f"{len(getattr(self, a))} and {len(getattr(self, b))}")
-        if self.max_points < 100:
-            raise ConfigError("multi_cloth.max_points", expected="at least 100",
-                              got=str(self.max_points))
+        check_same_lengths("multi_cloth", self, ("template_sigmas", "template_boundary_radii"),
+                           ("track_sigmas", "track_boundary_radii"))
+        check_at_least("multi_cloth", self, "max_points", 100)
 
 
 @dataclass(frozen=True)
