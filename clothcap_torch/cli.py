@@ -16,7 +16,8 @@ Commands:
   clothcap dress-population OUT --n 50     dress sampled body shapes, with a contact sheet
   clothcap reshape OUT --beta K=+2         the subject made fatter or thinner
   clothcap evaluate OUT --truth GT_DIR     every finished stage vs synthetic truth
-  clothcap run SCAN_DIR --garments C --out OUT   every landed stage, resumable (OUT/run.json)
+  clothcap run SCAN_DIR --garments C --out OUT   align, segment, track-garments and undress,
+                                           resumable (OUT/run.json)
   clothcap run --plan ROOT/plan.json [--array-index I]   one entry of a batch plan
   clothcap plan MANIFEST.txt --out ROOT    a job table of many sequences (ROOT/plan.json)
   clothcap slurm MANIFEST.txt --out ROOT   the plan plus an sbatch array script [--submit]
@@ -64,6 +65,9 @@ def _manifest_args(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import DemoConfig, SynthConfig, garment_config_names
+
+    shipped = ", ".join(garment_config_names())
     parser = argparse.ArgumentParser(prog="clothcap", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -78,19 +82,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded default")
     demo.add_argument("--out", type=Path, required=True, help="output folder")
-    demo.add_argument("--frames", type=int, default=None, help="number of frames")
-    demo.add_argument("--points", type=int, default=None, help="scan points per frame")
+    demo.add_argument("--frames", type=int, default=None,
+                      help=f"number of frames (default {DemoConfig.frames})")
+    demo.add_argument("--points", type=int, default=None,
+                      help=f"scan points per frame (default {DemoConfig.points})")
     demo.add_argument("--force", action="store_true", help="rewrite finished frames")
     _common(demo)
     demo.set_defaults(func=commands.cmd_demo)
 
     synth = sub.add_parser("synth", help="write a synthetic clothed 4D sequence")
     synth.add_argument("out", type=Path, help="output folder (a scan folder + ground_truth/)")
-    synth.add_argument("--garments", default=None, help="garment configuration name or YAML")
-    synth.add_argument("--frames", type=int, default=None)
-    synth.add_argument("--points", type=int, default=None, help="scan points per frame")
-    synth.add_argument("--seed", type=int, default=None)
-    synth.add_argument("--units", choices=["m", "cm", "mm"], default=None)
+    synth.add_argument("--garments", default=None, help=f"garment configuration: {shipped} or "
+                       f"a YAML file (default {SynthConfig.garments})")
+    synth.add_argument("--frames", type=int, default=None,
+                       help=f"number of frames (default {SynthConfig.frames})")
+    synth.add_argument("--points", type=int, default=None,
+                       help=f"scan points per frame (default {SynthConfig.points})")
+    synth.add_argument("--seed", type=int, default=None,
+                       help=f"the subject, its clothes and the scanner's noise "
+                       f"(default {SynthConfig.seed})")
+    synth.add_argument("--units", choices=["m", "cm", "mm"], default=None,
+                       help=f"units of the written scans (default {SynthConfig.units})")
     synth.add_argument("--motion", default=None, help="what the subject does: capture "
                        "(default), arm_raise, jumping_jack, walk_turn, squat, arms_cross")
     synth.add_argument("--speed", type=float, default=None,
@@ -153,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     segp = sub.add_parser("segment", help="garment segmentation of an aligned sequence")
     segp.add_argument("out", type=Path, help="the output folder of clothcap align")
     segp.add_argument("--garments", required=True,
-                      help="garment configuration name (configs/garments) or YAML file")
+                      help=f"garment configuration: {shipped} or a YAML file")
     _frame_flags(segp)
     _common(segp)
     segp.set_defaults(func=commands.cmd_segment)
@@ -210,10 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
     retarget_flags(resh)
     resh.set_defaults(func=commands.cmd_reshape)
 
-    runp = sub.add_parser("run", help="every landed stage over a scan sequence, resumable")
+    runp = sub.add_parser("run", help="align, segment, track-garments and undress a scan "
+                          "sequence, resumable")
     runp.add_argument("scan_dir", type=Path, nargs="?", help="the scan folder")
     runp.add_argument("--garments", default=None,
-                      help="garment configuration name (configs/garments) or YAML file")
+                      help=f"garment configuration: {shipped} or a YAML file")
     runp.add_argument("--out", type=Path, default=None, help="the output folder")
     runp.add_argument("--mcs-scan", type=Path, default=None,
                       help="a minimally clothed scan of the subject for undress (default: the "
@@ -259,8 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     _common(rep)
     rep.set_defaults(func=commands.cmd_report)
 
-    ev = sub.add_parser("evaluate", help="alignment and segmentation against ground truth")
-    ev.add_argument("out", type=Path, help="the output folder of clothcap align")
+    ev = sub.add_parser("evaluate", help="every finished stage against the ground truth of a "
+                        "synthetic sequence")
+    ev.add_argument("out", type=Path, help="the output folder of clothcap run (or of the "
+                    "stages run one by one)")
     ev.add_argument("--truth", type=Path, required=True,
                     help="synthetic sequence folder (or its ground_truth/)")
     _common(ev)
@@ -291,8 +306,10 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+    # our own messages at INFO; the libraries' (matplotlib's font cache, ...) only from WARNING
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    log.setLevel(logging.DEBUG if args.verbose else logging.INFO)
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_stopped) if in_main_thread else None
     try:

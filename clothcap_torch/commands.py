@@ -61,6 +61,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     log.info("demo: wrote %d frames, skipped %d finished ones, into %s",
              len(summary["frames_written"]), len(summary["frames_skipped"]), args.out)
     print(json.dumps({k: summary[k] for k in ("stages", "frames_written", "frames_skipped")}))
+    report = Path(summary["report"]).resolve()
+    print(f"report: {report}  ({report.as_uri()})")
     return 0
 
 

@@ -15,11 +15,11 @@ Output::
     OUT/preview/frame_000000_scan.png, frame_000000_labels.png (true labels),
                 frame_000000_segmentation.png (the labels found),
                 frame_000000_parts.png (the tracked garment meshes over the scan)
-    OUT/align/             the run (run.json): the alignment (alignment/, body/), its
+    OUT/report/index.html  the report page: metrics, previews, the garments in 3D
+    OUT/run/               the run (run.json): the alignment (alignment/, body/), its
                            segmentation (segmentation/), the garment meshes (garments/), the
                            undressed shapes and displacement maps (undress/), the dressed
-                           bodies (retarget/population/, contact_sheet.png), metrics.json and
-                           the report (report/index.html)
+                           bodies (retarget/population/, contact_sheet.png) and metrics.json
     OUT/body_info.json     the body model used
     OUT/demo.json          what ran, with the configuration and the metrics' summary
 """
@@ -53,6 +53,7 @@ from .viz.report import write_report
 
 
 POPULATION = 6   # sampled bodies the demo dresses
+RUN = "run"      # the folder of the pipeline's outputs under the demo's OUT
 
 
 def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
@@ -78,23 +79,23 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     save_png(out / "preview" / "frame_000000_scan.png", preview_image(scan.points, scan.colors))
     save_png(out / "preview" / "frame_000000_labels.png",
              preview_image(scan.points, label_colours(labels)))
-    result = run(seq_dir, demo.garments, out / "align", config, model, force=force)
+    result = run(seq_dir, demo.garments, out / RUN, config, model, force=force)
     aligned, segmented, tracked, undressed = result.stages
-    with np.load(artifact_path(out / "align", "segment", "segmentation",
+    with np.load(artifact_path(out / RUN, "segment", "segmentation",
                                seq.frames[0].frame_id)) as seg:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
              preview_image(scan.points, label_colours(found)))
-    points, colours = parts_over_scan(scan.points, out / "align", 0)
+    points, colours = parts_over_scan(scan.points, out / RUN, 0)
     save_png(out / "preview" / "frame_000000_parts.png", preview_image(points, colours))
-    metrics = {"alignment": evaluate_alignment(out / "align", seq_dir, model),
-               "segmentation": evaluate_segmentation(out / "align", seq_dir),
-               "garments": evaluate_garments(out / "align", seq_dir, model),
-               "undress": evaluate_undress(out / "align", seq_dir, model)}
-    write_json(out / "align" / "metrics.json", metrics)
-    dressed = dress_population(out / "align", POPULATION, frames=[0], name="population",
+    metrics = {"alignment": evaluate_alignment(out / RUN, seq_dir, model),
+               "segmentation": evaluate_segmentation(out / RUN, seq_dir),
+               "garments": evaluate_garments(out / RUN, seq_dir, model),
+               "undress": evaluate_undress(out / RUN, seq_dir, model)}
+    write_json(out / RUN / "metrics.json", metrics)
+    dressed = dress_population(out / RUN, POPULATION, frames=[0], name="population",
                                config=config, model=model, force=force)
-    report = write_report(out / "align", model)
+    report = write_report(out / RUN, model, report_dir=out / "report")
     summary = {
         "clothcap_torch": __version__,
         "stages": ["synth", "validate", "preview", "align", "segment", "track_garments",

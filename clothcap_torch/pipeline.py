@@ -1,6 +1,6 @@
 """The whole pipeline over one sequence (``clothcap run``) and the Python API of its steps.
 
-``run(scan_dir, garments, out)`` chains every landed stage, each resumable on its own:
+``run(scan_dir, garments, out)`` chains the stages, each resumable on its own:
 
 1. ``align``: single-mesh alignment and tracking (paper 5.1), ``OUT/alignment/run.json``;
 2. ``segment``: garment segmentation (5.2), ``OUT/segmentation/run.json``;
@@ -281,7 +281,7 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         workers: int = 1, fail_fast: bool = False,
         progress: Callable[[StageResult], None] | None = None,
         mcs_scan: str | Path | None = None) -> RunResult:
-    """Every landed stage over the scan folder ``scan_dir`` into ``out`` (see the module
+    """Every stage over the scan folder ``scan_dir`` into ``out`` (see the module
     docstring); ``progress`` is called with each stage's result as it ends; ``mcs_scan`` a
     minimally clothed scan of the subject for ``undress``."""
     config, model = _setup(config, model)

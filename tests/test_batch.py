@@ -211,9 +211,12 @@ def test_a_second_writer_of_the_same_output_is_refused(sequences, tmp_path):
         holder.wait()
     assert json.loads((out / "earlier.json").read_text()) == {"kept": True}
     assert not (out / "alignment").exists()
+    assert (out / ".clothcap.lock").is_file()   # a killed holder leaves its file behind
     with output_lock(out):                 # freed by the kernel when its holder died
         with output_lock(out):             # and nested use in one process is fine
             pass
+        assert (out / ".clothcap.lock").is_file()   # still held by the outer block
+    assert not (out / ".clothcap.lock").exists()    # a clean exit leaves no lock file
 
 
 @pytest.mark.xdist_group("finished")

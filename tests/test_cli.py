@@ -60,9 +60,12 @@ def test_a_list_setting_of_the_wrong_kind_is_an_error(capsys):
     assert "Traceback" not in err
 
 
-def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
+def test_demo_writes_resumes_and_keeps_outputs(tmp_path, capsys):
     out = tmp_path / "demo_out"
     assert main(["demo", "--out", str(out), "--frames", "2", "--points", "20000"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]     # where the report is
+    assert last == f"report: {(out / 'report' / 'index.html').resolve()}  " \
+        f"({(out / 'report' / 'index.html').resolve().as_uri()})"
     summary = json.loads((out / "demo.json").read_text())
     assert summary["frames_written"] == [0, 1]
     assert summary["stages"] == ["synth", "validate", "preview", "align", "segment",
@@ -70,11 +73,12 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path):
     assert summary["metrics"]["alignment"]["scan_to_alignment_mean_mm"]["max"] < 3.0
     assert summary["metrics"]["segmentation"]["accuracy"]["min"] > 0.97
     assert summary["segment"]["done"] == 2 and summary["track_garments"]["failed"] == []
-    assert (out / "align" / "report" / "index.html").is_file()
-    assert json.loads((out / "align" / "run.json").read_text())["stages"][-1] == "undress"
+    assert (out / "report" / "index.html").is_file()
+    assert not list(out.rglob(".clothcap.lock"))       # no lock file after a clean exit
+    assert json.loads((out / "run" / "run.json").read_text())["stages"][-1] == "undress"
     assert summary["undress"]["failed"] == [] and summary["retarget"]["written"] == 6
     assert summary["metrics"]["undress"]["undressed_covered_mm"]["max"] < 10.0
-    assert (out / "align" / "retarget" / "population" / "contact_sheet.png").stat().st_size > 1000
+    assert (out / "run" / "retarget" / "population" / "contact_sheet.png").stat().st_size > 1000
     for png in ("labels", "segmentation"):
         assert (out / "preview" / f"frame_000000_{png}.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)
@@ -142,3 +146,24 @@ def test_run_manifest_example_and_array_contracts(tmp_path):
     with pytest.raises(SchemaError) as err:
         check_arrays(str(bad), contract)
     assert "missing array 'vertex_labels'" in str(err.value) and "float32" in str(err.value)
+
+
+def test_our_messages_are_logged_and_the_libraries_info_is_not():
+    """``clothcap`` logs its own INFO lines, and a library's (matplotlib's font cache) only
+    from WARNING up."""
+    code = ("import logging\nfrom clothcap_torch.cli import main\nmain(['body', 'info'])\n"
+            "print(logging.getLogger('matplotlib.font_manager').isEnabledFor(logging.INFO),"
+            " logging.getLogger('clothcap_torch.demo').isEnabledFor(logging.INFO))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            check=True)
+    assert result.stdout.splitlines()[-1] == "False True"
+
+
+def test_help_names_the_defaults_and_the_shipped_garment_configurations(capsys):
+    from clothcap_torch.config import garment_config_names
+
+    with pytest.raises(SystemExit):
+        main(["synth", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default 30)" in text and "(default 150000)" in text and "(default 0)" in text
+    assert all(name in text for name in garment_config_names())

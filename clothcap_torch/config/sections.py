@@ -384,7 +384,7 @@ class RetargetConfig:
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """``clothcap demo``: a short synthetic sequence through every landed stage."""
+    """``clothcap demo``: a short synthetic sequence through every stage."""
 
     frames: int = 10
     points: int = 150_000

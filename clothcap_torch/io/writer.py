@@ -53,7 +53,8 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
     when the holder exits, even by SIGKILL, so a killed run never leaves a stale lock, and the
     holder's frame-loading worker processes do not inherit it (an ``flock`` would outlive a
     killed run in its orphaned workers). Nested use in one process (the pipeline holding it
-    while each stage takes it again) is allowed. Taking the lock removes the temporary files
+    while each stage takes it again) is allowed. The lock file is deleted when the outermost
+    hold ends (a killed run leaves it behind, unlocked: the next run takes it). Taking the lock removes the temporary files
     (``.*.tmp``, see :func:`atomic_path`) that a writer killed mid-write left in the folder.
     """
     out = Path(out)
@@ -64,23 +65,10 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
             _held[path] += 1
             fd = None
         else:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = _take_lock(out, path)
     except OSError as exc:
         raise _output_error(out / LOCK_NAME, exc) from exc
     if fd is not None:
-        try:
-            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            if exc.errno not in (errno.EACCES, errno.EAGAIN):
-                os.close(fd)
-                raise _output_error(path, exc) from exc
-            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise OutputLockedError(f"{out} is being written by another process",
-                                    got=f"the lock {path} held by {holder}",
-                                    fix="wait for that run to end, or give this one another "
-                                    "--out (array tasks each need their own output folder)"
-                                    ) from None
         for stale in out.rglob(".*.tmp"):    # temporaries of a writer killed mid-write
             stale.unlink(missing_ok=True)       # (the lock says no writer is at work now)
         os.ftruncate(fd, 0)
@@ -94,8 +82,40 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
         _held[path] -= 1
         if _held[path] == 0:
             del _held[path]
+            path.unlink(missing_ok=True)    # while still held: no lock file after a clean exit
             fcntl.lockf(fd, fcntl.LOCK_UN)
             os.close(fd)
+
+
+def _take_lock(out: Path, path: Path) -> int:
+    """Open and lock ``path``, the lock file of ``out``; its descriptor. A holder that ends
+    deletes the file before it unlocks it, so a lock taken on a file that is no longer at
+    ``path`` (opened just before that) is let go and taken again on the new file."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EACCES, errno.EAGAIN):
+                os.close(fd)
+                raise
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise OutputLockedError(f"{out} is being written by another process",
+                                    got=f"the lock {path} held by {holder}",
+                                    fix="wait for that run to end, or give this one another "
+                                    "--out (array tasks each need their own output folder)"
+                                    ) from None
+        opened = os.fstat(fd)
+        try:
+            current = os.stat(path)
+        except FileNotFoundError:
+            current = None
+        if current is not None and (current.st_ino, current.st_dev) == (opened.st_ino,
+                                                                         opened.st_dev):
+            return fd
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        os.close(fd)
 
 
 F = TypeVar("F", bound=Callable[..., Any])

@@ -271,10 +271,11 @@ PAGE = """<!doctype html>
 
 
 def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
-                 gif_frames: int = 40, gif_fps: float = 8.0) -> dict[str, Any]:
-    """Write ``OUT/report/`` (see the module docstring) and describe it; ``model`` is the run's
-    body model, ``frame_id`` the frame shown in 3D (default: the last one with garments, else
-    the last aligned one)."""
+                 gif_frames: int = 40, gif_fps: float = 8.0,
+                 report_dir: str | Path | None = None) -> dict[str, Any]:
+    """Write ``OUT/report/`` (see the module docstring; ``report_dir`` another folder for it)
+    and describe it; ``model`` is the run's body model, ``frame_id`` the frame shown in 3D
+    (default: the last one with garments, else the last aligned one)."""
 
     out = Path(out)
     docs = _manifests(out)
@@ -290,7 +291,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         raise ClothCapError(f"frame {frame_id} is not finished in {out}",
                             expected=f"one of {shown[:10]}{' ...' if len(shown) > 10 else ''}")
     faces = model.data.faces
-    report = out / "report"
+    report = out / "report" if report_dir is None else Path(report_dir)
     glb = _glb(out, frame_id, faces, garments)
     glb_name = frame_name(frame_id, "garments") + ".glb"
     with atomic_path(report / glb_name) as tmp:
