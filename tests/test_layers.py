@@ -11,12 +11,12 @@ from pathlib import Path
 import clothcap_torch
 
 ROOT = Path(clothcap_torch.__file__).parent
-LOWER = {"stages", "viz", "eval", "pipeline", "cli", "demo", "batch"}
+ENTRY = {"pipeline", "batch", "commands", "cli", "demo"}      # the entry points
+LOWER = {"stages", "viz", "eval"} | ENTRY
 FORBIDDEN = {"body": LOWER, "geometry": LOWER, "io": LOWER, "energies": LOWER,
-             "segmentation": LOWER, "synth": LOWER, "optim": LOWER,
-             "eval": {"stages", "viz", "pipeline", "cli", "demo", "batch"},
-             "viz": {"stages", "eval", "pipeline", "cli", "demo", "batch"},
-             "stages": {"viz", "eval", "pipeline", "cli", "demo", "batch"}}
+             "segmentation": LOWER, "synth": LOWER, "optim": LOWER, "config": LOWER,
+             "eval": {"stages", "viz"} | ENTRY, "viz": {"stages", "eval"} | ENTRY,
+             "stages": {"viz", "eval"} | ENTRY}
 
 
 def _modules() -> list[Path]:
