@@ -31,7 +31,7 @@ from .config import Config, load_config, load_garment_config
 from .io.schema import validate
 from .io.sequence import load_sequence
 from .io.writer import locks_output, write_json
-from .io.layout import STAGE_MANIFESTS, stage_manifest
+from .io.layout import STAGE_MANIFESTS, artifact_path, stage_manifest
 from .io.layout import STAGES as LAYOUT
 from .stages.runner import file_sha256, refuse_other_run
 
@@ -180,7 +180,6 @@ def dress_population(out: str | Path, n: int = 50, seed: int = 0,
     """Dress ``n`` sampled adult bodies in the garments captured in ``out`` (paper Fig. 15) at
     the captured ``frames`` (default: the first undressed one), into
     ``OUT/retarget/<name>/`` with a front-view ``contact_sheet.png`` of the first frame."""
-    from .io.layout import artifact_path
     from .stages.dress import Dresser
     from .stages.dress import retarget as dress
     from .viz.preview import contact_sheet, save_png

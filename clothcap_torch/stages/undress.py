@@ -54,7 +54,7 @@ from ..geometry.uv import bake
 from ..io.exr import write_vector_map
 from ..io.schema import read_arrays
 from ..io.writer import locks_output, write_npz, write_ply
-from ..io.layout import artifact_path
+from ..io.layout import artifact_path, frame_finished
 from ..optim import RoundRecord, make_lbfgs, run_round
 from .align.correspondences import Topology, find_correspondences
 from .captured import (CapturedGarment, RetargetError, covered_vertices, garment_layouts,
@@ -477,8 +477,7 @@ def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, confi
     if garments_path.is_file():
         shared.captured = load_captured_garments(garments_path, parts)
         shared.layouts = garment_layouts(out, shared.captured, config.retarget.uv_resolution)
-    start, good = resume_walk(run, ids, lambda i: artifact_path(out, "undress", "undressed",
-                                                                i).is_file())
+    start, good = resume_walk(run, ids, lambda i: frame_finished(out, "undress", i))
     if good:
         with np.load(artifact_path(out, "undress", "undressed", good[-1])) as data:
             shared.previous = t(data["undressed"])

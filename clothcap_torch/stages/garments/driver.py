@@ -13,7 +13,7 @@ import torch
 
 from ...body import BodyModel
 from ...config import Config, GarmentConfig
-from ...io.layout import artifact_path
+from ...io.layout import artifact_path, frame_finished
 from ...io.schema import read_arrays
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
@@ -81,8 +81,7 @@ def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, confi
     aligner = MultiClothAligner(model, parts_from_arrays(arrays),
                                 torch.as_tensor(arrays["betas"])[None], config.multi_cloth)
     aligner.templated = True
-    start, good = resume_walk(run, ids, lambda i: artifact_path(
-        out, "track_garments", "garments", i).is_file())
+    start, good = resume_walk(run, ids, lambda i: frame_finished(out, "track_garments", i))
     if not good:
         # a run killed after writing the template but before recording its frame: the
         # template is unfinished work, made again from the first frame
