@@ -67,8 +67,19 @@ def test_chamfer_and_its_limb_form_match_a_brute_force_reference(open_model):
     assert match.cost(verts)[0] == pytest.approx(reference, rel=1e-5)
     arm = np.isin(model.data.part_labels[aligner.match_vertices],
                   [PART_INDEX[p] for p in LIMBS["arm_l"][2]])
-    limb_form = match.part_cost(subset[~arm].numpy(), subset[arm][None])
+    limb_form = match.part_cost(match.fixed_part(subset[~arm].numpy()), subset[arm][None])
     assert limb_form[0] == pytest.approx(reference, rel=1e-5)
+    # a batch of arm poses (raised, down against the side, forwards): the scan points the
+    # limb form leaves unqueried (beyond the arm's bounding sphere) change none of them
+    arms = [(0.0, 0.0, 1.3), (0.0, 0.0, -0.3), (-1.2, 0.0, 0.2)]
+    moved = torch.cat([_posed(model, _pose_with(model, left_shoulder=a)).vertices
+                       for a in arms])[:, aligner.match_vertices]
+    batch = match.part_cost(match.fixed_part(subset[~arm].numpy()), moved[:, arm])
+    for b in range(len(arms)):
+        mixed = subset.clone()
+        mixed[arm] = moved[b, arm]
+        assert batch[b] == pytest.approx(_chamfer_reference(
+            torch.as_tensor(match.points), mixed, 0.05), rel=1e-5), arms[b]
 
 
 @pytest.mark.parametrize("arm", [(0.0, 0.0, 1.3), (-0.9, 0.5, 0.5)])

@@ -60,6 +60,16 @@ KNEE_BENDS = (0.0, 0.4, 0.9, 1.5, 2.1)
 REFINE_STEPS = np.concatenate([0.25 * np.eye(4), -0.25 * np.eye(4)])
 
 
+@dataclass(frozen=True)
+class FixedPart:
+    """The part of a posed surface a search leaves in place, as :meth:`ScanMatch.part_cost`
+    needs it: each scan point's distance to its nearest vertex (N,) and each vertex's to
+    its nearest scan point (F,), metres."""
+
+    scan_to_fixed: np.ndarray
+    fixed_to_scan: np.ndarray
+
+
 class ScanMatch:
     """A scan (N, 3) subsampled to ``samples`` points, with a kd-tree, to score posed surfaces.
 
@@ -95,20 +105,35 @@ class ScanMatch:
                 self._rho(self.tree.query(v)[0]).mean()
         return out
 
-    def part_cost(self, fixed: np.ndarray, moving: torch.Tensor, sigma: float | None = None
+    def fixed_part(self, vertices: np.ndarray) -> "FixedPart":
+        """The distances of the vertices (F, 3) that stay during a search (of the subset)
+        and of the scan points to them, for :meth:`part_cost`."""
+        vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+        return FixedPart(KDTree(vertices).query(self.points)[0], self.tree.query(vertices)[0])
+
+    def part_cost(self, fixed: "FixedPart", moving: torch.Tensor, sigma: float | None = None
                   ) -> np.ndarray:
-        """(B,) :meth:`cost` of surfaces whose vertices ``fixed`` (F, 3) (of the subset) stay
+        """(B,) :meth:`cost` of surfaces whose vertices ``fixed`` (:meth:`fixed_part`) stay
         while the others, ``moving`` (B, M, 3), change: the same value at the cost of queries
         over the moving vertices alone (a limb is about an eighth of the body). ``sigma``
         overrides the bandwidth."""
-        fixed = np.ascontiguousarray(fixed, dtype=np.float32)
-        to_fixed = KDTree(fixed).query(self.points)[0]
-        fixed_sum = self._rho(self.tree.query(fixed)[0], sigma).sum()
-        total = len(fixed) + moving.shape[1]
+        to_fixed = fixed.scan_to_fixed
+        fixed_sum = self._rho(fixed.fixed_to_scan, sigma).sum()
+        total = len(fixed.fixed_to_scan) + moving.shape[1]
+        moving = moving.detach().cpu().numpy().astype(np.float32)
+        centre = 0.5 * (moving.min(1) + moving.max(1))                      # (B, 3)
+        radius = np.linalg.norm(moving - centre[:, None], axis=-1).max(1)   # (B,)
         out = np.empty(len(moving))
-        for b, v in enumerate(moving.detach().cpu().numpy().astype(np.float32)):
+        for b, v in enumerate(moving):
             v = np.ascontiguousarray(v)
-            nearest = np.minimum(to_fixed, KDTree(v).query(self.points)[0])
+            # a scan point whose distance to the moving vertices' bounding sphere is at least
+            # its distance to the fixed ones keeps that distance: only the others are queried
+            # (the same value; the margin covers float32 rounding)
+            near = np.linalg.norm(self.points - centre[b], axis=1) - radius[b] < to_fixed + 1e-5
+            nearest = to_fixed.copy()
+            if near.any():
+                nearest[near] = np.minimum(to_fixed[near],
+                                           KDTree(v).query(self.points[near])[0])
             out[b] = self._rho(nearest, sigma).mean() + (
                 fixed_sum + self._rho(self.tree.query(v)[0], sigma).sum()) / total
         return out
@@ -190,7 +215,8 @@ def search_limbs(surface: Callable[[torch.Tensor, torch.Tensor | None], torch.Te
             values = _limb_candidates(joint, arm, None if reset is None else
                                       reset[0, 3 * index[joint]:3 * index[joint] + 3])
             with torch.no_grad():
-                fixed = surface(best, None)[0].cpu().numpy()[match.subset[~mine]]
+                fixed = match.fixed_part(surface(best, None)[0].cpu().numpy()[
+                    match.subset[~mine]])
             j, k, axis = index[joint], index[bend], 1 if arm else 0
             resets = [index[n] for n in LIMB_RESET[limb] if n in index] \
                 if reset is not None else []
