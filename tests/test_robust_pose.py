@@ -12,11 +12,9 @@ import torch
 import trimesh
 from pykdtree.kdtree import KDTree
 
-from clothcap_torch.body import load_body_model
 from clothcap_torch.body.parts import PART_INDEX
 from clothcap_torch.config import SynthConfig, load_config
-from clothcap_torch.stages.align.robust_pose import (LIMBS, ScanMatch, limbs_of, part_report,
-                                                    search_limbs)
+from clothcap_torch.stages.align.robust_pose import LIMBS, ScanMatch, limbs_of, search_limbs
 from clothcap_torch.stages.align.single_mesh import FitState, SingleMeshAligner
 
 
