@@ -58,6 +58,10 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   any_pose: true                      # stage 1 searches the limbs' poses: no A-pose needed
   search_candidates: 2                # facings (best by two-way chamfer) whose limbs are searched
   predict_motion: true                # tracking also tries the constant-velocity pose
+  wide_round_skip: 1.1                # the first (wide) pose round is left out when the best
+                                      # start's two-way chamfer is at most this factor times
+                                      # the previous frame's fit's: nothing moved far (slow
+                                      # motion); 0 runs it every frame
   w_model_to_scan: 0.5                # reverse data term (vertices to nearest scan points)
   search_sigma: 0.05                  # bandwidth (m) of the limb search's two-way chamfer
   lost_far: 0.02                      # a region is lost when more than lost_far_share of its

@@ -280,7 +280,8 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
     first = SingleMeshAligner(model, load_config().align).fit_first_frame(scan)
     rows.append(_fit_row(f"align stage 1, T-pose frame (limb search), {points} pts",
                          [first], time.perf_counter() - start))
-    previous = ["align.track_sigmas=[0.03, 0.01, 0.005]", "align.predict_motion=false"]
+    previous = ["align.track_sigmas=[0.03, 0.01, 0.005]", "align.predict_motion=false",
+                "align.wide_round_skip=0"]
     for speed in (1.0, 4.0):
         with tempfile.TemporaryDirectory() as tmp:
             synthesize(Path(tmp) / "seq", SynthConfig(

@@ -5,6 +5,7 @@ frames in a sequence found again when their points return."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -244,6 +245,36 @@ def test_a_searched_frame_runs_its_pose_rounds_again_until_they_converge(open_mo
             results[passes] = (rounds, aligner.judge(points, aligner.cloth(state)[0]).p95_mm)
     assert results[1][0] == 1 and 1 <= results[3][0] <= 3, results
     assert results[3][1] < results[1][1] - 0.5, results   # (measured: 3.1 -> 1.4 mm)
+
+
+def test_the_wide_pose_round_runs_only_when_the_start_does_not_fit(open_model):
+    """``align.wide_round_skip``: a frame whose start explains the scan as well as the last
+    fit explained its own (here: the very pose) leaves the 10 cm pose round out, as slow
+    motion does; a start with an arm 0.5 rad off keeps it, and so does every frame with the
+    setting at 0."""
+    model = open_model
+    gen = torch.Generator().manual_seed(6)
+    betas = 0.5 * torch.randn(1, model.num_betas, generator=gen)
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, 1.1))
+    transl = torch.tensor([[0.0, 0.9, 0.0]])
+    points = _surface_points(model, _posed(model, pose, transl, betas).vertices[0], 10_000)
+    i = model.joint_names.index("left_shoulder")
+    arm_off = pose.clone()
+    arm_off[0, 3 * i + 2] -= 0.5
+    first_sigma = {}
+    for case, start, skip in (("same", pose, 1.1), ("arm off", arm_off, 1.1),
+                              ("never", pose, 0.0)):
+        config = load_config(overrides=[f"align.wide_round_skip={skip}"]).align
+        aligner = SingleMeshAligner(model, config)
+        aligner.betas, aligner.template = betas, model.shape(betas)[0]
+        previous = FitState.from_betas(betas, start.clone(), transl.clone())
+        match = ScanMatch(points, aligner.match_vertices, config.search_sigma)
+        with torch.no_grad():      # the last fit explained its own scan as the truth does
+            previous.chamfer = float(match.cost(aligner.cloth_poses(pose, transl))[0])
+        state = aligner.track_frame(points, previous)
+        first_sigma[case] = [r.sigma for r in state.history if r.phase == "track_pose"][0]
+    assert first_sigma == {"same": 0.03, "arm off": 0.1, "never": 0.1}, first_sigma
+    assert math.isfinite(state.chamfer) and state.chamfer < previous.chamfer * 1.1
 
 
 def test_region_report_sees_a_lost_arm(open_model):

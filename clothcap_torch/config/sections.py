@@ -137,6 +137,8 @@ class AlignConfig:
     any_pose: bool = True             # stage 1 searches the limbs' poses (no A-pose needed)
     search_candidates: int = 2        # facing candidates (best by chamfer) whose limbs are searched
     predict_motion: bool = True       # tracking also starts from the constant-velocity pose
+    wide_round_skip: float = 1.1      # the wide pose round is left out when the start's chamfer
+                                      # is within this factor of the previous fit's (0: never)
     w_model_to_scan: float = 0.5      # the reverse data term in the model and pose rounds
     search_sigma: float = 0.05        # bandwidth of the two-way chamfer the limb search scores
     lost_far: float = 0.02            # a scan point farther than this from C(A_bar, theta) ...
@@ -161,7 +163,7 @@ class AlignConfig:
         "track_sigmas": "positive", "track_pose_iterations": "count",
         "track_free_iterations": "count", "track_coupling": "non_negative",
         "search_candidates": "count", "w_model_to_scan": "non_negative",
-        "search_sigma": "positive", "lost_far": "positive", "lost_far_share": "share",
+        "search_sigma": "positive", "wide_round_skip": "non_negative", "lost_far": "positive", "lost_far_share": "share",
         "search_far_share": "share", "lost_vertex_gap": "positive", "lost_p95_margin": "positive",
         "lost_max_joint_step": "positive", "search_pose_passes": "count", "min_coverage": "share",
         "max_body_residual": "positive", "max_mean_residual": "positive"}

@@ -66,6 +66,7 @@ class FitState:
     report: PartReport | None = None   # the per-part judgement of the pose (tracking)
     joint_step: float = 0.0            # largest joint displacement from the start frame, m
     frames_since: int = 1              # frames since the frame tracking started from
+    chamfer: float = float("nan")      # two-way chamfer of C(A_bar, theta) on its own scan
 
     @classmethod
     def from_betas(cls, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
@@ -407,6 +408,9 @@ class SingleMeshAligner:
             self.template = self.model.unpose(state.free, state.betas, state.pose,
                                               state.transl)
         self.betas = state.betas.detach().clone()
+        match = ScanMatch(points, self.match_vertices, c.search_sigma)
+        with torch.no_grad():
+            state.chamfer = float(match.cost(self.cloth(state))[0])
         return state
 
     # stage 2 -----------------------------------------------------------------------------
@@ -448,10 +452,12 @@ class SingleMeshAligner:
             r for r in LIMBS if report.far_share[r] > self.config.search_far_share})
 
     def _pose_rounds(self, points: torch.Tensor, state: FitState,
-                     reverse: ReverseMatch | None) -> None:
+                     reverse: ReverseMatch | None, wide: bool = True) -> None:
+        """Stage 2's pose rounds, one per ``align.track_sigmas``; the first not without wide."""
         c = self.config
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
-        for sigma in c.track_sigmas:
+        for sigma in (c.track_sigmas if wide or len(c.track_sigmas) < 2 else
+                      c.track_sigmas[1:]):
             self._round(points, state, sigma, optimizer, "track_pose",
                         lambda: self.cloth(state)[0], reverse=reverse)
 
@@ -500,35 +506,14 @@ class SingleMeshAligner:
         fresh.history = state.history + fresh.history + [record]
         return fresh
 
-    def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
-                    before: FitState | None = None, latest: FitState | None = None,
-                    frames_since: int = 1, reference_p95_mm: float = float("inf")
-                    ) -> FitState:
-        """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
-        from whichever of these matches the scan better (two-way chamfer): with
-        ``align.predict_motion`` and ``before`` (the good frame just before ``previous``) the
-        constant-velocity prediction (``frames_since`` frames ahead) and its root and
-        translation with the joints of ``latest`` (else ``previous``), and ``latest``, the pose
-        of a lost frame tracked since
-        ``previous`` (a lost frame is often nearer the motion than the last good one).
-        ``frames_since`` is how many frames ago ``previous`` was.
-
-        The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
-        Their result is judged per body region (:meth:`doubtful_regions`): a region judged
-        lost (every limb for the trunk or head), or a limb with more than
-        ``align.search_far_share`` of its points far, has the body turned and shifted whole by
-        the root search (:meth:`place_root`), its limbs placed again by the grid search and the
-        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb
-        when the p95 distance of its points jumped more than ``align.lost_p95_margin`` above
-        ``reference_p95_mm`` (the stage-1 frame's, mm). A trunk still lost, the frame is fitted again from no pose
-        (:meth:`_reinitialise`). The free-form rounds follow; ``state.report``
-        holds the last judgement."""
-        if self.template is None:
-            raise AlignmentError("tracking needs the cloth template of stage 1",
-                                 fix="run fit_first_frame on the A-pose frame first")
+    def _start(self, match: ScanMatch, previous: FitState, before: FitState | None,
+               latest: FitState | None, frames_since: int
+               ) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """A tracked frame's start (:meth:`track_frame`): the pose and translation of lowest
+        two-way chamfer among the starts, and whether its pose rounds begin with the wide
+        one (not when that chamfer is within ``align.wide_round_skip`` of the previous fit's
+        on its own scan: no limb moved far, and the wide round has nothing to bring back)."""
         c = self.config
-        points = self.subset(scan_points, seed)
-        reverse = self.reverse_match(points)
         pose, transl = previous.pose.detach(), previous.transl.detach()
         starts = [(pose, transl)]
         if c.predict_motion and before is not None:   # carried over frames_since frames
@@ -543,15 +528,45 @@ class SingleMeshAligner:
             starts.append((torch.cat([predicted[:, :3], limbs[:, 3:]], 1), moved))
         if latest is not None:
             starts.append((latest.pose.detach(), latest.transl.detach()))
+        if len(starts) == 1 and not (c.wide_round_skip > 0 and math.isfinite(previous.chamfer)):
+            return pose, transl, True
+        with torch.no_grad():
+            costs = [float(match.cost(self.cloth_poses(p, t))[0]) for p, t in starts]
+        best = int(np.argmin(costs))
+        return (*starts[best], not costs[best] <= c.wide_round_skip * previous.chamfer)
+
+    def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
+                    before: FitState | None = None, latest: FitState | None = None,
+                    frames_since: int = 1, reference_p95_mm: float = float("inf")
+                    ) -> FitState:
+        """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
+        from whichever of these matches the scan better (two-way chamfer, :meth:`_start`):
+        with ``align.predict_motion`` and ``before`` (the good frame just before ``previous``)
+        the constant-velocity prediction (``frames_since`` frames ahead) and its root and
+        translation with the joints of ``latest`` (else ``previous``), and ``latest``, the pose
+        of a lost frame tracked since ``previous`` (often nearer the motion than the last good
+        one). ``frames_since`` is how many frames ago ``previous`` was.
+
+        The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
+        Their result is judged per body region (:meth:`doubtful_regions`): a region judged
+        lost (every limb for the trunk or head), or a limb with more than
+        ``align.search_far_share`` of its points far, has the body turned and shifted whole by
+        the root search (:meth:`place_root`), its limbs placed again by the grid search and the
+        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb
+        when the p95 distance of its points jumped more than ``align.lost_p95_margin`` above
+        ``reference_p95_mm`` (the stage-1 frame's, mm). A trunk still lost, the frame is fitted
+        again from no pose (:meth:`_reinitialise`). The free-form rounds follow;
+        ``state.report`` holds the last judgement."""
+        if self.template is None:
+            raise AlignmentError("tracking needs the cloth template of stage 1",
+                                 fix="run fit_first_frame on the A-pose frame first")
+        c = self.config
+        points = self.subset(scan_points, seed)
+        reverse = self.reverse_match(points)
         match = ScanMatch(points, self.match_vertices, c.search_sigma, seed=seed)
-        if len(starts) > 1:
-            with torch.no_grad():
-                costs = [float(match.cost(self.cloth_poses(p, t))[0]) for p, t in starts]
-            pose, transl = starts[int(np.argmin(costs))]
-        else:
-            pose, transl = starts[0]
+        pose, transl, wide = self._start(match, previous, before, latest, frames_since)
         state = FitState.from_betas(self.betas, pose.clone(), transl.clone())
-        self._pose_rounds(points, state, reverse)
+        self._pose_rounds(points, state, reverse, wide)
         with torch.no_grad():
             state.report, doubtful = self.doubtful_regions(points, self.cloth(state)[0])
         # the residual jumped: p95 past the lost margin over the stage-1 frame's, although no
@@ -577,6 +592,8 @@ class SingleMeshAligner:
                                 torch.cat([state.transl, previous.transl])).joints
         state.joint_step = float((joints[0] - joints[1]).norm(dim=-1).max())
         state.frames_since = frames_since
+        with torch.no_grad():
+            state.chamfer = float(match.cost(self.cloth(state))[0])
         return state
 
 
