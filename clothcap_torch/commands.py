@@ -360,8 +360,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         if frame["status"] == "failed":
             log.warning("frame %d failed in %s: %s", frame["frame_id"], frame["stage"],
                         frame.get("error", ""))
+    lines = result.flag_lines()
+    print(f"quality: {len(lines)} of {len(result.frames)} frames flagged"
+          + (" (thresholds: the quality section of the configuration)" if lines else ""),
+          *lines, sep="\n  ", file=sys.stderr)
     print(json.dumps({"out": str(out), "run": str(result.manifest),
                       "frames": len(result.frames), "failed": result.failed,
+                      "flagged": result.flagged,
                       "stages": [s.record() for s in result.stages]}))
     return 0 if result.ok else 3
 

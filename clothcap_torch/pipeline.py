@@ -28,6 +28,7 @@ from typing import Any, Callable
 
 from .body import BodyModel, load_body_model
 from .config import Config, load_config, load_garment_config
+from .eval.quality import flag_summary, quality_flags
 from .io.schema import validate
 from .io.sequence import load_sequence
 from .io.writer import locks_output, write_json
@@ -88,6 +89,15 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return not self.failed
+
+    @property
+    def flagged(self) -> list[int]:
+        """Frames with a quality flag (:mod:`clothcap_torch.eval.quality`), failed included."""
+        return [f["frame_id"] for f in self.frames if f.get("flags")]
+
+    def flag_lines(self) -> list[str]:
+        """One line per flagged frame, its flags and their figures."""
+        return flag_summary({f["frame_id"]: f.get("flags", []) for f in self.frames})
 
 
 def _setup(config: Config | None, model: BodyModel | None) -> tuple[Config, BodyModel]:
@@ -244,12 +254,17 @@ def _write_manifest(out: Path, scan_dir: Path, garments: str, model: BodyModel,
     for stage in names:
         artifacts.update({f"{stage}.{k}": v for k, v in docs[stage]["artifacts"].items()})
     frames = _frame_status(docs)
+    flags = quality_flags(docs, config.quality)
+    for record in frames:
+        if flags.get(record["frame_id"]):
+            record["flags"] = flags[record["frame_id"]]
     doc = {"schema_version": "1.0", "software": base["software"],
            "input": {**base["input"], "scan_dir": str(scan_dir.resolve()),
                      "garments": garments},
            "config": config.to_dict(), "coordinate_frame": base["coordinate_frame"],
            "fps": base["fps"], "body_model": base["body_model"], "stages": names,
            "frames": frames, "artifacts": artifacts,
+           "quality": {"flagged": [f["frame_id"] for f in frames if f.get("flags")]},
            "pipeline": {"seconds": round(time.perf_counter() - began, 3),
                         "stages": [s.record() for s in stages]}}
     if "label_set" in docs[names[-1]]:

@@ -243,7 +243,13 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   resolve_rounds: 3    # passes of the interpenetration resolution
   uv_resolution: 1024  # texels per side of a displacement map (a vertex whose texel another one
                        # took moves to the nearest free texel)
-demo:                  # clothcap demo: a synthetic sequence through every landed stage
+quality:               # flags of a run without ground truth (eval/quality.py): they warn, fail nothing
+  max_far_share: 0.05  # share of a tracked frame's scan points 2 cm or more from C(A_bar, theta)
+  max_p95_mm: 20.0     # p95 scan-to-mesh distance (mm) of the aligned mesh and of each garment's
+  min_coverage: 0.9    # share of the aligned mesh's vertices with a scan point near them
+  max_label_jump: 0.05 # change of a class's share of the scan points from one frame to the next
+  max_outside_share: 0.05  # share of the undressed body that lies outside the garments
+demo:                  # clothcap demo: a synthetic sequence through every stage
   frames: 10
   points: 150000
   garments: tshirt_longpants

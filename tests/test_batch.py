@@ -132,6 +132,7 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, f
         assert stage["done"] == 2 and stage["frames_per_second"] > 0
         assert (out / stage["manifest"]).is_file()
     assert "track_garments.part_mesh" in doc["artifacts"]
+    assert doc["quality"] == {"flagged": []} and not any("flags" in f for f in doc["frames"])
     assert (out / "garments" / "frames" / "frame_000001_tshirt.ply").is_file()
     before = _outputs(out)
     assert _run(seq, garments, out) == 0
@@ -187,7 +188,8 @@ def test_a_corrupt_frame_is_recorded_as_failed_and_the_run_goes_on(sequences, tm
     assert status[0]["status"] == status[2]["status"] == "done"
     assert (out / "garments" / "frames" / "frame_000002.npz").is_file()
     assert "frame 1 failed in align" in caplog.text
-    capsys.readouterr()
+    assert doc["quality"]["flagged"] == [1] and status[1]["flags"][0]["flag"] == "failed"
+    assert "quality: 1 of 3 frames flagged" in capsys.readouterr().err
 
     assert main(["run", str(copy), "--garments", garments, "--out", str(out), *A_POSE,
                  "--fail-fast", "--force"]) == 2
@@ -384,10 +386,18 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     assert body, dom.stderr[-2000:]
     assert 'data-viewer="loaded"' in body.group(0) and 'data-errors="0"' in body.group(0), \
         body.group(0)
+    # the title first, then the quality flags, then the 3D view
+    assert dom.stdout.index("<h1>") < dom.stdout.index('id="quality"') < \
+        dom.stdout.index("<model-viewer")
+    assert "Quality: 0 of 2 frames flagged" in dom.stdout
     shot = tmp_path / "shot.png"
-    _chromium("--window-size=900,700", f"--screenshot={shot}", url)
-    view = np.asarray(Image.open(shot).convert("RGB"), dtype=float)[20:570, 20:650]
+    _chromium("--window-size=900,1000", f"--screenshot={shot}", url)
+    page_shot = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
     background = np.array([0xF2, 0xF2, 0xF5], dtype=float)
+    rows, cols = np.nonzero(np.abs(page_shot - background).sum(-1) < 3)   # the view's box
+    assert len(rows), "no 3D view in the screenshot"
+    view = page_shot[rows.min():rows.max() + 1, cols.min():cols.max() + 1]
+    assert view.shape[0] > 400 and view.shape[1] > 500, view.shape
     drawn = np.abs(view - background).sum(-1) > 30
     assert drawn.mean() > 0.05, f"the 3D view is empty ({drawn.mean():.3f} of it drawn)"
     coloured = (view.max(-1) - view.min(-1)) > 60     # garments in their part colours

@@ -13,10 +13,11 @@ from .garments import (PRIOR_LEVELS, ClassPrior, GarmentConfig, GarmentEntry,
 from .loading import default_config_path, load_config
 from .ranges import RANGE_KINDS, check_ranges
 from .sections import (AlignConfig, BodyConfig, Config, DemoConfig, MultiClothConfig,
-                       RetargetConfig, RuntimeConfig, SegmentConfig, SynthConfig)
+                       QualityConfig, RetargetConfig, RuntimeConfig, SegmentConfig,
+                       SynthConfig)
 
 __all__ = ["AlignConfig", "BodyConfig", "ClassPrior", "Config", "ConfigError", "DemoConfig",
-           "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "RANGE_KINDS",
+           "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "QualityConfig", "RANGE_KINDS",
            "RetargetConfig", "RuntimeConfig", "SegmentConfig", "SynthConfig", "check_ranges",
            "default_config_path", "garment_config_names", "load_config",
            "load_garment_config"]

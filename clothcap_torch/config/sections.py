@@ -163,7 +163,8 @@ class AlignConfig:
         "track_sigmas": "positive", "track_pose_iterations": "count",
         "track_free_iterations": "count", "track_coupling": "non_negative",
         "search_candidates": "count", "w_model_to_scan": "non_negative",
-        "search_sigma": "positive", "wide_round_skip": "non_negative", "lost_far": "positive", "lost_far_share": "share",
+        "search_sigma": "positive", "wide_round_skip": "non_negative", "lost_far": "positive",
+        "lost_far_share": "share",
         "search_far_share": "share", "lost_vertex_gap": "positive", "lost_p95_margin": "positive",
         "lost_max_joint_step": "positive", "search_pose_passes": "count", "min_coverage": "share",
         "max_body_residual": "positive", "max_mean_residual": "positive"}
@@ -385,6 +386,24 @@ class RetargetConfig:
 
 
 @dataclass(frozen=True)
+class QualityConfig:
+    """The quality flags of a run without ground truth (:mod:`clothcap_torch.eval.quality`),
+    raised on the figures the stages record per frame; a flag warns, it fails nothing."""
+
+    max_far_share: float = 0.05       # share of scan points 2 cm or more from the tracked surface
+    max_p95_mm: float = 20.0          # p95 scan-to-mesh distance of the aligned and garment meshes
+    min_coverage: float = 0.9         # share of the aligned mesh's vertices with scan points near
+    max_label_jump: float = 0.05      # change of a class's share of the points between frames
+    max_outside_share: float = 0.05   # share of the undressed body outside the garments
+
+    RANGES: ClassVar[dict[str, str]] = {"max_far_share": "share", "max_p95_mm": "positive",
+        "min_coverage": "share", "max_label_jump": "share", "max_outside_share": "share"}
+
+    def validate(self) -> None:
+        pass   # every field: RANGES
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every stage."""
 
@@ -409,6 +428,7 @@ class Config:
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     multi_cloth: MultiClothConfig = field(default_factory=MultiClothConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:

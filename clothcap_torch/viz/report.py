@@ -225,6 +225,23 @@ def _status_table(docs: dict[str, dict[str, Any]]) -> str:
     return table + (f"<h3>Failed frames</h3><ul>{''.join(failures)}</ul>" if failures else "")
 
 
+def _quality(out: Path) -> str:
+    """The quality flags of ``OUT/run.json`` (clothcap run) as a list, flagged frames first."""
+    path = out / "run.json"
+    if not path.is_file():
+        return ("<h2>Quality</h2><p>No quality flags: they are computed by <code>clothcap run"
+                "</code> (this folder has no <code>run.json</code>).</p>")
+    frames = json.loads(path.read_text())["frames"]
+    flagged = [f for f in frames if f.get("flags")]
+    items = "".join(f"<li>frame {f['frame_id']}: " + "; ".join(
+        f"<b>{html.escape(g['stage'])}.{html.escape(g['flag'])}</b> "
+        f"{html.escape(g['detail'])}" for g in f["flags"]) + "</li>" for f in flagged)
+    head = (f"<h2 id=\"quality\">Quality: {len(flagged)} of {len(frames)} frames flagged</h2>"
+            "<p>From figures that need no ground truth; thresholds in the configuration's "
+            "<code>quality</code> section.</p>")
+    return head + (f"<ul class=\"flags\">{items}</ul>" if items else "")
+
+
 PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>clothcap report: {title}</title>
 <script>
@@ -246,12 +263,13 @@ PAGE = """<!doctype html>
   img {{ max-width: 100%; }}
 </style></head>
 <body data-errors="0" data-viewer="pending">
+<h1>clothcap report: {title}</h1>
+<p>{summary}</p>
+{quality}
 <model-viewer id="viewer" src="{glb_uri}" camera-controls auto-rotate
   alt="{view_what} of frame {frame_id}" shadow-intensity="0"></model-viewer>
 <p>{view_what} of frame {frame_id}, interactive (drag to turn, scroll to zoom);
   <a href="{glb_name}">download the GLB</a>.</p>
-<h1>clothcap report: {title}</h1>
-<p>{summary}</p>
 {status}
 <h2>Per-frame metrics</h2><img src="metrics.png" alt="per-frame metrics">
 <h2>Previews</h2><p>scan | single mesh | garments, each front and side</p>
@@ -312,7 +330,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         title=html.escape(out.name), viewer_js=VIEWER_JS, glb_name=glb_name,
         glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
         view_what="the tracked garments" if garments else "the single-mesh alignment",
-        frame_id=frame_id, summary=summary, status=_status_table(docs),
+        frame_id=frame_id, summary=summary, quality=_quality(out), status=_status_table(docs),
         previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))
     with atomic_path(report / "index.html") as tmp:

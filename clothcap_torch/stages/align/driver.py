@@ -168,8 +168,9 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
     metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm", "scan_to_mesh_median_mm",
                                             "scan_to_mesh_p95_mm", "scan_to_body_mean_mm",
                                             "coverage", "flipped_faces")}
-    if state.report is not None:
-        metrics["far_share"] = float(state.report.far_share_all)
+    if state.report is not None:   # stage 1 judges the body model (loose cloth leaves points
+        # far from it), tracking the posed cloth template C(A_bar, theta)
+        metrics["body_far_share" if first else "far_share"] = float(state.report.far_share_all)
     if first:
         track.reference_p95 = stats["scan_to_mesh_p95_mm"]
     lost = lost_reason(config.align, state, stats, track.reference_p95)
