@@ -36,6 +36,10 @@ from ..config import QualityConfig
 Flag = dict[str, str]
 
 
+def _flag(stage: str, flag: str, detail: str) -> Flag:
+    return {"stage": stage, "flag": flag, "detail": detail}
+
+
 def _done(doc: dict[str, Any]) -> list[dict[str, Any]]:
     return [f for f in doc.get("frames", []) if f.get("status") == "done"]
 
@@ -45,22 +49,19 @@ def _align_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag]]
     for frame in doc.get("frames", []):
         found = flags.setdefault(frame["frame_id"], [])
         if frame.get("status") == "failed":
-            found.append({"stage": "align", "flag": "failed",
-                          "detail": str(frame.get("error", "failed"))})
+            found.append(_flag("align", "failed", str(frame.get("error", "failed"))))
             continue
         m = frame.get("metrics", {})
         if not m.get("far_share", 0.0) <= q.max_far_share:
-            found.append({"stage": "align", "flag": "far_points", "detail":
-                          f"{100 * m['far_share']:.1f}% of the scan points are 2 cm or more "
-                          f"from the tracked surface (at most {100 * q.max_far_share:g}%)"})
+            found.append(_flag("align", "far_points", f"{100 * m['far_share']:.1f}% of the "
+                               "scan points are 2 cm or more from the tracked surface (at "
+                               f"most {100 * q.max_far_share:g}%)"))
         if not m.get("scan_to_mesh_p95_mm", 0.0) <= q.max_p95_mm:
-            found.append({"stage": "align", "flag": "tail", "detail":
-                          f"p95 scan-to-mesh {m['scan_to_mesh_p95_mm']:.1f} mm "
-                          f"(at most {q.max_p95_mm:g} mm)"})
+            found.append(_flag("align", "tail", f"p95 scan-to-mesh "
+                               f"{m['scan_to_mesh_p95_mm']:.1f} mm (at most {q.max_p95_mm:g} mm)"))
         if not m.get("coverage", 1.0) >= q.min_coverage:
-            found.append({"stage": "align", "flag": "coverage", "detail":
-                          f"{100 * m['coverage']:.1f}% of the mesh has scan points near it "
-                          f"(at least {100 * q.min_coverage:g}%)"})
+            found.append(_flag("align", "coverage", f"{100 * m['coverage']:.1f}% of the mesh "
+                               f"has scan points near it (at least {100 * q.min_coverage:g}%)"))
     return flags
 
 
@@ -69,19 +70,19 @@ def _segment_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag
     previous: dict[str, float] | None = None
     for frame in _done(doc):
         found = flags.setdefault(frame["frame_id"], [])
-        found += [{"stage": "segment", "flag": "warning", "detail": w}
-                  for w in frame.get("warnings", [])]
+        found += [_flag("segment", "warning", w) for w in frame.get("warnings", [])]
         shares = {k[len("fraction_"):]: v for k, v in frame.get("metrics", {}).items()
                   if k.startswith("fraction_")}
-        if previous is not None:
+        if previous is not None and shares:
             jumps = {name: abs(share - previous.get(name, 0.0))
                      for name, share in shares.items()}
-            name = max(jumps, key=jumps.get) if jumps else None
-            if name is not None and not jumps[name] <= q.max_label_jump:
-                found.append({"stage": "segment", "flag": "label_jump", "detail":
-                              f"{name} holds {100 * shares[name]:.1f}% of the scan points, "
-                              f"{100 * previous.get(name, 0.0):.1f}% in the previous frame "
-                              f"(a change of at most {100 * q.max_label_jump:g} points)"})
+            name = max(jumps, key=jumps.get)
+            if not jumps[name] <= q.max_label_jump:
+                found.append(_flag("segment", "label_jump", f"{name} holds "
+                                   f"{100 * shares[name]:.1f}% of the scan points, "
+                                   f"{100 * previous.get(name, 0.0):.1f}% in the previous "
+                                   f"frame (a change of at most {100 * q.max_label_jump:g} "
+                                   "points)"))
         previous = shares
     return flags
 
@@ -94,9 +95,8 @@ def _garment_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag
             garment, _, figure = key.partition("__")
             if figure == "scan_to_mesh_p95_mm" and garment != "skin" and \
                     not value <= q.max_p95_mm:
-                found.append({"stage": "track_garments", "flag": "tail", "detail":
-                              f"{garment}: p95 scan-to-mesh {value:.1f} mm on its points "
-                              f"(at most {q.max_p95_mm:g} mm)"})
+                found.append(_flag("track_garments", "tail", f"{garment}: p95 scan-to-mesh "
+                                   f"{value:.1f} mm on its points (at most {q.max_p95_mm:g} mm)"))
     return flags
 
 
@@ -106,9 +106,9 @@ def _undress_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag
         share = frame.get("metrics", {}).get("outside_cloth_share", 0.0)
         found = flags.setdefault(frame["frame_id"], [])
         if not share <= q.max_outside_share:
-            found.append({"stage": "undress", "flag": "outside", "detail":
-                          f"{100 * share:.1f}% of the undressed body lies outside the garments "
-                          f"(at most {100 * q.max_outside_share:g}%)"})
+            found.append(_flag("undress", "outside", f"{100 * share:.1f}% of the undressed "
+                               "body lies outside the garments (at most "
+                               f"{100 * q.max_outside_share:g}%)"))
     return flags
 
 
