@@ -369,6 +369,9 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
         sizes = {n: len(frame[f"{n}__vertices"]) for n in names}
     assert sorted(scene.geometry) == sorted(names)
     assert {n: len(g.vertices) for n, g in scene.geometry.items()} == sizes
+    for name, geometry in scene.geometry.items():    # the legend's colour is the 3D view's
+        rgb = "#%02x%02x%02x" % tuple(int(c) for c in geometry.visual.vertex_colors[0][:3])
+        assert f'style="background:{rgb}"></span>{name} ' in page, (name, rgb)
     assert Image.open(report / "sequence.gif").n_frames == 2
     for name in ("metrics.png", "preview_000000.png", "preview_000001.png"):
         assert Image.open(report / name).size[0] > 300

@@ -104,23 +104,59 @@ def _series(out: Path, docs: dict[str, dict[str, Any]]) -> dict[str, dict[str, l
     return plots
 
 
-def _metrics_png(path: Path, plots: dict[str, dict[str, list]]) -> None:
+def _label_names(docs: dict[str, dict[str, Any]]) -> list[str]:
+    """The run's class names in label order (skin, then the garments), or none before
+    segmentation."""
+    for stage in ("track_garments", "segment"):
+        if "label_set" in docs.get(stage, {}):
+            return list(docs[stage]["label_set"]["names"])
+    return []
+
+
+def _line_colours(names: list[str]) -> dict[str, str]:
+    """The colour of each class's line in the plots: its colour in the 3D view and the
+    previews (``label_colours``), the single mesh's black."""
+    hexes = {n: "#%02x%02x%02x" % tuple(int(c) for c in label_colours(np.array([k]))[0])
+             for k, n in enumerate(names)}
+    return {**hexes, "single mesh": "#222222", "multi-cloth": "#666666",
+            "segmentation": "#222222"}
+
+
+def _legend(names: list[str]) -> str:
+    """An HTML legend of the classes' colours (3D view, previews, plots)."""
+    if not names:
+        return ""
+    items = "".join(
+        f'<span class="swatch" style="background:{colour}"></span>{html.escape(name)} '
+        for name, colour in _line_colours(names).items() if name in names)
+    return ('<p class="legend">Colours, the same in the 3D view, the previews\' garments panel '
+            f"and the plots: {items}</p>")
+
+
+def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
+                 colours: dict[str, str]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     titles = {"residual": "mean scan-to-mesh distance (mm)",
-              "energy": "final energy of the frame's fit", "confidence":
+              "energy": "final energy of each frame's fit / its first frame's",
+              "confidence":
               "segmentation: mean colour posterior"}
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.6))
     for ax, (key, lines) in zip(axes, plots.items()):
         for name, (x, y) in lines.items():
-            ax.plot(x, y, marker="o", markersize=3, label=name)
+            if key == "energy":   # the stages' energies differ by orders of magnitude
+                y = np.asarray(y) / y[0] if y[0] > 0 else y
+            ax.plot(x, y, marker="o", markersize=3, label=name, color=colours.get(name))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(titles[key], fontsize=10)
         ax.set_xlabel("frame")
-        if key == "energy" and lines:
-            ax.set_yscale("log")
+        if key == "confidence" and lines:   # from 0.8: noise in the fourth digit stays flat
+            low = min(min(y) for _, y in lines.values())
+            ax.set_ylim(min(0.8, low - 0.02), 1.005)
         if lines:
             ax.legend(fontsize=8)
         else:
@@ -261,6 +297,8 @@ PAGE = """<!doctype html>
   model-viewer {{ width: 640px; height: 560px; background: #f2f2f5; display: block; }}
   table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; }}
   img {{ max-width: 100%; }}
+  .swatch {{ display: inline-block; width: 14px; height: 14px; margin: 0 4px -2px 10px;
+            border: 1px solid #888; }}
 </style></head>
 <body data-errors="0" data-viewer="pending">
 <h1>clothcap report: {title}</h1>
@@ -270,6 +308,7 @@ PAGE = """<!doctype html>
   alt="{view_what} of frame {frame_id}" shadow-intensity="0"></model-viewer>
 <p>{view_what} of frame {frame_id}, interactive (drag to turn, scroll to zoom);
   <a href="{glb_name}">download the GLB</a>.</p>
+{legend}
 {status}
 <h2>Per-frame metrics</h2><img src="metrics.png" alt="per-frame metrics">
 <h2>Previews</h2><p>scan | single mesh | garments, each front and side</p>
@@ -317,7 +356,8 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
     with atomic_path(report / VIEWER_JS) as tmp:
         tmp.write_bytes(source.read_bytes())
-    _metrics_png(report / "metrics.png", _series(out, docs))
+    names = _label_names(docs)
+    _metrics_png(report / "metrics.png", _series(out, docs), _line_colours(names))
     preview_ids = sorted({shown[0], frame_id})
     for k in preview_ids:
         save_png(report / (frame_name(k, "preview") + ".png"),
@@ -331,6 +371,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
         view_what="the tracked garments" if garments else "the single-mesh alignment",
         frame_id=frame_id, summary=summary, quality=_quality(out), status=_status_table(docs),
+        legend=_legend(names),
         previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))
     with atomic_path(report / "index.html") as tmp:
