@@ -17,7 +17,7 @@ from .sections import (AlignConfig, BodyConfig, Config, DemoConfig, MultiClothCo
                        SynthConfig)
 
 __all__ = ["AlignConfig", "BodyConfig", "ClassPrior", "Config", "ConfigError", "DemoConfig",
-           "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "QualityConfig", "RANGE_KINDS",
-           "RetargetConfig", "RuntimeConfig", "SegmentConfig", "SynthConfig", "check_ranges",
-           "default_config_path", "garment_config_names", "load_config",
+           "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "QualityConfig",
+           "RANGE_KINDS", "RetargetConfig", "RuntimeConfig", "SegmentConfig", "SynthConfig",
+           "check_ranges", "default_config_path", "garment_config_names", "load_config",
            "load_garment_config"]

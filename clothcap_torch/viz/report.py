@@ -113,12 +113,16 @@ def _label_names(docs: dict[str, dict[str, Any]]) -> list[str]:
     return []
 
 
+def _class_colours(names: list[str]) -> dict[str, str]:
+    """Each class's colour as hex: its colour in the 3D view and the previews
+    (``label_colours``), used by the plots and the legend too."""
+    return {n: "#%02x%02x%02x" % tuple(int(c) for c in label_colours(np.array([k]))[0])
+            for k, n in enumerate(names)}
+
+
 def _line_colours(names: list[str]) -> dict[str, str]:
-    """The colour of each class's line in the plots: its colour in the 3D view and the
-    previews (``label_colours``), the single mesh's black."""
-    hexes = {n: "#%02x%02x%02x" % tuple(int(c) for c in label_colours(np.array([k]))[0])
-             for k, n in enumerate(names)}
-    return {**hexes, "single mesh": "#222222", "multi-cloth": "#666666",
+    """The colour of each line in the plots: the classes' own, the single mesh's black."""
+    return {**_class_colours(names), "single mesh": "#222222", "multi-cloth": "#666666",
             "segmentation": "#222222"}
 
 
@@ -128,7 +132,7 @@ def _legend(names: list[str]) -> str:
         return ""
     items = "".join(
         f'<span class="swatch" style="background:{colour}"></span>{html.escape(name)} '
-        for name, colour in _line_colours(names).items() if name in names)
+        for name, colour in _class_colours(names).items())
     return ('<p class="legend">Colours, the same in the 3D view, the previews\' garments panel '
             f"and the plots: {items}</p>")
 
@@ -143,8 +147,7 @@ def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
 
     titles = {"residual": "mean scan-to-mesh distance (mm)",
               "energy": "final energy of each frame's fit / its first frame's",
-              "confidence":
-              "segmentation: mean colour posterior"}
+              "confidence": "segmentation: mean colour posterior"}
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.6))
     for ax, (key, lines) in zip(axes, plots.items()):
         for name, (x, y) in lines.items():
@@ -262,7 +265,8 @@ def _status_table(docs: dict[str, dict[str, Any]]) -> str:
 
 
 def _quality(out: Path) -> str:
-    """The quality flags of ``OUT/run.json`` (clothcap run) as a list, flagged frames first."""
+    """The quality flags of ``OUT/run.json`` (clothcap run): a count, and a list of the flagged
+    frames with their flags."""
     path = out / "run.json"
     if not path.is_file():
         return ("<h2>Quality</h2><p>No quality flags: they are computed by <code>clothcap run"

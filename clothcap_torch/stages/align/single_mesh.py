@@ -453,7 +453,7 @@ class SingleMeshAligner:
 
     def _pose_rounds(self, points: torch.Tensor, state: FitState,
                      reverse: ReverseMatch | None, wide: bool = True) -> None:
-        """Stage 2's pose rounds, one per ``align.track_sigmas``; the first not without wide."""
+        """Stage 2's pose rounds, one per ``align.track_sigmas``; without ``wide`` the first."""
         c = self.config
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
         for sigma in (c.track_sigmas if wide or len(c.track_sigmas) < 2 else
