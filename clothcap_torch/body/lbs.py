@@ -17,6 +17,7 @@ dtype.
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import torch
@@ -86,13 +87,39 @@ def pose_blend(rotations: torch.Tensor, posedirs: torch.Tensor) -> torch.Tensor:
     return torch.einsum("bp,vip->bvi", pose_features(rotations), posedirs)
 
 
+@functools.lru_cache(maxsize=32)
+def kinematic_levels(parents: tuple[int, ...]) -> tuple[list[tuple[list[int], list[int],
+                                                                    list[int]]], list[int]]:
+    """The joints of a kinematic tree grouped by depth, for :func:`forward_kinematics`.
+
+    Returns:
+        per depth ``(joints, parents, parent_slots)``: the joints at that depth, their parents,
+        and each parent's position among the joints one level up; and ``order``, the position
+        of each joint in the levels concatenated (the inverse permutation).
+    """
+    depth: list[int] = []
+    for k, parent in enumerate(parents):
+        depth.append(0 if parent < 0 else depth[parent] + 1)
+    levels, slot = [], {}
+    for d in range(max(depth) + 1):
+        joints = [k for k, dk in enumerate(depth) if dk == d]
+        up = [parents[k] for k in joints] if d else []
+        levels.append((joints, up, [slot[p] for p in up]))
+        slot = {k: i for i, k in enumerate(joints)}
+    flat = [k for joints, _, _ in levels for k in joints]
+    order = [flat.index(k) for k in range(len(parents))]
+    return levels, order
+
+
 def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
                        parents: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Posed joint positions and the rest-to-posed transform of every joint.
 
     Local rotations are about world-aligned axes at the joint (SMPL's convention): the global
     rotation is ``G_k = G_parent(k) R_k`` and the posed joint is
-    ``j_k = j_parent + G_parent (J_k - J_parent)``.
+    ``j_k = j_parent + G_parent (J_k - J_parent)``. The chain is walked a depth of the tree at
+    a time (:func:`kinematic_levels`: 9 levels for SMPL's 24 joints), all the joints of one
+    depth in one batched product.
 
     Args:
         rotations: ``(B, K, 3, 3)`` local rotations.
@@ -102,18 +129,16 @@ def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
         posed joints ``(B, K, 3)`` and transforms ``(B, K, 3, 4)`` mapping a rest-pose point x
         to ``G_k x + t_k`` with ``t_k = j_k - G_k J_k``.
     """
-    global_rot: list[torch.Tensor] = []
-    posed: list[torch.Tensor] = []
-    for k, parent in enumerate(parents):
-        if parent < 0:
-            global_rot.append(rotations[:, k])
-            posed.append(joints[:, k])
-        else:
-            offset = joints[:, k] - joints[:, parent]
-            posed.append(posed[parent] + (global_rot[parent] @ offset[..., None])[..., 0])
-            global_rot.append(global_rot[parent] @ rotations[:, k])
-    rot = torch.stack(global_rot, dim=1)
-    posed_joints = torch.stack(posed, dim=1)
+    levels, order = kinematic_levels(tuple(int(p) for p in parents))
+    roots = levels[0][0]
+    global_rot, posed = [rotations[:, roots]], [joints[:, roots]]
+    for level, up, slots in levels[1:]:
+        parent_rot = global_rot[-1][:, slots]                       # (B, n, 3, 3)
+        offset = joints[:, level] - joints[:, up]                    # (B, n, 3)
+        posed.append(posed[-1][:, slots] + (parent_rot @ offset[..., None])[..., 0])
+        global_rot.append(parent_rot @ rotations[:, level])
+    rot = torch.cat(global_rot, dim=1)[:, order]
+    posed_joints = torch.cat(posed, dim=1)[:, order]
     trans = posed_joints - (rot @ joints[..., None])[..., 0]
     return posed_joints, torch.cat([rot, trans[..., None]], dim=-1)
 
