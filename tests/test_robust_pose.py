@@ -81,6 +81,27 @@ def test_chamfer_and_its_limb_form_match_a_brute_force_reference(open_model):
             torch.as_tensor(match.points), mixed, 0.05), rel=1e-5), arms[b]
 
 
+def test_the_rigid_chamfer_equals_the_chamfer_of_the_moved_surface(open_model):
+    """The root search's form of the chamfer (one kd-tree over the surface, the scan moved
+    back) must give the value of :meth:`ScanMatch.cost` on the surface moved explicitly."""
+    from scipy.spatial.transform import Rotation
+
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    body = _posed(model, _pose_with(model, left_shoulder=(0.0, 0.0, 0.8))).vertices[0]
+    match = ScanMatch(_surface_points(model, body), aligner.match_vertices, sigma=0.05)
+    verts = body.double().numpy()
+    centre = np.array([0.05, 0.9, -0.02])
+    rotations = Rotation.from_rotvec([[0.0, 0.0, 0.0], [0.1, 0.4, -0.2], [0.0, -1.0, 0.3]]
+                                     ).as_matrix()
+    shifts = np.array([[0.0, 0.0, 0.0], [0.02, -0.05, 0.01], [0.0, 0.08, 0.0]])
+    fast = match.rigid_cost(verts, centre, rotations, shifts)
+    for r, t, value in zip(rotations, shifts, fast):
+        moved = (verts - centre) @ r.T + centre + t
+        assert value == pytest.approx(match.cost(torch.as_tensor(moved)[None])[0], rel=1e-5)
+    assert fast[0] < fast[1] < fast[2]   # the scan's own place scores best
+
+
 @pytest.mark.parametrize("arm", [(0.0, 0.0, 1.3), (-0.9, 0.5, 0.5)])
 def test_limb_search_finds_a_known_arm_pose(open_model, arm):
     """A body-model scan with the left arm raised (or forwards and bent); the search starts

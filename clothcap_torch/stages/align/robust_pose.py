@@ -105,6 +105,24 @@ class ScanMatch:
                 self._rho(self.tree.query(v)[0]).mean()
         return out
 
+    def rigid_cost(self, vertices: np.ndarray, centre: np.ndarray, rotations: np.ndarray,
+                   shifts: np.ndarray) -> np.ndarray:
+        """(n,) :meth:`cost` of the posed surface ``vertices`` (V, 3) moved rigidly about
+        ``centre`` (3,) by each rotation (n, 3, 3) and shift (n, 3): ``x -> R (x - c) + c + t``.
+        A rigid move keeps distances, so one kd-tree over the surface serves every move: the
+        scan points moved back, ``R^T (p - c - t) + c``, are queried in it."""
+        local = np.asarray(vertices, dtype=np.float64)[self.subset] - centre
+        tree = KDTree(np.ascontiguousarray(local + centre, dtype=np.float32))
+        points = self.points.astype(np.float64)
+        out = np.empty(len(rotations))
+        for i, (rot, shift) in enumerate(zip(rotations, shifts)):
+            moved = np.ascontiguousarray(local @ rot.T + centre + shift, dtype=np.float32)
+            back = np.ascontiguousarray((points - centre - shift) @ rot + centre,
+                                        dtype=np.float32)
+            out[i] = self._rho(tree.query(back)[0]).mean() + \
+                self._rho(self.tree.query(moved)[0]).mean()
+        return out
+
     def fixed_part(self, vertices: np.ndarray) -> "FixedPart":
         """The distances of the vertices (F, 3) that stay during a search (of the subset)
         and of the scan points to them, for :meth:`part_cost`."""
@@ -271,15 +289,15 @@ def _rigid(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rot, shift
 
 
-def search_root(vertices: torch.Tensor, pivot: torch.Tensor, match: ScanMatch,
-                batch: int = 64) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+def search_root(vertices: torch.Tensor, pivot: torch.Tensor, match: ScanMatch
+                ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
     """The rigid turn and shift of a whole posed body that matches the scan best: what a limb
     search cannot mend when tracking left the trunk turned, tilted or at the wrong height (a
     fast turn or squat; the spine then bends to hold the data).
 
     Every combination of :data:`ROOT_YAWS`, :data:`ROOT_TILTS` (about both horizontal axes)
     and :data:`ROOT_SHIFTS` moves ``vertices`` (1, V, 3) about ``pivot`` (3,), the posed
-    pelvis joint, and is scored by :meth:`ScanMatch.cost`; the best is refined by a pattern
+    pelvis joint, and is scored by :meth:`ScanMatch.rigid_cost`; the best is refined by a pattern
     search of halving steps (:data:`ROOT_STEPS`). Because the root joint turns the body about
     the pelvis, the result is a new root rotation ``rotation @ R_root`` and translation
     ``transl + shift``.
@@ -291,11 +309,7 @@ def search_root(vertices: torch.Tensor, pivot: torch.Tensor, match: ScanMatch,
     centre = pivot.detach().cpu().numpy().astype(np.float64)
 
     def scored(values: np.ndarray) -> np.ndarray:
-        rot, shift = _rigid(values)
-        moved = np.einsum("nij,vj->nvi", rot, verts - centre) + centre + shift[:, None]
-        out = [match.cost(torch.as_tensor(moved[i:i + batch])) for i in range(0, len(moved),
-                                                                              batch)]
-        return np.concatenate(out)
+        return match.rigid_cost(verts, centre, *_rigid(values))
 
     grid = _grid(ROOT_YAWS, ROOT_TILTS, ROOT_TILTS, ROOT_SHIFTS)
     before = float(scored(np.zeros((1, 4)))[0])
