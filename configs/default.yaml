@@ -37,6 +37,9 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                        # first, from the A-pose, pulled searched arms overhead back down)
   model_rounds: 15     # rounds per bandwidth; each round updates the correspondences
   model_iterations: 5  # LBFGS iterations per round (one optimiser over all rounds)
+  model_round_tolerance: 0.003  # before the refit, a bandwidth ends when a round lowers the
+                       # energy by less than this share (0: every round; the refit runs every
+                       # round; docs/decisions.md)
   beta_scale: 10.0     # shape is optimised as beta / beta_scale (pose and shape step alike)
   w_pose_prior: 0.0002 # the A-pose Gaussian prior: 0.002 pulled arms overhead and squats back
                        # to the A-pose (first-frame MPJPE 38-179 mm -> 6-24 mm)

@@ -108,8 +108,10 @@ def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
     """A beige top with cap sleeves on light skin (seed 2, not one the weights were chosen on),
     fitted by stage 1 (A-pose) and segmented with colour and prior only, then with the
-    geometric evidence (offset unary and offset-sensitive Potts): measured 0.931 -> 0.985 of
-    the points labelled right (seeds 3, 5, 6: 0.916 -> 0.959, 0.901 -> 0.916, 0.943 -> 0.978)."""
+    geometric evidence (offset unary and offset-sensitive Potts): measured 0.932 -> 0.975 of
+    the points labelled right (seeds 3, 5, 6: 0.922 -> 0.929, 0.899 -> 0.911, 0.944 -> 0.992;
+    with every model round of stage 1, ``align.model_round_tolerance=0``: 0.933 -> 0.977,
+    0.916 -> 0.959, 0.901 -> 0.916, 0.935 -> 0.978)."""
     import dataclasses
 
     from clothcap_torch.stages.align.single_mesh import SingleMeshAligner

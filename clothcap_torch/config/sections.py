@@ -120,6 +120,8 @@ class AlignConfig:
     model_sigmas: tuple = (0.1, 0.05, 0.03, 0.01, 0.005)  # Geman-McClure bandwidths
     model_rounds: int = 15            # rounds per bandwidth, one correspondence update each
     model_iterations: int = 5         # LBFGS iterations per round
+    model_round_tolerance: float = 0.003  # before the refit, a bandwidth ends when a round
+                                          # lowers the energy by less than this share
     beta_scale: float = 10.0          # shape is optimised as beta / beta_scale
     w_pose_prior: float = 0.0002
     w_shape_prior: float = 0.0005
@@ -157,6 +159,7 @@ class AlignConfig:
     RANGES: ClassVar[dict[str, str]] = {"max_points": "count", "min_points": "count",
         "correspondence_radius": "positive", "yaw_candidates": "count", "init_sigmas": "positive",
         "model_sigmas": "positive", "model_rounds": "count", "model_iterations": "count",
+        "model_round_tolerance": "non_negative",
         "beta_scale": "positive", "w_pose_prior": "non_negative", "w_shape_prior": "non_negative",
         "free_sigmas": "positive", "free_couplings": "non_negative", "free_iterations": "count",
         "coupling_extremity_weight": "non_negative", "w_laplacian": "non_negative",

@@ -1,7 +1,7 @@
 """What every aligned frame is judged on before it is written (paper 5.1 has no such check; real
 scans need one): the scan-to-mesh distances of the free-form mesh A_k, the scan's distance to
 the posed body model M(beta, theta) (which A_k cannot hide), the share of A_k near scan points,
-and finite parameters."""
+and finite parameters; and the errors a frame that fails them raises."""
 
 from __future__ import annotations
 
@@ -13,10 +13,31 @@ import torch
 from pykdtree.kdtree import KDTree
 
 from ...config import AlignConfig
+from ...errors import ClothCapError
 from ...geometry.metrics import flipped_faces, scan_to_mesh
 
 if TYPE_CHECKING:
     from .single_mesh import FitState, SingleMeshAligner
+
+
+# ----- what a fit that cannot be trusted raises ---------------------------------------------
+class AlignmentError(ClothCapError):
+    """The alignment could not produce a plausible fit for a frame."""
+
+
+class LostFrame(AlignmentError):
+    """Tracking lost the body (or a part of it) in a frame, and re-initialising did not find it
+    again. ``record`` goes into the frame's ``run.json`` entry."""
+
+    def __init__(self, frame_id: int, lost: dict[str, Any], metrics: dict[str, float]) -> None:
+        super().__init__(f"frame {frame_id}: tracking lost ({lost['reason']})",
+                         expected="every body part near its scan points",
+                         got=", ".join(lost["parts"]) or "a large residual",
+                         fix="the frame's files are written for inspection; the next frame is "
+                         "tracked from the last good one. If many frames are lost, check the "
+                         "scans (missing limbs, other people) or raise align.track_pose_"
+                         "iterations")
+        self.record = {"lost": lost, "metrics": metrics}
 
 
 # ----- measurements ------------------------------------------------------------------------
@@ -123,4 +144,5 @@ def lost_reason(config: AlignConfig, state: FitState, stats: dict[str, Any],
             if parts else {}}
 
 
-__all__ = ["COVERAGE_RADIUS", "fit_summary", "implausible_fit", "lost_reason", "surface_centroid"]
+__all__ = ["COVERAGE_RADIUS", "AlignmentError", "LostFrame", "fit_summary", "implausible_fit",
+           "lost_reason", "surface_centroid"]

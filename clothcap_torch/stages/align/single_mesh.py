@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -17,31 +17,11 @@ from ...body import BodyModel
 from ...body import lbs
 from ...config import AlignConfig
 from ...energies.terms import data_term, displacement_laplacian, edge_coupling, model_to_scan
-from ...errors import ClothCapError
 from ...optim import RoundRecord, make_lbfgs, run_round
-from .checks import surface_centroid
+from .checks import AlignmentError, LostFrame, surface_centroid
 from .correspondences import ReverseMatch, Topology, find_correspondences
 from .robust_pose import (LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs,
                           search_root)
-
-
-class AlignmentError(ClothCapError):
-    """The alignment could not produce a plausible fit for a frame."""
-
-
-class LostFrame(AlignmentError):
-    """Tracking lost the body (or a part of it) in a frame, and re-initialising did not find it
-    again. ``record`` goes into the frame's ``run.json`` entry."""
-
-    def __init__(self, frame_id: int, lost: dict[str, Any], metrics: dict[str, float]) -> None:
-        super().__init__(f"frame {frame_id}: tracking lost ({lost['reason']})",
-                         expected="every body part near its scan points",
-                         got=", ".join(lost["parts"]) or "a large residual",
-                         fix="the frame's files are written for inspection; the next frame is "
-                         "tracked from the last good one. If many frames are lost, check the "
-                         "scans (missing limbs, other people) or raise align.track_pose_"
-                         "iterations")
-        self.record = {"lost": lost, "metrics": metrics}
 
 
 #: A searched frame's pose rounds are run again while a pass lowers their data term by more
@@ -147,16 +127,25 @@ class SingleMeshAligner:
 
     def _model_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
                       rounds: int, iterations: int, phase: str, with_shape: bool = True,
-                      reverse: ReverseMatch | None = None) -> None:
-        """Model-only rounds (A = M(beta, theta) + transl, with the priors): ``rounds`` per
-        bandwidth in ``sigmas``, one LBFGS optimiser throughout."""
+                      reverse: ReverseMatch | None = None, every_round: bool = False) -> None:
+        """Model-only rounds (A = M(beta, theta) + transl, with the priors): at most
+        ``rounds`` per bandwidth in ``sigmas``, one LBFGS optimiser throughout. Unless
+        ``every_round``, a bandwidth ends early when a round lowers the total energy by less
+        than ``align.model_round_tolerance`` of the round before's (0: never; the energies of
+        one bandwidth are comparable, those of two are not)."""
         params = [state.pose, state.transl] + ([state.shape] if with_shape else [])
         optimizer = make_lbfgs(params, iterations)
+        tolerance = 0.0 if every_round else self.config.model_round_tolerance
         for sigma in sigmas:
+            previous = math.inf
             for _ in range(rounds):
                 self._round(points, state, sigma, optimizer, phase,
                             lambda: self.model(state.betas, state.pose, state.transl).vertices[0],
                             lambda _: self._priors(state), reverse)
+                total = sum(state.history[-1].energies.values())
+                if tolerance > 0 and previous - total < tolerance * previous:
+                    break
+                previous = total
 
     def _free_rounds(self, points: torch.Tensor, state: FitState, sigmas: tuple,
                      couplings: tuple, iterations: int, phase: str,
@@ -283,7 +272,9 @@ class SingleMeshAligner:
         (``align.model_sigmas`` from the widest); of it and ``state``, the one of lower
         two-way chamfer is returned, judged. One annealing from a start far from the pose
         ends before it has converged (a squat with its pelvis tilted 0.26 rad back, MPJPE
-        38 mm; refitted 12 mm)."""
+        38 mm; refitted 12 mm). The refit runs every model round: from a far start a bandwidth
+        can gain little for rounds and then move again (the tilted squat of the tests, MPJPE
+        8.7 mm with every round, 19.4 with ``align.model_round_tolerance`` 0.003)."""
         c = self.config
         start = time.perf_counter()
         refit = FitState(state.shape.detach().clone(), state.pose.detach().clone(),
@@ -297,7 +288,7 @@ class SingleMeshAligner:
         self._model_rounds(points, refit, c.init_sigmas[-2:], 1, c.model_iterations,
                            "facing", with_shape=False, reverse=reverse)
         self._model_rounds(points, refit, c.model_sigmas, c.model_rounds, c.model_iterations,
-                           "model")
+                           "model", every_round=True)
         with torch.no_grad():
             costs = match.cost(torch.cat([self.model(s.betas, s.pose, s.transl).vertices
                                           for s in (state, refit)]))
