@@ -30,7 +30,9 @@ Rows so far:
     per later frame, split like the single-mesh rows, ratio against the same floor;
   * undressing (paper 5.4) per frame, and retargeting a 100-frame new pose sequence to a new
     body, seconds per dressed frame (writes included) against posing the body and garments
-    alone (Eq. 24-25), with the 100-frame total (the 20 s target).
+    alone (Eq. 24-25), with the 100-frame total (the 20 s target);
+  * ``clothcap run`` end to end (``--only run``): each stage per later frame and the first,
+    from the stage manifests, and the run's time outside the frames.
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -208,6 +210,16 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
             total = (time.perf_counter() - start) / len(states)
             rows.append(_fit_row(f"align {stage}, {points} pts (s/frame)", states, total))
         rows.append(_checks_row(aligner, states[-1], scans[-1], points))
+        # the baseline of stage 1's model rounds: every bandwidth its full align.model_rounds
+        exhaustive = SingleMeshAligner(model, load_config(
+            overrides=["align.model_round_tolerance=0"]).align)
+        start = time.perf_counter()
+        full = exhaustive.fit_first_frame(scans[0])
+        row = _fit_row(f"align stage 1, every model round (tolerance 0), {points} pts",
+                       [full], time.perf_counter() - start)
+        stage1 = next(r for r in rows if r["case"] == f"align stage 1, {points} pts (s/frame)")
+        stage1["vs_every_round"] = stage1["seconds"] / row["seconds"]
+        rows.append(row)
     return rows
 
 
@@ -498,6 +510,49 @@ def retarget_rows(points: int, frames: int = 4, new_frames: int = 100) -> list[d
              "ratio": per_frame / posing, f"total_{new_frames}_frames_s": result["seconds"]}]
 
 
+def run_rows(points: int, frames: int = 6) -> list[dict]:
+    """What a user runs: ``clothcap run`` (:func:`clothcap_torch.pipeline.run`, one process,
+    the tqdm bars off) on a tshirt_longpants sequence (moderate arm motion), timed per stage
+    from the stage manifests' per-frame seconds: the first frame and the mean later frame;
+    what the run spent outside the frames (loading, templates, the MCS, manifests, the
+    report's inputs) is its own row, so the rows add up to the run's wall time. Ratio: a stage
+    row's share of the whole (a later frame's share of a later frame)."""
+    import json as json_module
+    import tempfile
+
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.pipeline import STAGES, run
+    from clothcap_torch.synth import synthesize
+
+    model = load_body_model("open")
+    with tempfile.TemporaryDirectory() as tmp:
+        seq, out = Path(tmp) / "seq", Path(tmp) / "out"
+        synthesize(seq, SynthConfig(frames=frames, points=points, seed=0, motion="arm_raise"))
+        start = time.perf_counter()
+        run(seq, "tshirt_longpants", out, load_config(), model)
+        wall = time.perf_counter() - start
+        seconds = {stage: {f["frame_id"]: f["seconds"] for f in json_module.loads(
+            stage_manifest(out, stage).read_text())["frames"] if f["status"] == "done"}
+            for stage in STAGES}
+    first = {stage: per[min(per)] for stage, per in seconds.items()}
+    later = {stage: statistics.mean(v for k, v in per.items() if k != min(per))
+             for stage, per in seconds.items()}
+    per_frame = sum(later.values())
+    in_frames = sum(sum(per.values()) for per in seconds.values())
+    rows = [{"case": f"run {stage}, later frame ({points} pts, s/frame)",
+             "seconds": later[stage], "baseline": "share of a later frame",
+             "ratio": later[stage] / per_frame, "first_frame_s": first[stage]}
+            for stage in STAGES]
+    rows.append({"case": f"run, a later frame, all stages ({points} pts, s/frame)",
+                 "seconds": per_frame, "baseline": "first frame",
+                 "ratio": per_frame / sum(first.values()),
+                 "first_frame_s": sum(first.values())})
+    rows.append({"case": f"run, outside the frames ({frames} frames)",
+                 "seconds": wall - in_frames, "baseline": "share of the run",
+                 "ratio": (wall - in_frames) / wall, "run_s": wall})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -505,16 +560,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=Path("benchmark_results.json"))
     parser.add_argument("--loader-frames", type=int, default=16)
     parser.add_argument("--points", type=int, default=150_000)
+    parser.add_argument("--frames", type=int, default=6, help="frames of the run rows")
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
     parser.add_argument("--only", choices=["align", "segment", "multi_cloth", "retarget",
-                                           "robust_pose"],
+                                           "robust_pose", "run"],
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.only == "align":
         rows = align_rows(args.align_points)
+    elif args.only == "run":
+        rows = run_rows(args.points, args.frames)
     elif args.only == "segment":
         rows = segment_rows(args.points) + segment_rows(args.points, skin_like=True)
     elif args.only == "multi_cloth":
@@ -532,6 +590,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += segment_rows(args.points) + segment_rows(args.points, skin_like=True)
         rows += multi_cloth_rows(args.points)
         rows += retarget_rows(args.points)
+        rows += run_rows(args.points, args.frames)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
@@ -542,6 +601,10 @@ def main(argv: list[str] | None = None) -> int:
                 "attach_s", "posterior_s", "mrf_s", "point_labels_s", "rings_s")))
         if "total_100_frames_s" in r:
             print(f"  {r['case']}: 100 frames in {r['total_100_frames_s']:.1f} s")
+        if "first_frame_s" in r:
+            print(f"  {r['case']}: first frame {r['first_frame_s']:.2f} s")
+        if "vs_every_round" in r:
+            print(f"  {r['case']}: {r['vs_every_round']:.2f}x stage 1 with every model round")
         if "vs_previous" in r:
             print(f"  {r['case']}: {r['vs_previous']:.2f}x the previous release's tracker")
         if "correspondence_s" in r:
