@@ -9,6 +9,9 @@ Rows so far:
     with denormal flushing (the default) and without it (the baseline the flag fixes);
   * forward + backward (gradients w.r.t. all parameters, as in an LBFGS step);
   * unposing (Eq. 8) of a posed free-form mesh;
+  * the data term E_g (Eq. 4) forward + backward on the body mesh, 20k and 50k points
+    (``--only data_term``): the corresponding points by the sparse barycentric matrix
+    (``SurfacePoints``) against the gather and scatter-add it replaced, and its build;
   * reading a sequence of 150k-point binary PLY scans through the frame loader, without and
     with worker prefetch, alone and next to ~0.1 s of CPU work per frame (the optimiser's
     place); ratios against the single-process loader in the same run;
@@ -103,6 +106,48 @@ def body_model_rows(repeats: int) -> list[dict]:
             {"case": f"pose + unpose (Eq. 8) B={batch}", "seconds": unp, "baseline": "forward",
              "ratio": unp / fwd},
         ]
+    return rows
+
+
+def data_term_rows(repeats: int, point_counts: tuple[int, ...] = (20_000, 50_000)) -> list[dict]:
+    """E_g (Eq. 4) forward + backward on the body mesh, the term every stage evaluates: the
+    corresponding points by :class:`SurfacePoints` (sparse W, W^T) against the gather
+    ``sum_k b_k v[f_k]`` and its scatter-add backward (the baseline, the code before)."""
+    from clothcap_torch.energies.terms import geman_mcclure
+    from clothcap_torch.geometry.barycentric import SurfacePoints
+
+    model = load_body_model("open")
+    verts = model.v_template.detach()
+    faces = torch.as_tensor(model.data.faces)
+    rows = []
+    for n in point_counts:
+        gen = torch.Generator().manual_seed(0)
+        face_ids = torch.randint(0, len(faces), (n,), generator=gen)
+        bary = torch.rand(n, 3, generator=gen)
+        bary = bary / bary.sum(1, keepdim=True)
+        points = (bary[..., None] * verts[faces[face_ids]]).sum(1) + 0.005 * torch.randn(
+            n, 3, generator=gen)
+        surface = SurfacePoints(faces, face_ids, bary, len(verts))
+
+        def sparse():
+            v = verts.clone().requires_grad_(True)
+            geman_mcclure(((points - surface(v)) ** 2).sum(-1), 0.01).mean().backward()
+
+        def gather():
+            v = verts.clone().requires_grad_(True)
+            tri = v[faces[face_ids]]
+            geman_mcclure(((points - (bary[..., None] * tri).sum(1)) ** 2).sum(-1),
+                          0.01).mean().backward()
+
+        ours, before = _median_seconds(sparse, repeats), _median_seconds(gather, repeats)
+        build = _median_seconds(lambda: SurfacePoints(faces, face_ids, bary, len(verts)),
+                                repeats)
+        rows += [{"case": f"data term E_g fwd+bwd, {n} pts", "seconds": ours,
+                  "baseline": "gather + scatter-add", "ratio": ours / before},
+                 {"case": f"data term E_g fwd+bwd by gather, {n} pts", "seconds": before,
+                  "baseline": "-", "ratio": 1.0},
+                 {"case": f"SurfacePoints build (once a round), {n} pts", "seconds": build,
+                  "baseline": "one E_g evaluation", "ratio": build / ours}]
     return rows
 
 
@@ -564,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
     parser.add_argument("--only", choices=["align", "segment", "multi_cloth", "retarget",
-                                           "robust_pose", "run"],
+                                           "robust_pose", "run", "data_term"],
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
@@ -581,8 +626,11 @@ def main(argv: list[str] | None = None) -> int:
         rows = retarget_rows(args.points)
     elif args.only == "robust_pose":
         rows = robust_pose_rows(args.points)
+    elif args.only == "data_term":
+        rows = data_term_rows(args.repeats)
     else:
         rows = body_model_rows(args.repeats)
+        rows += data_term_rows(args.repeats)
         rows += loader_rows(args.loader_frames, args.points)
         rows += synth_rows(args.points)
         rows += align_rows(args.align_points)

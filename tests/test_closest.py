@@ -1,11 +1,14 @@
-"""Closest points: the exact point-triangle projection and the BVH nearest-face query."""
+"""Closest points: the exact point-triangle projection, the BVH nearest-face query and the
+fixed barycentric points of the data terms."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
+from clothcap_torch.geometry.barycentric import SurfacePoints
 from clothcap_torch.geometry.closest import MeshIndex, closest_point_on_triangles, closest_points
 
 
@@ -32,3 +35,30 @@ def test_nearest_faces_match_brute_force():
         tri, np.repeat(p[None], len(tri), 0)) - p, axis=1).min() for p in pts])
     ours = np.linalg.norm(closest.numpy() - pts, axis=1)
     assert np.abs(ours - brute).max() < 1e-5
+
+
+def test_surface_points_equal_the_barycentric_gather_with_its_gradient():
+    """SurfacePoints (the sparse W and W^T) against ``sum_k b_k v[f_k]`` by gather, in float64,
+    with faces that repeat a vertex (the repeated column is summed), no points at all, and
+    the gradient both ways."""
+    g = torch.Generator().manual_seed(3)
+    verts = torch.randn(15, 3, generator=g, dtype=torch.float64)
+    faces = torch.randint(0, 15, (25, 3), generator=g)
+    faces[0] = torch.tensor([4, 4, 9])
+    face_ids = torch.cat([torch.tensor([0, 0]), torch.randint(0, 25, (38,), generator=g)])
+    bary = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    bary = bary / bary.sum(1, keepdim=True)
+    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    gathered = lambda v: (bary[..., None] * v[faces[face_ids]]).sum(1)  # noqa: E731
+    assert torch.allclose(surface(verts), gathered(verts), atol=1e-14)
+    probe = torch.randn(40, 3, generator=g, dtype=torch.float64)
+    ours = verts.clone().requires_grad_(True)
+    (surface(ours) * probe).sum().backward()
+    slow = verts.clone().requires_grad_(True)
+    (gathered(slow) * probe).sum().backward()
+    assert torch.allclose(ours.grad, slow.grad, atol=1e-14)
+    assert torch.autograd.gradcheck(surface, (verts.clone().requires_grad_(True),))
+    empty = SurfacePoints(faces, face_ids[:0], bary[:0], len(verts))
+    assert empty(verts).shape == (0, 3) and len(empty) == 0
+    with pytest.raises(ValueError, match="15 vertices"):
+        surface(verts[:10])

@@ -7,6 +7,7 @@ import torch
 
 from clothcap_torch.energies.terms import (chain_unevenness, data_term, displacement_laplacian,
                                            edge_coupling, geman_mcclure, point_to_surface)
+from clothcap_torch.geometry.barycentric import SurfacePoints
 
 
 def _mesh(seed=0):
@@ -32,12 +33,13 @@ def test_data_term_matches_a_loop():
         q = sum(b[k] * verts[faces[f, k]] for k in range(3))
         d2 = float(((p - q) ** 2).sum())
         ref += d2 / (d2 + 0.3 ** 2)
-    ours = data_term(points, verts, faces, face_ids, bary, 0.3)
+    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    ours = data_term(points, verts, surface, 0.3)
     assert abs(float(ours) - ref / len(points)) < 1e-12
     w = torch.zeros(30, dtype=torch.float64)
     w[:10] = 1
-    sub = data_term(points[:10], verts, faces, face_ids[:10], bary[:10], 0.3)
-    assert torch.allclose(data_term(points, verts, faces, face_ids, bary, 0.3, w), sub)
+    sub = data_term(points[:10], verts, SurfacePoints(faces, face_ids[:10], bary[:10], 12), 0.3)
+    assert torch.allclose(data_term(points, verts, surface, 0.3, w), sub)
 
 
 def test_edge_coupling_matches_a_loop():
@@ -58,10 +60,9 @@ def test_edge_coupling_matches_a_loop():
 def test_gradients_in_float64():
     verts, faces, points, face_ids, bary = _mesh(2)
     verts.requires_grad_(True)
-    assert torch.autograd.gradcheck(
-        lambda v: data_term(points, v, faces, face_ids, bary, 0.5), (verts,))
-    assert torch.autograd.gradcheck(
-        lambda v: point_to_surface(points, v, faces, face_ids, bary), (verts,))
+    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    assert torch.autograd.gradcheck(lambda v: data_term(points, v, surface, 0.5), (verts,))
+    assert torch.autograd.gradcheck(lambda v: point_to_surface(points, v, surface), (verts,))
     edges = torch.tensor([[0, 1], [1, 2], [3, 7]])
     model = torch.randn(12, 3, dtype=torch.float64)
     assert torch.autograd.gradcheck(

@@ -9,7 +9,7 @@ coupling (Eq. 18, 21), the garment Laplacian (Eq. 19) and the ring smoothness (E
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import torch
 
@@ -17,14 +17,14 @@ from .terms import geman_mcclure, point_to_surface
 
 
 def robust_point_to_surface_sum(points: torch.Tensor, vertices: torch.Tensor,
-                                faces: torch.Tensor, face_ids: torch.Tensor, bary: torch.Tensor,
-                                sigma: float, weights: torch.Tensor | None = None
-                                ) -> torch.Tensor:
+                                surface: Callable[[torch.Tensor], torch.Tensor], sigma: float,
+                                weights: torch.Tensor | None = None) -> torch.Tensor:
     """E'_g of one garment (Eq. 16): ``sum_s w_s rho(|s - L^g(f_s, b_s)|^2)`` over the scan
-    points ``s`` (N, 3) segmented as that garment, with their corresponding faces ``face_ids``
-    (N,) into ``faces`` (F, 3) of the part and barycentrics ``bary`` (N, 3); Geman-McClure
-    ``rho`` with bandwidth ``sigma`` (m). Dimensionless; differentiable in ``vertices``."""
-    rho = geman_mcclure(point_to_surface(points, vertices, faces, face_ids, bary), sigma)
+    points ``s`` (N, 3) segmented as that garment, with their corresponding points
+    ``surface(vertices)`` (N, 3): faces ``f_s`` of the part, barycentrics ``b_s``
+    (:func:`.terms.point_to_surface`); Geman-McClure ``rho`` with bandwidth ``sigma`` (m).
+    Dimensionless; differentiable in ``vertices``."""
+    rho = geman_mcclure(point_to_surface(points, vertices, surface), sigma)
     return rho.sum() if weights is None else (weights * rho).sum()
 
 
@@ -169,16 +169,17 @@ def multi_cloth_energy(vertices: torch.Tensor, target: torch.Tensor | None,
                        sigma: float) -> dict[str, torch.Tensor]:
     """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
     C(L_bar, theta_k)) of the packed parts ``vertices`` (P, 3), term by term: the data term
-    E'_g of every part's ``points`` with its ``correspondences`` (``face_ids``, ``bary``,
-    ``valid``; None for a part without points), E_bound of the hem ``matches`` ((points,
-    segment starts, ends, t, weights) or None), E''_c, E_lap, E_smth and the flip barrier.
+    E'_g of every part's ``points`` with its ``correspondences`` (``surface``, the points'
+    barycentric points on the part, and ``valid``; None for a part without points), E_bound
+    of the hem ``matches`` ((points, segment starts, ends, t, weights) or None), E''_c,
+    E_lap, E_smth and the flip barrier.
     Without a target (L = C(L_bar, theta) itself, the pose rounds) only the data term:
     coupling and Laplacian vanish there."""
     data = vertices.new_zeros(())
-    for faces, pts, corr in zip(mesh.faces, points, correspondences):
+    for pts, corr in zip(points, correspondences):
         if corr is not None:
-            data = data + robust_point_to_surface_sum(pts, vertices, faces, corr.face_ids,
-                                                      corr.bary, sigma, corr.valid)
+            data = data + robust_point_to_surface_sum(pts, vertices, corr.surface, sigma,
+                                                      corr.valid)
     if target is None:
         return {"data": weights.data * data}
     bound = vertices.new_zeros(())

@@ -7,6 +7,8 @@ Each term is a pure function of tensors; weights are applied by the stage. Units
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 
@@ -20,31 +22,32 @@ def geman_mcclure(sq_dist: torch.Tensor, sigma: float) -> torch.Tensor:
     return sq_dist / (sq_dist + sigma * sigma)
 
 
-def point_to_surface(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
-                     face_ids: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+def point_to_surface(points: torch.Tensor, vertices: torch.Tensor,
+                     surface: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
     """Squared distances ``|s - A(f, b)|^2`` from scan points to their corresponding surface
     points (barycentric points on A, fixed between correspondence updates).
 
     Args:
-        points: (N, 3) scan points; vertices: (V, 3) mesh A; faces: (F, 3);
-        face_ids: (N,) face of each point's correspondence; bary: (N, 3).
+        points: (N, 3) scan points; vertices: (V, 3) mesh A;
+        surface: the corresponding points as a function of the vertices, (V, 3) -> (N, 3)
+            (:class:`clothcap_torch.geometry.barycentric.SurfacePoints`: face ``f`` and
+            barycentrics ``b`` of each point).
     Returns:
         (N,) squared distances, differentiable in ``vertices``.
     """
-    tri = vertices[faces[face_ids]]
-    surface = (bary[..., None] * tri).sum(1)
-    return ((points - surface) ** 2).sum(-1)
+    return ((points - surface(vertices)) ** 2).sum(-1)
 
 
-def data_term(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
-              face_ids: torch.Tensor, bary: torch.Tensor, sigma: float,
+def data_term(points: torch.Tensor, vertices: torch.Tensor,
+              surface: Callable[[torch.Tensor], torch.Tensor], sigma: float,
               weights: torch.Tensor | None = None) -> torch.Tensor:
-    """E_g (Eq. 4): mean robust point-to-surface cost over the scan points.
+    """E_g (Eq. 4): mean robust point-to-surface cost over the scan points (``surface`` as in
+    :func:`point_to_surface`).
 
     The mean (not the paper's sum) keeps weights independent of the scan's point count.
     ``weights`` (N,) can switch points off (outliers with no correspondence).
     """
-    rho = geman_mcclure(point_to_surface(points, vertices, faces, face_ids, bary), sigma)
+    rho = geman_mcclure(point_to_surface(points, vertices, surface), sigma)
     if weights is None:
         return rho.mean()
     return (weights * rho).sum() / weights.sum().clamp(min=1.0)

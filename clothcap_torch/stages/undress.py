@@ -126,8 +126,7 @@ class Undresser:
         c = self.config
         terms: dict[str, torch.Tensor] = {}
         if skin is not None and len(skin):
-            terms["skin"] = c.w_skin * data_term(skin, posed, self.topology.surface_faces,
-                                                 corr.face_ids, corr.bary, sigma, corr.valid)
+            terms["skin"] = c.w_skin * data_term(skin, posed, corr.surface, sigma, corr.valid)
         if reverse is not None and c.w_skin_reverse > 0:
             ids, targets = reverse
             sq = ((posed[ids] - targets) ** 2).sum(-1)

@@ -13,6 +13,7 @@ from pykdtree.kdtree import KDTree
 
 from ...body import BodyModel
 from ...body.parts import PART_INDEX
+from ...geometry.barycentric import SurfacePoints
 from ...geometry.closest import MeshIndex, closest_point_on_triangles
 from ...geometry.topology import surface_face_mask, unique_edges
 
@@ -53,15 +54,17 @@ class Topology:
 
 @dataclass
 class Correspondences:
-    face_ids: torch.Tensor    # (N,) into Topology.surface_faces
+    face_ids: torch.Tensor    # (N,) into the faces searched (Topology.surface_faces, a part's)
     bary: torch.Tensor        # (N, 3)
     valid: torch.Tensor       # (N,) float, 0 for points beyond the search radius
+    surface: SurfacePoints    # the N barycentric points as a function of the vertices
 
 
 def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
                          radius: float) -> Correspondences:
-    """Nearest face of every point on the mesh (BVH, no_grad) and the barycentric
-    coordinates of its closest point there."""
+    """Nearest face of every point on the mesh (BVH, no_grad), the barycentric
+    coordinates of its closest point there, and those points as a function of the vertices
+    (:class:`SurfacePoints`, what the data terms evaluate)."""
     with torch.no_grad():
         verts = vertices.detach()
         index = MeshIndex(verts.cpu(), faces.cpu())
@@ -69,7 +72,8 @@ def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: to
         valid = ids >= 0
         ids = ids.clamp(min=0)
         _, bary = closest_point_on_triangles(points, verts[faces[ids]])
-    return Correspondences(ids, bary, valid.to(points.dtype))
+    return Correspondences(ids, bary, valid.to(points.dtype),
+                           SurfacePoints(faces, ids, bary, len(verts)))
 
 
 class ReverseMatch:

@@ -113,8 +113,7 @@ class SingleMeshAligner:
 
             def energy() -> dict[str, torch.Tensor]:
                 verts = surface()
-                terms = {"data": data_term(points, verts, faces, corr.face_ids, corr.bary,
-                                           sigma, corr.valid)}
+                terms = {"data": data_term(points, verts, corr.surface, sigma, corr.valid)}
                 if targets is not None:
                     terms["model_to_scan"] = self.config.w_model_to_scan * model_to_scan(
                         verts[reverse.subset], targets, sigma)
@@ -423,7 +422,7 @@ class SingleMeshAligner:
         faces = self.topology.surface_faces
         with torch.no_grad():
             corr = find_correspondences(points, surface, faces, float("inf"))
-            closest = (corr.bary[:, :, None] * surface[faces[corr.face_ids]]).sum(1)
+            closest = corr.surface(surface)
             dist = (closest - points).norm(dim=1).cpu().numpy()
         parts = self.model.data.part_labels
         point_part = parts[faces[corr.face_ids, 0].cpu().numpy()]
