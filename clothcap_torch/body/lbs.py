@@ -18,6 +18,7 @@ dtype.
 from __future__ import annotations
 
 import functools
+import itertools
 from typing import Sequence
 
 import torch
@@ -111,15 +112,31 @@ def kinematic_levels(parents: tuple[int, ...]) -> tuple[list[tuple[list[int], li
     return levels, order
 
 
+@functools.lru_cache(maxsize=32)
+def _chain_plan(parents: tuple[int, ...], device: torch.device, dtype: torch.dtype):
+    """:func:`kinematic_levels` as index tensors on ``device``: the joints in level order,
+    each level's end in it, each level's parent slots in the level above, the inverse order,
+    each joint's parent (the root its own) and whether it has one (``dtype``)."""
+    levels, order = kinematic_levels(parents)
+    index = functools.partial(torch.tensor, dtype=torch.long, device=device)
+    flat = [k for joints, _, _ in levels for k in joints]
+    bounds = list(itertools.accumulate(len(joints) for joints, _, _ in levels))
+    return (index(flat), bounds, [index(slot) for _, _, slot in levels[1:]], index(order),
+            index([max(p, 0) for p in parents]),
+            torch.tensor([float(p >= 0) for p in parents], dtype=dtype, device=device))
+
+
 def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
                        parents: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Posed joint positions and the rest-to-posed transform of every joint.
 
     Local rotations are about world-aligned axes at the joint (SMPL's convention): the global
     rotation is ``G_k = G_parent(k) R_k`` and the posed joint is
-    ``j_k = j_parent + G_parent (J_k - J_parent)``. The chain is walked a depth of the tree at
-    a time (:func:`kinematic_levels`: 9 levels for SMPL's 24 joints), all the joints of one
-    depth in one batched product.
+    ``j_k = j_parent + G_parent (J_k - J_parent)``, i.e. the 4x4 product
+    ``[G_k | j_k] = [G_parent | j_parent] [R_k | J_k - J_parent]``. The chain is walked a depth
+    of the tree at a time (:func:`kinematic_levels`: 9 levels for SMPL's 24 joints), all the
+    joints of one depth in one batched 4x4 product (few, larger operations: on a CPU the
+    cost of this function is the number of operations, forward and backward).
 
     Args:
         rotations: ``(B, K, 3, 3)`` local rotations.
@@ -129,16 +146,17 @@ def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
         posed joints ``(B, K, 3)`` and transforms ``(B, K, 3, 4)`` mapping a rest-pose point x
         to ``G_k x + t_k`` with ``t_k = j_k - G_k J_k``.
     """
-    levels, order = kinematic_levels(tuple(int(p) for p in parents))
-    roots = levels[0][0]
-    global_rot, posed = [rotations[:, roots]], [joints[:, roots]]
-    for level, up, slots in levels[1:]:
-        parent_rot = global_rot[-1][:, slots]                       # (B, n, 3, 3)
-        offset = joints[:, level] - joints[:, up]                    # (B, n, 3)
-        posed.append(posed[-1][:, slots] + (parent_rot @ offset[..., None])[..., 0])
-        global_rot.append(parent_rot @ rotations[:, level])
-    rot = torch.cat(global_rot, dim=1)[:, order]
-    posed_joints = torch.cat(posed, dim=1)[:, order]
+    flat, bounds, slots, order, up, has_parent = _chain_plan(
+        tuple(int(p) for p in parents), joints.device, joints.dtype)
+    offset = joints - joints[:, up] * has_parent[:, None]           # J_k - J_parent; J_root
+    bottom = has_parent.new_tensor([0.0, 0.0, 0.0, 1.0])
+    local = torch.cat([torch.cat([rotations, offset[..., None]], dim=-1),
+                       bottom.expand(rotations.shape[:-2] + (1, 4))], dim=-2)[:, flat]
+    chain = [local[:, :bounds[0]]]                                   # (B, n, 4, 4) per depth
+    for begin, end, slot in zip(bounds[:-1], bounds[1:], slots):
+        chain.append(chain[-1][:, slot] @ local[:, begin:end])
+    world = torch.cat(chain, dim=1)[:, order]                          # (B, K, 4, 4)
+    rot, posed_joints = world[..., :3, :3], world[..., :3, 3]
     trans = posed_joints - (rot @ joints[..., None])[..., 0]
     return posed_joints, torch.cat([rot, trans[..., None]], dim=-1)
 
