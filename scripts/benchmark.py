@@ -11,7 +11,8 @@ Rows so far:
   * unposing (Eq. 8) of a posed free-form mesh;
   * the data term E_g (Eq. 4) forward + backward on the body mesh, 20k and 50k points
     (``--only data_term``): the corresponding points by the sparse barycentric matrix
-    (``SurfacePoints``) against the gather and scatter-add it replaced, and its build;
+    (``LinearMap.barycentric``) against the gather and scatter-add it replaced, and its build; and
+    axis-angle rotations plus forward kinematics against the per-joint chain it replaced;
   * reading a sequence of 150k-point binary PLY scans through the frame loader, without and
     with worker prefetch, alone and next to ~0.1 s of CPU work per frame (the optimiser's
     place); ratios against the single-process loader in the same run;
@@ -111,10 +112,10 @@ def body_model_rows(repeats: int) -> list[dict]:
 
 def data_term_rows(repeats: int, point_counts: tuple[int, ...] = (20_000, 50_000)) -> list[dict]:
     """E_g (Eq. 4) forward + backward on the body mesh, the term every stage evaluates: the
-    corresponding points by :class:`SurfacePoints` (sparse W, W^T) against the gather
+    corresponding points by :meth:`LinearMap.barycentric` (sparse W, W^T) against the gather
     ``sum_k b_k v[f_k]`` and its scatter-add backward (the baseline, the code before)."""
     from clothcap_torch.energies.terms import geman_mcclure
-    from clothcap_torch.geometry.barycentric import SurfacePoints
+    from clothcap_torch.geometry.linear_maps import LinearMap
 
     model = load_body_model("open")
     verts = model.v_template.detach()
@@ -127,7 +128,7 @@ def data_term_rows(repeats: int, point_counts: tuple[int, ...] = (20_000, 50_000
         bary = bary / bary.sum(1, keepdim=True)
         points = (bary[..., None] * verts[faces[face_ids]]).sum(1) + 0.005 * torch.randn(
             n, 3, generator=gen)
-        surface = SurfacePoints(faces, face_ids, bary, len(verts))
+        surface = LinearMap.barycentric(faces, face_ids, bary, len(verts))
 
         def sparse():
             v = verts.clone().requires_grad_(True)
@@ -140,15 +141,51 @@ def data_term_rows(repeats: int, point_counts: tuple[int, ...] = (20_000, 50_000
                           0.01).mean().backward()
 
         ours, before = _median_seconds(sparse, repeats), _median_seconds(gather, repeats)
-        build = _median_seconds(lambda: SurfacePoints(faces, face_ids, bary, len(verts)),
+        build = _median_seconds(lambda: LinearMap.barycentric(faces, face_ids, bary, len(verts)),
                                 repeats)
         rows += [{"case": f"data term E_g fwd+bwd, {n} pts", "seconds": ours,
                   "baseline": "gather + scatter-add", "ratio": ours / before},
                  {"case": f"data term E_g fwd+bwd by gather, {n} pts", "seconds": before,
                   "baseline": "-", "ratio": 1.0},
-                 {"case": f"SurfacePoints build (once a round), {n} pts", "seconds": build,
+                 {"case": f"barycentric map build (once a round), {n} pts", "seconds": build,
                   "baseline": "one E_g evaluation", "ratio": build / ours}]
     return rows
+
+
+def kinematics_rows(repeats: int) -> list[dict]:
+    """Axis-angle to matrices plus forward kinematics of the open model's 24 joints, forward
+    and backward (B = 1, as in every energy evaluation), against the per-joint chain
+    ``G_k = G_parent R_k``, ``j_k = j_parent + G_parent (J_k - J_parent)`` (the baseline, the
+    code before issue 22) in the same run."""
+    from clothcap_torch.body import lbs
+
+    model = load_body_model("open")
+    joints = model.joints(torch.zeros(1, model.num_betas))
+    parents = [int(p) for p in model.parents]
+    pose = 0.3 * torch.randn(1, len(parents), 3, generator=torch.Generator().manual_seed(0))
+
+    def per_joint(rot, joints, parents):
+        world_rot, world = [rot[:, 0]], [joints[:, 0]]
+        for k in range(1, len(parents)):
+            up = parents[k]
+            offset = (joints[:, k] - joints[:, up])[..., None]
+            world.append(world[up] + (world_rot[up] @ offset)[..., 0])
+            world_rot.append(world_rot[up] @ rot[:, k])
+        rot_all, posed = torch.stack(world_rot, 1), torch.stack(world, 1)
+        trans = posed - (rot_all @ joints[..., None])[..., 0]
+        return posed, torch.cat([rot_all, trans[..., None]], -1)
+
+    def timed(fk):
+        def step():
+            p = pose.clone().requires_grad_(True)
+            fk(lbs.axis_angle_to_matrix(p), joints, parents)[1].square().sum().backward()
+        return _median_seconds(step, repeats)
+
+    ours, before = timed(lbs.forward_kinematics), timed(per_joint)
+    return [{"case": "rotations + forward kinematics fwd+bwd, 24 joints", "seconds": ours,
+             "baseline": "per-joint chain", "ratio": ours / before},
+            {"case": "rotations + per-joint chain fwd+bwd, 24 joints", "seconds": before,
+             "baseline": "-", "ratio": 1.0}]
 
 
 def _cpu_work(seconds: float) -> None:
@@ -627,10 +664,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.only == "robust_pose":
         rows = robust_pose_rows(args.points)
     elif args.only == "data_term":
-        rows = data_term_rows(args.repeats)
+        rows = data_term_rows(args.repeats) + kinematics_rows(args.repeats)
     else:
         rows = body_model_rows(args.repeats)
-        rows += data_term_rows(args.repeats)
+        rows += data_term_rows(args.repeats) + kinematics_rows(args.repeats)
         rows += loader_rows(args.loader_frames, args.points)
         rows += synth_rows(args.points)
         rows += align_rows(args.align_points)

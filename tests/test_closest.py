@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from clothcap_torch.geometry.barycentric import SurfacePoints
+from clothcap_torch.geometry.linear_maps import LinearMap
 from clothcap_torch.geometry.closest import MeshIndex, closest_point_on_triangles, closest_points
 
 
@@ -37,10 +37,10 @@ def test_nearest_faces_match_brute_force():
     assert np.abs(ours - brute).max() < 1e-5
 
 
-def test_surface_points_equal_the_barycentric_gather_with_its_gradient():
-    """SurfacePoints (the sparse W and W^T) against ``sum_k b_k v[f_k]`` by gather, in float64,
-    with faces that repeat a vertex (the repeated column is summed), no points at all, and
-    the gradient both ways."""
+def test_barycentric_points_equal_the_gather_with_its_gradient():
+    """LinearMap.barycentric (the sparse W and W^T) against ``sum_k b_k v[f_k]`` by gather, in
+    float64, with faces that repeat a vertex (the repeated column is summed), no points at
+    all, and the gradient both ways."""
     g = torch.Generator().manual_seed(3)
     verts = torch.randn(15, 3, generator=g, dtype=torch.float64)
     faces = torch.randint(0, 15, (25, 3), generator=g)
@@ -48,7 +48,7 @@ def test_surface_points_equal_the_barycentric_gather_with_its_gradient():
     face_ids = torch.cat([torch.tensor([0, 0]), torch.randint(0, 25, (38,), generator=g)])
     bary = torch.rand(40, 3, generator=g, dtype=torch.float64)
     bary = bary / bary.sum(1, keepdim=True)
-    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    surface = LinearMap.barycentric(faces, face_ids, bary, len(verts))
     gathered = lambda v: (bary[..., None] * v[faces[face_ids]]).sum(1)  # noqa: E731
     assert torch.allclose(surface(verts), gathered(verts), atol=1e-14)
     probe = torch.randn(40, 3, generator=g, dtype=torch.float64)
@@ -58,7 +58,30 @@ def test_surface_points_equal_the_barycentric_gather_with_its_gradient():
     (gathered(slow) * probe).sum().backward()
     assert torch.allclose(ours.grad, slow.grad, atol=1e-14)
     assert torch.autograd.gradcheck(surface, (verts.clone().requires_grad_(True),))
-    empty = SurfacePoints(faces, face_ids[:0], bary[:0], len(verts))
+    empty = LinearMap.barycentric(faces, face_ids[:0], bary[:0], len(verts))
     assert empty(verts).shape == (0, 3) and len(empty) == 0
-    with pytest.raises(ValueError, match="15 vertices"):
+    with pytest.raises(ValueError, match="15 per-vertex values"):
         surface(verts[:10])
+
+
+def test_edge_differences_and_the_uniform_laplacian_against_their_definitions():
+    """The two maps built once a stage: ``x_i - x_j`` per edge and ``x_i - mean_{j ~ i} x_j``,
+    against a loop over the edges, in float64 and by gradcheck; an isolated vertex has no
+    neighbours and keeps its value."""
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    edges = torch.as_tensor(np.array(mesh.edges_unique))
+    v = len(mesh.vertices) + 1                      # one isolated vertex
+    degree = torch.bincount(edges.reshape(-1), minlength=v).to(torch.float64)
+    x = torch.randn(v, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    differences = LinearMap.edge_differences(edges, v, torch.float64)
+    assert torch.allclose(differences(x), x[edges[:, 0]] - x[edges[:, 1]], atol=1e-14)
+    neighbours = [[] for _ in range(v)]
+    for i, j in edges.tolist():
+        neighbours[i].append(j)
+        neighbours[j].append(i)
+    slow = torch.stack([x[i] - (x[nb].mean(0) if nb else 0.0) for i, nb in enumerate(neighbours)])
+    laplacian = LinearMap.uniform_laplacian(edges, degree)
+    assert torch.allclose(laplacian(x), slow, atol=1e-14)
+    assert torch.equal(laplacian(x)[-1], x[-1])
+    for op in (differences, laplacian):
+        assert torch.autograd.gradcheck(op, (x.clone().requires_grad_(True),))

@@ -7,7 +7,7 @@ import torch
 
 from clothcap_torch.energies.terms import (chain_unevenness, data_term, displacement_laplacian,
                                            edge_coupling, geman_mcclure, point_to_surface)
-from clothcap_torch.geometry.barycentric import SurfacePoints
+from clothcap_torch.geometry.linear_maps import LinearMap
 
 
 def _mesh(seed=0):
@@ -33,12 +33,13 @@ def test_data_term_matches_a_loop():
         q = sum(b[k] * verts[faces[f, k]] for k in range(3))
         d2 = float(((p - q) ** 2).sum())
         ref += d2 / (d2 + 0.3 ** 2)
-    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    surface = LinearMap.barycentric(faces, face_ids, bary, len(verts))
     ours = data_term(points, verts, surface, 0.3)
     assert abs(float(ours) - ref / len(points)) < 1e-12
     w = torch.zeros(30, dtype=torch.float64)
     w[:10] = 1
-    sub = data_term(points[:10], verts, SurfacePoints(faces, face_ids[:10], bary[:10], 12), 0.3)
+    sub = data_term(points[:10], verts, LinearMap.barycentric(faces, face_ids[:10], bary[:10], 12),
+                    0.3)
     assert torch.allclose(data_term(points, verts, surface, 0.3, w), sub)
 
 
@@ -49,24 +50,26 @@ def test_edge_coupling_matches_a_loop():
     w = torch.tensor([1.0, 2.0, 1.0, 10.0, 0.5], dtype=torch.float64)
     ref = sum(float(w[e]) * float((((free[i] - free[j]) - (model[i] - model[j])) ** 2).sum())
               for e, (i, j) in enumerate(edges.tolist())) / float(w.sum()) / 0.25
-    assert abs(float(edge_coupling(free, model, edges, w, 0.25)) - ref) < 1e-12
+    differences = LinearMap.edge_differences(edges, 10, torch.float64)
+    assert abs(float(edge_coupling(free, model, differences, w, 0.25)) - ref) < 1e-12
     lengths = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5], dtype=torch.float64)
     ref = sum(float(w[e]) * float((((free[i] - free[j]) - (model[i] - model[j])) ** 2).sum())
               / float(lengths[e]) for e, (i, j) in enumerate(edges.tolist())) / float(w.sum())
-    assert abs(float(edge_coupling(free, model, edges, w, lengths)) - ref) < 1e-12
-    assert float(edge_coupling(model + 0.3, model, edges, w)) < 1e-20  # translation is free
+    assert abs(float(edge_coupling(free, model, differences, w, lengths)) - ref) < 1e-12
+    assert float(edge_coupling(model + 0.3, model, differences, w)) < 1e-20  # translation free
 
 
 def test_gradients_in_float64():
     verts, faces, points, face_ids, bary = _mesh(2)
     verts.requires_grad_(True)
-    surface = SurfacePoints(faces, face_ids, bary, len(verts))
+    surface = LinearMap.barycentric(faces, face_ids, bary, len(verts))
     assert torch.autograd.gradcheck(lambda v: data_term(points, v, surface, 0.5), (verts,))
     assert torch.autograd.gradcheck(lambda v: point_to_surface(points, v, surface), (verts,))
     edges = torch.tensor([[0, 1], [1, 2], [3, 7]])
     model = torch.randn(12, 3, dtype=torch.float64)
+    differences = LinearMap.edge_differences(edges, 12, torch.float64)
     assert torch.autograd.gradcheck(
-        lambda v: edge_coupling(v, model, edges, torch.ones(3, dtype=torch.float64), 0.1),
+        lambda v: edge_coupling(v, model, differences, torch.ones(3, dtype=torch.float64), 0.1),
         (verts,))
 
 
@@ -82,11 +85,12 @@ def test_displacement_laplacian_matches_a_loop_and_ignores_rigid_offsets():
     d = free - model
     ref = sum(float(((d[i] - sum(d[j] for j in nb) / len(nb)) ** 2).sum())
               for i, nb in neighbours.items()) / 6 / 0.5
-    assert abs(float(displacement_laplacian(free, model, edges, degree, 0.5)) - ref) < 1e-12
-    assert float(displacement_laplacian(model + 0.2, model, edges, degree)) < 1e-24
+    laplacian = LinearMap.uniform_laplacian(edges, degree)
+    assert abs(float(displacement_laplacian(free, model, laplacian, 0.5)) - ref) < 1e-12
+    assert float(displacement_laplacian(model + 0.2, model, laplacian)) < 1e-24
     free.requires_grad_(True)
     assert torch.autograd.gradcheck(
-        lambda v: displacement_laplacian(v, model, edges, degree, 0.5), (free,))
+        lambda v: displacement_laplacian(v, model, laplacian, 0.5), (free,))
 
 
 def test_chain_unevenness_is_zero_for_an_even_twist_and_passes_gradcheck():

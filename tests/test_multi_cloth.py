@@ -19,6 +19,7 @@ from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, e
                                            garment_laplacian, ring_smoothness, ring_triples)
 from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
+from clothcap_torch.geometry.linear_maps import LinearMap
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
 from clothcap_torch.io.layout import STAGES
@@ -95,12 +96,15 @@ def test_coupling_and_laplacian_vanish_for_a_translated_copy_and_pass_gradcheck(
     degree = torch.bincount(edges.reshape(-1), minlength=len(vertices)).to(f64)
     target = torch.as_tensor(vertices)
     moved = target + torch.tensor([0.1, -0.2, 0.05], dtype=f64)
-    assert float(edge_difference(moved, target, edges)) == pytest.approx(0.0, abs=1e-20)
-    assert float(garment_laplacian(moved, target, edges, degree)) == pytest.approx(0, abs=1e-20)
+    differences = LinearMap.edge_differences(edges, len(vertices), f64)
+    laplacian = LinearMap.uniform_laplacian(edges, degree)
+    assert float(edge_difference(moved, target, differences)) == pytest.approx(0.0, abs=1e-20)
+    assert float(garment_laplacian(moved, target, laplacian)) == pytest.approx(0, abs=1e-20)
     x = (target + 0.01 * torch.randn(len(vertices), 3, dtype=f64)).requires_grad_(True)
     weights = torch.rand(len(edges), dtype=f64)
-    assert torch.autograd.gradcheck(lambda v: edge_difference(v, target, edges, weights), (x,))
-    assert torch.autograd.gradcheck(lambda v: garment_laplacian(v, target, edges, degree), (x,))
+    assert torch.autograd.gradcheck(lambda v: edge_difference(v, target, differences, weights),
+                                    (x,))
+    assert torch.autograd.gradcheck(lambda v: garment_laplacian(v, target, laplacian), (x,))
 
 
 # ----- the template -------------------------------------------------------------------------

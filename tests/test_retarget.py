@@ -17,6 +17,7 @@ from clothcap_torch.energies.shape import (offset_laplacian, offset_magnitude, o
                                            signed_cloth_distance, tight_to_cloth)
 from clothcap_torch.eval.undress import evaluate_undress
 from clothcap_torch.geometry.closest import penetration_depth
+from clothcap_torch.geometry.linear_maps import LinearMap
 from clothcap_torch.stages.captured import RetargetError
 from clothcap_torch.stages.dress import (dressing_metrics, load_targets, read_pose_file,
                                          resolve_interpenetration)
@@ -50,12 +51,13 @@ def test_offset_terms_vanish_for_constant_offsets_and_pass_gradcheck():
     mesh = trimesh.creation.icosphere(subdivisions=1)
     edges = torch.as_tensor(np.array(mesh.edges_unique))
     degree = torch.as_tensor(np.bincount(mesh.edges_unique.reshape(-1)), dtype=torch.float64)
+    laplacian = LinearMap.uniform_laplacian(edges, degree)
     constant = torch.full((len(mesh.vertices), 3), 0.003, dtype=torch.float64)
-    assert offset_laplacian(constant, edges, degree).item() == pytest.approx(0.0, abs=1e-12)
+    assert offset_laplacian(constant, laplacian).item() == pytest.approx(0.0, abs=1e-12)
     assert offset_magnitude(constant).item() == pytest.approx(27.0)   # (3 mm)^2 * 3 axes
     bumpy = torch.randn(len(mesh.vertices), 3, dtype=torch.float64, requires_grad=True)
-    assert offset_laplacian(bumpy, edges, degree).item() > 0
-    assert torch.autograd.gradcheck(lambda d: offset_laplacian(d * 1e-3, edges, degree),
+    assert offset_laplacian(bumpy, laplacian).item() > 0
+    assert torch.autograd.gradcheck(lambda d: offset_laplacian(d * 1e-3, laplacian),
                                     (bumpy,))
     assert torch.autograd.gradcheck(lambda d: offset_magnitude(d * 1e-3), (bumpy,))
 

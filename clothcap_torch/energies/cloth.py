@@ -59,36 +59,30 @@ def boundary_term(points: torch.Tensor, vertices: torch.Tensor, seg_start: torch
     return sq.sum() if weights is None else (weights * sq).sum()
 
 
-def edge_difference(free: torch.Tensor, target: torch.Tensor, edges: torch.Tensor,
+def edge_difference(free: torch.Tensor, target: torch.Tensor,
+                    differences: Callable[[torch.Tensor], torch.Tensor],
                     weights: torch.Tensor | None = None) -> torch.Tensor:
     """E''_c (Eq. 18, and Eq. 21 in tracking): ``sum_(i,j) w_ij |(L_i - L_j) - (T_i - T_j)|^2``
     (m^2) between the parts ``free`` (V, 3) and their coupling target ``target`` (V, 3) (the
     posed body M(beta, theta) at the parts' vertices when building the template, the posed
-    template C(L_bar, theta_k) when tracking), over the parts' edges (E, 2) with weights (E,)
+    template C(L_bar, theta_k) when tracking), over the parts' edges: ``differences`` maps
+    (V, 3) to the edges' ``x_i - x_j`` (E, 3)
+    (:meth:`clothcap_torch.geometry.linear_maps.LinearMap.edge_differences`); weights (E,)
     (None: 1)."""
-    d = (free[edges[:, 0]] - free[edges[:, 1]]) - (target[edges[:, 0]] - target[edges[:, 1]])
-    sq = (d ** 2).sum(-1)
+    sq = (differences(free - target) ** 2).sum(-1)
     return sq.sum() if weights is None else (weights * sq).sum()
 
 
-def uniform_laplacian(values: torch.Tensor, edges: torch.Tensor, degree: torch.Tensor
-                      ) -> torch.Tensor:
-    """The uniform graph Laplacian ``x_i - mean_{j ~ i} x_j`` (V, 3) of per-vertex values
-    (V, 3) over edges (E, 2) with ``degree`` (V,) neighbours per vertex."""
-    neighbours = torch.zeros_like(values).index_add_(0, edges[:, 0], values[edges[:, 1]])
-    neighbours = neighbours.index_add_(0, edges[:, 1], values[edges[:, 0]])
-    return values - neighbours / degree[:, None].clamp(min=1)
-
-
-def garment_laplacian(free: torch.Tensor, target: torch.Tensor, edges: torch.Tensor,
-                      degree: torch.Tensor, weights: torch.Tensor | None = None
-                      ) -> torch.Tensor:
-    """E_lap (Eq. 19): ``sum_i w_i |Delta(L - T)_i|^2`` (m^2), the uniform graph Laplacian of
-    the parts' displacement from their coupling target ``target`` (V, 3), over the edges (E, 2)
-    with ``degree`` (V,) neighbours each and per-vertex weights (V,) (None: 1). On the
-    displacement rather than on the positions, so that it smooths the cloth without shrinking
-    it (the Laplacian of a curved surface's positions is not zero)."""
-    sq = (uniform_laplacian(free - target, edges, degree) ** 2).sum(-1)
+def garment_laplacian(free: torch.Tensor, target: torch.Tensor,
+                      laplacian: Callable[[torch.Tensor], torch.Tensor],
+                      weights: torch.Tensor | None = None) -> torch.Tensor:
+    """E_lap (Eq. 19): ``sum_i w_i |Delta(L - T)_i|^2`` (m^2), the uniform graph Laplacian
+    ``laplacian`` (V, 3) -> (V, 3) over the parts' edges
+    (:meth:`clothcap_torch.geometry.linear_maps.LinearMap.uniform_laplacian`) of the parts'
+    displacement from their coupling target ``target`` (V, 3), per-vertex weights (V,) (None:
+    1). On the displacement rather than on the positions, so that it smooths the cloth
+    without shrinking it (the Laplacian of a curved surface's positions is not zero)."""
+    sq = (laplacian(free - target) ** 2).sum(-1)
     return sq.sum() if weights is None else (weights * sq).sum()
 
 
@@ -133,14 +127,15 @@ def ring_triples(rings: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor,
 
 class ClothTopology(Protocol):
     """What the multi-cloth energy needs of all parts packed in one (P, 3) array: per-part
-    ``faces`` (Fp, 3) in packed ids, every part's ``edges`` (E, 2) with their coupling
-    ``edge_weights`` (E,), each vertex's ``degree`` (P,) and Laplacian ``vertex_weights``
-    (P,), and the ``ring_prev``, ``ring_centre``, ``ring_next`` triples along every loop."""
+    ``faces`` (Fp, 3) in packed ids, the ``differences`` of every part's edges (P, 3) ->
+    (E, 3) with their coupling ``edge_weights`` (E,), the parts' uniform ``laplacian`` (P, 3)
+    -> (P, 3) with its ``vertex_weights`` (P,), and the ``ring_prev``, ``ring_centre``,
+    ``ring_next`` triples along every loop."""
 
     faces: list[torch.Tensor]
-    edges: torch.Tensor
+    differences: Callable[[torch.Tensor], torch.Tensor]
     edge_weights: torch.Tensor
-    degree: torch.Tensor
+    laplacian: Callable[[torch.Tensor], torch.Tensor]
     vertex_weights: torch.Tensor
     ring_prev: torch.Tensor
     ring_centre: torch.Tensor
@@ -187,11 +182,11 @@ def multi_cloth_energy(vertices: torch.Tensor, target: torch.Tensor | None,
         if match is not None:
             pts, a, b, tt, hem_weights = match
             bound = bound + boundary_term(pts, vertices, a, b, tt, hem_weights)
-    lap = garment_laplacian(vertices, target, mesh.edges, mesh.degree, mesh.vertex_weights)
+    lap = garment_laplacian(vertices, target, mesh.laplacian, mesh.vertex_weights)
     flip = {} if not weights.flip else {"flip": weights.flip * sum(
         flip_barrier(vertices, target, faces) for faces in mesh.faces)}
     return {**flip, "data": weights.data * data, "boundary": weights.boundary * bound,
-            "coupling": weights.coupling * edge_difference(vertices, target, mesh.edges,
+            "coupling": weights.coupling * edge_difference(vertices, target, mesh.differences,
                                                            mesh.edge_weights),
             "laplacian": weights.laplacian * lap,
             "ring_smoothness": weights.ring_smoothness * ring_smoothness(

@@ -10,10 +10,11 @@ term is :func:`.terms.data_term` (paper Eq. 4) on the skin's scan points.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from . import MM2
-from .cloth import uniform_laplacian
 from .terms import geman_mcclure
 
 
@@ -52,12 +53,13 @@ def offset_magnitude(offsets: torch.Tensor) -> torch.Tensor:
     return (offsets ** 2).sum(-1).mean() * MM2
 
 
-def offset_laplacian(offsets: torch.Tensor, edges: torch.Tensor, degree: torch.Tensor
-                     ) -> torch.Tensor:
-    """``mean_i |Delta d_i|^2`` (mm^2): the uniform graph Laplacian (paper Eq. 19's operator)
-    of rest-pose offsets (V, 3) over the body's edges (E, 2) with ``degree`` (V,): offsets
-    must be smooth, so that the skin data cannot pull single vertices."""
-    return (uniform_laplacian(offsets, edges, degree) ** 2).sum(-1).mean() * MM2
+def offset_laplacian(offsets: torch.Tensor,
+                     laplacian: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """``mean_i |Delta d_i|^2`` (mm^2): the uniform graph Laplacian ``laplacian`` (paper Eq.
+    19's operator, :meth:`clothcap_torch.geometry.linear_maps.LinearMap.uniform_laplacian`)
+    of rest-pose offsets (V, 3) over the body's edges: offsets must be smooth, so that the skin
+    data cannot pull single vertices."""
+    return (laplacian(offsets) ** 2).sum(-1).mean() * MM2
 
 
 __all__ = ["offset_laplacian", "offset_magnitude", "outside_cloth", "signed_cloth_distance",

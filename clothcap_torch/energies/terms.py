@@ -30,7 +30,7 @@ def point_to_surface(points: torch.Tensor, vertices: torch.Tensor,
     Args:
         points: (N, 3) scan points; vertices: (V, 3) mesh A;
         surface: the corresponding points as a function of the vertices, (V, 3) -> (N, 3)
-            (:class:`clothcap_torch.geometry.barycentric.SurfacePoints`: face ``f`` and
+            (:class:`clothcap_torch.geometry.linear_maps.LinearMap.barycentric`: face ``f`` and
             barycentrics ``b`` of each point).
     Returns:
         (N,) squared distances, differentiable in ``vertices``.
@@ -75,7 +75,8 @@ def model_to_scan(vertices: torch.Tensor, targets: torch.Tensor, sigma: float,
     return (weights * rho).sum() / weights.sum().clamp(min=1.0)
 
 
-def edge_coupling(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
+def edge_coupling(free: torch.Tensor, model: torch.Tensor,
+                  differences: Callable[[torch.Tensor], torch.Tensor],
                   edge_weights: torch.Tensor,
                   edge_scale: float | torch.Tensor = 1.0) -> torch.Tensor:
     """E_c (Eq. 5): edge differences between the free-form mesh A and the model M,
@@ -87,30 +88,28 @@ def edge_coupling(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
     large ones of the torso.
 
     Args:
-        free, model: (V, 3); edges: (E, 2); edge_weights: (E,).
+        free, model: (V, 3); differences: ``x_i - x_j`` of every edge, (V, 3) -> (E, 3)
+            (:meth:`clothcap_torch.geometry.linear_maps.LinearMap.edge_differences`);
+        edge_weights: (E,).
     """
-    d_free = free[edges[:, 0]] - free[edges[:, 1]]
-    d_model = model[edges[:, 0]] - model[edges[:, 1]]
-    strain = ((d_free - d_model) ** 2).sum(-1) / edge_scale
+    strain = (differences(free - model) ** 2).sum(-1) / edge_scale
     return (edge_weights * strain).sum() / edge_weights.sum()
 
 
-def displacement_laplacian(free: torch.Tensor, model: torch.Tensor, edges: torch.Tensor,
-                           degree: torch.Tensor, edge_scale: float | torch.Tensor = 1.0
-                           ) -> torch.Tensor:
+def displacement_laplacian(free: torch.Tensor, model: torch.Tensor,
+                           laplacian: Callable[[torch.Tensor], torch.Tensor],
+                           edge_scale: float | torch.Tensor = 1.0) -> torch.Tensor:
     """Smoothness of the cloth displacement D = A - M: ``mean_i |L(D)_i|^2 / l^2`` with the
     uniform graph Laplacian ``L(D)_i = D_i - mean_{j ~ i} D_j`` (as the paper's Eq. 19 uses for
     garments). It lets A leave the body smoothly while high-frequency folds that would invert
     triangles at the collar and hems cost energy.
 
     Args:
-        free, model: (V, 3); edges: (E, 2) unique edges; degree: (V,) neighbours per vertex;
+        free, model: (V, 3); laplacian: the uniform graph Laplacian L, (V, 3) -> (V, 3)
+            (:meth:`clothcap_torch.geometry.linear_maps.LinearMap.uniform_laplacian`);
         edge_scale: squared length l^2 making the term dimensionless (m^2; scalar or mean).
     """
-    disp = free - model
-    neighbours = torch.zeros_like(disp).index_add_(0, edges[:, 0], disp[edges[:, 1]])
-    neighbours = neighbours.index_add_(0, edges[:, 1], disp[edges[:, 0]])
-    lap = disp - neighbours / degree[:, None].clamp(min=1)
+    lap = laplacian(free - model)
     return (lap ** 2).sum(-1).mean() / (edge_scale.mean() if torch.is_tensor(edge_scale)
                                         else edge_scale)
 

@@ -67,13 +67,14 @@ from .runner import RunManifest, drive_frames, require_done, resume_walk
 # ----- the undressed shapes ----------------------------------------------------------------
 @dataclass
 class ClothTarget:
-    """Frame k's cloth as seen by the covered body vertices: closest points ``closest``
-    (C, 3) on the garments, outward normals ``normals`` (C, 3) and which covered vertices are
-    near enough to count, ``near`` (C,) bool."""
+    """Frame k's cloth as seen by the covered body vertices near enough to count (within
+    ``retarget.cloth_radius``): their ids ``vertices`` (C,) into the body, their closest
+    points ``closest`` (C, 3) on the garments and the outward normals there ``normals``
+    (C, 3); fixed for a round."""
 
+    vertices: torch.Tensor
     closest: torch.Tensor
     normals: torch.Tensor
-    near: torch.Tensor
 
 
 class Undresser:
@@ -117,7 +118,7 @@ class Undresser:
             own = _vertex_normals(body.detach(), self.topology.surface_faces)[self.covered]
             normal = torch.where(((normal * own).sum(1) < 0)[:, None], -normal, normal)
             near = (closest - mine).norm(dim=1) < self.config.cloth_radius
-        return ClothTarget(closest, normal, near)
+        return ClothTarget(self.covered[near], closest[near], normal[near])
 
     def _terms(self, posed: torch.Tensor, skin: torch.Tensor | None, corr: Any,
                cloth: ClothTarget | None, tight: bool, sigma: float,
@@ -133,13 +134,12 @@ class Undresser:
             terms["skin_reverse"] = c.w_skin_reverse * geman_mcclure(sq, sigma).mean()
         if cloth is None:
             return terms
-        body = posed[self.covered][cloth.near]
-        if len(body):
-            terms["outside"] = c.w_outside * outside_cloth(body, cloth.closest[cloth.near],
-                                                           cloth.normals[cloth.near])
+        if len(cloth.vertices):
+            body = posed[cloth.vertices]
+            terms["outside"] = c.w_outside * outside_cloth(body, cloth.closest, cloth.normals)
             if tight:
-                terms["tight"] = c.w_tight * tight_to_cloth(
-                    body, cloth.closest[cloth.near], cloth.normals[cloth.near], c.tight_sigma)
+                terms["tight"] = c.w_tight * tight_to_cloth(body, cloth.closest, cloth.normals,
+                                                            c.tight_sigma)
         return terms
 
     def _reverse(self, posed: torch.Tensor, skin: torch.Tensor
@@ -199,8 +199,8 @@ class Undresser:
                         total["pose"] = total.get("pose", 0.0) + c.w_pose * (
                             (p - f.pose) ** 2).sum() / len(frames)
                     total["detail"] = c.w_detail * offset_magnitude(detail[0])
-                    total["laplacian"] = c.w_laplacian * offset_laplacian(
-                        detail[0], topo.edges, topo.degree)
+                    total["laplacian"] = c.w_laplacian * offset_laplacian(detail[0],
+                                                                          topo.laplacian)
                     total["shape_prior"] = c.w_shape_prior * (beta ** 2).sum()
                     return total
                 return energy
@@ -240,8 +240,8 @@ class Undresser:
                     posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
                     terms = self._terms(posed, skin, corr, cloth, False, sigma, reverse)
                     terms["mcs"] = c.w_mcs * offset_magnitude(dyna[0])
-                    terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0], topo.edges,
-                                                                          topo.degree)
+                    terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0],
+                                                                          topo.laplacian)
                     terms["pose"] = c.w_pose * ((pose - frame.pose) ** 2).sum()
                     return terms
                 return energy
@@ -254,7 +254,7 @@ class Undresser:
         """Share of the covered vertices near the cloth that lie outside it by more than
         ``tolerance`` (m)."""
         cloth = self.cloth_target(posed, frame.garments)
-        s = signed_cloth_distance(posed[self.covered], cloth.closest, cloth.normals)[cloth.near]
+        s = signed_cloth_distance(posed[cloth.vertices], cloth.closest, cloth.normals)
         return float((s > tolerance).to(torch.float64).mean()) if len(s) else 0.0
 
 

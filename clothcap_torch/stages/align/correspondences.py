@@ -13,8 +13,8 @@ from pykdtree.kdtree import KDTree
 
 from ...body import BodyModel
 from ...body.parts import PART_INDEX
-from ...geometry.barycentric import SurfacePoints
 from ...geometry.closest import MeshIndex, closest_point_on_triangles
+from ...geometry.linear_maps import LinearMap
 from ...geometry.topology import surface_face_mask, unique_edges
 
 
@@ -29,6 +29,8 @@ class Topology:
     edge_weights: torch.Tensor    # (E,) coupling weight per edge
     edge_scale: torch.Tensor      # (E,) squared rest edge lengths of the template, m^2
     degree: torch.Tensor          # (V,) neighbours of each vertex
+    differences: LinearMap        # x_i - x_j of every edge, (V, 3) -> (E, 3)
+    laplacian: LinearMap          # the uniform graph Laplacian over the edges, (V, 3) -> (V, 3)
 
     @classmethod
     def of(cls, model: BodyModel, extremity_weight: float) -> "Topology":
@@ -45,11 +47,13 @@ class Topology:
                                - data.v_template[edges[:, 1]], axis=1) ** 2
         degree = np.bincount(edges.reshape(-1), minlength=data.num_vertices)
         dtype, device = model.v_template.dtype, model.v_template.device
-        return cls(faces.to(device), torch.as_tensor(data.faces[keep]).to(device),
-                   torch.as_tensor(edges).to(device),
+        edges_t = torch.as_tensor(edges).to(device)
+        degree_t = torch.as_tensor(degree, dtype=dtype, device=device)
+        return cls(faces.to(device), torch.as_tensor(data.faces[keep]).to(device), edges_t,
                    torch.as_tensor(ew, dtype=dtype, device=device),
-                   torch.as_tensor(scale, dtype=dtype, device=device),
-                   torch.as_tensor(degree, dtype=dtype, device=device))
+                   torch.as_tensor(scale, dtype=dtype, device=device), degree_t,
+                   LinearMap.edge_differences(edges_t, data.num_vertices, dtype),
+                   LinearMap.uniform_laplacian(edges_t, degree_t))
 
 
 @dataclass
@@ -57,14 +61,14 @@ class Correspondences:
     face_ids: torch.Tensor    # (N,) into the faces searched (Topology.surface_faces, a part's)
     bary: torch.Tensor        # (N, 3)
     valid: torch.Tensor       # (N,) float, 0 for points beyond the search radius
-    surface: SurfacePoints    # the N barycentric points as a function of the vertices
+    surface: LinearMap        # the N barycentric points as a function of the vertices
 
 
 def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
                          radius: float) -> Correspondences:
     """Nearest face of every point on the mesh (BVH, no_grad), the barycentric
     coordinates of its closest point there, and those points as a function of the vertices
-    (:class:`SurfacePoints`, what the data terms evaluate)."""
+    (:meth:`LinearMap.barycentric`, what the data terms evaluate)."""
     with torch.no_grad():
         verts = vertices.detach()
         index = MeshIndex(verts.cpu(), faces.cpu())
@@ -73,7 +77,7 @@ def find_correspondences(points: torch.Tensor, vertices: torch.Tensor, faces: to
         ids = ids.clamp(min=0)
         _, bary = closest_point_on_triangles(points, verts[faces[ids]])
     return Correspondences(ids, bary, valid.to(points.dtype),
-                           SurfacePoints(faces, ids, bary, len(verts)))
+                           LinearMap.barycentric(faces, ids, bary, len(verts)))
 
 
 class ReverseMatch:

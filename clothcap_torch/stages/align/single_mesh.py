@@ -161,9 +161,9 @@ class SingleMeshAligner:
                       ) -> dict[str, torch.Tensor]:
                 model = target()[0]
                 terms = {"coupling": coupling * edge_coupling(
-                    free, model, topo.edges, topo.edge_weights, topo.edge_scale),
+                    free, model, topo.differences, topo.edge_weights, topo.edge_scale),
                     "laplacian": self.config.w_laplacian * displacement_laplacian(
-                        free, model, topo.edges, topo.degree, topo.edge_scale)}
+                        free, model, topo.laplacian, topo.edge_scale)}
                 if priors:
                     terms.update(self._priors(state))
                 return terms

@@ -17,6 +17,7 @@ from ...energies import MM2
 from ...energies.cloth import ClothWeights, closest_on_segments, multi_cloth_energy
 from ...energies.terms import chain_unevenness
 from ...geometry.closest import closest_on_mesh
+from ...geometry.linear_maps import LinearMap
 from ...geometry.metrics import flipped_faces, scan_to_mesh
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...optim import RoundRecord, make_lbfgs, run_round
@@ -36,8 +37,10 @@ class _Packed:
     weights: torch.Tensor         # (P, K) skinning weights
     faces: list[torch.Tensor]     # per part (Fp, 3), packed ids
     edges: torch.Tensor           # (E, 2) every part's edges, packed ids
+    differences: LinearMap        # x_i - x_j of every edge, (P, 3) -> (E, 3)
     edge_weights: torch.Tensor    # (E,) coupling weight (larger on hands, feet and head)
     degree: torch.Tensor          # (P,) neighbours of every vertex in its part
+    laplacian: LinearMap          # the uniform graph Laplacian within each part
     vertex_weights: torch.Tensor  # (P,) Laplacian weight (larger on hands, feet and head)
     ring_prev: torch.Tensor       # second differences along every loop
     ring_centre: torch.Tensor
@@ -69,12 +72,14 @@ class _Packed:
                 centre.append(loop)
                 nxt.append(np.roll(loop, -1))
             rings.append([(name, as_long(loop + start)) for name, loop in part.rings.items()])
-        all_edges = np.concatenate(edges)
-        degree = np.bincount(all_edges.reshape(-1), minlength=offsets[-1])
+        all_edges = as_long(np.concatenate(edges))
+        degree = as_float(np.bincount(np.concatenate(edges).reshape(-1), minlength=offsets[-1]))
         return cls(offsets, as_long(np.concatenate([p.source for p in parts])),
-                   as_float(np.concatenate([p.weights for p in parts])), faces,
-                   as_long(all_edges), as_float(np.concatenate(edge_weights)),
-                   as_float(degree), as_float(np.concatenate(vertex_weights)),
+                   as_float(np.concatenate([p.weights for p in parts])), faces, all_edges,
+                   LinearMap.edge_differences(all_edges, offsets[-1], dtype),
+                   as_float(np.concatenate(edge_weights)), degree,
+                   LinearMap.uniform_laplacian(all_edges, degree),
+                   as_float(np.concatenate(vertex_weights)),
                    as_long(np.concatenate(prev)), as_long(np.concatenate(centre)),
                    as_long(np.concatenate(nxt)), rings)
 
