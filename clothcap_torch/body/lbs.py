@@ -89,41 +89,25 @@ def pose_blend(rotations: torch.Tensor, posedirs: torch.Tensor) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=32)
-def kinematic_levels(parents: tuple[int, ...]) -> tuple[list[tuple[list[int], list[int],
-                                                                    list[int]]], list[int]]:
-    """The joints of a kinematic tree grouped by depth, for :func:`forward_kinematics`.
-
-    Returns:
-        per depth ``(joints, parents, parent_slots)``: the joints at that depth, their parents,
-        and each parent's position among the joints one level up; and ``order``, the position
-        of each joint in the levels concatenated (the inverse permutation).
-    """
+def _chain_plan(parents: tuple[int, ...], device: torch.device, dtype: torch.dtype):
+    """The joints of a kinematic tree grouped by depth, for :func:`forward_kinematics`, as
+    index tensors on ``device``: the joints in depth order, each depth's end in it, each
+    depth's parent slots among the joints one depth up, the inverse order, each joint's
+    parent (the root its own), whether it has one and the bottom row of a 4x4 transform
+    (``dtype``)."""
     depth: list[int] = []
     for k, parent in enumerate(parents):
         depth.append(0 if parent < 0 else depth[parent] + 1)
-    levels, slot = [], {}
-    for d in range(max(depth) + 1):
-        joints = [k for k, dk in enumerate(depth) if dk == d]
-        up = [parents[k] for k in joints] if d else []
-        levels.append((joints, up, [slot[p] for p in up]))
-        slot = {k: i for i, k in enumerate(joints)}
-    flat = [k for joints, _, _ in levels for k in joints]
-    order = [flat.index(k) for k in range(len(parents))]
-    return levels, order
-
-
-@functools.lru_cache(maxsize=32)
-def _chain_plan(parents: tuple[int, ...], device: torch.device, dtype: torch.dtype):
-    """:func:`kinematic_levels` as index tensors on ``device``: the joints in level order,
-    each level's end in it, each level's parent slots in the level above, the inverse order,
-    each joint's parent (the root its own) and whether it has one (``dtype``)."""
-    levels, order = kinematic_levels(parents)
+    levels = [[k for k, dk in enumerate(depth) if dk == d] for d in range(max(depth) + 1)]
+    slots = [[above.index(parents[k]) for k in joints]
+             for above, joints in zip(levels[:-1], levels[1:])]
+    flat = [k for joints in levels for k in joints]
     index = functools.partial(torch.tensor, dtype=torch.long, device=device)
-    flat = [k for joints, _, _ in levels for k in joints]
-    bounds = list(itertools.accumulate(len(joints) for joints, _, _ in levels))
-    return (index(flat), bounds, [index(slot) for _, _, slot in levels[1:]], index(order),
+    return (index(flat), list(itertools.accumulate(len(joints) for joints in levels)),
+            [index(slot) for slot in slots], index([flat.index(k) for k in range(len(parents))]),
             index([max(p, 0) for p in parents]),
-            torch.tensor([float(p >= 0) for p in parents], dtype=dtype, device=device))
+            torch.tensor([float(p >= 0) for p in parents], dtype=dtype, device=device),
+            torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device))
 
 
 def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
@@ -134,7 +118,7 @@ def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
     rotation is ``G_k = G_parent(k) R_k`` and the posed joint is
     ``j_k = j_parent + G_parent (J_k - J_parent)``, i.e. the 4x4 product
     ``[G_k | j_k] = [G_parent | j_parent] [R_k | J_k - J_parent]``. The chain is walked a depth
-    of the tree at a time (:func:`kinematic_levels`: 9 levels for SMPL's 24 joints), all the
+    of the tree at a time (:func:`_chain_plan`: 9 levels for SMPL's 24 joints), all the
     joints of one depth in one batched 4x4 product (few, larger operations: on a CPU the
     cost of this function is the number of operations, forward and backward).
 
@@ -146,10 +130,9 @@ def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor,
         posed joints ``(B, K, 3)`` and transforms ``(B, K, 3, 4)`` mapping a rest-pose point x
         to ``G_k x + t_k`` with ``t_k = j_k - G_k J_k``.
     """
-    flat, bounds, slots, order, up, has_parent = _chain_plan(
+    flat, bounds, slots, order, up, has_parent, bottom = _chain_plan(
         tuple(int(p) for p in parents), joints.device, joints.dtype)
     offset = joints - joints[:, up] * has_parent[:, None]           # J_k - J_parent; J_root
-    bottom = has_parent.new_tensor([0.0, 0.0, 0.0, 1.0])
     local = torch.cat([torch.cat([rotations, offset[..., None]], dim=-1),
                        bottom.expand(rotations.shape[:-2] + (1, 4))], dim=-2)[:, flat]
     chain = [local[:, :bounds[0]]]                                   # (B, n, 4, 4) per depth

@@ -18,6 +18,7 @@ docs/decisions.md has the figures).
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 
 import torch
@@ -38,10 +39,17 @@ class _Apply(torch.autograd.Function):
         return ctx.transposed @ grad.contiguous(), None, None
 
 
+@contextlib.contextmanager
+def _quiet_csr():
+    """torch calls its CSR support beta, in a warning once a process."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta")
+        yield
+
+
 def _csr(crow: torch.Tensor, col: torch.Tensor, values: torch.Tensor,
          shape: tuple[int, int]) -> torch.Tensor:
-    with warnings.catch_warnings():   # torch calls its CSR support beta, once a process
-        warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta")
+    with _quiet_csr():
         return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
 
 
@@ -74,8 +82,7 @@ class LinearMap:
                       shape: tuple[int, int]) -> "LinearMap":
         coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape,
                                       check_invariants=False).coalesce()   # sums duplicates
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta")
+        with _quiet_csr():
             return cls(coo.to_sparse_csr())
 
     @classmethod

@@ -111,8 +111,9 @@ class ScanMatch:
         ``centre`` (3,) by each rotation (n, 3, 3) and shift (n, 3): ``x -> R (x - c) + c + t``.
         A rigid move keeps distances, so one kd-tree over the surface serves every move: the
         scan points moved back, ``R^T (p - c - t) + c``, are queried in it."""
-        local = np.asarray(vertices, dtype=np.float64)[self.subset] - centre
-        tree = KDTree(np.ascontiguousarray(local + centre, dtype=np.float32))
+        surface = np.asarray(vertices, dtype=np.float64)[self.subset]
+        tree = KDTree(np.ascontiguousarray(surface, dtype=np.float32))
+        local = surface - centre
         points = self.points.astype(np.float64)
         out = np.empty(len(rotations))
         for i, (rot, shift) in enumerate(zip(rotations, shifts)):

@@ -72,8 +72,9 @@ class _Packed:
                 centre.append(loop)
                 nxt.append(np.roll(loop, -1))
             rings.append([(name, as_long(loop + start)) for name, loop in part.rings.items()])
-        all_edges = as_long(np.concatenate(edges))
-        degree = as_float(np.bincount(np.concatenate(edges).reshape(-1), minlength=offsets[-1]))
+        packed_edges = np.concatenate(edges)
+        all_edges = as_long(packed_edges)
+        degree = as_float(np.bincount(packed_edges.reshape(-1), minlength=offsets[-1]))
         return cls(offsets, as_long(np.concatenate([p.source for p in parts])),
                    as_float(np.concatenate([p.weights for p in parts])), faces, all_edges,
                    LinearMap.edge_differences(all_edges, offsets[-1], dtype),
