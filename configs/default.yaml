@@ -47,8 +47,11 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
   free_sigmas: [0.03, 0.01, 0.005, 0.005, 0.003, 0.003]  # free-form rounds: A leaves the
                                       # body to explain the cloth (a first 0.01 left a head
                                       # the clothed shape put 1-3 cm off: p95 12.4 -> 10.0 mm)
-  free_couplings: [3.0, 1.0, 1.0, 0.5, 0.5, 0.5]  # coupling weight per round (E_c is a
-                                      # dimensionless squared strain per edge)
+  free_couplings: [0.3, 0.1, 0.1, 0.05, 0.05, 0.05]  # coupling weight per round (E_c is a
+                                      # dimensionless squared strain per edge); ten times
+                                      # this held A off a skirt between the legs (the skirt's
+                                      # points 28-31% unlabelled) and off a squat's hands
+                                      # (docs/decisions.md)
   free_iterations: 25
   coupling_extremity_weight: 10.0     # coupling on hands, feet and head (paper 5.1)
   w_laplacian: 3.0                    # smoothness of the cloth displacement A - M: keeps
@@ -253,7 +256,9 @@ quality:               # flags of a run without ground truth (eval/quality.py): 
   max_label_jump: 0.05 # change of a class's share of the scan points from one frame to the next
   max_outside_share: 0.05  # share of the undressed body that lies outside the garments
 demo:                  # clothcap demo: a synthetic sequence through every stage
-  frames: 10
-  points: 150000
-  garments: tshirt_longpants
+  frames: 12           # at 30 fps and twice natural speed: the capture motion's arms rise
+  points: 150000       # 23 cm from the A-pose (hands up to 55 mm a frame); at 60 fps and
+  garments: tshirt_longpants  # natural speed 10 frames did not move
   seed: 0
+  fps: 30.0
+  speed: 2.0

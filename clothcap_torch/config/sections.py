@@ -126,7 +126,7 @@ class AlignConfig:
     w_pose_prior: float = 0.0002
     w_shape_prior: float = 0.0005
     free_sigmas: tuple = (0.03, 0.01, 0.005, 0.005, 0.003, 0.003)  # free-form rounds
-    free_couplings: tuple = (3.0, 1.0, 1.0, 0.5, 0.5, 0.5)  # w_c per round: A leaves the body
+    free_couplings: tuple = (0.3, 0.1, 0.1, 0.05, 0.05, 0.05)  # w_c per round: A leaves the body
     free_iterations: int = 25
     coupling_extremity_weight: float = 10.0     # coupling on hands, feet, head
     w_laplacian: float = 3.0                    # smoothness of the displacement A - M
@@ -408,15 +408,19 @@ class QualityConfig:
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """``clothcap demo``: a short synthetic sequence through every stage."""
+    """``clothcap demo``: a short synthetic sequence through every stage, moving: the generator's
+    ``capture`` motion from the A-pose at ``fps`` and ``speed`` (12 frames at 30 fps and twice
+    natural speed: the arms rise 23 cm, the hands up to 55 mm a frame)."""
 
-    frames: int = 10
+    frames: int = 12
     points: int = 150_000
     garments: str = "tshirt_longpants"
     seed: int = 0
+    fps: float = 30.0
+    speed: float = 2.0
 
     RANGES: ClassVar[dict[str, str]] = {"frames": "count", "points": "count",
-        "seed": "count_or_zero"}
+        "seed": "count_or_zero", "fps": "positive", "speed": "positive"}
 
     def validate(self) -> None:
         pass   # frames, points, seed: RANGES
