@@ -64,7 +64,8 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     write_json(out / "body_info.json", info)
     demo = config.demo
     settings = dataclasses.replace(config.synth, garments=demo.garments, frames=demo.frames,
-                                   points=demo.points, seed=demo.seed)
+                                   points=demo.points, seed=demo.seed, fps=demo.fps,
+                                   speed=demo.speed)
     seq_dir = out / "sequence"
     with tqdm(total=demo.frames, desc="synth", unit="frame") as bar:
         synth = synthesize(seq_dir, settings, force=force, progress=lambda k: bar.update(1))

@@ -256,8 +256,8 @@ quality:               # flags of a run without ground truth (eval/quality.py): 
   max_label_jump: 0.05 # change of a class's share of the scan points from one frame to the next
   max_outside_share: 0.05  # share of the undressed body that lies outside the garments
 demo:                  # clothcap demo: a synthetic sequence through every stage
-  frames: 12           # at 30 fps and twice natural speed: the capture motion's arms rise
-  points: 150000       # 23 cm from the A-pose (hands up to 55 mm a frame); at 60 fps and
+  frames: 12           # at 30 fps and twice natural speed: the capture motion's wrists rise
+  points: 150000       # 41 cm from the A-pose (hands up to 64 mm a frame); at 60 fps and
   garments: tshirt_longpants  # natural speed 10 frames did not move
   seed: 0
   fps: 30.0

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from clothcap_torch.body import load_body_model
-from clothcap_torch.config import SynthConfig
+from clothcap_torch.config import SynthConfig, load_config
 from clothcap_torch.geometry.closest import MeshIndex
 from clothcap_torch.io.sequence import load_sequence, validate_sequence
 from clothcap_torch.synth import synthesize
@@ -216,6 +216,27 @@ def test_every_motion_moves_and_speed_scales_it(motion):
     steps = _hand_steps(model, slow[0], slow[1])
     assert steps.max() > 0.005, f"{motion}: the hands hardly move ({steps.max():.4f} m)"
     assert steps.max() < 0.05, f"{motion}: natural speed is ordinary ({steps.max():.3f} m)"
+
+
+def test_the_demo_sequence_moves():
+    """The demo's default take (configs/default.yaml ``demo``) shows the motion: the arms rise
+    from the A-pose over its frames (at 60 fps and natural speed, 10 frames did not move)."""
+    from clothcap_torch.config import load_garment_config
+    from clothcap_torch.synth.generator import Generator
+
+    demo = load_config().demo
+    take = Generator(load_garment_config(demo.garments), SynthConfig(
+        garments=demo.garments, frames=demo.frames, points=1000, seed=demo.seed, fps=demo.fps,
+        speed=demo.speed))
+    model = take.model
+    with torch.no_grad():
+        joints = model(torch.zeros(len(take.poses), model.num_betas, dtype=torch.float64),
+                       torch.as_tensor(take.poses), torch.as_tensor(take.transl)).joints.numpy()
+    wrists = [model.joint_names.index(n) for n in ("left_wrist", "right_wrist")]
+    moved = np.linalg.norm(joints[-1, wrists] - joints[0, wrists], axis=-1)
+    assert moved.min() > 0.2, f"the demo's wrists move {moved} m over its frames"
+    steps = _hand_steps(model, take.poses, take.transl)
+    assert steps.max() < 0.1, f"the demo's hands move {steps.max():.3f} m a frame"
 
 
 def test_a_take_can_start_mid_motion_in_another_first_pose(tmp_path):

@@ -410,7 +410,7 @@ class QualityConfig:
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every stage, moving: the generator's
     ``capture`` motion from the A-pose at ``fps`` and ``speed`` (12 frames at 30 fps and twice
-    natural speed: the arms rise 23 cm, the hands up to 55 mm a frame)."""
+    natural speed: the wrists rise 41 cm, the hands up to 64 mm a frame)."""
 
     frames: int = 12
     points: int = 150_000
