@@ -95,7 +95,10 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # vertices (a frame of a few points fits them exactly;
                                       # generator: 0.97 skirt - 0.995)
 segment:               # garment segmentation (paper 5.2); unary costs are per vertex
-  assign_radius: 0.05  # scan points farther than this (m) from the alignment get label -1
+  assign_radius: 0.05  # scan points farther than this (m) from the alignment have no vertex;
+  grow_spacings: 3.0   # they take the label of a labelled scan point within this many scan
+                       # spacings (the median nearest-point distance), transitively: a skirt
+                       # between the legs, beyond the single mesh (0: label -1)
   boundary_neighbours: 6  # a point chooses by colour among the labels of its k nearest vertices
   clusters_per_class: 4  # first frame: k-means clusters per class, labelled by prior votes
   gmm_components: 3    # Gaussians per class in the HSV cone

@@ -24,6 +24,7 @@ from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError
                                                     colour_features, kmeans_voting, rgb_to_hsv)
 from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
                                              solve_exhaustive)
+from clothcap_torch.segmentation.region_growing import grow_labels, point_spacing
 from clothcap_torch.segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 from clothcap_torch.stages.segment import driver as segment_stage
 from clothcap_torch.io.layout import STAGES
@@ -185,6 +186,44 @@ def test_a_hem_cut_off_its_configured_parts_is_named_by_where_it_lies():
     assert sorted(found.named) == ["neck", "waist"]
     assert z[found.named["neck"]].min() > 0.1
     assert z[found.named["waist"]].max() < 0.0
+
+
+# ----- labels grown through the scan --------------------------------------------------------------
+def _grow_reference(points, labels, radius):
+    """Breadth first over all pairwise distances: each round, every unlabelled point within
+    ``radius`` of a point labelled in the round before takes the nearest such point's label."""
+    out = labels.copy()
+    frontier = np.flatnonzero(out >= 0)
+    while len(frontier):
+        todo = np.flatnonzero(out < 0)
+        if not len(todo):
+            break
+        d = np.linalg.norm(points[todo][:, None] - points[frontier][None], axis=-1)
+        hit = d.min(1) <= radius
+        out[todo[hit]] = out[frontier[d[hit].argmin(1)]]
+        frontier = todo[hit]
+    return out
+
+
+def test_labels_grow_through_the_scan_as_the_breadth_first_reference_does():
+    rng = np.random.default_rng(3)
+    points = rng.uniform(0, 0.2, (600, 3))
+    labels = np.where(rng.random(600) < 0.05, rng.integers(0, 3, 600), -1)
+    for radius in (0.01, 0.02, 0.04):
+        grown = grow_labels(points, labels, radius)
+        assert np.array_equal(grown, _grow_reference(points, labels, radius))
+        assert np.array_equal(grown[labels >= 0], labels[labels >= 0])   # labels stay
+
+
+def test_a_skirt_beyond_the_mesh_takes_its_label_and_an_outlier_stays_unlabelled():
+    step = 0.005   # a cloth sheet sampled every 5 mm, labelled 2 near the mesh only
+    u, v = np.meshgrid(np.arange(0, 0.3, step), np.arange(0, 0.2, step))
+    sheet = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], 1)
+    points = np.concatenate([sheet, [[0.15, 0.1, 0.1]]])   # an outlier 10 cm off
+    labels = np.where(points[:, 0] < 0.05, 2, -1)
+    assert point_spacing(points) == pytest.approx(step, rel=1e-3)
+    grown = grow_labels(points, labels, 3 * point_spacing(points))
+    assert (grown[:-1] == 2).all() and grown[-1] == -1
 
 
 def test_curve_distance_of_a_shifted_circle():

@@ -183,7 +183,9 @@ class SegmentConfig:
     summed -log posterior of the vertex's scan points divided by the mean number of points per
     vertex, so the weights do not depend on the scan density (see stages/segment.py)."""
 
-    assign_radius: float = 0.05       # m; scan points farther from the alignment get label -1
+    assign_radius: float = 0.05       # m; scan points farther from the alignment have no vertex
+    grow_spacings: float = 3.0        # ... and take the label of a labelled point within this many
+    #                                   scan spacings, transitively (0: they get label -1)
     boundary_neighbours: int = 6      # nearest vertices whose labels a boundary point chooses from
     clusters_per_class: int = 4       # first frame: k-means clusters per class for the voting
     gmm_components: int = 3           # Gaussians per class
@@ -228,6 +230,7 @@ class SegmentConfig:
     w_time: float = 1.0
 
     RANGES: ClassVar[dict[str, str]] = {"assign_radius": "positive",
+        "grow_spacings": "non_negative",
         "boundary_neighbours": "count", "clusters_per_class": "count", "gmm_components": "count",
         "gmm_samples": "count", "posterior_floor": "open_share", "w_appearance": "non_negative",
         "prior_costs": "non_negative", "w_pairwise": "non_negative",

@@ -4,7 +4,7 @@ beyond colour (issue 17).
 Per frame k, with the aligned mesh A_k (model topology), its stage-1 body fit and the scan S_k:
 
 1. every scan point is attached to its nearest vertex of A_k (points farther than
-   ``segment.assign_radius`` are left unlabelled, -1);
+   ``segment.assign_radius`` are not attached: they have no vertex, see step 6);
 2. appearance (Eq. 12): one colour GMM per class gives each point -log p(class | colour),
    floored; a vertex's unary is the sum over its points divided by the mean number of points per
    vertex, so weights do not depend on the scan density;
@@ -19,7 +19,9 @@ Per frame k, with the aligned mesh A_k (model topology), its stage-1 body fit an
    alpha-expansion with PyMaxflow minimises the sum (Eq. 11);
 6. scan points take the label of their nearest vertex; where the few nearest vertices
    disagree (a boundary) the point takes the one of those labels its own evidence (colour and
-   offset) favours most;
+   offset) favours most; points beyond ``assign_radius`` take the label of the labelled scan
+   points they are connected to through the scan (``segment.grow_spacings``,
+   segmentation/region_growing.py: a skirt's cloth between the legs);
 7. each garment's piece is cut out, its boundary loops found and named (segmentation/rings.py);
    points near a ring vertex carry that ring's id.
 
@@ -48,6 +50,7 @@ from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
                                      signed_offsets)
 from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
+from ...segmentation.region_growing import grow_labels, point_spacing
 from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
 
 
@@ -317,6 +320,9 @@ class Segmenter:
             allowed[np.arange(len(rows))[:, None], candidates] = True
             labels[rows] = np.argmax(np.where(allowed, posterior[rows], -1.0), axis=1)
         labels[~near.attached] = -1
+        if self.config.grow_spacings > 0 and not near.attached.all() and near.attached.any():
+            radius = self.config.grow_spacings * point_spacing(near.points)
+            labels = grow_labels(near.points, labels, radius)
         return labels
 
     def rings(self, vertex_labels: np.ndarray) -> list[GarmentRings]:
@@ -539,6 +545,7 @@ class Segmenter:
                    "rings_expected": float(expected),
                    "unnamed_loops": float(sum(len(r.unnamed) for r in rings)),
                    "unattached_points": float((~attached).sum()),
+                   "grown_points": float((~attached & (plabels >= 0)).sum()),
                    "low_confidence": float(bool(warnings))}
         for c, name in enumerate(self.garments.label_names):
             metrics[f"fraction_{name}"] = float(fractions[c])
