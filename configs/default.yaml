@@ -257,6 +257,8 @@ quality:               # flags of a run without ground truth (eval/quality.py): 
   max_p95_mm: 20.0     # p95 scan-to-mesh distance (mm) of the aligned mesh and of each garment's
   min_coverage: 0.9    # share of the aligned mesh's vertices with a scan point near them
   max_label_jump: 0.05 # change of a class's share of the scan points from one frame to the next
+  max_grown_share: 0.05  # share of a garment's scan points beyond the aligned mesh (labelled
+                       # through the scan: its rings on A_k are doubtful; a skirt 11-15%)
   max_outside_share: 0.05  # share of the undressed body that lies outside the garments
 demo:                  # clothcap demo: a synthetic sequence through every stage
   frames: 12           # at 30 fps and twice natural speed: the capture motion's wrists rise

@@ -12,7 +12,8 @@ from clothcap_torch.eval.quality import flag_summary, quality_flags
 Q = QualityConfig()
 #: the figures of good frames, as the four shipped configurations' runs record them
 GOOD_ALIGN = {"coverage": 0.995, "far_share": 0.004, "scan_to_mesh_p95_mm": 5.7}
-GOOD_SEGMENT = {"fraction_skin": 0.27, "fraction_longpants": 0.42, "fraction_tshirt": 0.31}
+GOOD_SEGMENT = {"fraction_skin": 0.27, "fraction_longpants": 0.42, "fraction_tshirt": 0.31,
+                "grown_share_longpants": 0.0, "grown_share_tshirt": 0.0}
 GOOD_GARMENTS = {"tshirt__scan_to_mesh_p95_mm": 4.0, "longpants__scan_to_mesh_p95_mm": 4.2,
                  "skin__scan_to_mesh_p95_mm": 9.1}
 
@@ -64,6 +65,15 @@ def test_segmentation_warnings_and_a_label_jump_are_flagged():
     assert [f["flag"] for f in flags[1]] == ["warning"] and "hem" in flags[1][0]["detail"]
     assert [f["flag"] for f in flags[2]] == ["label_jump"]
     assert "skin holds 39.0%" in flags[2][0]["detail"] and flags[3] == []   # steady again
+
+
+def test_a_garment_beyond_the_aligned_mesh_is_flagged():
+    # tshirt_skirt, 4 frames of 30k points: 11-15% of the skirt's points lie beyond A_k (its
+    # hem ring on A_k 105-127 mm from the true hem)
+    skirt = {**GOOD_SEGMENT, "grown_share_skirt": 0.11}
+    flags = quality_flags({"segment": _doc({"metrics": GOOD_SEGMENT}, {"metrics": skirt})}, Q)
+    assert flags[0] == [] and [f["flag"] for f in flags[1]] == ["beyond_mesh"]
+    assert "11.0% of the skirt's scan points" in flags[1][0]["detail"]
 
 
 def test_a_garment_off_its_points_and_a_body_outside_the_cloth_are_flagged():

@@ -400,10 +400,12 @@ class QualityConfig:
     max_p95_mm: float = 20.0          # p95 scan-to-mesh distance of the aligned and garment meshes
     min_coverage: float = 0.9         # share of the aligned mesh's vertices with scan points near
     max_label_jump: float = 0.05      # change of a class's share of the points between frames
+    max_grown_share: float = 0.05     # share of a garment's points beyond the aligned mesh
     max_outside_share: float = 0.05   # share of the undressed body outside the garments
 
     RANGES: ClassVar[dict[str, str]] = {"max_far_share": "share", "max_p95_mm": "positive",
-        "min_coverage": "share", "max_label_jump": "share", "max_outside_share": "share"}
+        "min_coverage": "share", "max_label_jump": "share", "max_outside_share": "share",
+        "max_grown_share": "share"}
 
     def validate(self) -> None:
         pass   # every field: RANGES

@@ -17,6 +17,10 @@ manifests and returns, per frame, the flags it raises (thresholds: the ``quality
   point near them;
 * ``segment.warning``: a warning of the segmentation (a ring not found, a garment that holds
   almost no points, the prior contradicted, low confidence), as the stage wrote it;
+* ``segment.beyond_mesh``: more than ``quality.max_grown_share`` of a garment's scan points lie
+  beyond the aligned mesh (labelled through the scan, ``segment.grow_spacings``): A_k does not
+  reach that garment, so its rings, cut on A_k, are not where the scan's edges are (a skirt's
+  hem beyond the single mesh's legs);
 * ``segment.label_jump``: a class's share of the scan points changed by more than
   ``quality.max_label_jump`` since the previous segmented frame (labels do not jump between
   frames 1/30 s apart);
@@ -71,6 +75,12 @@ def _segment_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag
     for frame in _done(doc):
         found = flags.setdefault(frame["frame_id"], [])
         found += [_flag("segment", "warning", w) for w in frame.get("warnings", [])]
+        for key, share in sorted(frame.get("metrics", {}).items()):
+            if key.startswith("grown_share_") and not share <= q.max_grown_share:
+                found.append(_flag("segment", "beyond_mesh", f"{100 * share:.1f}% of the "
+                                   f"{key[len('grown_share_'):]}'s scan points lie beyond the "
+                                   "aligned mesh: its rings there are doubtful (at most "
+                                   f"{100 * q.max_grown_share:g}%)"))
         shares = {k[len("fraction_"):]: v for k, v in frame.get("metrics", {}).items()
                   if k.startswith("fraction_")}
         if previous is not None and shares:

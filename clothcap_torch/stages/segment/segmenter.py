@@ -547,8 +547,13 @@ class Segmenter:
                    "unattached_points": float((~attached).sum()),
                    "grown_points": float((~attached & (plabels >= 0)).sum()),
                    "low_confidence": float(bool(warnings))}
+        grown = ~attached & (plabels >= 0)
         for c, name in enumerate(self.garments.label_names):
             metrics[f"fraction_{name}"] = float(fractions[c])
+            mine = plabels == c
+            if c > 0 and mine.any():   # a garment A_k does not reach: its rings there are not
+                # where the scan's edges are (a skirt's hem beyond the single mesh's legs)
+                metrics[f"grown_share_{name}"] = float(grown[mine].mean())
         return metrics
 
     def _check_first_frame(self, result: FrameSegmentation) -> None:
