@@ -146,11 +146,12 @@ def cmd_preview(args: argparse.Namespace) -> int:
                                 fix="use --color scan, or a sequence with labels")
         colours = label_colours(labels)
     elif args.color == "parts":
-        from .viz.preview import parts_over_scan
+        from .viz.preview import parts_over_scan, preview_meshes
 
-        points, colours = parts_over_scan(scan.points, args.garments, args.frame)
-        save_png(args.out, preview_image(points, colours, size=args.size))
-        print(json.dumps({"png": str(args.out), "frame": args.frame, "points": len(points)}))
+        meshes, veil = parts_over_scan(scan.points, args.garments, args.frame)
+        save_png(args.out, preview_meshes(meshes, veil, size=args.size))
+        print(json.dumps({"png": str(args.out), "frame": args.frame,
+                          "parts": len(meshes), "points": len(veil[0])}))
         return 0
     else:
         if scan.colors is None:

@@ -48,7 +48,7 @@ from .io.writer import write_json
 from .pipeline import dress_population, run
 from .segmentation.palette import label_colours
 from .synth import synthesize
-from .viz.preview import parts_over_scan, preview_image, save_png
+from .viz.preview import parts_over_scan, preview_image, preview_meshes, save_png
 from .viz.report import write_report
 
 
@@ -87,8 +87,8 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
         found = seg["point_labels"].astype(np.int32)
     save_png(out / "preview" / "frame_000000_segmentation.png",
              preview_image(scan.points, label_colours(found)))
-    points, colours = parts_over_scan(scan.points, out / RUN, 0)
-    save_png(out / "preview" / "frame_000000_parts.png", preview_image(points, colours))
+    meshes, veil = parts_over_scan(scan.points, out / RUN, 0)
+    save_png(out / "preview" / "frame_000000_parts.png", preview_meshes(meshes, veil))
     metrics = {"alignment": evaluate_alignment(out / RUN, seq_dir, model),
                "segmentation": evaluate_segmentation(out / RUN, seq_dir),
                "garments": evaluate_garments(out / RUN, seq_dir, model),

@@ -78,7 +78,10 @@ def test_demo_writes_resumes_and_keeps_outputs(tmp_path, capsys):
     assert json.loads((out / "run" / "run.json").read_text())["stages"][-1] == "undress"
     assert summary["undress"]["failed"] == [] and summary["retarget"]["written"] == 6
     assert summary["metrics"]["undress"]["undressed_covered_mm"]["max"] < 10.0
-    assert (out / "run" / "retarget" / "population" / "contact_sheet.png").stat().st_size > 1000
+    sheet = out / "run" / "retarget" / "population" / "contact_sheet.png"
+    from PIL import Image
+    with Image.open(sheet) as image:   # six dressed bodies in a row, rendered from their meshes
+        assert image.size[0] >= 1600 and image.size[1] >= 320
     for png in ("labels", "segmentation"):
         assert (out / "preview" / f"frame_000000_{png}.png").stat().st_size > 1000
     scan = trimesh.load(out / "sequence" / "scans" / "frame_000001.ply", process=False)

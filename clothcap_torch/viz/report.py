@@ -37,7 +37,7 @@ from ..io.layout import STAGES as LAYOUT
 from ..io.sequence import load_sequence
 from ..io.writer import atomic_path
 from ..segmentation.palette import label_colours
-from .preview import parts_over_scan, preview_image, save_png
+from .preview import parts_over_scan, preview_image, preview_meshes, save_png
 
 VIEWER_JS = "model-viewer-umd.min.js"
 GREY = np.array([200, 200, 208], dtype=np.uint8)
@@ -171,14 +171,6 @@ def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
     plt.close(fig)
 
 
-def _mesh_points(vertices: np.ndarray, faces: np.ndarray, count: int = 60_000) -> np.ndarray:
-    import trimesh
-
-    points, _ = trimesh.sample.sample_surface_even(
-        trimesh.Trimesh(vertices, faces, process=False), count, seed=0)
-    return np.asarray(points)
-
-
 def _parts(out: Path, frame_id: int) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
     """(name, label, vertices, faces) of every tracked part of a frame."""
     with np.load(artifact_path(out, "track_garments", "template")) as template, \
@@ -215,11 +207,12 @@ def _previews(out: Path, seq, frame_id: int, faces: np.ndarray, garments: bool
         vertices, yaw = data["vertices"], _facing(data["pose"][:3])
     colours = scan.colors if scan.colors is not None else np.tile(GREY, (scan.num_points, 1))
     panels = [preview_image(scan.points, colours, yaw, size=320)]
-    mesh = _mesh_points(vertices, faces)
-    panels.append(preview_image(mesh, np.tile(GREY, (len(mesh), 1)), yaw, size=320))
+    grey = np.tile(GREY.astype(np.float64), (len(vertices), 1))
+    panels.append(preview_meshes([(vertices.astype(np.float64), faces, grey)],
+                                 facing_yaw=yaw, size=320))
     if garments:
-        points, colours = parts_over_scan(scan.points, out, frame_id)
-        panels.append(preview_image(points, colours, yaw, size=320))
+        meshes, veil = parts_over_scan(scan.points, out, frame_id)
+        panels.append(preview_meshes(meshes, veil, yaw, size=320))
     return np.concatenate(panels, axis=1)
 
 
@@ -236,12 +229,13 @@ def _gif(path: Path, out: Path, seq, frame_ids: list[int], garments: bool,
     for frame_id in picked:
         scan = seq.read_frame(ids.index(frame_id))
         if garments:
-            points, colours = parts_over_scan(scan.points, out, frame_id)
+            meshes, veil = parts_over_scan(scan.points, out, frame_id)
+            image = preview_meshes(meshes, veil, yaw, size=256)
         else:
-            points = scan.points
             colours = scan.colors if scan.colors is not None else \
                 np.tile(GREY, (scan.num_points, 1))
-        images.append(Image.fromarray(preview_image(points, colours, yaw, size=256)))
+            image = preview_image(scan.points, colours, yaw, size=256)
+        images.append(Image.fromarray(image))
     with atomic_path(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                        duration=int(1000 / fps), loop=0)
