@@ -65,22 +65,15 @@ def render_points(points: np.ndarray, colors: np.ndarray, view_yaw: float,
 
 def mesh_samples(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
                  spacing: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points on the mesh's faces, about one per ``spacing`` (m) squared of area and at least one
-    per face, with their face's colour (the mean of its vertices' ``colours`` (V, 3)) and unit
-    normal: ``(points (M, 3), colours (M, 3), normals (M, 3))``."""
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
-    normals = cross / np.maximum(2 * area, 1e-12)[:, None]
-    counts = np.maximum(1, np.ceil(area / spacing ** 2)).astype(np.int64)
-    face = np.repeat(np.arange(len(faces)), counts)
-    rng = np.random.default_rng(seed)
-    a, b = rng.random(len(face)), rng.random(len(face))
-    flip = a + b > 1
-    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-    t = tri[face]
-    points = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
-    return points, colours[faces[face]].mean(1), normals[face]
+    """Points on the mesh, area-weighted, about one per ``spacing`` (m) squared of area
+    (trimesh's sampler), with their face's colour (the mean of its vertices' ``colours``
+    (V, 3)) and unit normal: ``(points (M, 3), colours (M, 3), normals (M, 3))``."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    count = max(1, int(np.ceil(mesh.area / spacing ** 2)))
+    points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points), colours[faces[face]].mean(1), mesh.face_normals[face]
 
 
 def render_meshes(meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], view_yaw: float,
@@ -113,24 +106,29 @@ def render_meshes(meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], view_
                          depth_shading=False)
 
 
+def _front_and_side(draw, heights: np.ndarray, facing_yaw: float) -> np.ndarray:
+    """``draw(view_yaw, extent)`` from the front and from the side, side by side, at one scale
+    (the height range ``heights`` fills the image)."""
+    extent = 1.05 * max(np.ptp(heights), 1e-3) / 2
+    return np.concatenate([draw(facing_yaw + turn, extent) for turn in (0.0, math.pi / 2)],
+                          axis=1)
+
+
 def preview_meshes(meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                    points: tuple[np.ndarray, np.ndarray] | None = None,
                    facing_yaw: float = 0.0, size: int = 512) -> np.ndarray:
     """Front and side views of ``meshes`` (and ``points``) as :func:`render_meshes` draws them,
     side by side, (size, 2 size, 3) uint8."""
-    every = np.concatenate([v for v, _, _ in meshes])
-    extent = 1.05 * max(np.ptp(every[:, 1]), 1e-3) / 2
-    return np.concatenate([render_meshes(meshes, facing_yaw + turn, size, extent, points)
-                           for turn in (0.0, math.pi / 2)], axis=1)
+    heights = np.concatenate([v[:, 1] for v, _, _ in meshes])
+    return _front_and_side(lambda yaw, extent: render_meshes(meshes, yaw, size, extent, points),
+                           heights, facing_yaw)
 
 
 def preview_image(points: np.ndarray, colors: np.ndarray, facing_yaw: float = 0.0,
                   size: int = 512) -> np.ndarray:
     """Front and side views side by side, (size, 2 size, 3) uint8."""
-    extent = 1.05 * max(np.ptp(points[:, 1]), 1e-3) / 2
-    front = render_points(points, colors, facing_yaw, size, extent)
-    side = render_points(points, colors, facing_yaw + math.pi / 2, size, extent)
-    return np.concatenate([front, side], axis=1)
+    return _front_and_side(lambda yaw, extent: render_points(points, colors, yaw, size, extent),
+                           points[:, 1], facing_yaw)
 
 
 def save_png(path: str | Path, image: np.ndarray) -> None:

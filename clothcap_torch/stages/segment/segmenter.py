@@ -540,14 +540,14 @@ class Segmenter:
             warnings.append(f"low confidence: mean posterior of the chosen labels (colour, "
                             f"and offset where geometry is on) {confidence:.3f} < "
                             f"{cfg.min_confidence}")
+        grown = ~attached & (plabels >= 0)   # labelled through the scan, beyond A_k
         metrics = {"confidence": confidence, "prior_violation": violation,
                    "rings_found": float(found),
                    "rings_expected": float(expected),
                    "unnamed_loops": float(sum(len(r.unnamed) for r in rings)),
                    "unattached_points": float((~attached).sum()),
-                   "grown_points": float((~attached & (plabels >= 0)).sum()),
+                   "grown_points": float(grown.sum()),
                    "low_confidence": float(bool(warnings))}
-        grown = ~attached & (plabels >= 0)
         for c, name in enumerate(self.garments.label_names):
             metrics[f"fraction_{name}"] = float(fractions[c])
             mine = plabels == c
