@@ -10,8 +10,9 @@ a_pose, started 0.2-1.4 s into the motion and with a garment configuration drawn
 synthetic scan of ``--points`` points; stage 1 runs on it as ``clothcap align`` runs it (the
 default settings, ``--set`` overrides), and the true (non-outlier) scan points are measured
 against the aligned mesh A (mean, p95, and the share beyond 10 mm), the body model's joints
-against the true joints (MPJPE), and the regions the stage judged lost. Prints a table and saves
-JSON.
+against the true joints (MPJPE), the regions the stage judged lost on its body model, and those
+it records lost on the aligned mesh A (``clothcap align``'s ``lost`` entry of a stage-1 frame,
+flagged ``align.lost``). Prints a table and saves JSON.
 
 Usage: python scripts/first_frames.py [--frames 0-19] [--points 60000] [--threads 1]
            [--garments NAME] [--set align.KEY=VALUE ...] [--json first_frames.json]
@@ -33,6 +34,7 @@ from clothcap_torch.config import SynthConfig, load_config, load_garment_config
 from clothcap_torch.geometry.metrics import scan_to_mesh
 from clothcap_torch.io.layout import GROUND_TRUTH, ground_truth_dir, ground_truth_path
 from clothcap_torch.io.sequence import load_sequence
+from clothcap_torch.stages.align.checks import first_frame_lost
 from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
 from clothcap_torch.synth import synthesize
 
@@ -82,6 +84,7 @@ def measure(index: int, points: int, overrides: list[str], garments: str | None 
         true = model(true_betas, true_pose, true_transl).joints
     mpjpe = float((fitted - true).norm(dim=-1).mean()) * 1e3
     mean = float(dist.mean())
+    mesh_report, mesh_lost = first_frame_lost(aligner, state, points_t)
     names = load_garment_config(settings.garments).label_names
     by_class = {name: float(dist[true_labels == c].mean()) for c, name in enumerate(names)
                 if (true_labels == c).any()}
@@ -92,6 +95,8 @@ def measure(index: int, points: int, overrides: list[str], garments: str | None 
             "beyond_10mm": float((dist > 10).mean()), "mean_mm_by_class": by_class,
             "mpjpe_mm": mpjpe,
             "lost": list(state.report.lost) if state.report is not None else [],
+            "mesh_lost": mesh_lost["parts"] if mesh_lost is not None else [],
+            "mesh_far_share": mesh_report.far_share,
             "refit_kept": any(r.phase == "refit" and r.energies.get("kept") for r in
                               state.history),
             "within_goal": bool(mean <= GOAL_MEAN_MM and mpjpe <= GOAL_MPJPE_MM),
@@ -117,13 +122,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     rows = []
     print(f"{'frame':>5} {'motion':<13} {'first pose':<10} {'garments':<18} {'mean':>6} "
-          f"{'p95':>6} {'>10mm':>6} {'MPJPE':>6} {'s':>6}  lost  mean by class")
+          f"{'p95':>6} {'>10mm':>6} {'MPJPE':>6} {'s':>6}  lost (body; mesh)  mean by class")
     for index in args.frames:
         row = measure(index, args.points, args.overrides, args.garments)
         rows.append(row)
         print(f"{index:5d} {row['motion']:<13} {row['first_pose']:<10} {row['garments']:<18} "
               f"{row['mean_mm']:6.2f} {row['p95_mm']:6.1f} {row['beyond_10mm']:6.3f} "
-              f"{row['mpjpe_mm']:6.1f} {row['seconds']:6.1f}  {','.join(row['lost'])}  " +
+              f"{row['mpjpe_mm']:6.1f} {row['seconds']:6.1f}  {','.join(row['lost']) or '-'}; "
+              f"{','.join(row['mesh_lost']) or '-'}  " +
               " ".join(f"{k} {v:.1f}" for k, v in row["mean_mm_by_class"].items()),
               flush=True)
         args.json.write_text(json.dumps({"points": args.points, "overrides": args.overrides,

@@ -11,6 +11,9 @@ manifests and returns, per frame, the flags it raises (thresholds: the ``quality
   (``align.lost_far``) or more from the tracked surface C(A_bar, theta) of a tracked frame:
   part of the person is not explained (stage 1's frame records the share from the body
   model, ``body_far_share``, which loose cloth raises: it is not flagged);
+* ``align.lost``: the stage-1 frame, which has no earlier fit to fall back on and is written
+  done, has regions its aligned mesh does not explain (its ``lost`` entry,
+  :func:`..stages.align.checks.first_frame_lost`): a limb placed wrong, a skirt beyond the legs;
 * ``align.tail``: the p95 scan-to-mesh distance of the aligned mesh is above
   ``quality.max_p95_mm``;
 * ``align.coverage``: fewer than ``quality.min_coverage`` of the mesh's vertices have a scan
@@ -56,6 +59,8 @@ def _align_flags(doc: dict[str, Any], q: QualityConfig) -> dict[int, list[Flag]]
             found.append(_flag("align", "failed", str(frame.get("error", "failed"))))
             continue
         m = frame.get("metrics", {})
+        if "lost" in frame:
+            found.append(_flag("align", "lost", frame["lost"]["reason"]))
         if not m.get("far_share", 0.0) <= q.max_far_share:
             found.append(_flag("align", "far_points", f"{100 * m['far_share']:.1f}% of the "
                                "scan points are 2 cm or more from the tracked surface (at "

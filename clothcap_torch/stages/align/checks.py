@@ -17,6 +17,7 @@ from ...errors import ClothCapError
 from ...geometry.metrics import flipped_faces, scan_to_mesh
 
 if TYPE_CHECKING:
+    from .robust_pose import PartReport
     from .single_mesh import FitState, SingleMeshAligner
 
 
@@ -144,5 +145,32 @@ def lost_reason(config: AlignConfig, state: FitState, stats: dict[str, Any],
             if parts else {}}
 
 
-__all__ = ["COVERAGE_RADIUS", "AlignmentError", "LostFrame", "fit_summary", "implausible_fit",
-           "lost_reason", "surface_centroid"]
+def first_frame_lost(aligner: SingleMeshAligner, state: FitState, points: torch.Tensor
+                     ) -> tuple[PartReport, dict[str, Any] | None]:
+    """The stage-1 frame judged on its aligned mesh A itself, per region, with the
+    ``align.lost_*`` thresholds (:meth:`SingleMeshAligner.judge`), and why it counts as lost
+    (``{"reason", "parts", ...}``), or None.
+
+    Tracking judges the posed cloth template C(A_bar, theta_k); stage 1's A_bar is made from
+    this very frame, and its body model M(beta, theta) is too far inside loose cloth to be
+    judged (long pants leave 9-13% of their points 2 cm from it). A is fitted to every point
+    it can reach, so what remains 2 cm from it is a part of the person it does not explain: an
+    arm placed along a skirt while the scan's arm is overhead, a skirt beyond the two legs.
+    Such a frame has no earlier fit to fall back on; it is written and recorded ``done`` with
+    this record as its ``lost`` entry, which the quality report flags (``align.lost``)."""
+    report = aligner.judge(points, state.free[0].detach())
+    if not report.lost:
+        return report, None
+    far = report.as_dict()
+    return report, {"reason": f"stage 1: regions {', '.join(report.lost)} of the aligned mesh "
+                    f"away from their scan points (more than "
+                    f"{100 * aligner.config.lost_far_share:g}% of them "
+                    f"{1e3 * aligner.config.lost_far:g} mm or more from it, or its vertices a "
+                    f"median {1e3 * aligner.config.lost_vertex_gap:g} mm from the scan)",
+                    "parts": list(report.lost),
+                    "far_share": {p: far["far_share"][p] for p in report.lost},
+                    "vertex_gap_mm": {p: far["vertex_gap_mm"][p] for p in report.lost}}
+
+
+__all__ = ["COVERAGE_RADIUS", "AlignmentError", "LostFrame", "first_frame_lost", "fit_summary",
+           "implausible_fit", "lost_reason", "surface_centroid"]

@@ -33,7 +33,7 @@ from ...io.sequence import load_sequence
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
 from ..runner import RunManifest, drive_frames, resume_walk
-from .checks import fit_summary, implausible_fit, lost_reason
+from .checks import first_frame_lost, fit_summary, implausible_fit, lost_reason
 from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner
 
 #: The files that make a finished frame (the npz is written last).
@@ -138,10 +138,12 @@ def _implausible(frame_id: int, reasons: list[str], config: Config, first: bool
 
 def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, model: BodyModel,
                 config: Config, aligner: SingleMeshAligner, track: Tracking
-                ) -> dict[str, float]:
+                ) -> dict[str, Any]:
     """One frame of ``clothcap align``: stage 1 if ``aligner`` has no cloth template yet, else
     tracked from ``track``; judged, written, and ``track`` moved on. Returns the frame's
-    metrics; raises :class:`AlignmentError` (implausible) or :class:`LostFrame`."""
+    ``run.json`` entry: its metrics, and for a stage-1 frame with regions its aligned mesh
+    does not explain, ``lost`` (:func:`.checks.first_frame_lost`); raises
+    :class:`AlignmentError` (implausible) or :class:`LostFrame`."""
     if len(points) < config.align.min_points:
         raise AlignmentError(f"frame {frame_id}: too few scan points",
                              expected=f"at least align.min_points = {config.align.min_points}",
@@ -168,11 +170,16 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
     metrics = {k: float(stats[k]) for k in ("scan_to_mesh_mean_mm", "scan_to_mesh_median_mm",
                                             "scan_to_mesh_p95_mm", "scan_to_body_mean_mm",
                                             "coverage", "flipped_faces")}
+    entry: dict[str, Any] = {"metrics": metrics}
     if state.report is not None:   # stage 1 judges the body model (loose cloth leaves points
         # far from it), tracking the posed cloth template C(A_bar, theta)
         metrics["body_far_share" if first else "far_share"] = float(state.report.far_share_all)
     if first:
         track.reference_p95 = stats["scan_to_mesh_p95_mm"]
+        mesh_report, first_lost = first_frame_lost(aligner, state, points)
+        metrics["mesh_far_share"] = float(mesh_report.far_share_all)
+        if first_lost is not None:
+            entry["lost"] = first_lost
     lost = lost_reason(config.align, state, stats, track.reference_p95)
     track.latest = state if lost is not None else None
     if lost is not None and not first:
@@ -181,7 +188,7 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
         raise LostFrame(frame_id, lost, metrics)
     track.before = track.previous if track.previous_index == index - 1 else None
     track.previous, track.previous_index = state, index
-    return metrics
+    return entry
 
 
 @locks_output
@@ -199,9 +206,9 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
         points = item["points"].to(device=model.v_template.device, dtype=model.v_template.dtype)
-        metrics = align_frame(out, item["frame_id"], ids.index(item["frame_id"]), points,
-                              model, config, aligner, track)
-        return {"metrics": metrics}, {"mean_mm": f"{metrics['scan_to_mesh_mean_mm']:.2f}"}
+        entry = align_frame(out, item["frame_id"], ids.index(item["frame_id"]), points,
+                            model, config, aligner, track)
+        return entry, {"mean_mm": f"{entry['metrics']['scan_to_mesh_mean_mm']:.2f}"}
 
     results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
     return drive_frames(run, seq, start, "align", process, results, workers, fail_fast,
