@@ -263,6 +263,22 @@ def build_parser() -> argparse.ArgumentParser:
     slurm.add_argument("--device", default=None, help="torch device of the tasks")
     slurm.set_defaults(func=commands.cmd_slurm)
 
+    exp = sub.add_parser("export", help="the run as one animated USD and/or glTF file "
+                         "(OUT/export/capture.usd, .glb) with baked garment textures")
+    exp.add_argument("out", type=Path, help="the output folder of clothcap run")
+    exp.add_argument("--format", required=True, metavar="usd|gltf|usd,gltf",
+                     help="the file format(s): usd (one UsdGeomMesh per part, time-sampled "
+                     "points), gltf (a GLB with morph-target animation)")
+    exp.add_argument("--what", default="garments,body",
+                     help="comma-separated parts: garments, body (the undressed body, else the "
+                     "body model), scan (default: garments,body)")
+    exp.add_argument("--frames", default=None, metavar="A:B",
+                     help="frame ids A to B inclusive (default: every finished frame)")
+    exp.add_argument("--file", type=Path, default=None, metavar="STEM",
+                     help="the files' path without extension (default: OUT/export/capture)")
+    _common(exp)
+    exp.set_defaults(func=commands.cmd_export)
+
     rep = sub.add_parser("report", help="an HTML page of a run (OUT/report/index.html)")
     rep.add_argument("out", type=Path, help="the output folder of clothcap run (or align)")
     rep.add_argument("--frame", type=int, default=None,

@@ -417,3 +417,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     model = _body_model(config)
     print(json.dumps(write_report(args.out, model, args.frame, args.gif_frames)))
     return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .io.export import export_run, parse_frames
+
+    config = _config(args)
+    model = _body_model(config)
+    def listed(text: str) -> tuple[str, ...]:
+        return tuple(w.strip() for w in text.split(",") if w.strip())
+
+    print(json.dumps(export_run(args.out, model, config, listed(args.format), listed(args.what),
+                                parse_frames(args.frames), args.file)))
+    return 0

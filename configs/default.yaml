@@ -260,6 +260,9 @@ quality:               # flags of a run without ground truth (eval/quality.py): 
   max_grown_share: 0.05  # share of a garment's scan points beyond the aligned mesh (labelled
                        # through the scan: its rings on A_k are doubtful; a skirt 11-15%)
   max_outside_share: 0.05  # share of the undressed body that lies outside the garments
+export:                # clothcap export: USD / glTF of a run (io/export.py)
+  texture_radius: 0.01 # m; a garment texel takes its colour from the scan points this near it
+  texture_frames: 10   # frames, evenly spaced over the export, its textures are baked from
 demo:                  # clothcap demo: a synthetic sequence through every stage
   frames: 12           # at 30 fps and twice natural speed: the capture motion's wrists rise
   points: 150000       # 41 cm from the A-pose (hands up to 64 mm a frame); at 60 fps and

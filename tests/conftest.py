@@ -83,6 +83,21 @@ def tracked(segmented, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def undressed(tracked, tmp_path_factory):
+    """``tracked``'s run undressed (the sequence names its minimal scan), in a copy:
+    ``(sequence, output folder, model)``."""
+    import shutil
+
+    from clothcap_torch.cli import main
+
+    seq, out, model = tracked
+    copy = tmp_path_factory.mktemp("undress") / "out"
+    shutil.copytree(out, copy)
+    assert main(["undress", str(copy)]) == 0
+    return seq, copy, model
+
+
+@pytest.fixture(scope="session")
 def open_model64():
     return load_body_model("open", dtype=torch.float64)
 

@@ -57,6 +57,14 @@ def test_a_lost_frame_is_flagged_with_its_reason():
     assert flag_summary(found) == [f"frame 1: align.failed ({lost['error']})"]
 
 
+def test_a_done_first_frame_with_regions_its_mesh_does_not_explain_is_flagged():
+    lost = {"reason": "stage 1: regions arm_l of the aligned mesh away from their scan points",
+            "parts": ["arm_l"], "far_share": {"arm_l": 0.41}}
+    flags = _flags({"align": _doc({"metrics": GOOD_ALIGN, "lost": lost},
+                                  {"metrics": GOOD_ALIGN})})
+    assert flags == {0: ["align.lost"], 1: []}
+
+
 def test_segmentation_warnings_and_a_label_jump_are_flagged():
     jumped = {**GOOD_SEGMENT, "fraction_tshirt": 0.19, "fraction_skin": 0.39}   # 12 points
     rings = {"metrics": GOOD_SEGMENT, "warnings": ["skirt: rings ['hem'] not found"]}

@@ -125,17 +125,6 @@ def test_targets_and_their_errors(open_model, tmp_path):
 
 
 # ----- the stage end to end ---------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def undressed(tracked, tmp_path_factory):
-    import shutil
-
-    seq, out, model = tracked
-    copy = tmp_path_factory.mktemp("undress") / "out"
-    shutil.copytree(out, copy)
-    assert main(["undress", str(copy)]) == 0      # the sequence names its minimal scan
-    return seq, copy, model
-
-
 def test_the_generator_writes_a_minimally_clothed_scan(tracked):
     seq = tracked[0]
     manifest = json.loads((seq / "sequence.json").read_text())

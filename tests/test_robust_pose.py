@@ -312,6 +312,28 @@ def test_region_report_sees_a_lost_arm(open_model):
     assert limbs_of(["arm_l"]) == ("arm_l",) and limbs_of(["trunk"]) == tuple(LIMBS)
 
 
+def test_a_stage_one_mesh_that_leaves_an_arm_unexplained_is_recorded_lost(open_model):
+    """The stage-1 frame is judged on its aligned mesh A: an arm A hangs down while the scan's
+    is raised is recorded lost with its share of far points; A on the raised arm is not."""
+    from clothcap_torch.stages.align.checks import first_frame_lost
+
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    raised = _pose_with(model, left_shoulder=(0.0, 0.0, 1.3))
+    scan = _surface_points(model, _posed(model, raised).vertices[0])
+    zero = torch.zeros(1, model.num_betas), torch.zeros(1, 3)
+
+    def fit(pose):
+        return FitState.from_betas(zero[0], pose, zero[1], free=_posed(model, pose).vertices)
+
+    report, lost = first_frame_lost(aligner, fit(_pose_with(model)), scan)
+    assert lost is not None and lost["parts"] == ["arm_l"], report.as_dict()
+    assert lost["far_share"]["arm_l"] > aligner.config.lost_far_share
+    assert "arm_l" in lost["reason"] and "stage 1" in lost["reason"]
+    report, lost = first_frame_lost(aligner, fit(raised), scan)
+    assert lost is None and report.far_share_all < 0.01
+
+
 def test_only_limbs_are_searched_below_the_lost_threshold(open_model):
     """15% of a region's points 3 cm off the body (between search_far_share 0.1 and
     lost_far_share 0.2): an arm is searched again, the head (hair, a hood) is not."""

@@ -12,12 +12,12 @@ from .garments import (PRIOR_LEVELS, ClassPrior, GarmentConfig, GarmentEntry,
                        garment_config_names, load_garment_config)
 from .loading import default_config_path, load_config
 from .ranges import RANGE_KINDS, check_ranges
-from .sections import (AlignConfig, BodyConfig, Config, DemoConfig, MultiClothConfig,
-                       QualityConfig, RetargetConfig, RuntimeConfig, SegmentConfig,
+from .sections import (AlignConfig, BodyConfig, Config, DemoConfig, ExportConfig,
+                       MultiClothConfig, QualityConfig, RetargetConfig, RuntimeConfig, SegmentConfig,
                        SynthConfig)
 
 __all__ = ["AlignConfig", "BodyConfig", "ClassPrior", "Config", "ConfigError", "DemoConfig",
-           "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "QualityConfig",
+           "ExportConfig", "GarmentConfig", "GarmentEntry", "MultiClothConfig", "PRIOR_LEVELS", "QualityConfig",
            "RANGE_KINDS", "RetargetConfig", "RuntimeConfig", "SegmentConfig", "SynthConfig",
            "check_ranges", "default_config_path", "garment_config_names", "load_config",
            "load_garment_config"]

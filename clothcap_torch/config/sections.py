@@ -412,6 +412,20 @@ class QualityConfig:
 
 
 @dataclass(frozen=True)
+class ExportConfig:
+    """``clothcap export`` (:mod:`clothcap_torch.io.export`): the garments' colour textures,
+    baked from the scan points segmented as each garment."""
+
+    texture_radius: float = 0.01   # m; a texel takes colour from scan points this near it
+    texture_frames: int = 10       # frames (evenly spaced over the export) a texture reads
+
+    RANGES: ClassVar[dict[str, str]] = {"texture_radius": "positive", "texture_frames": "count"}
+
+    def validate(self) -> None:
+        pass   # every field: RANGES
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``clothcap demo``: a short synthetic sequence through every stage, moving: the generator's
     ``capture`` motion from the A-pose at ``fps`` and ``speed`` (12 frames at 30 fps and twice
@@ -441,6 +455,7 @@ class Config:
     multi_cloth: MultiClothConfig = field(default_factory=MultiClothConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:

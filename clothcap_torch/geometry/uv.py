@@ -12,6 +12,7 @@ Image convention: row 0 is the top of the image, ``v = 1``; ``u`` runs along the
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,6 +170,63 @@ def bake(layout: UVLayout, values: np.ndarray, raster: Raster | None = None) -> 
     return image.reshape(R, R, -1).astype(np.float32)
 
 
+def texel_positions(raster: Raster, layout: UVLayout, vertices: np.ndarray) -> np.ndarray:
+    """(T, 3) the surface point of every covered texel of ``raster`` on the mesh ``vertices``
+    (V, 3) (barycentric over its UV triangle; the padding's copied from its chart's edge)."""
+    corners = np.asarray(vertices, np.float64)[layout.vertex[raster.corner]]   # (T, 3, 3)
+    return np.einsum("tk,tkc->tc", raster.weight, corners)
+
+
+def bake_scan_colours(layout: UVLayout, raster: Raster,
+                      frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                      radius: float, k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A garment's colour texture baked from its scan points.
+
+    Each frame is ``(vertices (V, 3), points (N, 3), colours (N, 3) uint8)``: the garment's
+    tracked mesh and the scan points labelled as it. A texel's surface point
+    (:func:`texel_positions`) takes the mean colour of its ``k`` nearest points in each frame
+    where the nearest lies within ``radius`` (m), weighted by ``1 / (d + radius / 4)`` (a frame
+    that sees the part from near counts most), summed over the frames. Texels no frame saw (a
+    part hidden throughout, the padding) take the colour of the nearest seen texel of the image
+    (hole filling by a distance transform), so filtering never mixes in a background.
+
+    Returns:
+        ``image`` (R, R, 3) uint8 (sRGB, row 0 the top, ``v = 1``) and ``seen`` (R, R) bool,
+        the texels some frame saw.
+    """
+    from pykdtree.kdtree import KDTree
+    from scipy.ndimage import distance_transform_edt
+
+    R = layout.resolution
+    total = np.zeros((len(raster.texel), 3))
+    weight = np.zeros(len(raster.texel))
+    for vertices, points, colours in frames:
+        if len(points) == 0:
+            continue
+        where = texel_positions(raster, layout, vertices).astype(np.float32)
+        kk = min(k, len(points))
+        dist, idx = KDTree(np.ascontiguousarray(points, np.float32)).query(
+            where, k=kk, distance_upper_bound=radius)     # beyond: inf (and index N)
+        dist, idx = dist.reshape(len(where), kk), idx.reshape(len(where), kk)
+        sel = np.flatnonzero(np.isfinite(dist[:, 0]))
+        valid = np.isfinite(dist[sel])
+        picked = colours[np.where(valid, idx[sel], 0)].astype(np.float64) * valid[..., None]
+        w = 1.0 / (dist[sel, 0].astype(np.float64) + radius / 4)
+        total[sel] += w[:, None] * picked.sum(1) / valid.sum(1, keepdims=True)
+        weight[sel] += w
+    image = np.zeros((R * R, 3))
+    seen = np.zeros(R * R, bool)
+    ok = weight > 0
+    image[raster.texel[ok]] = total[ok] / weight[ok, None]
+    seen[raster.texel[ok]] = True
+    seen = seen.reshape(R, R)
+    image = image.reshape(R, R, 3)
+    if seen.any() and not seen.all():
+        _, (rows, cols) = distance_transform_edt(~seen, return_indices=True)
+        image = image[rows, cols]
+    return np.clip(np.round(image), 0, 255).astype(np.uint8), seen
+
+
 def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples (A, C) of an (R, R, C) map at UVs (A, 2), as a DCC tool filters."""
     R = image.shape[0]
@@ -205,5 +263,5 @@ def obj_with_uvs(vertices: np.ndarray, layout: UVLayout) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["Raster", "UVLayout", "bake", "obj_with_uvs", "rasterize", "sample_bilinear", "snap",
-           "uv_layout", "vertex_values"]
+__all__ = ["Raster", "UVLayout", "bake", "bake_scan_colours", "obj_with_uvs", "rasterize",
+           "sample_bilinear", "snap", "texel_positions", "uv_layout", "vertex_values"]

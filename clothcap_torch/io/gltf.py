@@ -1,0 +1,214 @@
+"""An :class:`.export.Animation` as one binary glTF 2.0 file (GLB), written with ``pygltflib``.
+
+Each mesh is one node and one primitive (triangles): the first exported frame is its base
+(``POSITION``, ``NORMAL``; a garment's vertices are its UV layout's atlas vertices, so a seam
+vertex appears once per chart, with ``TEXCOORD_0``), and every later frame is a morph target
+(``POSITION`` and ``NORMAL`` differences from the base). One animation sets the morph weights:
+at frame k's time only target k is 1 (``STEP`` interpolation), so a viewer shows each frame
+exactly as the run wrote it. Morph targets and not per-frame node visibility: a target holds
+only the vertices' offsets, and a 30-frame demo's garments and body fit in a few MB (the file
+grows with frames x vertices; glTF has no time-sampled vertex buffers). A garment's baked
+texture is embedded as a PNG and read by its ``pbrMetallicRoughness`` material; the body has
+its display colour. The scan, when exported, is one points primitive per frame (its counts
+differ), each frame's node shown only at that frame (a scale animation, ``STEP``).
+
+glTF is +Y up and in metres, as the library is; glTF's texture coordinates start at the top
+left, so ``v`` is flipped.
+"""
+
+from __future__ import annotations
+
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+
+from .export import Animation, AnimatedMesh, ExportError
+from .writer import atomic_path
+
+
+def _gltf():
+    try:
+        import pygltflib
+    except ImportError as exc:  # pragma: no cover - a dependency of the package
+        raise ExportError("glTF export needs pygltflib", got=str(exc),
+                          fix="pip install pygltflib") from exc
+    return pygltflib
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) float32 of a triangle mesh (V, 3), (F, 3)."""
+    tri = vertices[faces].astype(np.float64)
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = np.zeros((len(vertices), 3))
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_n)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
+
+
+class _Builder:
+    """The one binary buffer of a GLB and the views and accessors into it."""
+
+    def __init__(self, g) -> None:
+        self.g, self.gltf, self.blob = g, g.GLTF2(), bytearray()
+        self.gltf.asset = g.Asset(generator="clothcap_torch", version="2.0")
+
+    def view(self, data: bytes, target: int | None = None) -> int:
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.gltf.bufferViews.append(self.g.BufferView(
+            buffer=0, byteOffset=len(self.blob), byteLength=len(data), target=target))
+        self.blob.extend(data)
+        return len(self.gltf.bufferViews) - 1
+
+    def accessor(self, array: np.ndarray, kind: str, target: int | None = None,
+                 bounds: bool = False) -> int:
+        g = self.g
+        component = {np.dtype(np.float32): g.FLOAT, np.dtype(np.uint32): g.UNSIGNED_INT,
+                     np.dtype(np.uint8): g.UNSIGNED_BYTE}[array.dtype]
+        flat = array.reshape(len(array), -1)
+        acc = g.Accessor(bufferView=self.view(np.ascontiguousarray(array).tobytes(), target),
+                         componentType=component, count=len(array), type=kind,
+                         normalized=True if component == g.UNSIGNED_BYTE else None)
+        if bounds:
+            acc.min = [float(x) for x in flat.min(0)]
+            acc.max = [float(x) for x in flat.max(0)]
+        self.gltf.accessors.append(acc)
+        return len(self.gltf.accessors) - 1
+
+    def texture(self, image: np.ndarray) -> int:
+        from PIL import Image
+
+        g = self.g
+        png = BytesIO()
+        Image.fromarray(image).save(png, format="png")
+        self.gltf.images.append(g.Image(bufferView=self.view(png.getvalue()),
+                                        mimeType="image/png"))
+        if not self.gltf.samplers:
+            self.gltf.samplers.append(g.Sampler(magFilter=g.LINEAR,
+                                                minFilter=g.LINEAR_MIPMAP_LINEAR))
+        self.gltf.textures.append(g.Texture(sampler=0, source=len(self.gltf.images) - 1))
+        return len(self.gltf.textures) - 1
+
+
+def _mesh_arrays(part: AnimatedMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(T, A, 3) positions of the glTF vertices, (F, 3) indices into them and (A, 2) UVs
+    (None without a layout)."""
+    if part.uv is None:
+        return part.points, np.asarray(part.faces), None
+    uv = np.asarray(part.uv.uv, np.float32).copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    return part.points[:, part.uv.vertex], np.asarray(part.uv.faces), uv
+
+
+def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: int,
+              animation) -> None:
+    g = b.g
+    frames, faces, uv = _mesh_arrays(part)
+    # normals of the mesh's own topology, carried to its atlas vertices
+    normals = np.stack([vertex_normals(v, np.asarray(part.faces)) for v in part.points])
+    if part.uv is not None:
+        normals = normals[:, part.uv.vertex]
+    base = np.ascontiguousarray(frames[0], np.float32)
+    attributes = g.Attributes(
+        POSITION=b.accessor(base, g.VEC3, g.ARRAY_BUFFER, bounds=True),
+        NORMAL=b.accessor(normals[0], g.VEC3, g.ARRAY_BUFFER))
+    if uv is not None:
+        attributes.TEXCOORD_0 = b.accessor(uv, g.VEC2, g.ARRAY_BUFFER)
+    targets = []
+    for k in range(1, len(frames)):
+        targets.append({
+            "POSITION": b.accessor((frames[k] - base).astype(np.float32), g.VEC3,
+                                   g.ARRAY_BUFFER, bounds=True),
+            "NORMAL": b.accessor((normals[k] - normals[0]).astype(np.float32), g.VEC3,
+                                 g.ARRAY_BUFFER)})
+    if part.texture is not None:
+        material = g.Material(name=part.name, doubleSided=True,
+                              pbrMetallicRoughness=g.PbrMetallicRoughness(
+                                  baseColorTexture=g.TextureInfo(index=b.texture(part.texture)),
+                                  metallicFactor=0.0, roughnessFactor=0.9))
+    else:
+        colour = [float(c) ** 2.2 for c in part.colour] + [1.0]      # linear
+        material = g.Material(name=part.name, doubleSided=True,
+                              pbrMetallicRoughness=g.PbrMetallicRoughness(
+                                  baseColorFactor=colour, metallicFactor=0.0,
+                                  roughnessFactor=0.9))
+    b.gltf.materials.append(material)
+    primitive = g.Primitive(
+        attributes=attributes, material=len(b.gltf.materials) - 1, mode=g.TRIANGLES,
+        indices=b.accessor(np.asarray(faces, np.uint32).reshape(-1), g.SCALAR,
+                           g.ELEMENT_ARRAY_BUFFER), targets=targets or None)
+    n = len(targets)
+    b.gltf.meshes.append(g.Mesh(
+        name=part.name, primitives=[primitive], weights=[0.0] * n or None,
+        extras={"targetNames": [f"frame_{f:06d}" for f in anim.frame_ids[1:]]} if n else None))
+    b.gltf.nodes.append(g.Node(name=part.name, mesh=len(b.gltf.meshes) - 1))
+    node = len(b.gltf.nodes) - 1
+    if n:
+        weights = np.zeros((len(frames), n), np.float32)
+        weights[np.arange(1, len(frames)), np.arange(n)] = 1.0
+        animation.samplers.append(g.AnimationSampler(
+            input=sampler_input, interpolation="STEP",
+            output=b.accessor(weights.reshape(-1), g.SCALAR)))
+        animation.channels.append(g.AnimationChannel(
+            sampler=len(animation.samplers) - 1,
+            target=g.AnimationChannelTarget(node=node, path="weights")))
+
+
+def _add_cloud(b: _Builder, anim: Animation, cloud, sampler_input: int, animation) -> None:
+    g = b.g
+    T = len(anim.frame_ids)
+    children = []
+    for k, (points, colours) in enumerate(zip(cloud.points, cloud.colours)):
+        attributes = g.Attributes(
+            POSITION=b.accessor(np.ascontiguousarray(points, np.float32), g.VEC3,
+                                g.ARRAY_BUFFER, bounds=True),
+            COLOR_0=b.accessor(np.c_[colours, np.full(len(colours), 255)].astype(np.uint8),
+                               g.VEC4, g.ARRAY_BUFFER))   # RGBA: 4-byte aligned elements
+        b.gltf.meshes.append(g.Mesh(name=f"{cloud.name}_{anim.frame_ids[k]:06d}",
+                                    primitives=[g.Primitive(attributes=attributes,
+                                                            mode=g.POINTS)]))
+        b.gltf.nodes.append(g.Node(name=f"{cloud.name}_{anim.frame_ids[k]:06d}",
+                                   mesh=len(b.gltf.meshes) - 1,
+                                   scale=[1.0, 1.0, 1.0] if k == 0 else [0.0, 0.0, 0.0]))
+        node = len(b.gltf.nodes) - 1
+        children.append(node)
+        if T > 1:
+            scale = np.zeros((T, 3), np.float32)
+            scale[k] = 1.0
+            animation.samplers.append(g.AnimationSampler(
+                input=sampler_input, interpolation="STEP",
+                output=b.accessor(scale, g.VEC3)))
+            animation.channels.append(g.AnimationChannel(
+                sampler=len(animation.samplers) - 1,
+                target=g.AnimationChannelTarget(node=node, path="scale")))
+    b.gltf.nodes.append(g.Node(name=cloud.name, children=children))
+
+
+def write_gltf(anim: Animation, path: str | Path) -> Path:
+    """Write ``anim`` as a GLB file at ``path`` (atomically)."""
+    g = _gltf()
+    b = _Builder(g)
+    animation = g.Animation(name="capture", samplers=[], channels=[])
+    times = b.accessor(anim.times.astype(np.float32), g.SCALAR, bounds=True)
+    for part in anim.meshes:
+        _add_mesh(b, anim, part, times, animation)
+    for cloud in anim.clouds:
+        _add_cloud(b, anim, cloud, times, animation)
+    roots = [i for i, n in enumerate(b.gltf.nodes)
+             if not any(i in (m.children or []) for m in b.gltf.nodes)]
+    b.gltf.scenes = [g.Scene(name="capture", nodes=roots)]
+    b.gltf.scene = 0
+    if animation.channels:
+        b.gltf.animations = [animation]
+    b.gltf.extras = {"fps": anim.fps, "frame_ids": list(map(int, anim.frame_ids)),
+                     "units": "m", "up_axis": "+y"}
+    b.gltf.buffers = [g.Buffer(byteLength=len(b.blob))]
+    b.gltf.set_binary_blob(bytes(b.blob))
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(b"".join(b.gltf.save_to_bytes()))
+    return Path(path)
+
+
+__all__ = ["vertex_normals", "write_gltf"]
