@@ -352,7 +352,6 @@ def _chromium(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.xdist_group("finished")
 def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_path, capsys):
-    import trimesh
     from PIL import Image
 
     out = _copy(finished, tmp_path)
@@ -362,16 +361,21 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     assert made["frame"] == 1 and made["garments"] and made["gif_frames"] == 2
     page = (report / "index.html").read_text()
     assert "<td>track_garments</td><td>2</td><td>0</td>" in page
-    scene = trimesh.load(report / "garments_000001.glb", force="scene")
+    import pygltflib
+
+    gltf = pygltflib.GLTF2().load(str(report / "sequence.glb"))   # both frames, animated
+    assert gltf.extras["frame_ids"] == [0, 1] and len(gltf.animations) == 1
     with np.load(out / "garments" / "frames" / "frame_000001.npz") as frame, \
             np.load(out / "garments" / "template.npz") as template:
         names = [str(n) for n in template["part_names"]]
         sizes = {n: len(frame[f"{n}__vertices"]) for n in names}
-    assert sorted(scene.geometry) == sorted(names)
-    assert {n: len(g.vertices) for n, g in scene.geometry.items()} == sizes
-    for name, geometry in scene.geometry.items():    # the legend's colour is the 3D view's
-        rgb = "#%02x%02x%02x" % tuple(int(c) for c in geometry.visual.vertex_colors[0][:3])
-        assert f'style="background:{rgb}"></span>{name} ' in page, (name, rgb)
+    assert sorted(m.name for m in gltf.meshes) == sorted(names)
+    assert {m.name: gltf.accessors[m.primitives[0].attributes.POSITION].count
+            for m in gltf.meshes} == sizes
+    for mesh in gltf.meshes:       # the legend's colour is the 3D view's (linear in glTF)
+        factor = gltf.materials[mesh.primitives[0].material].pbrMetallicRoughness.baseColorFactor
+        rgb = "#%02x%02x%02x" % tuple(round(255 * c ** (1 / 2.2)) for c in factor[:3])
+        assert f'style="background:{rgb}"></span>{mesh.name} ' in page, (mesh.name, rgb)
     assert Image.open(report / "sequence.gif").n_frames == 2
     for name in ("metrics.png", "preview_000000.png", "preview_000001.png"):
         assert Image.open(report / name).size[0] > 300
@@ -405,6 +409,17 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     assert drawn.mean() > 0.05, f"the 3D view is empty ({drawn.mean():.3f} of it drawn)"
     coloured = (view.max(-1) - view.min(-1)) > 60     # garments in their part colours
     assert coloured.mean() > 0.01
+    # the view plays the sequence: its time advances, and frames 0 and 1 differ on screen
+    played = re.search(r'data-time="([0-9.]+)"', _chromium("--dump-dom", url + "?play=1").stdout)
+    assert played and float(played.group(1)) > 0, "the animation did not play"
+    masks = []
+    for frame_id in (0, 1):
+        _chromium("--window-size=900,1000", f"--screenshot={shot}", f"{url}?frame={frame_id}")
+        still = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+        masks.append(np.abs(still[rows.min():rows.max() + 1, cols.min():cols.max() + 1] -
+                            background).sum(-1) > 30)
+    changed = (masks[0] != masks[1]).sum()
+    assert changed > 20, f"frames 0 and 1 draw the same silhouette ({changed} pixels differ)"
 
 
 # ----- issue 18: a full disk, changed inputs, signals, no colours ------------------------

@@ -319,3 +319,21 @@ def test_a_body_only_export_of_an_alignment_and_the_errors_of_bad_requests(align
     with torch.no_grad():
         body = model(t["betas"], t["pose"], t["transl"]).vertices[0].numpy()
     np.testing.assert_allclose(base, body, atol=1e-6)       # the body model of the alignment
+    # the scan: a point cloud per frame (counts differ), each shown at its own frame only
+    from pxr import Usd, UsdGeom
+
+    from clothcap_torch.io.sequence import load_sequence
+
+    assert main(["export", str(out), "--format", "usd,gltf", "--what", "scan", "--frames",
+                 "0:1", "--file", stem + "_scan"]) == 0
+    scans = [load_sequence(seq).read_frame(i) for i in (0, 1)]
+    stage = Usd.Stage.Open(stem + "_scan.usd")     # (kept: a prim of a freed stage is invalid)
+    points = UsdGeom.Points(stage.GetPrimAtPath("/capture/scan"))
+    for i, scan in enumerate(scans):
+        np.testing.assert_array_equal(np.asarray(points.GetPointsAttr().Get(i)), scan.points)
+    gltf = pygltflib.GLTF2().load(stem + "_scan.glb")
+    blob = gltf.binary_blob()
+    assert [len(_accessor(gltf, blob, m.primitives[0].attributes.POSITION))
+            for m in gltf.meshes] == [s.num_points for s in scans]
+    scales = [_accessor(gltf, blob, s.output) for s in gltf.animations[0].samplers]
+    np.testing.assert_array_equal(np.stack([s[:, 0] for s in scales]), np.eye(2))

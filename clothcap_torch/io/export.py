@@ -50,7 +50,7 @@ class AnimatedMesh:
     """One exported mesh: ``faces`` (F, 3) into ``points`` (T, V, 3) float32 metres, one vertex
     array per exported frame; ``colour`` (3,) sRGB in [0, 1] (its display colour); a garment
     also has its ``uv`` layout and baked ``texture`` (R, R, 3) uint8, whose file under
-    ``OUT/export/`` is ``texture_file``."""
+    ``OUT/export/`` is ``texture_file``, and a tracked part its class ``label``."""
 
     name: str
     faces: np.ndarray
@@ -59,6 +59,7 @@ class AnimatedMesh:
     uv: UVLayout | None = None
     texture: np.ndarray | None = None
     texture_file: str | None = None
+    label: int | None = None       # a tracked part's class (0 skin)
 
 
 @dataclass
@@ -163,6 +164,24 @@ def bake_garment_texture(out: Path, seq: Any, index_of: dict[int, int], name: st
     return image
 
 
+def tracked_part_meshes(out: Path, frame_ids: list[int]) -> list[AnimatedMesh]:
+    """Every part of the multi-cloth alignment (skin and garments) over ``frame_ids`` (done in
+    ``clothcap track-garments``), in its part colour (the report's legend and previews)."""
+    from ..segmentation.palette import label_colours
+
+    with np.load(artifact_path(out, "track_garments", "template")) as template:
+        parts = [(str(n), int(lab), np.asarray(template[f"{n}__faces"], np.int64))
+                 for n, lab in zip(template["part_names"], template["part_labels"])]
+    tracked: dict[str, list[np.ndarray]] = {name: [] for name, *_ in parts}
+    for frame_id in frame_ids:
+        with np.load(artifact_path(out, "track_garments", "garments", frame_id)) as data:
+            for name in tracked:
+                tracked[name].append(data[f"{name}__vertices"])
+    return [AnimatedMesh(name, faces, np.stack(tracked[name]).astype(np.float32),
+                         tuple(float(c) / 255 for c in label_colours(np.array([label]))[0]),
+                         label=label) for name, label, faces in parts]
+
+
 def collect_animation(out: str | Path, model: Any, config: Any,
                       what: tuple[str, ...] = ("garments", "body"),
                       frames: tuple[int | None, int | None] = (None, None)
@@ -172,8 +191,6 @@ def collect_animation(out: str | Path, model: Any, config: Any,
     the parts need). Garment textures are baked here and written to
     ``OUT/export/textures/``."""
     from PIL import Image
-
-    from ..segmentation.palette import label_colours
 
     out = Path(out)
     unknown = [w for w in what if w not in PARTS]
@@ -193,33 +210,26 @@ def collect_animation(out: str | Path, model: Any, config: Any,
     seq = load_sequence(align["input"]["manifest"])
     index_of = {f.frame_id: i for i, f in enumerate(seq.frames)}
     if "garments" in what:
-        with np.load(artifact_path(out, "track_garments", "template")) as template:
-            parts = [(str(n), int(lab), template[f"{n}__rest"], template[f"{n}__faces"])
-                     for n, lab in zip(template["part_names"], template["part_labels"])]
-        tracked = {}
-        for frame_id in ids:
-            with np.load(artifact_path(out, "track_garments", "garments", frame_id)) as data:
-                for name, *_ in parts:
-                    tracked.setdefault(name, []).append(data[f"{name}__vertices"])
-        for name, label, rest, faces in parts:
+        for part in tracked_part_meshes(out, ids):
+            name, label, faces, points = part.name, part.label, part.faces, part.points
             if label == 0:      # the skin part: the body stands for it
                 continue
+            with np.load(artifact_path(out, "track_garments", "template")) as template:
+                rest = template[f"{name}__rest"]
             layout_path = artifact_path(out, "undress", "uv_layout", garment=name)
             if layout_path.is_file():
                 with np.load(layout_path) as data:
                     layout = UVLayout.from_arrays(dict(data))
             else:
                 layout = uv_layout(rest, faces, config.retarget.uv_resolution)
-            points = np.stack(tracked[name]).astype(np.float32)
             texture = bake_garment_texture(out, seq, index_of, name, label, layout, ids,
                                            points, config.export.texture_radius,
                                            config.export.texture_frames)
             texture_file = f"textures/{name}.png"
             with atomic_path(out / "export" / texture_file) as tmp:
                 Image.fromarray(texture).save(tmp, format="png")
-            colour = tuple(float(c) / 255 for c in label_colours(np.array([label]))[0])
-            anim.meshes.append(AnimatedMesh(name, np.asarray(faces, np.int64), points, colour,
-                                            layout, texture, texture_file))
+            part.uv, part.texture, part.texture_file = layout, texture, texture_file
+            anim.meshes.append(part)
     if "body" in what:
         vertices = []
         for frame_id in ids:
@@ -331,4 +341,4 @@ def smplx_parameters(out: Path, model: Any, frame_ids: list[int]
 
 __all__ = ["AnimatedMesh", "AnimatedPoints", "Animation", "ExportError", "FORMATS", "PARTS",
            "bake_garment_texture", "collect_animation", "export_run", "parse_frames",
-           "smplx_parameters"]
+           "smplx_parameters", "tracked_part_meshes"]

@@ -186,8 +186,8 @@ def _add_cloud(b: _Builder, anim: Animation, cloud, sampler_input: int, animatio
     b.gltf.nodes.append(g.Node(name=cloud.name, children=children))
 
 
-def write_gltf(anim: Animation, path: str | Path) -> Path:
-    """Write ``anim`` as a GLB file at ``path`` (atomically)."""
+def gltf_bytes(anim: Animation) -> bytes:
+    """``anim`` as the bytes of a GLB file."""
     g = _gltf()
     b = _Builder(g)
     animation = g.Animation(name="capture", samplers=[], channels=[])
@@ -206,9 +206,15 @@ def write_gltf(anim: Animation, path: str | Path) -> Path:
                      "units": "m", "up_axis": "+y"}
     b.gltf.buffers = [g.Buffer(byteLength=len(b.blob))]
     b.gltf.set_binary_blob(bytes(b.blob))
+    return b"".join(b.gltf.save_to_bytes())
+
+
+def write_gltf(anim: Animation, path: str | Path) -> Path:
+    """Write ``anim`` as a GLB file at ``path`` (atomically)."""
+    data = gltf_bytes(anim)
     with atomic_path(path) as tmp:
-        tmp.write_bytes(b"".join(b.gltf.save_to_bytes()))
+        tmp.write_bytes(data)
     return Path(path)
 
 
-__all__ = ["vertex_normals", "write_gltf"]
+__all__ = ["gltf_bytes", "vertex_normals", "write_gltf"]

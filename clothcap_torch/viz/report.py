@@ -3,8 +3,10 @@
 ``OUT/report/`` holds, written atomically::
 
     index.html                 the page (opens from disk: no server, no network)
-    garments_<id:06d>.glb      the tracked garments of one frame (or the single mesh, when no
-                               garments were tracked), vertex-coloured by part
+    sequence.glb               the tracked garments (or the single mesh, when no garments were
+                               tracked) over every finished frame, one colour per part, a
+                               morph-target animation (io/gltf.py) the 3D view plays, with a
+                               play/pause button and a frame slider
     model-viewer-umd.min.js    Google's <model-viewer> (Apache-2.0, with three.js), bundled
                                with the package, which shows the GLB interactively
     metrics.png                per-frame residuals, final energies, segmentation confidence
@@ -15,7 +17,8 @@
 The page reports the status of every stage (frames done, failed with the reason, seconds) from
 the stage manifests, so it also shows a run that is still going or that failed half way. Its
 script counts script errors and the viewer's load state into ``body[data-errors]`` and
-``body[data-viewer]`` (``loaded`` / ``error``), which the headless-browser test reads.
+``body[data-viewer]`` (``loaded`` / ``error``), and the animation's time (s) into
+``body[data-time]``, which the headless-browser test reads.
 """
 
 from __future__ import annotations
@@ -171,31 +174,24 @@ def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
     plt.close(fig)
 
 
-def _parts(out: Path, frame_id: int) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
-    """(name, label, vertices, faces) of every tracked part of a frame."""
-    with np.load(artifact_path(out, "track_garments", "template")) as template, \
-            np.load(artifact_path(out, "track_garments", "garments", frame_id)) as frame:
-        return [(str(n), int(lab), frame[f"{n}__vertices"], template[f"{n}__faces"])
-                for n, lab in zip(template["part_names"], template["part_labels"])]
+def _glb(out: Path, frame_ids: list[int], faces: np.ndarray, fps: float,
+         garments: bool) -> bytes:
+    """The 3D view's GLB: every tracked part in its part colour (or the single mesh A_k in
+    grey) over ``frame_ids``, as a morph-target animation (:func:`..io.gltf.gltf_bytes`)."""
+    from ..io.export import AnimatedMesh, Animation, tracked_part_meshes
+    from ..io.gltf import gltf_bytes
 
-
-def _glb(out: Path, frame_id: int, faces: np.ndarray, garments: bool) -> bytes:
-    import trimesh
-
-    scene = trimesh.Scene()
     if garments:
-        for name, label, vertices, part_faces in _parts(out, frame_id):
-            colours = np.c_[label_colours(np.full(len(vertices), label)),
-                            np.full(len(vertices), 255)].astype(np.uint8)
-            mesh = trimesh.Trimesh(vertices, part_faces, vertex_colors=colours, process=False)
-            scene.add_geometry(mesh, node_name=name, geom_name=name)
+        meshes = tracked_part_meshes(out, frame_ids)
     else:
-        with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
-            vertices = data["vertices"]
-        colours = np.tile(np.r_[GREY, 255].astype(np.uint8), (len(vertices), 1))
-        scene.add_geometry(trimesh.Trimesh(vertices, faces, vertex_colors=colours,
-                                           process=False), node_name="alignment")
-    return scene.export(file_type="glb")
+        frames = []
+        for frame_id in frame_ids:
+            with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
+                frames.append(data["vertices"])
+        meshes = [AnimatedMesh("alignment", np.asarray(faces, np.int64),
+                               np.stack(frames).astype(np.float32),
+                               tuple(float(c) / 255 for c in GREY))]
+    return gltf_bytes(Animation(fps, frame_ids, meshes))
 
 
 def _previews(out: Path, seq, frame_id: int, faces: np.ndarray, garments: bool
@@ -302,9 +298,13 @@ PAGE = """<!doctype html>
 <h1>clothcap report: {title}</h1>
 <p>{summary}</p>
 {quality}
-<model-viewer id="viewer" src="{glb_uri}" camera-controls auto-rotate
-  alt="{view_what} of frame {frame_id}" shadow-intensity="0"></model-viewer>
-<p>{view_what} of frame {frame_id}, interactive (drag to turn, scroll to zoom);
+<model-viewer id="viewer" src="{glb_uri}" camera-controls auto-rotate animation-name="capture"
+  alt="{view_what} over the sequence" shadow-intensity="0"></model-viewer>
+<p><button id="play" type="button">play</button>
+  <input id="frame" type="range" min="0" max="{last_index}" value="{start_index}"
+    aria-label="frame"> frame <span id="frame-id">{frame_id}</span>:
+  {view_what} over the {frame_count} finished frames, interactive (drag to turn, scroll to
+  zoom; <code>?frame=ID</code> opens at a frame, <code>?play=1</code> plays);
   <a href="{glb_name}">download the GLB</a>.</p>
 {legend}
 {status}
@@ -314,8 +314,49 @@ PAGE = """<!doctype html>
 <h2>Sequence</h2><img src="sequence.gif" alt="the sequence">
 <script>
   const viewer = document.getElementById("viewer");
+  const slider = document.getElementById("frame"), label = document.getElementById("frame-id");
+  const button = document.getElementById("play");
+  const IDS = {frame_ids}, FPS = {fps};
   document.body.dataset.errors = String(window.reportErrors);
-  viewer.addEventListener("load", function () {{ document.body.dataset.viewer = "loaded"; }});
+  // frame k's time: half a frame in (the morph weights step at each frame's time), the last
+  // frame at the animation's end
+  function timeOf(k) {{
+    const t = (IDS[k] - IDS[0]) / FPS;
+    return k < IDS.length - 1 ? t + 0.5 / FPS : t;
+  }}
+  function indexOf(t) {{
+    let k = 0;
+    while (k + 1 < IDS.length && (IDS[k + 1] - IDS[0]) / FPS <= t + 1e-6) k += 1;
+    return k;
+  }}
+  function show(k) {{
+    viewer.pause();
+    viewer.currentTime = timeOf(k);
+    slider.value = String(k);
+    label.textContent = String(IDS[k]);
+    button.textContent = "play";
+  }}
+  slider.addEventListener("input", function () {{ show(Number(slider.value)); }});
+  button.addEventListener("click", function () {{
+    if (viewer.paused) {{ viewer.play(); button.textContent = "pause"; }}
+    else show(indexOf(viewer.currentTime));
+  }});
+  setInterval(function () {{
+    document.body.dataset.time = viewer.currentTime.toFixed(3);
+    if (!viewer.paused) {{
+      const k = indexOf(viewer.currentTime);
+      slider.value = String(k);
+      label.textContent = String(IDS[k]);
+    }}
+  }}, 50);
+  viewer.addEventListener("load", function () {{
+    const query = new URLSearchParams(window.location.search);
+    if (query.has("frame") || query.has("play")) viewer.removeAttribute("auto-rotate");
+    if (query.has("play")) {{ viewer.play(); button.textContent = "pause"; }}
+    else show(query.has("frame") ? Math.max(0, IDS.indexOf(Number(query.get("frame"))))
+                                 : {start_index});
+    document.body.dataset.viewer = "loaded";
+  }});
   viewer.addEventListener("error", function () {{
     document.body.dataset.viewer = "error";
     reportError();
@@ -347,8 +388,9 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
                             expected=f"one of {shown[:10]}{' ...' if len(shown) > 10 else ''}")
     faces = model.data.faces
     report = out / "report" if report_dir is None else Path(report_dir)
-    glb = _glb(out, frame_id, faces, garments)
-    glb_name = frame_name(frame_id, "garments") + ".glb"
+    fps = float(docs["align"]["fps"])
+    glb = _glb(out, shown, faces, fps, garments)
+    glb_name = "sequence.glb"
     with atomic_path(report / glb_name) as tmp:
         tmp.write_bytes(glb)
     source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
@@ -368,7 +410,8 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         title=html.escape(out.name), viewer_js=VIEWER_JS, glb_name=glb_name,
         glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
         view_what="the tracked garments" if garments else "the single-mesh alignment",
-        frame_id=frame_id, summary=summary, quality=_quality(out), status=_status_table(docs),
+        frame_id=frame_id, frame_ids=json.dumps(shown), fps=repr(fps),
+        start_index=shown.index(frame_id), last_index=len(shown) - 1, frame_count=len(shown), summary=summary, quality=_quality(out), status=_status_table(docs),
         legend=_legend(names),
         previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))
