@@ -420,7 +420,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .io.export import export_run, parse_frames
+    from .viz.export import export_run, parse_frames
 
     config = _config(args)
     model = _body_model(config)

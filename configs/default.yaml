@@ -260,7 +260,7 @@ quality:               # flags of a run without ground truth (eval/quality.py): 
   max_grown_share: 0.05  # share of a garment's scan points beyond the aligned mesh (labelled
                        # through the scan: its rings on A_k are doubtful; a skirt 11-15%)
   max_outside_share: 0.05  # share of the undressed body that lies outside the garments
-export:                # clothcap export: USD / glTF of a run (io/export.py)
+export:                # clothcap export: USD / glTF of a run (viz/export.py)
   texture_radius: 0.01 # m; a garment texel takes its colour from the scan points this near it
   texture_frames: 10   # frames, evenly spaced over the export, its textures are baked from
 demo:                  # clothcap demo: a synthetic sequence through every stage

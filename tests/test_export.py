@@ -1,4 +1,4 @@
-"""clothcap export (io/export.py, io/usd.py, io/gltf.py): a finished run as one animated USD and
+"""clothcap export (viz/export.py, viz/usd.py, viz/gltf.py): a finished run as one animated USD and
 one GLB, read back by the real clients: Pixar's USD library and its validators, the Khronos glTF
 validator (npm), Blender's own Python module (``bpy``, in a venv of its own: it pins another
 numpy) and the ``smplx`` package; and a garment texture baked from scan colours of a known
@@ -259,7 +259,7 @@ def test_smplx_reproduces_the_body_from_the_written_parameters(tmp_path):
     from conftest import make_smpl_arrays
 
     from clothcap_torch.body import load_body_model
-    from clothcap_torch.io.export import smplx_parameters
+    from clothcap_torch.viz.export import smplx_parameters
     from clothcap_torch.io.writer import write_npz
 
     path = tmp_path / "SMPL_NEUTRAL.pkl"

@@ -413,7 +413,7 @@ class QualityConfig:
 
 @dataclass(frozen=True)
 class ExportConfig:
-    """``clothcap export`` (:mod:`clothcap_torch.io.export`): the garments' colour textures,
+    """``clothcap export`` (:mod:`clothcap_torch.viz.export`): the garments' colour textures,
     baked from the scan points segmented as each garment."""
 
     texture_radius: float = 0.01   # m; a texel takes colour from scan points this near it

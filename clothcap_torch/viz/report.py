@@ -5,7 +5,7 @@
     index.html                 the page (opens from disk: no server, no network)
     sequence.glb               the tracked garments (or the single mesh, when no garments were
                                tracked) over every finished frame, one colour per part, a
-                               morph-target animation (io/gltf.py) the 3D view plays, with a
+                               morph-target animation (viz/gltf.py) the 3D view plays, with a
                                play/pause button and a frame slider
     model-viewer-umd.min.js    Google's <model-viewer> (Apache-2.0, with three.js), bundled
                                with the package, which shows the GLB interactively
@@ -177,9 +177,9 @@ def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
 def _glb(out: Path, frame_ids: list[int], faces: np.ndarray, fps: float,
          garments: bool) -> bytes:
     """The 3D view's GLB: every tracked part in its part colour (or the single mesh A_k in
-    grey) over ``frame_ids``, as a morph-target animation (:func:`..io.gltf.gltf_bytes`)."""
-    from ..io.export import AnimatedMesh, Animation, tracked_part_meshes
-    from ..io.gltf import gltf_bytes
+    grey) over ``frame_ids``, as a morph-target animation (:func:`.gltf.gltf_bytes`)."""
+    from .export import AnimatedMesh, Animation, tracked_part_meshes
+    from .gltf import gltf_bytes
 
     if garments:
         meshes = tracked_part_meshes(out, frame_ids)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .export import Animation, AnimatedMesh, ExportError
-from .writer import atomic_path
+from ..io.writer import atomic_path
 
 ROOT = "/capture"
 

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from .export import Animation, AnimatedMesh, ExportError
-from .writer import atomic_path
+from ..io.layout import frame_name
+from ..io.writer import atomic_path
 
 
 def _gltf():
@@ -142,7 +143,7 @@ def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: i
     n = len(targets)
     b.gltf.meshes.append(g.Mesh(
         name=part.name, primitives=[primitive], weights=[0.0] * n or None,
-        extras={"targetNames": [f"frame_{f:06d}" for f in anim.frame_ids[1:]]} if n else None))
+        extras={"targetNames": [frame_name(f) for f in anim.frame_ids[1:]]} if n else None))
     b.gltf.nodes.append(g.Node(name=part.name, mesh=len(b.gltf.meshes) - 1))
     node = len(b.gltf.nodes) - 1
     if n:
@@ -166,10 +167,10 @@ def _add_cloud(b: _Builder, anim: Animation, cloud, sampler_input: int, animatio
                                 g.ARRAY_BUFFER, bounds=True),
             COLOR_0=b.accessor(np.c_[colours, np.full(len(colours), 255)].astype(np.uint8),
                                g.VEC4, g.ARRAY_BUFFER))   # RGBA: 4-byte aligned elements
-        b.gltf.meshes.append(g.Mesh(name=f"{cloud.name}_{anim.frame_ids[k]:06d}",
-                                    primitives=[g.Primitive(attributes=attributes,
-                                                            mode=g.POINTS)]))
-        b.gltf.nodes.append(g.Node(name=f"{cloud.name}_{anim.frame_ids[k]:06d}",
+        name = frame_name(anim.frame_ids[k], cloud.name)
+        b.gltf.meshes.append(g.Mesh(name=name, primitives=[g.Primitive(attributes=attributes,
+                                                                       mode=g.POINTS)]))
+        b.gltf.nodes.append(g.Node(name=name,
                                    mesh=len(b.gltf.meshes) - 1,
                                    scale=[1.0, 1.0, 1.0] if k == 0 else [0.0, 0.0, 0.0]))
         node = len(b.gltf.nodes) - 1

@@ -32,9 +32,9 @@ import trimesh
 
 from ..errors import ClothCapError
 from ..geometry.uv import UVLayout, bake_scan_colours, rasterize, uv_layout
-from .layout import artifact_path, load_stage_run, stage_manifest
-from .sequence import load_sequence
-from .writer import atomic_path
+from ..io.layout import artifact_path, load_stage_run, stage_manifest
+from ..io.sequence import load_sequence
+from ..io.writer import atomic_path
 
 #: What ``--what`` may name, in the order parts are written.
 PARTS = ("garments", "body", "scan")
@@ -293,7 +293,7 @@ def export_run(out: str | Path, model: Any, config: Any, formats: tuple[str, ...
                      if m.texture_file]}
     params = smplx_parameters(out, model, anim.frame_ids)
     if params is not None:
-        from .writer import write_npz
+        from ..io.writer import write_npz
 
         params_path = stem.with_name(stem.name + "_smplx.npz")
         write_npz(params_path, **params)
