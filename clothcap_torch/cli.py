@@ -275,7 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--frames", default=None, metavar="A:B",
                      help="frame ids A to B inclusive (default: every finished frame)")
     exp.add_argument("--file", type=Path, default=None, metavar="STEM",
-                     help="the files' path without extension (default: OUT/export/capture)")
+                     help="the files' path without extension (default: OUT/export/capture, "
+                     "with --target OUT/export/NAME_<body>)")
+    exp.add_argument("--target", default=None, metavar="NAME",
+                     help="the bodies dressed into OUT/retarget/NAME/ (clothcap retarget, "
+                     "dress-population) instead of the capture: one file per body")
     _common(exp)
     exp.set_defaults(func=commands.cmd_export)
 

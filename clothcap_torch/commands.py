@@ -428,5 +428,5 @@ def cmd_export(args: argparse.Namespace) -> int:
         return tuple(w.strip() for w in text.split(",") if w.strip())
 
     print(json.dumps(export_run(args.out, model, config, listed(args.format), listed(args.what),
-                                parse_frames(args.frames), args.file)))
+                                parse_frames(args.frames), args.file, args.target)))
     return 0

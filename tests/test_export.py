@@ -109,6 +109,31 @@ def test_the_usd_holds_every_frame_of_every_mesh_with_its_uvs_and_texture(export
     assert not errors, [e.GetMessage() for e in errors]
 
 
+def test_each_retargeted_body_is_exported_with_the_captured_textures(exported):
+    from pxr import Usd, UsdGeom, UsdShade
+
+    out, (ids, truth, layouts) = exported
+    assert main(["retarget", str(out), "--target", "random:2", "--frames", str(ids[0])]) == 0
+    assert main(["export", str(out), "--format", "usd", "--target", "random_2"]) == 0
+    summary = json.loads((out / "retarget" / "random_2" / "retarget.json").read_text())
+    assert len(summary["frames"]) == 2
+    for target in summary["frames"]:
+        stage = Usd.Stage.Open(str(out / "export" / f"random_2_{target}.usd"))
+        with np.load(artifact_path(out, "retarget", "dressed", ids[0], name="random_2",
+                                   target=target)) as dressed:
+            for name in layouts:
+                mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/capture/{name}"))
+                np.testing.assert_array_equal(
+                    np.asarray(mesh.GetPointsAttr().Get(ids[0])), dressed[f"{name}__vertices"])
+                material, _ = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()
+                shader = stage.GetPrimAtPath(material.GetPath().AppendChild("diffuseTexture"))
+                file = UsdShade.Shader(shader).GetInput("file").Get()
+                assert Path(file.resolvedPath) == out / "export" / "textures" / f"{name}.png"
+            body = UsdGeom.Mesh(stage.GetPrimAtPath("/capture/body"))
+            np.testing.assert_array_equal(np.asarray(body.GetPointsAttr().Get(ids[0])),
+                                          dressed["body"])
+
+
 # ----- glTF ----------------------------------------------------------------------------------
 def _accessor(gltf, blob: bytes, index: int) -> np.ndarray:
     acc = gltf.accessors[index]

@@ -17,6 +17,8 @@ Written under ``OUT/export/`` (atomically, like every output)::
     textures/<garment>.png    each garment's baked colour texture (sRGB, its UV layout)
     capture_smplx.npz         the body's parameters in the smplx package's layout (SMPL-family
                               body models only, :func:`smplx_parameters`)
+    <name>_<body>.usd, .glb   with ``--target NAME``: each body dressed into OUT/retarget/NAME/
+                              (:func:`retargeted_animations`), the captured garments' textures
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ from ..io.layout import artifact_path, load_stage_run, stage_manifest
 from ..io.sequence import load_sequence
 from ..io.writer import atomic_path
 
+#: The body's display colour (sRGB, 0-1).
+BODY_COLOUR = (0.80, 0.66, 0.58)
 #: What ``--what`` may name, in the order parts are written.
 PARTS = ("garments", "body", "scan")
 FORMATS = {"usd": ".usd", "gltf": ".glb"}
@@ -247,7 +251,7 @@ def collect_animation(out: str | Path, model: Any, config: Any,
                                         .vertices[0].cpu().numpy())
         anim.meshes.append(AnimatedMesh("body", np.asarray(model.data.faces, np.int64),
                                         np.stack(vertices).astype(np.float32),
-                                        (0.80, 0.66, 0.58)))
+                                        BODY_COLOUR))
     if "scan" in what:
         cloud = AnimatedPoints("scan", [], [])
         for frame_id in ids:
@@ -259,35 +263,98 @@ def collect_animation(out: str | Path, model: Any, config: Any,
     return anim, left_out
 
 
-def export_run(out: str | Path, model: Any, config: Any, formats: tuple[str, ...],
-               what: tuple[str, ...] = ("garments", "body"),
-               frames: tuple[int | None, int | None] = (None, None),
-               stem: str | Path | None = None) -> dict[str, Any]:
-    """``clothcap export``: the run in ``out`` as one animated file per format of ``formats``
-    (``usd``, ``gltf``; the parts gathered and the textures baked once for all), named
-    ``stem`` + ``.usd`` / ``.glb`` (default ``OUT/export/capture``), and, for an SMPL-family
-    body model, the body's smplx parameters as ``<stem>_smplx.npz``. Returns what was
-    written."""
+def retargeted_animations(out: Path, model: Any, name: str, captured: Animation,
+                          frames: tuple[int | None, int | None] = (None, None)
+                          ) -> dict[str, Animation]:
+    """Each body dressed by ``clothcap retarget`` / ``dress-population`` into
+    ``OUT/retarget/<name>/`` as an animation (target name -> it): the dressed garments with
+    the captured garments' UV layouts and textures (``captured``: their topology), and the
+    dressed body, over the target's frames within ``frames``, at the capture's fps."""
+    summary_path = artifact_path(out, "retarget", "summary", name=name)
+    if not summary_path.is_file():
+        made = sorted(p.parent.name for p in (out / "retarget").glob("*/retarget.json"))
+        raise ExportError(f"no retarget {name!r} in {out}", expected=f"one of {made}"
+                          if made else "a folder written by clothcap retarget",
+                          fix=f"run `clothcap retarget {out} --target ...` first")
+    summary = json.loads(summary_path.read_text())
+    garments = {m.name: m for m in captured.meshes}
+    lo, hi = frames
+    result = {}
+    for target, done in summary["frames"].items():
+        ids = sorted(int(k) for k in done)
+        ids = [i for i in ids if (lo is None or i >= lo) and (hi is None or i <= hi)]
+        if not ids:
+            continue
+        dressed: dict[str, list[np.ndarray]] = {}
+        for frame_id in ids:
+            with np.load(artifact_path(out, "retarget", "dressed", frame_id, name=name,
+                                       target=target)) as data:
+                for key in data.files:
+                    part = "body" if key == "body" else key.partition("__")[0]
+                    if key == "body" or key.endswith("__vertices"):
+                        dressed.setdefault(part, []).append(data[key])
+        anim = Animation(captured.fps, ids)
+        for garment in summary["garments"]:
+            source = garments[garment]
+            anim.meshes.append(AnimatedMesh(
+                garment, source.faces, np.stack(dressed[garment]).astype(np.float32),
+                source.colour, source.uv, source.texture, source.texture_file, source.label))
+        anim.meshes.append(AnimatedMesh("body", np.asarray(model.data.faces, np.int64),
+                                        np.stack(dressed["body"]).astype(np.float32),
+                                        BODY_COLOUR))
+        result[target] = anim
+    if not result:
+        raise ExportError(f"no dressed frame of retarget {name!r} within --frames",
+                          got=str(frames), fix="widen --frames")
+    return result
+
+
+def _write(anim: Animation, formats: tuple[str, ...], stem: Path, texture_root: Path
+           ) -> dict[str, dict[str, Any]]:
     from .gltf import write_gltf
     from .usd import write_usd
 
+    files = {}
+    for fmt in dict.fromkeys(formats):
+        target = stem.with_name(stem.name + FORMATS[fmt])
+        if fmt == "usd":
+            write_usd(anim, target, texture_root)
+        else:
+            write_gltf(anim, target)
+        files[fmt] = {"file": str(target), "bytes": target.stat().st_size}
+    return files
+
+
+def export_run(out: str | Path, model: Any, config: Any, formats: tuple[str, ...],
+               what: tuple[str, ...] = ("garments", "body"),
+               frames: tuple[int | None, int | None] = (None, None),
+               stem: str | Path | None = None, retarget: str | None = None
+               ) -> dict[str, Any]:
+    """``clothcap export``: the run in ``out`` as one animated file per format of ``formats``
+    (``usd``, ``gltf``; the parts gathered and the textures baked once for all), named
+    ``stem`` + ``.usd`` / ``.glb`` (default ``OUT/export/capture``), and, for an SMPL-family
+    body model, the body's smplx parameters as ``<stem>_smplx.npz``. With ``retarget`` (a
+    folder of ``OUT/retarget/``), every body dressed there instead, one file per body and
+    format, ``<stem>_<target>`` (default stem ``OUT/export/<retarget>``), each with the
+    captured garments' textures. Returns what was written."""
     unknown = [f for f in formats if f not in FORMATS]
     if unknown or not formats:
         raise ExportError("--format", expected=f"one or more of {', '.join(FORMATS)} "
                           "(comma-separated)", got=",".join(formats))
     out = Path(out)
+    if retarget is not None:
+        stem = Path(stem) if stem is not None else out / "export" / retarget
+        captured, _ = collect_animation(out, model, config, ("garments",))
+        bodies = retargeted_animations(out, model, retarget, captured, frames)
+        return {"retarget": retarget, "fps": captured.fps, "targets": {
+            target: {"files": _write(anim, formats, stem.with_name(f"{stem.name}_{target}"),
+                                     out / "export"), "frames": anim.frame_ids}
+            for target, anim in bodies.items()}}
     stem = Path(stem) if stem is not None else out / "export" / "capture"
     anim, left_out = collect_animation(out, model, config, what, frames)
-    files = {}
-    for fmt in dict.fromkeys(formats):
-        target = stem.with_name(stem.name + FORMATS[fmt])
-        if fmt == "usd":
-            write_usd(anim, target, out / "export")
-        else:
-            write_gltf(anim, target)
-        files[fmt] = {"file": str(target), "bytes": target.stat().st_size}
     result: dict[str, Any] = {
-        "files": files, "frames": anim.frame_ids, "left_out": left_out, "fps": anim.fps,
+        "files": _write(anim, formats, stem, out / "export"), "frames": anim.frame_ids,
+        "left_out": left_out, "fps": anim.fps,
         "meshes": {m.name: int(m.points.shape[1]) for m in anim.meshes},
         "textures": [str(out / "export" / m.texture_file) for m in anim.meshes
                      if m.texture_file]}
@@ -341,4 +408,4 @@ def smplx_parameters(out: Path, model: Any, frame_ids: list[int]
 
 __all__ = ["AnimatedMesh", "AnimatedPoints", "Animation", "ExportError", "FORMATS", "PARTS",
            "bake_garment_texture", "collect_animation", "export_run", "parse_frames",
-           "smplx_parameters", "tracked_part_meshes"]
+           "retargeted_animations", "smplx_parameters", "tracked_part_meshes"]
