@@ -355,6 +355,14 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     from PIL import Image
 
     out = _copy(finished, tmp_path)
+    # frame 1's parts moved 20 cm to the side in this copy: the tiny sequence hardly moves
+    # between its two frames (a pixel or less on screen), and the 3D view must be seen to draw
+    # each frame's own vertices
+    moved = out / "garments" / "frames" / "frame_000001.npz"
+    with np.load(moved) as data:
+        arrays = {k: data[k] + np.float32([0.2, 0, 0]) if k.endswith("__vertices") else data[k]
+                  for k in data.files}
+    np.savez(moved, **arrays)
     assert main(["report", str(out)]) == 0
     made = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     report = out / "report"
@@ -418,8 +426,8 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
         still = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
         masks.append(np.abs(still[rows.min():rows.max() + 1, cols.min():cols.max() + 1] -
                             background).sum(-1) > 30)
-    changed = (masks[0] != masks[1]).sum()
-    assert changed > 20, f"frames 0 and 1 draw the same silhouette ({changed} pixels differ)"
+    changed = (masks[0] != masks[1]).mean()
+    assert changed > 0.02, f"frames 0 and 1 draw the same silhouette ({changed:.4f} differ)"
 
 
 # ----- issue 18: a full disk, changed inputs, signals, no colours ------------------------
