@@ -420,14 +420,20 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     # the view plays the sequence: its time advances, and frames 0 and 1 differ on screen
     played = re.search(r'data-time="([0-9.]+)"', _chromium("--dump-dom", url + "?play=1").stdout)
     assert played and float(played.group(1)) > 0, "the animation did not play"
+    fps = json.loads((out / "alignment" / "run.json").read_text())["fps"]
+    held = re.search(r'data-time="([0-9.]+)"', _chromium("--dump-dom", url + "?frame=1").stdout)
+    assert held and abs(float(held.group(1)) - 1.5 / fps) < 1e-3, "frame 1 is not held"
     masks = []
     for frame_id in (0, 1):
         _chromium("--window-size=900,1000", f"--screenshot={shot}", f"{url}?frame={frame_id}")
         still = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
         masks.append(np.abs(still[rows.min():rows.max() + 1, cols.min():cols.max() + 1] -
                             background).sum(-1) > 30)
+    drawn = [round(float(m.mean()), 4) for m in masks]
     changed = (masks[0] != masks[1]).mean()
-    assert changed > 0.02, f"frames 0 and 1 draw the same silhouette ({changed:.4f} differ)"
+    assert min(drawn) > 0.05, f"a frame's view is empty ({drawn} of it drawn)"
+    assert changed > 0.02, f"frames 0 and 1 draw the same silhouette ({changed:.4f} differ, " \
+        f"{drawn} drawn)"
 
 
 # ----- issue 18: a full disk, changed inputs, signals, no colours ------------------------

@@ -165,12 +165,13 @@ def test_the_glb_plays_every_frame_as_the_run_wrote_it(exported):
         (channel,) = [c for c in animation.channels if c.target.node == node]
         sampler = animation.samplers[channel.sampler]
         assert sampler.interpolation == "STEP" and channel.target.path == "weights"
-        times = _accessor(gltf, blob, sampler.input)
-        np.testing.assert_allclose(times * gltf.extras["fps"], np.asarray(ids) - ids[0],
+        times = _accessor(gltf, blob, sampler.input)     # each frame's, and the last's end
+        np.testing.assert_allclose(times * gltf.extras["fps"],
+                                   np.r_[np.asarray(ids) - ids[0], ids[-1] - ids[0] + 1],
                                    atol=1e-4)
-        weights = _accessor(gltf, blob, sampler.output).reshape(len(ids), len(ids) - 1)
-        np.testing.assert_array_equal(weights[1:], np.eye(len(ids) - 1))   # one frame each
-        assert not weights[0].any()
+        weights = _accessor(gltf, blob, sampler.output).reshape(len(ids) + 1, len(ids) - 1)
+        np.testing.assert_array_equal(weights[1:-1], np.eye(len(ids) - 1))   # one frame each
+        assert not weights[0].any() and (weights[-1] == weights[-2]).all()
         if name in layouts:
             uv = _accessor(gltf, blob, prim.attributes.TEXCOORD_0)
             np.testing.assert_allclose(uv[:, 1], 1 - layouts[name].uv[:, 1], atol=1e-6)
@@ -227,7 +228,8 @@ def test_blender_opens_the_export_and_plays_the_run(exported, fmt):
     if fmt == "usd":
         assert (seen["frame_start"], seen["frame_end"]) == (ids[0], ids[-1])
     else:
-        assert seen["action_ranges"]["capture"] == [0, ids[-1] - ids[0]]
+        # the last frame held for one frame after it
+        assert seen["action_ranges"]["capture"] == [0, ids[-1] - ids[0] + 1]
     for name, obj in seen["objects"].items():
         order = layouts[name].vertex if (name in layouts and fmt == "glb") else \
             np.arange(truth[name].shape[1])
@@ -361,4 +363,5 @@ def test_a_body_only_export_of_an_alignment_and_the_errors_of_bad_requests(align
     assert [len(_accessor(gltf, blob, m.primitives[0].attributes.POSITION))
             for m in gltf.meshes] == [s.num_points for s in scans]
     scales = [_accessor(gltf, blob, s.output) for s in gltf.animations[0].samplers]
-    np.testing.assert_array_equal(np.stack([s[:, 0] for s in scales]), np.eye(2))
+    np.testing.assert_array_equal(np.stack([s[:, 0] for s in scales]),
+                                  [[1, 0, 0], [0, 1, 1]])     # the last held to its end

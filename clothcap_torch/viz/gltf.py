@@ -5,7 +5,8 @@ Each mesh is one node and one primitive (triangles): the first exported frame is
 vertex appears once per chart, with ``TEXCOORD_0``), and every later frame is a morph target
 (``POSITION`` and ``NORMAL`` differences from the base). One animation sets the morph weights:
 at frame k's time only target k is 1 (``STEP`` interpolation), so a viewer shows each frame
-exactly as the run wrote it. Morph targets and not per-frame node visibility: a target holds
+exactly as the run wrote it, each for one frame's duration (a last key one frame after the
+last frame holds it). Morph targets and not per-frame node visibility: a target holds
 only the vertices' offsets, and a 30-frame demo's garments and body fit in a few MB (the file
 grows with frames x vertices; glTF has no time-sampled vertex buffers). A garment's baked
 texture is embedded as a PNG and read by its ``pbrMetallicRoughness`` material; the body has
@@ -147,8 +148,9 @@ def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: i
     b.gltf.nodes.append(g.Node(name=part.name, mesh=len(b.gltf.meshes) - 1))
     node = len(b.gltf.nodes) - 1
     if n:
-        weights = np.zeros((len(frames), n), np.float32)
+        weights = np.zeros((len(frames) + 1, n), np.float32)    # + the last frame's end
         weights[np.arange(1, len(frames)), np.arange(n)] = 1.0
+        weights[-1] = weights[-2]
         animation.samplers.append(g.AnimationSampler(
             input=sampler_input, interpolation="STEP",
             output=b.accessor(weights.reshape(-1), g.SCALAR)))
@@ -176,8 +178,9 @@ def _add_cloud(b: _Builder, anim: Animation, cloud, sampler_input: int, animatio
         node = len(b.gltf.nodes) - 1
         children.append(node)
         if T > 1:
-            scale = np.zeros((T, 3), np.float32)
+            scale = np.zeros((T + 1, 3), np.float32)       # + the last frame's end
             scale[k] = 1.0
+            scale[-1] = scale[-2]
             animation.samplers.append(g.AnimationSampler(
                 input=sampler_input, interpolation="STEP",
                 output=b.accessor(scale, g.VEC3)))
@@ -192,7 +195,11 @@ def gltf_bytes(anim: Animation) -> bytes:
     g = _gltf()
     b = _Builder(g)
     animation = g.Animation(name="capture", samplers=[], channels=[])
-    times = b.accessor(anim.times.astype(np.float32), g.SCALAR, bounds=True)
+    # each frame's key, and the last frame held until one frame later: with STEP
+    # interpolation frame k shows over [t_k, t_k+1), the last one too (a clip that ended at
+    # its last key would show that frame only at one instant and wrap to the first)
+    times = b.accessor(np.r_[anim.times, anim.times[-1] + 1.0 / anim.fps].astype(np.float32),
+                       g.SCALAR, bounds=True)
     for part in anim.meshes:
         _add_mesh(b, anim, part, times, animation)
     for cloud in anim.clouds:

@@ -318,30 +318,42 @@ PAGE = """<!doctype html>
   const button = document.getElementById("play");
   const IDS = {frame_ids}, FPS = {fps};
   document.body.dataset.errors = String(window.reportErrors);
-  // frame k's time: half a frame in (the morph weights step at each frame's time), the last
-  // frame at the animation's end
+  // frame k's time: half a frame in (the morph weights step at each frame's time; the GLB
+  // holds the last frame for one frame after it)
   function timeOf(k) {{
-    const t = (IDS[k] - IDS[0]) / FPS;
-    return k < IDS.length - 1 ? t + 0.5 / FPS : t;
+    return (IDS[k] - IDS[0] + 0.5) / FPS;
   }}
   function indexOf(t) {{
     let k = 0;
     while (k + 1 < IDS.length && (IDS[k + 1] - IDS[0]) / FPS <= t + 1e-6) k += 1;
     return k;
   }}
+  // the time a paused view must show: set again until the viewer holds it (a time set
+  // before its animation is ready is dropped)
+  let wanted = null;
   function show(k) {{
+    wanted = timeOf(k);
     viewer.pause();
-    viewer.currentTime = timeOf(k);
+    viewer.currentTime = wanted;
     slider.value = String(k);
     label.textContent = String(IDS[k]);
     button.textContent = "play";
   }}
+  function play() {{
+    wanted = null;
+    viewer.play();
+    button.textContent = "pause";
+  }}
   slider.addEventListener("input", function () {{ show(Number(slider.value)); }});
   button.addEventListener("click", function () {{
-    if (viewer.paused) {{ viewer.play(); button.textContent = "pause"; }}
+    if (viewer.paused) play();
     else show(indexOf(viewer.currentTime));
   }});
   setInterval(function () {{
+    if (wanted !== null && Math.abs(viewer.currentTime - wanted) > 1e-4) {{
+      viewer.pause();
+      viewer.currentTime = wanted;
+    }}
     document.body.dataset.time = viewer.currentTime.toFixed(3);
     if (!viewer.paused) {{
       const k = indexOf(viewer.currentTime);
@@ -352,7 +364,7 @@ PAGE = """<!doctype html>
   viewer.addEventListener("load", function () {{
     const query = new URLSearchParams(window.location.search);
     if (query.has("frame") || query.has("play")) viewer.removeAttribute("auto-rotate");
-    if (query.has("play")) {{ viewer.play(); button.textContent = "pause"; }}
+    if (query.has("play")) play();
     else show(query.has("frame") ? Math.max(0, IDS.indexOf(Number(query.get("frame"))))
                                  : {start_index});
     document.body.dataset.viewer = "loaded";
