@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 import trimesh
 
 from ..errors import ClothCapError
@@ -132,8 +131,6 @@ def _stages_needed(out: Path, what: tuple[str, ...]) -> tuple[list[str], bool]:
         stages.append("track_garments")
     if "body" in what and undressed:
         stages.append("undress")
-    if "scan" in what:
-        stages.append("align")
     for stage in stages:
         if not stage_manifest(out, stage).is_file():
             raise ExportError(f"no {stage_manifest(out, stage)}",
@@ -141,7 +138,7 @@ def _stages_needed(out: Path, what: tuple[str, ...]) -> tuple[list[str], bool]:
                               f"--what {','.join(what)}",
                               fix="run `clothcap run` (or the missing stage) first, or export "
                               "fewer parts (--what body)")
-    return list(dict.fromkeys(stages)), undressed
+    return stages, undressed
 
 
 def bake_garment_texture(out: Path, seq: Any, index_of: dict[int, int], name: str,
@@ -214,18 +211,18 @@ def collect_animation(out: str | Path, model: Any, config: Any,
     seq = load_sequence(align["input"]["manifest"])
     index_of = {f.frame_id: i for i, f in enumerate(seq.frames)}
     if "garments" in what:
+        with np.load(artifact_path(out, "track_garments", "template")) as template:
+            rests = {str(n): template[f"{n}__rest"] for n in template["part_names"]}
         for part in tracked_part_meshes(out, ids):
             name, label, faces, points = part.name, part.label, part.faces, part.points
             if label == 0:      # the skin part: the body stands for it
                 continue
-            with np.load(artifact_path(out, "track_garments", "template")) as template:
-                rest = template[f"{name}__rest"]
             layout_path = artifact_path(out, "undress", "uv_layout", garment=name)
             if layout_path.is_file():
                 with np.load(layout_path) as data:
                     layout = UVLayout.from_arrays(dict(data))
             else:
-                layout = uv_layout(rest, faces, config.retarget.uv_resolution)
+                layout = uv_layout(rests[name], faces, config.retarget.uv_resolution)
             texture = bake_garment_texture(out, seq, index_of, name, label, layout, ids,
                                            points, config.export.texture_radius,
                                            config.export.texture_frames)
@@ -234,21 +231,10 @@ def collect_animation(out: str | Path, model: Any, config: Any,
                 Image.fromarray(texture).save(tmp, format="png")
             part.uv, part.texture, part.texture_file = layout, texture, texture_file
             anim.meshes.append(part)
-    if "body" in what:
-        vertices = []
-        for frame_id in ids:
-            if undressed:
-                mesh = trimesh.load(artifact_path(out, "undress", "body_mesh", frame_id),
-                                    process=False)
-                vertices.append(np.asarray(mesh.vertices))
-            else:
-                with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
-                    ref = model.v_template
-                    t = lambda k: torch.as_tensor(data[k], dtype=ref.dtype,  # noqa: E731
-                                                  device=ref.device)[None]
-                    with torch.no_grad():
-                        vertices.append(model(t("betas"), t("pose"), t("transl"))
-                                        .vertices[0].cpu().numpy())
+    if "body" in what:     # N_k as undress posed it, else M(beta, theta_k) as align did
+        stage = "undress" if undressed else "align"
+        vertices = [np.asarray(trimesh.load(artifact_path(out, stage, "body_mesh", frame_id),
+                                            process=False).vertices) for frame_id in ids]
         anim.meshes.append(AnimatedMesh("body", np.asarray(model.data.faces, np.int64),
                                         np.stack(vertices).astype(np.float32),
                                         BODY_COLOUR))

@@ -23,6 +23,7 @@ from io import BytesIO
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from .export import Animation, AnimatedMesh, ExportError
 from ..io.layout import frame_name
@@ -36,17 +37,6 @@ def _gltf():
         raise ExportError("glTF export needs pygltflib", got=str(exc),
                           fix="pip install pygltflib") from exc
     return pygltflib
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) float32 of a triangle mesh (V, 3), (F, 3)."""
-    tri = vertices[faces].astype(np.float64)
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros((len(vertices), 3))
-    for k in range(3):
-        np.add.at(normals, faces[:, k], face_n)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
 
 
 class _Builder:
@@ -109,7 +99,8 @@ def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: i
     g = b.g
     frames, faces, uv = _mesh_arrays(part)
     # normals of the mesh's own topology, carried to its atlas vertices
-    normals = np.stack([vertex_normals(v, np.asarray(part.faces)) for v in part.points])
+    normals = np.stack([trimesh.Trimesh(v, part.faces, process=False).vertex_normals
+                        for v in part.points]).astype(np.float32)
     if part.uv is not None:
         normals = normals[:, part.uv.vertex]
     base = np.ascontiguousarray(frames[0], np.float32)
@@ -225,4 +216,4 @@ def write_gltf(anim: Animation, path: str | Path) -> Path:
     return Path(path)
 
 
-__all__ = ["gltf_bytes", "vertex_normals", "write_gltf"]
+__all__ = ["gltf_bytes", "write_gltf"]
