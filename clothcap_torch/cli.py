@@ -304,8 +304,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Stopped(BaseException):
-    """SIGTERM (what Slurm sends at its time limit) as an exception, like SIGINT's
-    KeyboardInterrupt: it unwinds the run (atomic writes leave no partial file) to one line."""
+    """SIGTERM (what Slurm sends at its time limit) or SIGINT (Ctrl-C) as an exception: it
+    unwinds the run (atomic writes leave no partial file) to one line. SIGINT gets this handler
+    too instead of Python's KeyboardInterrupt: CPython 3.11 remembers a KeyboardInterrupt that
+    passed through any nested ``PyRun_*`` call and then kills the process with SIGINT at exit even
+    though it was caught (the exit status -2 instead of 130, seen once in CI)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
 
 
 def _raise_stopped(signum: int, frame: object) -> None:
@@ -331,22 +338,27 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     log.setLevel(logging.DEBUG if args.verbose else logging.INFO)
     in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_stopped) if in_main_thread else None
+    previous = {}
+    if in_main_thread:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            # a SIGINT ignored on purpose (nohup, a background job) stays ignored
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                previous[sig] = signal.signal(sig, _raise_stopped)
     try:
         return args.func(args)
     except ClothCapError as exc:
         print(f"clothcap: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Stopped) as exc:
+        previous.pop(signal.SIGINT, None)
         signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second one during the shutdown
-        print(_stopped_line(args, "SIGINT (Ctrl-C)"), file=sys.stderr)
-        return 128 + signal.SIGINT
-    except Stopped:
-        print(_stopped_line(args, "SIGTERM"), file=sys.stderr)
-        return 128 + signal.SIGTERM
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        what = "SIGINT (Ctrl-C)" if signum == signal.SIGINT else signal.Signals(signum).name
+        print(_stopped_line(args, what), file=sys.stderr)
+        return 128 + signum
     finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
 
 
 if __name__ == "__main__":

@@ -64,7 +64,11 @@ def _identity(item: dict[str, Any]) -> dict[str, Any]:
 def _die_with_parent(parent: int, worker_id: int) -> None:
     """A worker's init: on Linux the kernel kills it the moment the process that started it
     dies, SIGKILL included (``PR_SET_PDEATHSIG``), instead of the seconds torch's watchdog
-    takes to notice; a parent already gone ends it at once."""
+    takes to notice; a parent already gone ends it at once. The CLI's SIGINT/SIGTERM handlers
+    (inherited through fork) go back to Python's own: torch's worker loop expects a
+    KeyboardInterrupt, and only the parent reports a stop."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         import ctypes
 
