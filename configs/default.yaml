@@ -119,6 +119,10 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   min_confidence: 0.85   # mean colour posterior of the chosen labels; lower is flagged
   max_prior_violation: 0.01  # share of vertices whose label the prior calls unlikely; more is
                              # flagged (the configuration does not fit the subject)
+  min_label_evidence: 0.5  # per garment, how much besides the prior tells it from skin, 0..1:
+                           # the larger of colour's (1 - confusion / confusion_full) and the
+                           # offset's (standoff / 2 offset_threshold); lower is flagged, and
+                           # multi-cloth refuses to cut its template from such a frame
   # geometric evidence (issue 17): each scan point's offset from the inner body (the body
   # model refitted to lie on the skin, under the cloth; segmentation/geometry.py)
   w_geometry: 1.0      # weight of the offset costs where colour cannot tell skin from a garment
@@ -223,6 +227,8 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
                             # left its ring 24 mm from the hem; opened: see the issue notes)
   # -- sanity
   max_mean_residual: 0.02  # a part with a larger mean scan-to-mesh distance fails the frame
+  accept_labels_in_doubt: false  # true: cut the template even from a frame whose garment
+                           # labels rest on the prior alone (segment.min_label_evidence)
 retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); energies are means of
                        # squared lengths in mm^2 (Geman-McClure costs for scan points)
   mcs_frames: 6        # frames the minimally clothed shape (MCS) is estimated from, no scan given

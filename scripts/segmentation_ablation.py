@@ -15,8 +15,9 @@ in memory with
   no_refine   full, scan points labelled by their nearest vertex only;
 
 and prints, per variant, the accuracy (share of true, non-outlier scan points labelled right;
-min and mean over frames), the least class IoU over frames and classes, and the fewest rings the
-segmenter named in a frame, as a table, saved as JSON. ``--variants`` picks some.
+min and mean over frames), the least class IoU over frames and classes, the fewest rings the
+segmenter named in a frame and the least label evidence (``label_evidence_<garment>``: how much
+besides the prior tells a garment from skin), as a table, saved as JSON. ``--variants`` picks some.
 
 Usage: python scripts/segmentation_ablation.py OUT [OUT ...] --garments NAME [NAME ...]
            [--variants colour full ...] [--json segmentation_ablation.json]
@@ -84,11 +85,14 @@ def ablate(out: Path, garments: str, names: list[str]) -> dict[str, dict[str, fl
                                               entry.frame_id, body)
             labels = result.point_labels if name != "gmm_only" else np.argmax(
                 state.gmms.posterior(colour_features(scan.colors)), 1)
+            evidence = min(v for k, v in result.metrics.items()
+                           if k.startswith("label_evidence_"))
             scores[name].append((*_scores(labels, truth, segmenter.num_classes),
-                                 result.metrics["rings_found"]))
-    return {name: {"accuracy_min": min(a for a, _, _ in s),
-                   "accuracy_mean": float(np.mean([a for a, _, _ in s])),
-                   "iou_min": min(m for _, m, _ in s), "rings_named_min": min(r for *_, r in s),
+                                 result.metrics["rings_found"], evidence))
+    return {name: {"accuracy_min": min(a for a, *_ in s),
+                   "accuracy_mean": float(np.mean([a for a, *_ in s])),
+                   "iou_min": min(m for _, m, *_ in s), "rings_named_min": min(r[2] for r in s),
+                   "evidence_min": min(r[3] for r in s),
                    "frames": len(s)} for name, s in scores.items()}
 
 
@@ -106,13 +110,13 @@ def main(argv: list[str] | None = None) -> int:
     results = {str(out): {"garments": g, **ablate(out, g, args.variants)}
                for out, g in zip(args.outs, args.garments)}
     print(f"{'sequence':<40} {'variant':<10} {'acc min':>8} {'acc mean':>9} {'IoU min':>8} "
-          f"{'rings':>6}")
+          f"{'rings':>6} {'evidence':>9}")
     for out, res in results.items():
         for name in args.variants:
             r = res[name]
             print(f"{out[-40:]:<40} {name:<10} {r['accuracy_min']:>8.4f} "
                   f"{r['accuracy_mean']:>9.4f} {r['iou_min']:>8.4f} "
-                  f"{r['rings_named_min']:>6.0f}")
+                  f"{r['rings_named_min']:>6.0f} {r['evidence_min']:>9.3f}")
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"saved {args.json}")
     return 0

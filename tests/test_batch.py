@@ -351,10 +351,15 @@ def _chromium(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.xdist_group("finished")
-def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_path, capsys):
+def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequences, tmp_path,
+                                                                   capsys):
     from PIL import Image
 
     out = _copy(finished, tmp_path)
+    seq, garments = sequences["b"]
+    assert main(["evaluate", str(out), "--truth", str(seq)]) == 0   # a synthetic sequence
+    truth = json.loads((out / "metrics.json").read_text())
+    capsys.readouterr()
     # frame 1's parts moved 20 cm to the side in this copy: the tiny sequence hardly moves
     # between its two frames (a pixel or less on screen), and the 3D view must be seen to draw
     # each frame's own vertices
@@ -369,6 +374,14 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, tmp_
     assert made["frame"] == 1 and made["garments"] and made["gif_frames"] == 2
     page = (report / "index.html").read_text()
     assert "<td>track_garments</td><td>2</td><td>0</td>" in page
+    assert f"<h1>clothcap report: {seq.name}, {garments}</h1>" in page   # not the folder "out"
+    accuracy = truth["segmentation"]["summary"]["accuracy"]       # the truth's figures shown
+    assert ("<tr><td>segmentation: share of points right</td>"
+            f"<td>{accuracy['mean']:.3f}</td><td>{accuracy['min']:.3f}</td></tr>") in page
+    p95 = truth["alignment"]["summary"]["scan_to_alignment_p95_mm"]
+    assert (f"<td>single mesh: p95 scan-to-mesh (mm)</td><td>{p95['mean']:.1f}</td>"
+            f"<td>{p95['max']:.1f}</td>") in page
+    assert page.index("<h1>") < page.index('id="quality"') < page.index('id="truth"')
     import pygltflib
 
     gltf = pygltflib.GLTF2().load(str(report / "sequence.glb"))   # both frames, animated

@@ -23,7 +23,7 @@ from clothcap_torch.geometry.linear_maps import LinearMap
 from clothcap_torch.geometry.tube import tube_mesh
 from clothcap_torch.io.schema import validate
 from clothcap_torch.io.layout import STAGES
-from clothcap_torch.stages.garments.driver import track_garments_sequence
+from clothcap_torch.stages.garments.driver import check_template_labels, track_garments_sequence
 from clothcap_torch.stages.garments.hems import (cloth_labels, colour_sure, ring_openings,
                                                 scan_boundary_points)
 from clothcap_torch.stages.garments.template import (face_labels, parts_from_arrays,
@@ -481,6 +481,36 @@ def test_a_corrupt_segmentation_fails_its_frame_only(segmented, tmp_path):
     assert "clothcap segment" in run["frames"][2]["error"]
     assert not (copy / "garments" / "frames" / "frame_000002.npz").exists()
     assert (copy / "garments" / "frames" / "frame_000003.npz").is_file()
+
+
+def test_a_template_frame_whose_labels_rest_on_the_prior_alone_is_refused(segmented, tmp_path,
+                                                                          capsys):
+    """The template frame's segmentation records that colour and offset tell the t-shirt from
+    skin no better than 0.1 (as for a beige top segmented without geometry, measured in
+    tests/test_segmentation_geometry.py): the stage stops with an error naming the t-shirt,
+    writes no template, and goes on only when told to accept the labels."""
+    _, out, model = segmented
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("garments"))
+    run_path = copy / "segmentation" / "run.json"
+    run = json.loads(run_path.read_text())
+    metrics = run["frames"][0]["metrics"]
+    assert metrics["label_evidence_tshirt"] > 0.9 and metrics["label_evidence_longpants"] > 0.9
+    metrics.update(label_evidence_tshirt=0.1, colour_confusion_tshirt=0.45)
+    run_path.write_text(json.dumps(run))
+    assert main(["track-garments", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "labels in doubt: tshirt;" in err and "longpants" not in err.split("Fix:")[0]
+    assert "accept_labels_in_doubt=true" in err
+    assert not (copy / "garments" / "template.npz").exists()
+    assert not list((copy / "garments").glob("frames/*.npz"))
+    del metrics["label_evidence_tshirt"]         # a segmentation of an earlier release
+    run_path.write_text(json.dumps(run))
+    with pytest.raises(ClothCapError, match="records no label evidence"):
+        track_garments_sequence(copy, model, load_config(), workers=0)
+    garments = load_garment_config("tshirt_longpants")
+    accept = load_config(overrides=["multi_cloth.accept_labels_in_doubt=true"])
+    assert check_template_labels(copy, run["frames"][0], garments, accept) is None
 
 
 def test_track_garments_needs_a_segmentation(aligned, tmp_path):

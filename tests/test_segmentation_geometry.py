@@ -16,7 +16,7 @@ from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import ClassGMMs, SegmentationError
 from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
                                                   colour_confusion, fit_inner_body,
-                                                  inner_body_energy, offset_costs,
+                                                  inner_body_energy, label_evidence, offset_costs,
                                                   signed_offsets, signed_residuals)
 from clothcap_torch.stages.segment.segmenter import Offsets, Segmenter
 
@@ -72,6 +72,15 @@ def test_colour_confusion_is_a_half_for_the_same_colour_and_zero_for_colours_apa
     assert confusion[1] == pytest.approx(0.5, abs=0.03)
     assert confusion[2] < 1e-3
     assert confusion[0] == confusion[1]
+
+
+def test_label_evidence_is_the_better_of_colour_and_offset():
+    confusion = np.array([0.0, 0.5, 0.0625, 0.5, 0.5])
+    standoff = np.array([0.0, 0.0, 0.0, 0.007, 0.03])      # m; tau = 7 mm
+    evidence = label_evidence(confusion, standoff, confusion_full=0.25, offset_threshold=0.007)
+    np.testing.assert_allclose(evidence, [0.0, 0.0, 0.75, 0.5, 1.0])
+    off = label_evidence(confusion, None, confusion_full=0.25, offset_threshold=0.007)
+    np.testing.assert_allclose(off, [0.0, 0.0, 0.75, 0.0, 0.0])   # geometry off: colour's
 
 
 def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
@@ -132,12 +141,23 @@ def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
                             (fit.betas, fit.pose, fit.transl)))
     garments = load_garment_config("tshirt_shorts")
     keep = labels >= 0
-    accuracy = {}
+    accuracy, found = {}, {}
     for name, weight in (("colour", 0.0), ("geometry", config.segment.w_geometry)):
         segmenter = Segmenter(open_model, garments,
                               dataclasses.replace(config.segment, w_geometry=weight))
         result, state = segmenter.segment(vertices, scan.points, scan.colors, None, 0, body)
         accuracy[name] = float((result.point_labels[keep] == labels[keep]).mean())
+        found[name] = result
+    # colour alone cannot tell the top from skin: its labels are flagged as the prior's guess
+    colour = found["colour"]
+    assert colour.metrics["label_evidence_tshirt"] < config.segment.min_label_evidence
+    assert "standoff_mm_tshirt" not in colour.metrics
+    assert any(w.startswith("tshirt: labels in doubt") for w in colour.warnings)
+    assert colour.metrics["label_evidence_shorts"] > 0.9
+    assert not any("shorts: labels in doubt" in w for w in colour.warnings)
+    # the offset does: not flagged
+    assert result.metrics["label_evidence_tshirt"] >= config.segment.min_label_evidence
+    assert not any("labels in doubt" in w for w in result.warnings)
     assert accuracy["geometry"] > accuracy["colour"] + 0.03, accuracy
     assert accuracy["geometry"] > 0.96, accuracy
     assert result.metrics["colour_confusion_tshirt"] > 0.3

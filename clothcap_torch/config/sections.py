@@ -204,6 +204,9 @@ class SegmentConfig:
     ring_min_share: float = 0.3       # share of the band in a ring's parts to take its name
     min_confidence: float = 0.85      # mean posterior of the chosen labels; below is flagged
     max_prior_violation: float = 0.01  # share of vertices labelled against an "unlikely" prior
+    min_label_evidence: float = 0.5   # a garment that neither colour nor offset tells from skin
+    #                                   better (label_evidence, 0..1) is flagged: its boundary
+    #                                   is the prior's; multi-cloth refuses such a template frame
     # geometric evidence (segmentation/geometry.py): the offset of each scan point from the
     # inner body; its cost for skin against garment g is weighted by w_geometry times the
     # colour confusion of the pair over confusion_full (at most 1; 0 for colours apart) and by
@@ -237,7 +240,8 @@ class SegmentConfig:
         "first_frame_rounds": "count_or_zero", "history": "count_or_zero",
         "drift_tolerance": "positive", "min_class_fraction": "share",
         "ring_min_vertices": "count", "ring_band_hops": "count", "ring_min_share": "share",
-        "min_confidence": "share", "max_prior_violation": "share", "w_geometry": "non_negative",
+        "min_confidence": "share", "max_prior_violation": "share",
+        "min_label_evidence": "share", "w_geometry": "non_negative",
         "confusion_full": "positive", "offset_threshold": "positive", "offset_width": "positive",
         "tight_cloth_cost": "non_negative", "inner_sigma": "positive",
         "inner_inside_weight": "non_negative", "inner_pose_weight": "non_negative",
@@ -321,6 +325,8 @@ class MultiClothConfig:
     garment_opening_rings: int = 2    # morphological opening of the template's garments
     rebind_rounds: int = 2            # L_bar's skinning weights from the body beneath it
     max_mean_residual: float = 0.02   # a part with a larger mean scan-to-mesh distance fails
+    accept_labels_in_doubt: bool = False  # cut the template even from a frame whose labels
+    #                                       segment.min_label_evidence calls in doubt
 
     RANGES: ClassVar[dict[str, str]] = {"max_points": "count", "reference_points": "count",
         "correspondence_radius": "positive", "w_data": "non_negative",

@@ -227,6 +227,22 @@ def colour_confusion(gmms: ClassGMMs, samples: int = 2000, seed: int = 0) -> np.
     return confusion
 
 
+def label_evidence(confusion: np.ndarray, standoff: np.ndarray | None, confusion_full: float,
+                   offset_threshold: float) -> np.ndarray:
+    """``(C,)`` how much evidence other than the garment prior tells each garment from skin,
+    0 (none: the prior alone drew the boundary) .. 1 (clear): the larger of colour's,
+    ``1 - confusion / confusion_full`` (``confusion (C,)`` from :func:`colour_confusion`), and
+    the offset's, ``standoff / (2 tau)`` (``standoff (C,)`` each garment's median offset from
+    the inner body in metres, None where the offsets were not measured: geometry off), both
+    clipped to [0, 1]; entry 0 (skin) is the least garment's."""
+    colour = np.clip(1.0 - np.asarray(confusion, np.float64) / confusion_full, 0.0, 1.0)
+    geometry = np.zeros_like(colour) if standoff is None else \
+        np.clip(np.asarray(standoff, np.float64) / (2.0 * offset_threshold), 0.0, 1.0)
+    evidence = np.maximum(colour, geometry)
+    evidence[0] = evidence[1:].min(initial=1.0)
+    return evidence
+
+
 def _sample(gmms: ClassGMMs, c: int, n: int, rng: np.random.Generator) -> np.ndarray:
     """``(n, 3)`` draws from class c's mixture (precision Cholesky L: x = mu + L^-T z)."""
     comp = rng.choice(len(gmms.weights[c]), size=n, p=gmms.weights[c] / gmms.weights[c].sum())

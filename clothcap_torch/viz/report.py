@@ -238,6 +238,13 @@ def _gif(path: Path, out: Path, seq, frame_ids: list[int], garments: bool,
     return len(images)
 
 
+def _title(seq, docs: dict[str, dict[str, Any]]) -> str:
+    """What the page is about: the scans' folder name, and the garment configuration once
+    segmented (``tshirt_longpants``), not the output folder's name (``run``)."""
+    garments = docs.get("segment", {}).get("input", {}).get("garments", {}).get("name")
+    return seq.root.name + (f", {garments}" if garments else "")
+
+
 def _status_table(docs: dict[str, dict[str, Any]]) -> str:
     rows = []
     for stage, doc in docs.items():
@@ -270,6 +277,59 @@ def _quality(out: Path) -> str:
             "<p>From figures that need no ground truth; thresholds in the configuration's "
             "<code>quality</code> section.</p>")
     return head + (f"<ul class=\"flags\">{items}</ul>" if items else "")
+
+
+#: What the report shows of ``OUT/metrics.json`` (``clothcap evaluate``, the demo): per stage,
+#: metric-name prefixes with their reading, and whether a larger value is better (the worst
+#: frame is then the least).
+TRUTH_ROWS: dict[str, list[tuple[str, str, bool]]] = {
+    "alignment": [("scan_to_alignment_mean_mm", "single mesh: mean scan-to-mesh (mm)", False),
+                  ("scan_to_alignment_p95_mm", "single mesh: p95 scan-to-mesh (mm)", False),
+                  ("mpjpe_mm", "body: joint position error (mm)", False),
+                  ("body_v2v_mean_mm", "body: vertex error (mm)", False)],
+    "segmentation": [("accuracy", "segmentation: share of points right", True),
+                     ("iou_", "segmentation: IoU of {}", True),
+                     ("rings_found_and_named", "segmentation: rings found and named", True),
+                     ("ring_error_mean_mm", "segmentation: mean ring error (mm)", False)],
+    "garments": [("scan_to_mesh_mm_", "garments: {} mean scan-to-mesh (mm)", False),
+                 ("drift_mm_", "garments: {} drift from the true surface point (mm)", False),
+                 ("penetration_p99_mm_", "garments: {} p99 depth inside the body (mm)", False),
+                 ("flipped_faces_", "garments: {} flipped faces", False)],
+    "undress": [("undressed_skin_mm", "undressed body: distance to the true skin (mm)", False),
+                ("undressed_covered_mm", "undressed body: distance to the true body under the "
+                 "cloth (mm)", False)]}
+
+
+def _truth(out: Path) -> str:
+    """The metrics against the ground truth (``OUT/metrics.json``, written by ``clothcap
+    evaluate`` and the demo) as a table: mean and worst frame per metric; nothing when the run
+    was not evaluated (real scans have no truth)."""
+    path = out / "metrics.json"
+    if not path.is_file():
+        return ""
+    doc = json.loads(path.read_text())
+    rows = []
+    for stage, wanted in TRUTH_ROWS.items():
+        summary = doc.get(stage, {}).get("summary", {})
+        for prefix, reading, larger_better in wanted:
+            for key in sorted(k for k in summary if k == prefix or (
+                    prefix.endswith("_") and k.startswith(prefix))):
+                figure = summary[key]
+                if not isinstance(figure, dict):
+                    continue
+                worst = figure["min"] if larger_better else figure["max"]
+                digits = 3 if larger_better and "rings" not in key else 1
+                rows.append(f"<tr><td>{html.escape(reading.format(key[len(prefix):]))}</td>"
+                            f"<td>{figure['mean']:.{digits}f}</td>"
+                            f"<td>{worst:.{digits}f}</td></tr>")
+    if not rows:
+        return ""
+    frames = doc.get("alignment", {}).get("frames_evaluated")
+    return ("<h2 id=\"truth\">Against the ground truth</h2><p>This sequence has ground truth "
+            f"(a synthetic one): the figures of <code>metrics.json</code>"
+            f"{f' over {frames} frames' if frames else ''}, the mean over the frames and the "
+            "worst frame's.</p><table><tr><th>metric</th><th>mean</th><th>worst frame</th>"
+            "</tr>" + "".join(rows) + "</table>")
 
 
 PAGE = """<!doctype html>
@@ -308,6 +368,7 @@ PAGE = """<!doctype html>
   <a href="{glb_name}">download the GLB</a>.</p>
 {legend}
 {status}
+{truth}
 <h2>Per-frame metrics</h2><img src="metrics.png" alt="per-frame metrics">
 <h2>Previews</h2><p>scan | single mesh | garments, each front and side</p>
 {previews}
@@ -419,11 +480,13 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     summary = (f"{html.escape(str(seq.root))}: {frames} frames at {docs['align']['fps']:g} fps; "
                f"body model {html.escape(model.name)}; stages {', '.join(docs)}.")
     page = PAGE.format(
-        title=html.escape(out.name), viewer_js=VIEWER_JS, glb_name=glb_name,
+        title=html.escape(_title(seq, docs)), viewer_js=VIEWER_JS, glb_name=glb_name,
         glb_uri="data:model/gltf-binary;base64," + base64.b64encode(glb).decode(),
         view_what="the tracked garments" if garments else "the single-mesh alignment",
         frame_id=frame_id, frame_ids=json.dumps(shown), fps=repr(fps),
-        start_index=shown.index(frame_id), last_index=len(shown) - 1, frame_count=len(shown), summary=summary, quality=_quality(out), status=_status_table(docs),
+        start_index=shown.index(frame_id), last_index=len(shown) - 1, frame_count=len(shown),
+        summary=summary, quality=_quality(out), status=_status_table(docs),
+        truth=_truth(out),
         legend=_legend(names),
         previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))

@@ -20,6 +20,7 @@ from ...optim import records
 from ..runner import RunManifest, drive_frames, require_done, resume_walk
 from ..align.driver import load_fit
 from ..segment.driver import segment_run
+from ..segment.segmenter import labels_in_doubt
 from .aligner import ClothState, MultiClothAligner, spine_chain
 from .hems import cloth_labels
 from .template import (TEMPLATE_TYPES, MultiClothError, cut_template, parts_from_arrays,
@@ -122,6 +123,37 @@ def _check_fit(frame_id: int, state: ClothState, stats: dict[str, Any], config: 
     return worst
 
 
+def check_template_labels(out: Path, entry: dict[str, Any], garments: GarmentConfig,
+                          config: Config) -> None:
+    """Refuse to cut the template from a frame whose garment labels rest on the prior alone
+    (:func:`..segment.segmenter.labels_in_doubt` on its segmentation record ``entry``): a
+    :class:`MultiClothError` that names the garments in doubt, unless
+    ``multi_cloth.accept_labels_in_doubt``. Every later frame is tracked with the template's
+    cut, so wrong labels here are wrong for the whole sequence."""
+    if config.multi_cloth.accept_labels_in_doubt:
+        return
+    frame_id, metrics = entry["frame_id"], entry.get("metrics", {})
+    names = list(garments.label_names[1:])
+    accept = "--set multi_cloth.accept_labels_in_doubt=true"
+    if not all(f"label_evidence_{name}" in metrics for name in names):
+        raise MultiClothError(f"frame {frame_id}: its segmentation records no label evidence "
+                              "(segmented by an earlier release)",
+                              expected="label_evidence_<garment> in segmentation/run.json",
+                              got=str(sorted(metrics)[:6]),
+                              fix=f"segment again (clothcap segment {out} --force), or {accept}")
+    doubt = labels_in_doubt(metrics, names, config.segment.min_label_evidence)
+    if doubt:
+        raise MultiClothError(
+            f"frame {frame_id}: the multi-cloth template would be cut from garment labels in "
+            f"doubt: {', '.join(doubt)}", expected="garments that colour or their offset from "
+            "the body tells from skin (segment.min_label_evidence)",
+            got="; ".join(f"{name}: {why}" for name, why in doubt.items()),
+            fix=f"look at the labels (clothcap preview SCANS --frame {frame_id} --color labels "
+                f"--segmentation {out}); segment with the geometric evidence on "
+                f"(segment.w_geometry > 0); if they are right (the configuration's cut is the "
+                f"subject's), {accept}")
+
+
 def track_frame(out: Path, frame_id: int, points: np.ndarray, model: BodyModel,
                 garments: GarmentConfig, config: Config, track: Tracking
                 ) -> tuple[dict[str, float], float]:
@@ -176,7 +208,8 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     """
     out = Path(out)
     spine_chain(model, config.multi_cloth)   # a model without those joints: before any write
-    seq, garments, seg_status, _ = segment_run(out, model)
+    seq, garments, seg_status, seg_doc = segment_run(out, model)
+    seg_frames = {f["frame_id"]: f for f in seg_doc["frames"]}
     ids = [f.frame_id for f in seq.frames]
     run = RunManifest(out, "track_garments", seq, model, config, force, garments.label_names,
                       inputs={"garments": garments.name})
@@ -190,6 +223,8 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
             raise MultiClothError("the multi-cloth template needs the first frame",
                                   got=f"frame {frame_id}",
                                   fix="rerun from the first frame (--force)")
+        if track.aligner is None:
+            check_template_labels(out, seg_frames[frame_id], garments, config)
         metrics, worst = track_frame(out, frame_id, item["points"].numpy(), model, garments,
                                      config, track)
         return {"metrics": metrics}, {"worst_mm": f"{worst:.2f}"}

@@ -46,12 +46,33 @@ from ...geometry.topology import surface_face_mask, unique_edges
 from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
 from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
-                                     colour_confusion, fit_inner_body, offset_costs,
-                                     signed_offsets)
+                                     colour_confusion, fit_inner_body, label_evidence,
+                                     offset_costs, signed_offsets)
 from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
 from ...segmentation.region_growing import grow_labels, point_spacing
 from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
+
+
+def labels_in_doubt(metrics: dict[str, float], garments: list[str], min_evidence: float
+                    ) -> dict[str, str]:
+    """The garments of a segmented frame (its ``metrics``) whose ``label_evidence`` is below
+    ``min_evidence``, each with why: neither its colour nor its offset from the body tells it
+    from skin, so where it ends is the garment prior's guess (a cap sleeve labelled down to
+    where the configuration's t-shirt ends)."""
+    doubt = {}
+    for name in garments:
+        evidence = metrics.get(f"label_evidence_{name}")
+        if evidence is None or evidence >= min_evidence:
+            continue
+        standoff = metrics.get(f"standoff_mm_{name}")
+        offset = "the offsets were not measured (segment.w_geometry is 0)" if standoff is None \
+            else f"it stands off the body by {standoff:.1f} mm only"
+        doubt[name] = (f"label evidence {evidence:.2f} < {min_evidence:g}: its colour is "
+                       f"confused with skin ({metrics.get(f'colour_confusion_{name}', 0.0):.2f}"
+                       f"; 0.5: the same colour) and {offset}, so its boundaries are where the "
+                       "garment prior puts them")
+    return doubt
 
 
 @dataclass
@@ -269,14 +290,12 @@ class Segmenter:
         confused with skin, the offsets are not measured at all."""
         cfg = self.config
         posterior = gmms.posterior(features, self._log_prior(near))
-        if offsets is None:
+        if offsets is None and metrics is None:
             return Evidence(posterior)
         confusion = colour_confusion(gmms, seed=self.seed)
-        if metrics is not None:
-            for c, name in enumerate(self.garments.label_names[1:], start=1):
-                metrics[f"colour_confusion_{name}"] = float(confusion[c])
         trust = cfg.w_geometry * np.minimum(1.0, confusion / cfg.confusion_full)
-        if trust[1:].max(initial=0.0) < 1e-3:
+        if offsets is None or trust[1:].max(initial=0.0) < 1e-3:
+            self._record_evidence(metrics, confusion, None)
             return Evidence(posterior)
         measured = offsets()
         vertex, attached = near.vertex[measured.rows], near.attached[measured.rows]
@@ -295,10 +314,23 @@ class Segmenter:
         if metrics is not None:
             metrics["offset_median_mm"] = float(1e3 * np.median(measured.values[attached])) \
                 if attached.any() else 0.0
-            for c, name in enumerate(self.garments.label_names[1:], start=1):
-                metrics[f"standoff_mm_{name}"] = float(1e3 * standoff[c])
+        self._record_evidence(metrics, confusion, standoff)
         return Evidence(posterior, point_cost,
                         self.vertex_unary(cost, vertex, attached, num_vertices), pairs)
+
+    def _record_evidence(self, metrics: dict | None, confusion: np.ndarray,
+                         standoff: np.ndarray | None) -> None:
+        """Each garment's colour confusion with skin, its standoff (mm, where the offsets were
+        measured) and its :func:`label_evidence` into ``metrics``."""
+        if metrics is None:
+            return
+        cfg = self.config
+        evidence = label_evidence(confusion, standoff, cfg.confusion_full, cfg.offset_threshold)
+        for c, name in enumerate(self.garments.label_names[1:], start=1):
+            metrics[f"colour_confusion_{name}"] = float(confusion[c])
+            if standoff is not None:
+                metrics[f"standoff_mm_{name}"] = float(1e3 * standoff[c])
+            metrics[f"label_evidence_{name}"] = float(evidence[c])
 
     def point_labels(self, vertex_labels: np.ndarray, posterior: np.ndarray,
                      near: "Attachment") -> np.ndarray:
@@ -501,6 +533,8 @@ class Segmenter:
             pool = AppearancePool(samples, history=cfg.history)
         else:
             pool.add(samples)
+        warnings += [f"{name}: labels in doubt: {why}" for name, why in labels_in_doubt(
+            metrics, self.garments.label_names[1:], cfg.min_label_evidence).items()]
         metrics.update(self._quality(labels, plabels, scores, rings, near.attached,
                                      warnings))
         metrics["energy"] = value
