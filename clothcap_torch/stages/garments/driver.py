@@ -124,11 +124,11 @@ def _check_fit(frame_id: int, state: ClothState, stats: dict[str, Any], config: 
 
 
 def check_template_labels(out: Path, entry: dict[str, Any], garments: GarmentConfig,
-                          config: Config) -> None:
+                          config: Config, scans: Path | str = "SCANS") -> None:
     """Refuse to cut the template from a frame whose garment labels rest on the prior alone
     (:func:`..segment.segmenter.labels_in_doubt` on its segmentation record ``entry``): a
     :class:`MultiClothError` that names the garments in doubt, unless
-    ``multi_cloth.accept_labels_in_doubt``. Every later frame is tracked with the template's
+    ``multi_cloth.accept_labels_in_doubt``; ``scans`` the sequence, for the fix. Every later frame is tracked with the template's
     cut, so wrong labels here are wrong for the whole sequence."""
     if config.multi_cloth.accept_labels_in_doubt:
         return
@@ -148,10 +148,11 @@ def check_template_labels(out: Path, entry: dict[str, Any], garments: GarmentCon
             f"doubt: {', '.join(doubt)}", expected="garments that colour or their offset from "
             "the body tells from skin (segment.min_label_evidence)",
             got="; ".join(f"{name}: {why}" for name, why in doubt.items()),
-            fix=f"look at the labels (clothcap preview SCANS --frame {frame_id} --color labels "
-                f"--segmentation {out}); segment with the geometric evidence on "
-                f"(segment.w_geometry > 0); if they are right (the configuration's cut is the "
-                f"subject's), {accept}")
+            fix=f"look at the labels (clothcap preview {scans} --frame {frame_id} "
+                f"--color labels --segmentation {out}); "
+                + ("segment again with the geometric evidence on (segment.w_geometry > 0); "
+                   if any(f"standoff_mm_{name}" not in metrics for name in doubt) else "")
+                + f"if they are right (the configuration's cut is the subject's), {accept}")
 
 
 def track_frame(out: Path, frame_id: int, points: np.ndarray, model: BodyModel,
@@ -224,7 +225,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
                                   got=f"frame {frame_id}",
                                   fix="rerun from the first frame (--force)")
         if track.aligner is None:
-            check_template_labels(out, seg_frames[frame_id], garments, config)
+            check_template_labels(out, seg_frames[frame_id], garments, config, seq.root)
         metrics, worst = track_frame(out, frame_id, item["points"].numpy(), model, garments,
                                      config, track)
         return {"metrics": metrics}, {"worst_mm": f"{worst:.2f}"}

@@ -68,10 +68,10 @@ def labels_in_doubt(metrics: dict[str, float], garments: list[str], min_evidence
         standoff = metrics.get(f"standoff_mm_{name}")
         offset = "the offsets were not measured (segment.w_geometry is 0)" if standoff is None \
             else f"it stands off the body by {standoff:.1f} mm only"
+        confusion = metrics.get(f"colour_confusion_{name}", 0.0)
         doubt[name] = (f"label evidence {evidence:.2f} < {min_evidence:g}: its colour is "
-                       f"confused with skin ({metrics.get(f'colour_confusion_{name}', 0.0):.2f}"
-                       f"; 0.5: the same colour) and {offset}, so its boundaries are where the "
-                       "garment prior puts them")
+                       f"confused with skin (confusion {confusion:.2f}; the same colour: 0.5) "
+                       f"and {offset}, so its boundaries are where the garment prior puts them")
     return doubt
 
 
