@@ -4,6 +4,7 @@ headless Chromium."""
 
 from __future__ import annotations
 
+import base64
 import errno
 import json
 import os
@@ -384,7 +385,11 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequ
     assert page.index("<h1>") < page.index('id="quality"') < page.index('id="truth"')
     import pygltflib
 
-    gltf = pygltflib.GLTF2().load(str(report / "sequence.glb"))   # both frames, animated
+    # the page holds its GLB once (no copy beside it): both frames, animated
+    assert not (report / "sequence.glb").exists() and made["glb_bytes"] > 1000
+    embedded = re.search(r'src="data:model/gltf-binary;base64,([^"]+)"', page).group(1)
+    gltf = pygltflib.GLTF2.load_from_bytes(base64.b64decode(embedded))
+    assert 'id="download" download="sequence.glb"' in page
     assert gltf.extras["frame_ids"] == [0, 1] and len(gltf.animations) == 1
     with np.load(out / "garments" / "frames" / "frame_000001.npz") as frame, \
             np.load(out / "garments" / "template.npz") as template:

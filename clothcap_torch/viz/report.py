@@ -3,10 +3,12 @@
 ``OUT/report/`` holds, written atomically::
 
     index.html                 the page (opens from disk: no server, no network)
-    sequence.glb               the tracked garments (or the single mesh, when no garments were
+    (inside index.html)        the tracked garments (or the single mesh, when no garments were
                                tracked) over every finished frame, one colour per part, a
-                               morph-target animation (viz/gltf.py) the 3D view plays, with a
-                               play/pause button and a frame slider
+                               morph-target GLB (viz/gltf.py) the 3D view plays, with a
+                               play/pause button, a frame slider and a download link
+                               (``sequence.glb``): embedded, since a page opened from disk
+                               may not fetch a file beside it
     model-viewer-umd.min.js    Google's <model-viewer> (Apache-2.0, with three.js), bundled
                                with the package, which shows the GLB interactively
     metrics.png                per-frame residuals, final energies, segmentation confidence
@@ -365,7 +367,7 @@ PAGE = """<!doctype html>
     aria-label="frame"> frame <span id="frame-id">{frame_id}</span>:
   {view_what} over the {frame_count} finished frames, interactive (drag to turn, scroll to
   zoom; <code>?frame=ID</code> opens at a frame, <code>?play=1</code> plays);
-  <a href="{glb_name}">download the GLB</a>.</p>
+  <a id="download" download="{glb_name}" href="#">download the GLB</a>.</p>
 {legend}
 {status}
 {truth}
@@ -378,6 +380,18 @@ PAGE = """<!doctype html>
   const slider = document.getElementById("frame"), label = document.getElementById("frame-id");
   const button = document.getElementById("play");
   const IDS = {frame_ids}, FPS = {fps};
+  // the download: the page's own GLB (its data URI, as a Blob: a URL of 10 MB is too long
+  // for a link), so the report holds it once
+  const download = document.getElementById("download");
+  download.addEventListener("click", function (event) {{
+    if (download.getAttribute("href") !== "#") return;
+    event.preventDefault();
+    const text = atob(viewer.getAttribute("src").split(",", 2)[1]);
+    const bytes = new Uint8Array(text.length);
+    for (let i = 0; i < text.length; i += 1) bytes[i] = text.charCodeAt(i);
+    download.href = URL.createObjectURL(new Blob([bytes], {{type: "model/gltf-binary"}}));
+    download.click();
+  }});
   document.body.dataset.errors = String(window.reportErrors);
   // frame k's time: half a frame in (the morph weights step at each frame's time; the GLB
   // holds the last frame for one frame after it)
@@ -463,9 +477,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     report = out / "report" if report_dir is None else Path(report_dir)
     fps = float(docs["align"]["fps"])
     glb = _glb(out, shown, faces, fps, garments)
-    glb_name = "sequence.glb"
-    with atomic_path(report / glb_name) as tmp:
-        tmp.write_bytes(glb)
+    glb_name = "sequence.glb"     # the download's name: the page holds the GLB
     source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
     with atomic_path(report / VIEWER_JS) as tmp:
         tmp.write_bytes(source.read_bytes())
@@ -492,7 +504,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
                          f"alt=\"frame {k}\">" for k in preview_ids))
     with atomic_path(report / "index.html") as tmp:
         tmp.write_text(page)
-    return {"html": str(report / "index.html"), "glb": str(report / glb_name),
+    return {"html": str(report / "index.html"), "glb_bytes": len(glb),
             "frame": frame_id, "garments": garments, "gif_frames": gif_count,
             "previews": [str(report / (frame_name(k, "preview") + ".png")) for k in preview_ids]}
 
