@@ -122,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--cut", dest="cuts", action="append", default=[],
                        help="a cut the configuration does not assume: cap_sleeves, "
                        "three_quarter_sleeves, crop_top, long_shorts, leggings")
+    synth.add_argument("--pattern", dest="patterns", action="append", default=[],
+                       metavar="GARMENT=PATTERN", help="the pattern of GARMENT: solid, stripes, "
+                       "print, or waves (a known smooth pattern of the rest-pose position, for "
+                       "texture round trips)")
+    synth.add_argument("--lighting", default=None, choices=["directional", "flat"],
+                       help="directional (default: a moving light), or flat (a point's colour "
+                       "is its albedo plus camera noise)")
     synth.add_argument("--force", action="store_true", help="rewrite finished frames")
     _common(synth)
     synth.set_defaults(func=commands.cmd_synth)

@@ -76,9 +76,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
         ("seed", args.seed), ("units", args.units), ("motion", args.motion),
         ("speed", args.speed), ("fps", args.fps), ("start", args.start),
         ("first_pose", args.first_pose), ("skin_like_garment", args.skin_like),
-        ("skin_tone", args.skin_tone)) if value is not None]
+        ("skin_tone", args.skin_tone), ("lighting", args.lighting)) if value is not None]
     extra += [f"synth.{key}={json.dumps(values)}" for key, values in (
-        ("cuts", args.cuts), ("garment_colours", args.colours)) if values]
+        ("cuts", args.cuts), ("garment_colours", args.colours),
+        ("garment_patterns", args.patterns)) if values]
     config = _config(args, extra)
     config.runtime.apply()
     with tqdm(total=config.synth.frames, desc="synth", unit="frame") as bar:

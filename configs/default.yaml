@@ -21,6 +21,9 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   skin_tone: null      # 0 (lightest) .. 5 (darkest); null: drawn per subject
   garment_colours: []  # "garment=colour", one solid colour: navy red white black grey green denim
                        # khaki beige yellow pink teal (e.g. [tshirt=black] on skin_tone 5)
+  garment_patterns: []  # "garment=pattern": solid, stripes, print, or waves (a known smooth
+                       # pattern of the rest-pose position: synth.generator.known_pattern)
+  lighting: directional  # or flat: a scan point's colour is its albedo plus camera noise
   cuts: []             # cap_sleeves, three_quarter_sleeves, crop_top, long_shorts, leggings:
                        # garments cut otherwise than their configuration's prior assumes
   motion: capture      # capture, arm_raise, jumping_jack, walk_turn, squat, arms_cross

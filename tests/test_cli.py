@@ -102,11 +102,13 @@ def test_synth_import_validate_preview_commands(tmp_path, capsys):
     assert main(["synth", str(seq), "--frames", "1", "--points", "5000", "--seed", "1",
                  "--garments", "jersey_shortpants", "--units", "m", "--cut", "crop_top",
                  "--cut", "long_shorts", "--colour", "jersey=teal", "--skin-like",
-                 "shortpants", "--skin-tone", "3"]) == 0
+                 "shortpants", "--skin-tone", "3", "--pattern", "jersey=waves",
+                 "--lighting", "flat"]) == 0
     assert json.loads((seq / "sequence.json").read_text())["units"] == "m"
     settings = json.loads((seq / "ground_truth" / "gt.json").read_text())["settings"]
     assert settings["cuts"] == ["crop_top", "long_shorts"] and settings["skin_tone"] == 3
     assert settings["garment_colours"] == ["jersey=teal"]
+    assert settings["garment_patterns"] == ["jersey=waves"] and settings["lighting"] == "flat"
     assert settings["skin_like_garment"] == "shortpants"
     assert main(["validate", str(seq)]) == 0
     png = tmp_path / "p.png"

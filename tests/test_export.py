@@ -279,6 +279,59 @@ def test_a_known_pattern_comes_back_from_the_baked_texture():
     assert (image.reshape(-1, 3).max(1) > 0).all()       # holes and background filled
 
 
+def test_the_generators_known_pattern_comes_back_from_the_captured_garments(undressed, tmp_path):
+    """The fixture's sequence generated again with both garments in the generator's known
+    pattern under flat light (``clothcap synth --pattern GARMENT=waves --lighting flat``: the
+    same points, each coloured by its albedo plus camera noise) is baked onto the run's tracked
+    garments, with the run's labels, as ``clothcap export`` bakes. A seen texel's truth is the
+    pattern at the true garment surface point nearest the texel on the first frame; at least
+    95% of the seen texels are within 10/255 of it."""
+    import dataclasses
+
+    from clothcap_torch.config import SynthConfig, load_config, load_garment_config
+    from clothcap_torch.geometry.closest import closest_on_mesh
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.synth import synthesize
+    from clothcap_torch.synth.generator import Generator, known_pattern
+    from clothcap_torch.viz.export import bake_garment_texture
+
+    seq_dir, out, _ = undressed
+    gt = json.loads((seq_dir / "ground_truth" / "gt.json").read_text())
+    settings = SynthConfig(**{k: tuple(v) if isinstance(v, list) else v
+                              for k, v in gt["settings"].items()})
+    garments = load_garment_config(settings.garments)
+    names = [g.name for g in garments.garments]
+    painted = dataclasses.replace(settings, lighting="flat",
+                                  garment_patterns=tuple(f"{n}=waves" for n in names))
+    synthesize(tmp_path / "painted", painted)
+    seq, twin = load_sequence(seq_dir), load_sequence(tmp_path / "painted")
+    assert np.array_equal(seq.read_frame(0).points, twin.read_frame(0).points)
+    base = Generator(garments, painted).garment_base      # each garment's rest coordinates
+    ids, meshes, layouts = _truth(out)
+    index_of = {f.frame_id: i for i, f in enumerate(twin.frames)}
+    config = load_config().export
+    with np.load(seq_dir / "ground_truth" / "subject.npz") as subject, \
+            np.load(seq_dir / "ground_truth" / "frames" / f"frame_{ids[0]:06d}.npz") as first:
+        for g, name in enumerate(names):
+            layout = layouts[name]
+            image, seen = bake_garment_texture(out, twin, index_of, name, g + 1, layout, ids,
+                                               meshes[name], config.texture_radius,
+                                               config.texture_frames)
+            raster = rasterize(layout)
+            texel_seen = seen.reshape(-1)[raster.texel]
+            where = texel_positions(raster, layout, meshes[name][0])[texel_seen]
+            faces = subject[f"garment_{name}_faces"]
+            outer = faces[subject[f"garment_{name}_sheet"] == 0]
+            face, bary, _ = closest_on_mesh(where, first[f"garment_{name}"], outer)
+            coords = np.einsum("nk,nkc->nc", bary,
+                               np.concatenate([base[g], base[g]])[outer[face]])
+            truth = 255 * known_pattern(coords)
+            got = image.reshape(-1, 3)[raster.texel][texel_seen].astype(np.float64)
+            error = np.abs(got - truth).max(1)
+            assert texel_seen.mean() > 0.5, name
+            assert (error <= 10).mean() >= 0.95, (name, np.quantile(error, [0.5, 0.9, 0.95]))
+
+
 def test_smplx_reproduces_the_body_from_the_written_parameters(tmp_path):
     """The smplx package loads an SMPL-layout model file and, with the parameters
     :func:`smplx_parameters` writes from a run's alignment files, gives the run's body."""

@@ -312,10 +312,12 @@ def test_skin_like_and_chosen_colours_skin_tones_and_leggings(tmp_path):
     assert max(looks["longpants"]["hem_ease_m"]["ankle_l"],
                looks["longpants"]["hem_ease_m"]["ankle_r"]) <= 0.003   # long pants: >= 0.015
     for bad in ({"cuts": ("bell_bottoms",)}, {"skin_tone": 6},
-                {"garment_colours": ("tshirt=mauve",)}, {"garment_colours": ("black",)}):
+                {"garment_colours": ("tshirt=mauve",)}, {"garment_colours": ("black",)},
+                {"garment_patterns": ("tshirt=tartan",)}, {"lighting": "studio"}):
         with pytest.raises(ConfigError):
             check_names(SynthConfig(**bad))
-    for bad in ({"cuts": ("long_shorts",)}, {"garment_colours": ("skirt=red",)}):
+    for bad in ({"cuts": ("long_shorts",)}, {"garment_colours": ("skirt=red",)},
+                {"garment_patterns": ("skirt=waves",)}):
         with pytest.raises(ConfigError, match="synth"):     # not a garment of the configuration
             synthesize(tmp_path / "bad", SynthConfig(garments="tshirt_longpants", frames=1,
                                                      points=3000, **bad))

@@ -76,6 +76,9 @@ class SynthConfig:
     skin_like_garment: str | None = None   # a garment of one colour within ~5 RGB levels of skin
     skin_tone: int | None = None      # 0 (lightest) .. 5 (darkest) of synth SKIN_TONES; None: drawn
     garment_colours: tuple[str, ...] = ()   # "garment=colour", a solid colour of GARMENT_COLOURS
+    garment_patterns: tuple[str, ...] = ()  # "garment=pattern" of synth PATTERNS (``waves``: the
+    #                                         known pattern of synth.generator.known_pattern)
+    lighting: str = "directional"     # or "flat": scan colour = albedo + camera noise (no shading)
     cuts: tuple[str, ...] = ()        # cuts other than the configuration assumes (synth CUTS)
     motion: str = "capture"           # a motion of synth.motion.MOTIONS
     speed: float = 1.0                # motion speed factor (hands move this much farther a frame)
@@ -88,7 +91,8 @@ class SynthConfig:
         "start": "non_negative"}
 
     def validate(self) -> None:
-        """Ranges across fields; the names (motion, first pose, cuts, colours, skin tone) are
+        """Ranges across fields; the names (motion, first pose, cuts, colours, patterns,
+        lighting, skin tone) are
         the generator's, checked by ``clothcap_torch.synth.generator.check_names``."""
         if not (math.isfinite(self.speed) and 0 < self.speed <= 20) or not (
                 math.isfinite(self.start) and self.start >= 0) or not (

@@ -243,6 +243,27 @@ def label_evidence(confusion: np.ndarray, standoff: np.ndarray | None, confusion
     return evidence
 
 
+def labels_in_doubt(metrics: dict[str, float], garments: list[str], min_evidence: float
+                    ) -> dict[str, str]:
+    """The garments of a segmented frame (its ``metrics``) whose ``label_evidence`` is below
+    ``min_evidence``, each with why: neither its colour nor its offset from the body tells it
+    from skin, so where it ends is the garment prior's guess (a cap sleeve labelled down to
+    where the configuration's t-shirt ends)."""
+    doubt = {}
+    for name in garments:
+        evidence = metrics.get(f"label_evidence_{name}")
+        if evidence is None or evidence >= min_evidence:
+            continue
+        standoff = metrics.get(f"standoff_mm_{name}")
+        offset = "the offsets were not measured (segment.w_geometry is 0)" if standoff is None \
+            else f"it stands off the body by {standoff:.1f} mm only"
+        confusion = metrics.get(f"colour_confusion_{name}", 0.0)
+        doubt[name] = (f"label evidence {evidence:.2f} < {min_evidence:g}: its colour is "
+                       f"confused with skin (confusion {confusion:.2f}; the same colour: 0.5) "
+                       f"and {offset}, so its boundaries are where the garment prior puts them")
+    return doubt
+
+
 def _sample(gmms: ClassGMMs, c: int, n: int, rng: np.random.Generator) -> np.ndarray:
     """``(n, 3)`` draws from class c's mixture (precision Cholesky L: x = mu + L^-T z)."""
     comp = rng.choice(len(gmms.weights[c]), size=n, p=gmms.weights[c] / gmms.weights[c].sum())

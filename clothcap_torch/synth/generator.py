@@ -88,6 +88,32 @@ def check_names(settings: SynthConfig) -> None:
         if not name or colour not in GARMENT_COLOURS:
             raise ConfigError("synth.garment_colours", expected="garment=colour with a "
                               f"colour of {sorted(GARMENT_COLOURS)}", got=repr(entry))
+    for entry in settings.garment_patterns:
+        name, _, pattern = entry.partition("=")
+        if not name or pattern not in PATTERNS:
+            raise ConfigError("synth.garment_patterns", expected="garment=pattern with a "
+                              f"pattern of {list(PATTERNS)}", got=repr(entry))
+    if settings.lighting not in LIGHTING:
+        raise ConfigError("synth.lighting", expected=f"one of {list(LIGHTING)}",
+                          got=repr(settings.lighting))
+
+
+#: Garment patterns: drawn per garment (the first three) or chosen (``--pattern``).
+PATTERNS = ("solid", "stripes", "print", "waves")
+#: Scan lighting: ``directional`` a moving light plus ambient (the default); ``flat`` none, so a
+#: scan point's colour is its albedo plus camera noise (a known pattern comes out as itself).
+LIGHTING = {"directional": 0.45, "flat": 1.0}     # the ambient share
+#: The known pattern's period (m) along each rest-pose axis and its amplitude around 0.5.
+WAVES_PERIOD, WAVES_AMPLITUDE = 0.3, 0.3
+
+
+def known_pattern(coords: np.ndarray) -> np.ndarray:
+    """The ``waves`` albedo (n, 3) in [0.2, 0.8] at rest-pose coordinates ``coords`` (n, 3),
+    metres: channel c is ``0.5 + 0.3 sin(2 pi x_c / 0.3)``, smooth (a few mm of blur change it
+    by under 1/255) and different in every 15 cm, so a texture that puts colour in the wrong
+    place shows it."""
+    return 0.5 + WAVES_AMPLITUDE * np.sin(2 * np.pi * np.asarray(coords, np.float64)
+                                          / WAVES_PERIOD)
 
 
 def detail_field(model: BodyModel, rest: np.ndarray, normals: np.ndarray,
@@ -111,6 +137,7 @@ def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
     names = list(GARMENT_COLOURS)
     chosen = rng.choice(len(names), size=2 * len(config.garments), replace=False)
     colours = dict(entry.split("=", 1) for entry in settings.garment_colours)
+    patterns = dict(entry.split("=", 1) for entry in settings.garment_patterns)
     out = []
     for k, g in enumerate(config.garments):
         base = np.array(GARMENT_COLOURS[names[chosen[2 * k]]])
@@ -120,6 +147,7 @@ def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
             base, pattern = np.clip(skin + rng.uniform(-0.02, 0.02, size=3), 0, 1), "solid"
         if g.name in colours:
             base, pattern = np.array(GARMENT_COLOURS[colours[g.name]]), "solid"
+        pattern = patterns.get(g.name, pattern)
         out.append({"base": base, "second": second, "pattern": pattern,
                     "period": float(rng.uniform(0.03, 0.08)),
                     "print_radius": float(rng.uniform(0.06, 0.1)),
@@ -163,6 +191,8 @@ def _albedo(label: int, coords: np.ndarray, subject: Subject, inner: bool,
         if not inner and look["pattern"] == "stripes":
             stripe = np.floor(coords[:, 1] / look["period"]).astype(int) % 2 == 1
             albedo[stripe] = look["second"]
+        elif look["pattern"] == "waves":         # inside too (seen through the openings)
+            albedo = known_pattern(coords)
         elif not inner and look["pattern"] == "print":
             centre = subject.rest.joint("spine3")
             side = look["print_side"]
@@ -201,10 +231,12 @@ class Generator:
                               expected=str([g.name for g in garments.garments]),
                               got=repr(settings.skin_like_garment))
         names = [g.name for g in garments.garments]
-        coloured = [e.split("=", 1)[0] for e in settings.garment_colours]
-        if not set(coloured) <= set(names):
-            raise ConfigError("synth.garment_colours", expected=f"garments of {names}",
-                              got=repr(sorted(set(coloured) - set(names))))
+        for key, entries in (("garment_colours", settings.garment_colours),
+                             ("garment_patterns", settings.garment_patterns)):
+            chosen = [e.split("=", 1)[0] for e in entries]
+            if not set(chosen) <= set(names):
+                raise ConfigError(f"synth.{key}", expected=f"garments of {names}",
+                                  got=repr(sorted(set(chosen) - set(names))))
         idle = [c for c in settings.cuts
                 if not any(g.type in CUTS[c][0] for g in garments.garments)]
         if idle:
@@ -232,6 +264,7 @@ class Generator:
         place = np.array([self.rng.uniform(-0.3, 0.3), 0.0, self.rng.uniform(-0.3, 0.3)])
         self.transl = drift + place
         self.light_phase = float(self.rng.uniform(0, 2 * math.pi))
+        self.ambient = LIGHTING[settings.lighting]     # the share of light that is not shading
         self.camera_rotation = float(self.rng.uniform(0, 2 * math.pi))
         root = np.zeros(self.model.num_joints)
         root[0] = 1.0
@@ -362,7 +395,7 @@ class Generator:
         t = k / settings.fps
         angle = self.light_phase + 2 * math.pi * 0.15 * t
         light = np.array([math.cos(angle), 0.8, math.sin(angle)])
-        colors = shade(albedo, nrm, light / np.linalg.norm(light), rng)
+        colors = shade(albedo, nrm, light / np.linalg.norm(light), rng, self.ambient)
         # outliers
         n_out = settings.points - n
         lo, hi = noisy.min(0) - 0.15, noisy.max(0) + 0.15

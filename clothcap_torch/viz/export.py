@@ -144,10 +144,11 @@ def _stages_needed(out: Path, what: tuple[str, ...]) -> tuple[list[str], bool]:
 def bake_garment_texture(out: Path, seq: Any, index_of: dict[int, int], name: str,
                          label: int, layout: UVLayout, frame_ids: list[int],
                          frame_vertices: np.ndarray, radius: float, max_frames: int
-                         ) -> np.ndarray:
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Garment ``name``'s colour texture (R, R, 3) uint8 in its UV layout, baked
     (:func:`..geometry.uv.bake_scan_colours`) from the scan points segmented as it (label
-    ``label``) over at most ``max_frames`` of the exported frames, evenly spaced."""
+    ``label``) over at most ``max_frames`` of the exported frames, evenly spaced, and the
+    texels (R, R) some frame saw."""
     picks = np.unique(np.linspace(0, len(frame_ids) - 1, min(max_frames, len(frame_ids)))
                       .round().astype(int))
 
@@ -161,8 +162,7 @@ def bake_garment_texture(out: Path, seq: Any, index_of: dict[int, int], name: st
                 mine = data["point_labels"] == label
             yield frame_vertices[t], scan.points[mine], scan.colors[mine]
 
-    image, _ = bake_scan_colours(layout, rasterize(layout), frames(), radius)
-    return image
+    return bake_scan_colours(layout, rasterize(layout), frames(), radius)
 
 
 def tracked_part_meshes(out: Path, frame_ids: list[int]) -> list[AnimatedMesh]:
@@ -223,9 +223,9 @@ def collect_animation(out: str | Path, model: Any, config: Any,
                     layout = UVLayout.from_arrays(dict(data))
             else:
                 layout = uv_layout(rests[name], faces, config.retarget.uv_resolution)
-            texture = bake_garment_texture(out, seq, index_of, name, label, layout, ids,
-                                           points, config.export.texture_radius,
-                                           config.export.texture_frames)
+            texture, _ = bake_garment_texture(out, seq, index_of, name, label, layout, ids,
+                                              points, config.export.texture_radius,
+                                              config.export.texture_frames)
             texture_file = f"textures/{name}.png"
             with atomic_path(out / "export" / texture_file) as tmp:
                 Image.fromarray(texture).save(tmp, format="png")

@@ -17,10 +17,10 @@ from ...io.layout import artifact_path, frame_finished
 from ...io.schema import read_arrays
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
+from ...segmentation.geometry import labels_in_doubt
 from ..runner import RunManifest, drive_frames, require_done, resume_walk
 from ..align.driver import load_fit
 from ..segment.driver import segment_run
-from ..segment.segmenter import labels_in_doubt
 from .aligner import ClothState, MultiClothAligner, spine_chain
 from .hems import cloth_labels
 from .template import (TEMPLATE_TYPES, MultiClothError, cut_template, parts_from_arrays,
@@ -126,10 +126,11 @@ def _check_fit(frame_id: int, state: ClothState, stats: dict[str, Any], config: 
 def check_template_labels(out: Path, entry: dict[str, Any], garments: GarmentConfig,
                           config: Config, scans: Path | str = "SCANS") -> None:
     """Refuse to cut the template from a frame whose garment labels rest on the prior alone
-    (:func:`..segment.segmenter.labels_in_doubt` on its segmentation record ``entry``): a
-    :class:`MultiClothError` that names the garments in doubt, unless
-    ``multi_cloth.accept_labels_in_doubt``; ``scans`` the sequence, for the fix. Every later frame is tracked with the template's
-    cut, so wrong labels here are wrong for the whole sequence."""
+    (:func:`...segmentation.geometry.labels_in_doubt` on its segmentation record ``entry``):
+    a :class:`MultiClothError` that names the garments in doubt, unless
+    ``multi_cloth.accept_labels_in_doubt``; ``scans`` the sequence, for the fix. Every later
+    frame is tracked with the template's cut, so wrong labels here are wrong for the whole
+    sequence."""
     if config.multi_cloth.accept_labels_in_doubt:
         return
     frame_id, metrics = entry["frame_id"], entry.get("metrics", {})

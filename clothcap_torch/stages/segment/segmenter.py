@@ -47,32 +47,11 @@ from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationE
                                        balanced_samples, colour_features, drift, kmeans_voting)
 from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
                                      colour_confusion, fit_inner_body, label_evidence,
-                                     offset_costs, signed_offsets)
+                                     labels_in_doubt, offset_costs, signed_offsets)
 from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
 from ...segmentation.region_growing import grow_labels, point_spacing
 from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
-
-
-def labels_in_doubt(metrics: dict[str, float], garments: list[str], min_evidence: float
-                    ) -> dict[str, str]:
-    """The garments of a segmented frame (its ``metrics``) whose ``label_evidence`` is below
-    ``min_evidence``, each with why: neither its colour nor its offset from the body tells it
-    from skin, so where it ends is the garment prior's guess (a cap sleeve labelled down to
-    where the configuration's t-shirt ends)."""
-    doubt = {}
-    for name in garments:
-        evidence = metrics.get(f"label_evidence_{name}")
-        if evidence is None or evidence >= min_evidence:
-            continue
-        standoff = metrics.get(f"standoff_mm_{name}")
-        offset = "the offsets were not measured (segment.w_geometry is 0)" if standoff is None \
-            else f"it stands off the body by {standoff:.1f} mm only"
-        confusion = metrics.get(f"colour_confusion_{name}", 0.0)
-        doubt[name] = (f"label evidence {evidence:.2f} < {min_evidence:g}: its colour is "
-                       f"confused with skin (confusion {confusion:.2f}; the same colour: 0.5) "
-                       f"and {offset}, so its boundaries are where the garment prior puts them")
-    return doubt
 
 
 @dataclass
