@@ -416,7 +416,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     config = _config(args)
     model = _body_model(config)
-    print(json.dumps(write_report(args.out, model, args.frame, args.gif_frames)))
+    print(json.dumps(write_report(args.out, model, args.frame, args.gif_frames,
+                                  config=config)))
     return 0
 
 

@@ -96,7 +96,7 @@ def run_demo(out: Path, config: Config, force: bool = False) -> dict[str, Any]:
     write_json(out / RUN / "metrics.json", metrics)
     dressed = dress_population(out / RUN, POPULATION, frames=[0], name="population",
                                config=config, model=model, force=force)
-    report = write_report(out / RUN, model, report_dir=out / "report")
+    report = write_report(out / RUN, model, report_dir=out / "report", config=config)
     summary = {
         "clothcap_torch": __version__,
         "stages": ["synth", "validate", "preview", "align", "segment", "track_garments",

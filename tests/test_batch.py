@@ -395,6 +395,11 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequ
             np.load(out / "garments" / "template.npz") as template:
         names = [str(n) for n in template["part_names"]]
         sizes = {n: len(frame[f"{n}__vertices"]) for n in names}
+    for name in names:    # a garment's vertices are its UV layout's (a seam's once per chart)
+        layout = out / "undress" / "uv" / f"{name}.npz"
+        if name != "skin":
+            with np.load(layout) as data:
+                sizes[name] = len(data["vertex"])
     assert sorted(m.name for m in gltf.meshes) == sorted(names)
     assert {m.name: gltf.accessors[m.primitives[0].attributes.POSITION].count
             for m in gltf.meshes} == sizes
@@ -402,6 +407,11 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequ
         factor = gltf.materials[mesh.primitives[0].material].pbrMetallicRoughness.baseColorFactor
         rgb = "#%02x%02x%02x" % tuple(round(255 * c ** (1 / 2.2)) for c in factor[:3])
         assert f'style="background:{rgb}"></span>{mesh.name} ' in page, (mesh.name, rgb)
+        # ... and the colours baked from the scans are its second material variant
+        mappings = mesh.primitives[0].extensions["KHR_materials_variants"]["mappings"]
+        scan = gltf.materials[mappings[1]["material"]].pbrMetallicRoughness
+        assert (scan.baseColorTexture is not None) == (mesh.name != "skin"), mesh.name
+    assert '<select id="colours">' in page
     assert Image.open(report / "sequence.gif").n_frames == 2
     for name in ("metrics.png", "preview_000000.png", "preview_000001.png"):
         assert Image.open(report / name).size[0] > 300
@@ -423,6 +433,9 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequ
     assert dom.stdout.index("<h1>") < dom.stdout.index('id="quality"') < \
         dom.stdout.index("<model-viewer")
     assert "Quality: 0 of 2 frames flagged" in dom.stdout
+    assert 'data-variants="part colours|scan colours"' in body.group(0), body.group(0)
+    scan = re.search(r"<body[^>]*>", _chromium("--dump-dom", url + "?colours=scan").stdout)
+    assert scan and 'data-variant="scan colours"' in scan.group(0), scan
     shot = tmp_path / "shot.png"
     _chromium("--window-size=900,1000", f"--screenshot={shot}", url)
     page_shot = np.asarray(Image.open(shot).convert("RGB"), dtype=float)

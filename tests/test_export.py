@@ -180,20 +180,44 @@ def test_the_glb_plays_every_frame_as_the_run_wrote_it(exported):
     assert len(gltf.images) == len(layouts)
 
 
-def test_the_glb_passes_the_khronos_validator(exported):
+def test_the_glb_passes_the_khronos_validator(exported, tmp_path):
+    """The export's GLB, and the report's (the tracked parts with the garments' baked textures
+    as a second material variant, ``KHR_materials_variants``)."""
+    import pygltflib
+
+    from clothcap_torch.config import load_config
+    from clothcap_torch.io.sequence import load_sequence
+    from clothcap_torch.viz.export import Animation, texture_garments, tracked_part_meshes
+    from clothcap_torch.viz.gltf import VARIANTS, gltf_bytes
+
     folder = os.environ.get("CLOTHCAP_GLTF_VALIDATOR")
     if not folder:
         _require("GLTF_VALIDATOR", "the Khronos glTF validator (npm gltf-validator)")
     script = ("const v=require('gltf-validator');const fs=require('fs');"
               "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])))"
-              ".then(r=>console.log(JSON.stringify(r.issues)))"
+              ".then(r=>console.log(JSON.stringify(r)))"
               ".catch(e=>{console.error(e);process.exit(2)});")
-    out = exported[0]
-    run = subprocess.run(["node", "-e", script, str(out / "export" / "capture.glb")],
-                         cwd=folder, capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
-    issues = json.loads(run.stdout)
-    assert issues["numErrors"] == 0, issues["messages"]
+    out, (ids, _, _) = exported
+    seq = load_sequence(json.loads((out / "alignment" / "run.json").read_text())["input"]
+                        ["manifest"])
+    parts = tracked_part_meshes(out, ids)
+    texture_garments(out, seq, parts, ids, load_config())
+    variants = tmp_path / "variants.glb"
+    variants.write_bytes(gltf_bytes(Animation(30.0, ids, parts), variants=True))
+    for path in (out / "export" / "capture.glb", variants):
+        run = subprocess.run(["node", "-e", script, str(path)], cwd=folder,
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        report = json.loads(run.stdout)
+        assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
+    assert "KHR_materials_variants" in report["info"]["extensionsUsed"]
+    gltf = pygltflib.GLTF2().load(str(variants))
+    names = gltf.extensions["KHR_materials_variants"]["variants"]
+    assert [v["name"] for v in names] == list(VARIANTS)
+    for mesh in gltf.meshes:       # a garment's second variant is its baked texture
+        mappings = mesh.primitives[0].extensions["KHR_materials_variants"]["mappings"]
+        scan = gltf.materials[mappings[1]["material"]].pbrMetallicRoughness
+        assert (scan.baseColorTexture is not None) == (mesh.name != "skin"), mesh.name
 
 
 # ----- Blender -------------------------------------------------------------------------------

@@ -165,6 +165,30 @@ def bake_garment_texture(out: Path, seq: Any, index_of: dict[int, int], name: st
     return bake_scan_colours(layout, rasterize(layout), frames(), radius)
 
 
+def texture_garments(out: Path, seq: Any, parts: list[AnimatedMesh], frame_ids: list[int],
+                     config: Any) -> None:
+    """Give every garment of ``parts`` (:func:`tracked_part_meshes` over ``frame_ids``; the
+    skin part has none) its UV layout (undress's, else one made from the template) and its
+    colour texture baked from the scans of ``seq`` (:func:`bake_garment_texture`), in place."""
+    with np.load(artifact_path(out, "track_garments", "template")) as template:
+        rests = {str(n): template[f"{n}__rest"] for n in template["part_names"]}
+    index_of = {f.frame_id: i for i, f in enumerate(seq.frames)}
+    for part in parts:
+        if part.label == 0:
+            continue
+        layout_path = artifact_path(out, "undress", "uv_layout", garment=part.name)
+        if layout_path.is_file():
+            with np.load(layout_path) as data:
+                layout = UVLayout.from_arrays(dict(data))
+        else:
+            layout = uv_layout(rests[part.name], part.faces, config.retarget.uv_resolution)
+        part.uv = layout
+        part.texture, _ = bake_garment_texture(out, seq, index_of, part.name, part.label,
+                                               layout, frame_ids, part.points,
+                                               config.export.texture_radius,
+                                               config.export.texture_frames)
+
+
 def tracked_part_meshes(out: Path, frame_ids: list[int]) -> list[AnimatedMesh]:
     """Every part of the multi-cloth alignment (skin and garments) over ``frame_ids`` (done in
     ``clothcap track-garments``), in its part colour (the report's legend and previews)."""
@@ -210,26 +234,13 @@ def collect_animation(out: str | Path, model: Any, config: Any,
     anim = Animation(float(align["fps"]), ids)
     seq = load_sequence(align["input"]["manifest"])
     index_of = {f.frame_id: i for i, f in enumerate(seq.frames)}
-    if "garments" in what:
-        with np.load(artifact_path(out, "track_garments", "template")) as template:
-            rests = {str(n): template[f"{n}__rest"] for n in template["part_names"]}
-        for part in tracked_part_meshes(out, ids):
-            name, label, faces, points = part.name, part.label, part.faces, part.points
-            if label == 0:      # the skin part: the body stands for it
-                continue
-            layout_path = artifact_path(out, "undress", "uv_layout", garment=name)
-            if layout_path.is_file():
-                with np.load(layout_path) as data:
-                    layout = UVLayout.from_arrays(dict(data))
-            else:
-                layout = uv_layout(rests[name], faces, config.retarget.uv_resolution)
-            texture, _ = bake_garment_texture(out, seq, index_of, name, label, layout, ids,
-                                              points, config.export.texture_radius,
-                                              config.export.texture_frames)
-            texture_file = f"textures/{name}.png"
-            with atomic_path(out / "export" / texture_file) as tmp:
-                Image.fromarray(texture).save(tmp, format="png")
-            part.uv, part.texture, part.texture_file = layout, texture, texture_file
+    if "garments" in what:      # the skin part left out: the body stands for it
+        garments = [p for p in tracked_part_meshes(out, ids) if p.label != 0]
+        texture_garments(out, seq, garments, ids, config)
+        for part in garments:
+            part.texture_file = f"textures/{part.name}.png"
+            with atomic_path(out / "export" / part.texture_file) as tmp:
+                Image.fromarray(part.texture).save(tmp, format="png")
             anim.meshes.append(part)
     if "body" in what:     # N_k as undress posed it, else M(beta, theta_k) as align did
         stage = "undress" if undressed else "align"
@@ -394,4 +405,5 @@ def smplx_parameters(out: Path, model: Any, frame_ids: list[int]
 
 __all__ = ["AnimatedMesh", "AnimatedPoints", "Animation", "ExportError", "FORMATS", "PARTS",
            "bake_garment_texture", "collect_animation", "export_run", "parse_frames",
-           "retargeted_animations", "smplx_parameters", "tracked_part_meshes"]
+           "retargeted_animations", "smplx_parameters", "texture_garments",
+           "tracked_part_meshes"]

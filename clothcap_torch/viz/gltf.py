@@ -94,8 +94,24 @@ def _mesh_arrays(part: AnimatedMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return part.points[:, part.uv.vertex], np.asarray(part.uv.faces), uv
 
 
+def _material(b: _Builder, part: AnimatedMesh, textured: bool) -> int:
+    """A material of ``part``: its baked texture, or its display colour; the index."""
+    g = b.g
+    if textured:
+        pbr = g.PbrMetallicRoughness(
+            baseColorTexture=g.TextureInfo(index=b.texture(part.texture)),
+            metallicFactor=0.0, roughnessFactor=0.9)
+    else:
+        colour = [float(c) ** 2.2 for c in part.colour] + [1.0]      # linear
+        pbr = g.PbrMetallicRoughness(baseColorFactor=colour, metallicFactor=0.0,
+                                     roughnessFactor=0.9)
+    b.gltf.materials.append(g.Material(name=part.name, doubleSided=True,
+                                       pbrMetallicRoughness=pbr))
+    return len(b.gltf.materials) - 1
+
+
 def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: int,
-              animation) -> None:
+              animation, variants: bool = False) -> None:
     g = b.g
     frames, faces, uv = _mesh_arrays(part)
     # normals of the mesh's own topology, carried to its atlas vertices
@@ -116,22 +132,16 @@ def _add_mesh(b: _Builder, anim: Animation, part: AnimatedMesh, sampler_input: i
                                    g.ARRAY_BUFFER, bounds=True),
             "NORMAL": b.accessor((normals[k] - normals[0]).astype(np.float32), g.VEC3,
                                  g.ARRAY_BUFFER)})
-    if part.texture is not None:
-        material = g.Material(name=part.name, doubleSided=True,
-                              pbrMetallicRoughness=g.PbrMetallicRoughness(
-                                  baseColorTexture=g.TextureInfo(index=b.texture(part.texture)),
-                                  metallicFactor=0.0, roughnessFactor=0.9))
-    else:
-        colour = [float(c) ** 2.2 for c in part.colour] + [1.0]      # linear
-        material = g.Material(name=part.name, doubleSided=True,
-                              pbrMetallicRoughness=g.PbrMetallicRoughness(
-                                  baseColorFactor=colour, metallicFactor=0.0,
-                                  roughnessFactor=0.9))
-    b.gltf.materials.append(material)
+    textured = part.texture is not None
+    material = _material(b, part, textured and not variants)
     primitive = g.Primitive(
-        attributes=attributes, material=len(b.gltf.materials) - 1, mode=g.TRIANGLES,
+        attributes=attributes, material=material, mode=g.TRIANGLES,
         indices=b.accessor(np.asarray(faces, np.uint32).reshape(-1), g.SCALAR,
                            g.ELEMENT_ARRAY_BUFFER), targets=targets or None)
+    if variants:     # the part colours by default; the baked texture as the second variant
+        scan = _material(b, part, True) if textured else material
+        primitive.extensions = {"KHR_materials_variants": {"mappings": [
+            {"material": material, "variants": [0]}, {"material": scan, "variants": [1]}]}}
     n = len(targets)
     b.gltf.meshes.append(g.Mesh(
         name=part.name, primitives=[primitive], weights=[0.0] * n or None,
@@ -181,8 +191,15 @@ def _add_cloud(b: _Builder, anim: Animation, cloud, sampler_input: int, animatio
     b.gltf.nodes.append(g.Node(name=cloud.name, children=children))
 
 
-def gltf_bytes(anim: Animation) -> bytes:
-    """``anim`` as the bytes of a GLB file."""
+#: The material variants of :func:`gltf_bytes` (``KHR_materials_variants``), in their order.
+VARIANTS = ("part colours", "scan colours")
+
+
+def gltf_bytes(anim: Animation, variants: bool = False) -> bytes:
+    """``anim`` as the bytes of a GLB file; ``variants``: every mesh in its display colour,
+    with its baked texture (a garment's) as the second material variant (:data:`VARIANTS`,
+    ``KHR_materials_variants``: a viewer switches between the two), instead of the texture
+    alone."""
     g = _gltf()
     b = _Builder(g)
     animation = g.Animation(name="capture", samplers=[], channels=[])
@@ -192,7 +209,7 @@ def gltf_bytes(anim: Animation) -> bytes:
     times = b.accessor(np.r_[anim.times, anim.times[-1] + 1.0 / anim.fps].astype(np.float32),
                        g.SCALAR, bounds=True)
     for part in anim.meshes:
-        _add_mesh(b, anim, part, times, animation)
+        _add_mesh(b, anim, part, times, animation, variants)
     for cloud in anim.clouds:
         _add_cloud(b, anim, cloud, times, animation)
     roots = [i for i, n in enumerate(b.gltf.nodes)
@@ -203,6 +220,10 @@ def gltf_bytes(anim: Animation) -> bytes:
         b.gltf.animations = [animation]
     b.gltf.extras = {"fps": anim.fps, "frame_ids": list(map(int, anim.frame_ids)),
                      "units": "m", "up_axis": "+y"}
+    if variants:
+        b.gltf.extensionsUsed = ["KHR_materials_variants"]
+        b.gltf.extensions = {"KHR_materials_variants": {
+            "variants": [{"name": name} for name in VARIANTS]}}
     b.gltf.buffers = [g.Buffer(byteLength=len(b.blob))]
     b.gltf.set_binary_blob(bytes(b.blob))
     return b"".join(b.gltf.save_to_bytes())

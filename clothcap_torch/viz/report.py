@@ -4,7 +4,9 @@
 
     index.html                 the page (opens from disk: no server, no network)
     (inside index.html)        the tracked garments (or the single mesh, when no garments were
-                               tracked) over every finished frame, one colour per part, a
+                               tracked) over every finished frame, one colour per part or
+                               the garments' colours baked from the scans (two material
+                               variants, a switch on the page; ``?colours=scan``), a
                                morph-target GLB (viz/gltf.py) the 3D view plays, with a
                                play/pause button, a frame slider and a download link
                                (``sequence.glb``): embedded, since a page opened from disk
@@ -36,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from ..body import BodyModel
+from ..config import Config, load_config
 from ..errors import ClothCapError
 from ..io.layout import STAGE_MANIFESTS, artifact_path, frame_name, load_stage_run, stage_manifest
 from ..io.layout import STAGES as LAYOUT
@@ -176,15 +179,19 @@ def _metrics_png(path: Path, plots: dict[str, dict[str, list]],
     plt.close(fig)
 
 
-def _glb(out: Path, frame_ids: list[int], faces: np.ndarray, fps: float,
-         garments: bool) -> bytes:
-    """The 3D view's GLB: every tracked part in its part colour (or the single mesh A_k in
-    grey) over ``frame_ids``, as a morph-target animation (:func:`.gltf.gltf_bytes`)."""
-    from .export import AnimatedMesh, Animation, tracked_part_meshes
+def _glb(out: Path, seq, frame_ids: list[int], faces: np.ndarray, fps: float,
+         garments: bool, config: Config) -> bytes:
+    """The 3D view's GLB: every tracked part in its part colour, the garments also in their
+    colours baked from the scans (a second material variant, :func:`.export.texture_garments`),
+    or the single mesh A_k in grey, over ``frame_ids``, as a morph-target animation
+    (:func:`.gltf.gltf_bytes`)."""
+    from .export import AnimatedMesh, Animation, texture_garments, tracked_part_meshes
     from .gltf import gltf_bytes
 
     if garments:
         meshes = tracked_part_meshes(out, frame_ids)
+        texture_garments(out, seq, meshes, frame_ids, config)
+        return gltf_bytes(Animation(fps, frame_ids, meshes), variants=True)
     else:
         frames = []
         for frame_id in frame_ids:
@@ -334,6 +341,11 @@ def _truth(out: Path) -> str:
             "</tr>" + "".join(rows) + "</table>")
 
 
+COLOURS = """<p><label>garment colours: <select id="colours">
+  <option value="part colours">part colours (the legend)</option>
+  <option value="scan colours">scan colours (textures baked from the scans)</option>
+</select></label></p>"""
+
 PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>clothcap report: {title}</title>
 <script>
@@ -368,6 +380,7 @@ PAGE = """<!doctype html>
   {view_what} over the {frame_count} finished frames, interactive (drag to turn, scroll to
   zoom; <code>?frame=ID</code> opens at a frame, <code>?play=1</code> plays);
   <a id="download" download="{glb_name}" href="#">download the GLB</a>.</p>
+{colours}
 {legend}
 {status}
 {truth}
@@ -380,6 +393,12 @@ PAGE = """<!doctype html>
   const slider = document.getElementById("frame"), label = document.getElementById("frame-id");
   const button = document.getElementById("play");
   const IDS = {frame_ids}, FPS = {fps};
+  // the garments' colours: the part colours of the legend, or those baked from the scans
+  // (the GLB's material variants; ?colours=scan opens with them)
+  const colours = document.getElementById("colours");
+  if (colours) colours.addEventListener("change", function () {{
+    viewer.variantName = colours.value;
+  }});
   // the download: the page's own GLB (its data URI, as a Blob: a URL of 10 MB is too long
   // for a link), so the report holds it once
   const download = document.getElementById("download");
@@ -430,6 +449,7 @@ PAGE = """<!doctype html>
       viewer.currentTime = wanted;
     }}
     document.body.dataset.time = viewer.currentTime.toFixed(3);
+    document.body.dataset.variant = viewer.variantName || "";
     if (!viewer.paused) {{
       const k = indexOf(viewer.currentTime);
       slider.value = String(k);
@@ -439,6 +459,11 @@ PAGE = """<!doctype html>
   viewer.addEventListener("load", function () {{
     const query = new URLSearchParams(window.location.search);
     if (query.has("frame") || query.has("play")) viewer.removeAttribute("auto-rotate");
+    document.body.dataset.variants = (viewer.availableVariants || []).join("|");
+    if (colours && query.get("colours") === "scan") {{
+      colours.value = "scan colours";
+      viewer.variantName = "scan colours";
+    }}
     if (query.has("play")) play();
     else show(query.has("frame") ? Math.max(0, IDS.indexOf(Number(query.get("frame"))))
                                  : {start_index});
@@ -455,10 +480,14 @@ PAGE = """<!doctype html>
 
 def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
                  gif_frames: int = 40, gif_fps: float = 8.0,
-                 report_dir: str | Path | None = None) -> dict[str, Any]:
+                 report_dir: str | Path | None = None, config: Config | None = None
+                 ) -> dict[str, Any]:
     """Write ``OUT/report/`` (see the module docstring; ``report_dir`` another folder for it)
     and describe it; ``model`` is the run's body model, ``frame_id`` the frame shown in 3D
-    (default: the last one with garments, else the last aligned one)."""
+    (default: the last one with garments, else the last aligned one), ``config`` the settings
+    of the garments' textures (``export``, ``retarget.uv_resolution``; default: the shipped
+    defaults)."""
+    config = load_config() if config is None else config
 
     out = Path(out)
     docs = _manifests(out)
@@ -476,7 +505,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
     faces = model.data.faces
     report = out / "report" if report_dir is None else Path(report_dir)
     fps = float(docs["align"]["fps"])
-    glb = _glb(out, shown, faces, fps, garments)
+    glb = _glb(out, seq, shown, faces, fps, garments, config)
     glb_name = "sequence.glb"     # the download's name: the page holds the GLB
     source = importlib.resources.files("clothcap_torch.viz") / "vendor" / VIEWER_JS
     with atomic_path(report / VIEWER_JS) as tmp:
@@ -498,7 +527,7 @@ def write_report(out: str | Path, model: BodyModel, frame_id: int | None = None,
         frame_id=frame_id, frame_ids=json.dumps(shown), fps=repr(fps),
         start_index=shown.index(frame_id), last_index=len(shown) - 1, frame_count=len(shown),
         summary=summary, quality=_quality(out), status=_status_table(docs),
-        truth=_truth(out),
+        truth=_truth(out), colours=COLOURS if garments else "",
         legend=_legend(names),
         previews="".join(f"<h3>frame {k}</h3><img src=\"{frame_name(k, 'preview')}.png\" "
                          f"alt=\"frame {k}\">" for k in preview_ids))
