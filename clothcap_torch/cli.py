@@ -313,9 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
 class Stopped(BaseException):
     """SIGTERM (what Slurm sends at its time limit) or SIGINT (Ctrl-C) as an exception: it
     unwinds the run (atomic writes leave no partial file) to one line. SIGINT gets this handler
-    too instead of Python's KeyboardInterrupt: CPython 3.11 remembers a KeyboardInterrupt that
-    passed through any nested ``PyRun_*`` call and then kills the process with SIGINT at exit even
-    though it was caught (the exit status -2 instead of 130, seen once in CI)."""
+    too instead of Python's KeyboardInterrupt: CPython exits by SIGINT when it believes one went
+    unhandled, and CI once saw the status -2 instead of 130 with the exception caught here
+    (likely a flag left set by a nested ``PyRun_*`` call); no KeyboardInterrupt, no such exit."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signum)
