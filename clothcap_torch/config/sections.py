@@ -92,8 +92,8 @@ class SynthConfig:
 
     def validate(self) -> None:
         """Ranges across fields; the names (motion, first pose, cuts, colours, patterns,
-        lighting, skin tone) are
-        the generator's, checked by ``clothcap_torch.synth.generator.check_names``."""
+        lighting, skin tone) are the generator's, checked by
+        ``clothcap_torch.synth.generator.check_names``."""
         if not (math.isfinite(self.speed) and 0 < self.speed <= 20) or not (
                 math.isfinite(self.start) and self.start >= 0) or not (
                 math.isfinite(self.fps) and self.fps > 0):

@@ -83,16 +83,14 @@ def check_names(settings: SynthConfig) -> None:
     unknown = [c for c in settings.cuts if c not in CUTS]
     if unknown:
         raise ConfigError("synth.cuts", expected=f"names of {sorted(CUTS)}", got=repr(unknown))
-    for entry in settings.garment_colours:
-        name, _, colour = entry.partition("=")
-        if not name or colour not in GARMENT_COLOURS:
-            raise ConfigError("synth.garment_colours", expected="garment=colour with a "
-                              f"colour of {sorted(GARMENT_COLOURS)}", got=repr(entry))
-    for entry in settings.garment_patterns:
-        name, _, pattern = entry.partition("=")
-        if not name or pattern not in PATTERNS:
-            raise ConfigError("synth.garment_patterns", expected="garment=pattern with a "
-                              f"pattern of {list(PATTERNS)}", got=repr(entry))
+    for key, word, entries, known in (
+            ("garment_colours", "colour", settings.garment_colours, sorted(GARMENT_COLOURS)),
+            ("garment_patterns", "pattern", settings.garment_patterns, list(PATTERNS))):
+        for entry in entries:
+            name, _, value = entry.partition("=")
+            if not name or value not in known:
+                raise ConfigError(f"synth.{key}", expected=f"garment={word} with a {word} of "
+                                  f"{known}", got=repr(entry))
     if settings.lighting not in LIGHTING:
         raise ConfigError("synth.lighting", expected=f"one of {list(LIGHTING)}",
                           got=repr(settings.lighting))
@@ -191,7 +189,7 @@ def _albedo(label: int, coords: np.ndarray, subject: Subject, inner: bool,
         if not inner and look["pattern"] == "stripes":
             stripe = np.floor(coords[:, 1] / look["period"]).astype(int) % 2 == 1
             albedo[stripe] = look["second"]
-        elif look["pattern"] == "waves":         # inside too (seen through the openings)
+        elif look["pattern"] == "waves":   # inside too (seen through the openings, darker)
             albedo = known_pattern(coords)
         elif not inner and look["pattern"] == "print":
             centre = subject.rest.joint("spine3")

@@ -192,14 +192,13 @@ def _glb(out: Path, seq, frame_ids: list[int], faces: np.ndarray, fps: float,
         meshes = tracked_part_meshes(out, frame_ids)
         texture_garments(out, seq, meshes, frame_ids, config)
         return gltf_bytes(Animation(fps, frame_ids, meshes), variants=True)
-    else:
-        frames = []
-        for frame_id in frame_ids:
-            with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
-                frames.append(data["vertices"])
-        meshes = [AnimatedMesh("alignment", np.asarray(faces, np.int64),
-                               np.stack(frames).astype(np.float32),
-                               tuple(float(c) / 255 for c in GREY))]
+    frames = []
+    for frame_id in frame_ids:
+        with np.load(artifact_path(out, "align", "alignment", frame_id)) as data:
+            frames.append(data["vertices"])
+    meshes = [AnimatedMesh("alignment", np.asarray(faces, np.int64),
+                           np.stack(frames).astype(np.float32),
+                           tuple(float(c) / 255 for c in GREY))]
     return gltf_bytes(Animation(fps, frame_ids, meshes))
 
 
