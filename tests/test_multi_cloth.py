@@ -108,7 +108,7 @@ def test_coupling_and_laplacian_vanish_for_a_translated_copy_and_pass_gradcheck(
 
 
 # ----- the template -------------------------------------------------------------------------
-def test_face_labels_merge_islands_and_keep_one_piece_per_garment():
+def test_face_labels_merge_islands_and_keep_the_pieces_of_each_garment():
     vertices, faces, _, _ = tube_mesh(np.zeros(2), np.linspace(1.0, 0.0, 21),
                                       np.full((21, 16), 0.2))
     rows = np.repeat(np.arange(21), 16)
@@ -119,6 +119,13 @@ def test_face_labels_merge_islands_and_keep_one_piece_per_garment():
     face_row = rows[faces].min(1)
     assert (out[face_row < 9] == 1).all()       # the hole is filled
     assert (out[face_row > 11] == 0).all()      # the stray band is gone
+    # a garment of two pieces (shoes) keeps its two largest: a second band, two rows wide
+    labels[rows == 16] = 1
+    band = (labels[faces].sum(1) >= 2) & (face_row > 11)
+    assert (face_labels(faces, labels, 2, min_island_faces=40)[face_row > 11] == 0).all()
+    two = face_labels(faces, labels, 2, min_island_faces=40, pieces=(2,))
+    assert (two[face_row < 9] == 1).all() and band.sum() >= 32
+    assert np.array_equal(two[face_row > 11] == 1, band[face_row > 11])
 
 
 def test_opening_removes_a_garment_tongue_and_keeps_the_garment():

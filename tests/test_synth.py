@@ -167,10 +167,14 @@ def test_seeds_differ_and_reruns_resume(synthetic, tmp_path):
     assert again["written"] == []
 
 
-@pytest.mark.parametrize("config", ["tshirt_longpants", "tshirt_shorts", "jersey_shortpants"])
+@pytest.mark.parametrize("config", ["tshirt_longpants", "tshirt_shorts", "jersey_shortpants",
+                                    "longsleeve_longpants_shoes"])
 def test_every_configuration_dresses_several_subjects(config):
     """Each configuration yields closed, layered garments with their named rings for several
-    random subjects (the geometry alone, no scanning)."""
+    random subjects (the geometry alone, no scanning): shoes in one piece per foot, long sleeves
+    to the wrists, and every garment outside the ones beneath it where they overlap."""
+    import scipy.sparse as sp
+
     from clothcap_torch.config import load_garment_config
     from clothcap_torch.synth.garments import GARMENT_RINGS, garment_offsets
     from clothcap_torch.synth.generator import make_subject
@@ -180,15 +184,27 @@ def test_every_configuration_dresses_several_subjects(config):
     for seed in range(3):
         subject = make_subject(model, garments, SynthConfig(garments=config),
                                np.random.default_rng(seed))
-        for g in subject.garments:
+        rest = subject.rest
+        for g, entry in zip(subject.garments, garments.garments):
             assert sorted(g.rings) == sorted(GARMENT_RINGS[g.params.type])
-            assert g.num_vertices > 1000
-        inner, outer = subject.garments
-        offsets = garment_offsets(subject.garments, subject.rest, 0.5, 1.0)
-        overlap = (inner.region() < 0) & (outer.region() < 0)
-        assert overlap.any()  # e.g. the shirt hangs over the waistband
-        gap = offsets[1][overlap] - offsets[0][overlap]
-        assert gap.min() >= inner.params.thickness + 0.003 - 1e-9
+            assert g.num_vertices > (500 if g.params.type == "shoes" else 1000)
+            n, f = g.num_vertices, g.faces
+            pieces = sp.csgraph.connected_components(sp.coo_matrix(
+                (np.ones(f.size), (f.reshape(-1), np.roll(f, 1, 1).reshape(-1))), (n, n)))[0]
+            assert pieces == entry.pieces
+            if g.params.type == "longsleeve":
+                for side in ("left", "right"):
+                    cuff = g.embedding[g.rings[f"sleeve_{side[0]}"]] @ rest.vertices
+                    wrist = rest.joint(f"{side}_wrist")
+                    assert np.linalg.norm(cuff.mean(0) - wrist) < 0.06
+        offsets = garment_offsets(subject.garments, rest, 0.5, 1.0)
+        for i, inner in enumerate(subject.garments):
+            for j in range(i + 1, len(subject.garments)):
+                overlap = (inner.region() < 0) & (subject.garments[j].region() < 0)
+                gap = offsets[j][overlap] - offsets[i][overlap]
+                assert gap.size == 0 or gap.min() >= inner.params.thickness + 0.003 - 1e-9
+        tops = [g for g in subject.garments if g.params.type != "shoes"]
+        assert ((tops[0].region() < 0) & (tops[1].region() < 0)).any()  # shirt over waistband
 
 
 def _hand_steps(model, poses, drift):

@@ -27,6 +27,10 @@ class ClassPrior:
         return dict(self.levels)[part]
 
 
+#: garment types made of separate pieces (a shoe per foot); every other type is one piece
+TYPE_PIECES = {"shoes": 2}
+
+
 @dataclass(frozen=True)
 class GarmentEntry:
     name: str
@@ -37,6 +41,11 @@ class GarmentEntry:
     @property
     def ring_names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.rings)
+
+    @property
+    def pieces(self) -> int:
+        """How many separate pieces the garment is made of (:data:`TYPE_PIECES`)."""
+        return TYPE_PIECES.get(self.type, 1)
 
 
 @dataclass(frozen=True)

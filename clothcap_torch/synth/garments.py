@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from ..config.garments import TYPE_PIECES
 from ..errors import ConfigError
 
 
@@ -97,12 +98,16 @@ def rest_body(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, join
 GARMENT_RINGS = {
     "tshirt": ("neck", "waist", "sleeve_l", "sleeve_r"),
     "jersey": ("neck", "waist", "sleeve_l", "sleeve_r"),
+    "longsleeve": ("neck", "waist", "sleeve_l", "sleeve_r"),
     "longpants": ("waist", "ankle_l", "ankle_r"),
     "shorts": ("waist", "thigh_l", "thigh_r"),
     "shortpants": ("waist", "thigh_l", "thigh_r"),
     "skirt": ("waist", "hem"),
+    "shoes": ("ankle_l", "ankle_r"),
 }
 GARMENT_TYPES = tuple(GARMENT_RINGS)
+#: garment types whose sleeve (leg) hems are a fraction of the arm (leg), not metres
+_FRACTION_HEMS = ("longsleeve", "longpants", "shorts", "shortpants", "shoes")
 
 
 @dataclass(frozen=True)
@@ -123,13 +128,17 @@ class GarmentParams:
 def sample_garment_params(garment_type: str, rng: np.random.Generator) -> GarmentParams:
     """Random but plausible proportions and looseness for ``garment_type``."""
     u = rng.uniform
-    if garment_type in ("tshirt", "jersey"):
+    if garment_type in ("tshirt", "jersey", "longsleeve"):
         loose = garment_type == "jersey"
         sleeve = u(0.05, 0.09) if loose else u(0.10, 0.17)
+        if garment_type == "longsleeve":     # a fraction of shoulder to wrist: at the wrist
+            sleeve = u(0.93, 0.98)
         hem = {"neck": u(0.02, 0.04), "waist": u(-0.03, 0.05) - (0.05 if loose else 0.0),
                "sleeve_l": sleeve, "sleeve_r": sleeve}
         waist_ease = u(0.025, 0.045) if loose else u(0.015, 0.03)
         sleeve_ease = u(0.02, 0.035) if loose else u(0.012, 0.025)
+        if garment_type == "longsleeve":     # closer at the cuff
+            sleeve_ease = u(0.006, 0.012)
         hem_ease = {"neck": u(0.003, 0.006), "waist": waist_ease, "sleeve_l": sleeve_ease,
                     "sleeve_r": sleeve_ease}
         hem_scale = {"neck": 0.04, "waist": 0.15, "sleeve_l": 0.07, "sleeve_r": 0.07}
@@ -153,6 +162,14 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                              else u(0.008, 0.014),
                              thickness=0.002 if long else 0.0015,
                              fold_amplitude=u(0.002, 0.005))
+    if garment_type == "shoes":
+        # hem: the shoe's opening as a fraction of hip to ankle (a few cm above the ankle)
+        height = u(0.91, 0.95)
+        opening = u(0.006, 0.012)
+        return GarmentParams(garment_type, {"ankle_l": height, "ankle_r": height},
+                             {"ankle_l": opening, "ankle_r": opening},
+                             {"ankle_l": 0.05, "ankle_r": 0.05}, base_ease=u(0.006, 0.01),
+                             thickness=0.003, fold_amplitude=u(0.0003, 0.0008))
     if garment_type == "skirt":
         # hem: metres above the knees; hem_ease: distance from the body at the waist and the
         # extra flare (m) the hem stands away beyond the legs' envelope
@@ -188,7 +205,7 @@ _SLEEVES, _THIGHS = ("sleeve_l", "sleeve_r"), ("thigh_l", "thigh_r")
 CUTS = {
     "cap_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.03, 0.06)),
     "three_quarter_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.38, 0.45)),
-    "crop_top": (("tshirt", "jersey"), _hems(("waist",), 0.15, 0.21)),
+    "crop_top": (("tshirt", "jersey", "longsleeve"), _hems(("waist",), 0.15, 0.21)),
     "long_shorts": (("shorts", "shortpants"), _hems(_THIGHS, 0.56, 0.64)),
     "leggings": (("longpants",), _leggings),
 }
@@ -228,6 +245,14 @@ def _axis_coordinate(points: np.ndarray, chain: list[np.ndarray]) -> np.ndarray:
     return best_s
 
 
+def _limb(body: RestBody, word: str, arm: bool) -> tuple[list[str], np.ndarray]:
+    """The joint chain of the ``word`` ("left" / "right") arm (leg) from the shoulder (hip) to
+    the wrist (ankle), and each subdivided vertex's skinning weight on the limb's joints."""
+    names = ["shoulder", "elbow", "wrist", "hand"] if arm else ["hip", "knee", "ankle", "foot"]
+    joints = [f"{word}_{n}" for n in names]
+    return joints[:3], body.weight(*joints)
+
+
 def boundary_functions(body: RestBody, params: GarmentParams) -> dict[str, np.ndarray]:
     """Per subdivided vertex, one function per ring of the garment, negative inside (metres,
     roughly the distance to the boundary)."""
@@ -243,28 +268,28 @@ def boundary_functions(body: RestBody, params: GarmentParams) -> dict[str, np.nd
             normal /= np.linalg.norm(normal)
             point = body.joint("neck") + np.array([0.0, -params.hem["neck"], 0.02])
             out[ring] = (v - point) @ normal
-        elif ring == "waist" and params.type in ("tshirt", "jersey"):
+        elif ring == "waist" and params.type in ("tshirt", "jersey", "longsleeve"):
             out[ring] = (pelvis_y + params.hem["waist"] + wave) - v[:, 1]
         elif ring == "waist":
             out[ring] = v[:, 1] - (pelvis_y + params.hem["waist"] + wave)
         else:
             part, side = ring.rsplit("_", 1)
-            word = "left" if side == "l" else "right"
-            if part == "sleeve":
-                names = [f"{word}_shoulder", f"{word}_elbow", f"{word}_wrist"]
-                limb = body.weight(f"{word}_shoulder", f"{word}_elbow", f"{word}_wrist",
-                                   f"{word}_hand")
-            else:
-                names = [f"{word}_hip", f"{word}_knee", f"{word}_ankle"]
-                limb = body.weight(f"{word}_hip", f"{word}_knee", f"{word}_ankle",
-                                   f"{word}_foot")
-            chain = [body.joint(n) for n in names]
+            word, other = ("left", "right") if side == "l" else ("right", "left")
+            joints, limb = _limb(body, word, arm=part == "sleeve")
+            chain = [body.joint(n) for n in joints]
             length = params.hem[ring]
-            if part in ("ankle", "thigh"):
-                leg = sum(np.linalg.norm(chain[k + 1] - chain[k]) for k in range(2))
-                length = params.hem[ring] * leg  # a fraction of the leg
+            if params.type in _FRACTION_HEMS:
+                limb_length = sum(np.linalg.norm(chain[k + 1] - chain[k]) for k in range(2))
+                length = params.hem[ring] * limb_length  # a fraction of the arm (leg)
             s = _axis_coordinate(v, chain)
-            out[ring] = limb * (s - length) + (1.0 - limb) * far
+            if params.type == "shoes":   # below the opening on this foot's leg
+                own = limb > _limb(body, other, arm=False)[1]
+                out[ring] = np.where(own, limb * (length - s) + (1.0 - limb) * 0.3, far)
+            else:
+                out[ring] = limb * (s - length) + (1.0 - limb) * far
+    if params.type == "shoes":   # nowhere but the legs
+        out["_legs"] = 0.5 - np.maximum(_limb(body, "left", arm=False)[1],
+                                        _limb(body, "right", arm=False)[1])
     if params.type in ("longpants", "shorts", "shortpants"):
         arms = body.weight("left_shoulder", "left_elbow", "left_wrist", "left_hand",
                            "right_shoulder", "right_elbow", "right_wrist", "right_hand")
@@ -342,16 +367,16 @@ def cut_surface(faces: np.ndarray, functions: np.ndarray) -> CutMesh:
                    np.array(active, dtype=np.int64))
 
 
-def largest_component(cut: CutMesh) -> CutMesh:
-    """Keep the connected component with the most faces (drops stray islands)."""
+def largest_component(cut: CutMesh, pieces: int = 1) -> CutMesh:
+    """Keep the ``pieces`` connected components with the most faces (drops stray islands)."""
     n = cut.embedding.shape[0]
     f = cut.faces
     adj = sp.coo_matrix((np.ones(3 * len(f)), (f.reshape(-1), np.roll(f, 1, 1).reshape(-1))),
                         shape=(n, n))
     _, comp = sp.csgraph.connected_components(adj, directed=False)
     face_comp = comp[f[:, 0]]
-    keep_comp = np.bincount(face_comp).argmax()
-    faces = f[face_comp == keep_comp]
+    keep_comp = np.argsort(np.bincount(face_comp))[::-1][:pieces]
+    faces = f[np.isin(face_comp, keep_comp)]
     used = np.unique(faces)
     remap = -np.ones(n, dtype=np.int64)
     remap[used] = np.arange(len(used))
@@ -440,7 +465,8 @@ def make_garment(name: str, body: RestBody, params: GarmentParams,
                  rng: np.random.Generator) -> Garment:
     functions = boundary_functions(body, params)
     names = list(functions)
-    cut = largest_component(cut_surface(body.faces, np.stack([functions[n] for n in names])))
+    cut = largest_component(cut_surface(body.faces, np.stack([functions[n] for n in names])),
+                            TYPE_PIECES.get(params.type, 1))
     rings: dict[str, np.ndarray] = {}
     for loop in boundary_loops(cut.faces):
         votes = cut.active[loop]

@@ -113,13 +113,14 @@ def open_garments(faces: np.ndarray, labels: np.ndarray, num_classes: int, rings
 
 
 def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
-                min_island_faces: int, max_rounds: int = 10, opening_rings: int = 0
-                ) -> np.ndarray:
+                min_island_faces: int, max_rounds: int = 10, opening_rings: int = 0,
+                pieces: tuple[int, ...] = ()) -> np.ndarray:
     """``(F,)`` label of every face: the label most of its vertices carry (three different
     labels: the outermost, the largest), garments opened by ``opening_rings``
     (:func:`open_garments`). Islands smaller than ``min_island_faces`` take the
-    label most of their neighbouring faces carry, and every garment keeps only its largest
-    connected piece; the skin may have several pieces (head, hands, feet)."""
+    label most of their neighbouring faces carry, and every garment keeps only its
+    ``pieces[label - 1]`` largest connected pieces (default one; shoes: two); the skin may
+    have several pieces (head, hands, feet)."""
     lab = vertex_labels[faces]
     a, b, c = lab.T
     out = np.where(a == b, a, np.where(b == c, b, np.where(a == c, a, lab.max(1))))
@@ -134,9 +135,10 @@ def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
             sub = adj[mine][:, mine]
             count, comp = sp.csgraph.connected_components(sub, directed=False)
             sizes = np.bincount(comp, minlength=count)
-            largest = sizes.argmax()
+            keep = 1 if label == 0 or label > len(pieces) else pieces[label - 1]
+            largest = np.argsort(sizes)[::-1][:keep]
             for k in range(count):
-                if k == largest or (label == 0 and sizes[k] >= min_island_faces):
+                if k in largest or (label == 0 and sizes[k] >= min_island_faces):
                     continue
                 island = mine[comp == k]
                 around = adj[island].indices
@@ -190,7 +192,8 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
     faces = data.faces[surface_face_mask(data.faces, data.interior_mask)].astype(np.int64)
     names = garments.label_names
     labels = face_labels(faces, vertex_labels, len(names), config.min_island_faces,
-                         opening_rings=config.garment_opening_rings)
+                         opening_rings=config.garment_opening_rings,
+                         pieces=tuple(g.pieces for g in garments.garments))
     adjacency = vertex_adjacency(unique_edges(data.faces), data.num_vertices)
     parts = []
     for label, name in enumerate(names):
