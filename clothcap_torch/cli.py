@@ -121,7 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "white, black, grey, green, denim, khaki, beige, yellow, pink, teal")
     synth.add_argument("--cut", dest="cuts", action="append", default=[],
                        help="a cut the configuration does not assume: cap_sleeves, "
-                       "three_quarter_sleeves, crop_top, long_shorts, leggings")
+                       "three_quarter_sleeves, crop_top, long_shorts, leggings, long_skirt")
+    synth.add_argument("--leave-out", dest="leave_out", action="append", default=[],
+                       metavar="GARMENT", help="make GARMENT but do not dress the subject in "
+                       "it: the same take without it (e.g. hair)")
     synth.add_argument("--pattern", dest="patterns", action="append", default=[],
                        metavar="GARMENT=PATTERN", help="the pattern of GARMENT: solid, stripes, "
                        "print, or waves (a known smooth pattern of the rest-pose position, for "

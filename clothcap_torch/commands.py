@@ -79,7 +79,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         ("skin_tone", args.skin_tone), ("lighting", args.lighting)) if value is not None]
     extra += [f"synth.{key}={json.dumps(values)}" for key, values in (
         ("cuts", args.cuts), ("garment_colours", args.colours),
-        ("garment_patterns", args.patterns)) if values]
+        ("garment_patterns", args.patterns), ("leave_out", args.leave_out)) if values]
     config = _config(args, extra)
     config.runtime.apply()
     with tqdm(total=config.synth.frames, desc="synth", unit="frame") as bar:

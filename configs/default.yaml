@@ -24,8 +24,11 @@ synth:                 # clothcap synth: synthetic clothed 4D sequences with gro
   garment_patterns: []  # "garment=pattern": solid, stripes, print, or waves (a known smooth
                        # pattern of the rest-pose position: synth.generator.known_pattern)
   lighting: directional  # or flat: a scan point's colour is its albedo plus camera noise
-  cuts: []             # cap_sleeves, three_quarter_sleeves, crop_top, long_shorts, leggings:
-                       # garments cut otherwise than their configuration's prior assumes
+  cuts: []             # cap_sleeves, three_quarter_sleeves, crop_top, long_shorts, leggings,
+                       # long_skirt: garments cut otherwise than their configuration's prior
+                       # assumes
+  leave_out: []        # garments made but not worn: the same subject, motion and colours
+                       # without them (e.g. [hair]: does the hair move the fitted head?)
   motion: capture      # capture, arm_raise, jumping_jack, walk_turn, squat, arms_cross
   speed: 1.0           # motion speed factor: hands move this many times farther a frame
   start: 0.0           # seconds of the motion (natural speed) before frame 0: mid-motion takes

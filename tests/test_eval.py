@@ -67,15 +67,22 @@ def test_a_hidden_hem_is_measured_against_the_outer_garments_hem():
     rings = {("pants", "waist"): np.arange(90), ("shirt", "waist"): np.arange(90, 180)}
     vertices = {"pants": np.concatenate([waist, hem]), "shirt": np.concatenate([waist, hem])}
     near_hem = hem + [0, 0, 0.001]
+    below = _circle(0.15, z=0.88)         # the pants showing below the shirt's hem
     # scan points at the shirt's hem labelled shirt; at the pants' waist also shirt (hidden)
-    points = np.concatenate([near_hem, waist + [0.005, 0, 0]])
-    labels = np.concatenate([np.full(90, 2), np.full(90, 2)])
+    points = np.concatenate([near_hem, waist + [0.005, 0, 0], below])
+    labels = np.concatenate([np.full(90, 2), np.full(90, 2), np.full(90, 1)])
     curves, hidden = true_hems(names, rings, vertices, points, labels)
     assert hidden[("pants", "waist")] and not hidden[("shirt", "waist")]
     assert np.array_equal(curves[("pants", "waist")], hem)
     assert np.array_equal(curves[("shirt", "waist")], hem)
+    # pants that show nowhere near the shirt's hem (a shirt's cuff under a jacket's sleeve,
+    # the hand next): no boundary of theirs is there to find, and none is expected
+    far = points.copy()
+    far[180:] = _circle(0.15, z=0.5)
+    curves, hidden = true_hems(names, rings, vertices, far, labels)
+    assert hidden[("pants", "waist")] and ("pants", "waist") not in curves
     # the pants' waist seen as pants: it is its own curve again
-    labels[90:] = 1
+    labels[90:180] = 1
     curves, hidden = true_hems(names, rings, vertices, points, labels)
     assert not hidden[("pants", "waist")] and np.array_equal(curves[("pants", "waist")], waist)
 

@@ -122,6 +122,27 @@ def test_kmeans_voting_finds_the_classes_without_seeds():
     assert set(labels[kept]) == {0, 1, 2} and (labels[kept] == voter[kept]).all()
 
 
+def test_kmeans_voting_learns_an_inner_layer_from_what_shows_where_it_ties():
+    """A shirt (2) under an open jacket (3), both likely on the torso, the jacket alone on the
+    arms, skin (0) on the head and hands, trousers (1) on the legs: the shirt is never the one
+    most likely class, yet its colour is found (common on the torso, rare on the arms)."""
+    rng = np.random.default_rng(7)
+    colours = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6], [0.2, 0.4, 0.2]])
+    part = rng.choice(["head", "legs", "arms", "torso"], size=6000, p=[0.15, 0.35, 0.2, 0.3])
+    truth = np.select([part == "head", part == "legs", part == "arms"], [0, 1, 3], 3)
+    torso = np.flatnonzero(part == "torso")
+    truth[torso[rng.random(len(torso)) < 0.25]] = 2        # the open front shows the shirt
+    features = colours[truth] + rng.normal(scale=0.03, size=(6000, 3))
+    weight = np.full((6000, 4), 0.1)
+    weight[part == "head", 0] = weight[part == "legs", 1] = weight[part == "arms", 3] = 1.0
+    weight[part == "torso", 2] = weight[part == "torso", 3] = 1.0
+    labels = kmeans_voting(features, weight, clusters_per_class=2)
+    shirt = labels == 2
+    assert shirt.sum() > 0.8 * (truth == 2).sum() and (truth[shirt] == 2).all()
+    kept = labels >= 0
+    assert (labels[kept] == truth[kept]).mean() > 0.99
+
+
 # ----- rings -------------------------------------------------------------------------------------
 def test_boundary_loops_of_an_open_cylinder():
     mesh = trimesh.creation.cylinder(radius=0.1, height=0.3, sections=24)
@@ -248,6 +269,13 @@ def test_every_packaged_configuration_loads_with_priors_and_rings():
     pants = load_garment_config("tshirt_longpants").garments[0]
     assert pants.prior.level("calf_l") == "likely" and pants.prior.level("head") == "unlikely"
     assert pants.ring_names == ("waist", "ankle_l", "ankle_r")
+    # rings a garment worn over may hide: not missed where segmentation does not find them
+    assert load_garment_config("tshirt_longpants").coverable_rings(0) == ("waist",)
+    jacket = load_garment_config("outer_longsleeve_longpants")
+    assert jacket.coverable_rings(1) == ("waist", "sleeve_l", "sleeve_r")   # not the neck
+    assert jacket.coverable_rings(2) == ()
+    shoes = load_garment_config("longsleeve_longpants_shoes")
+    assert shoes.garments[0].pieces == 2 and shoes.garments[1].pieces == 1
 
 
 def _write(tmp_path: Path, text: str) -> Path:

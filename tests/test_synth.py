@@ -168,7 +168,8 @@ def test_seeds_differ_and_reruns_resume(synthetic, tmp_path):
 
 
 @pytest.mark.parametrize("config", ["tshirt_longpants", "tshirt_shorts", "jersey_shortpants",
-                                    "longsleeve_longpants_shoes"])
+                                    "longsleeve_longpants_shoes", "outer_longsleeve_longpants",
+                                    "hair_longsleeve_longpants_shoes"])
 def test_every_configuration_dresses_several_subjects(config):
     """Each configuration yields closed, layered garments with their named rings for several
     random subjects (the geometry alone, no scanning): shoes in one piece per foot, long sleeves
@@ -198,13 +199,33 @@ def test_every_configuration_dresses_several_subjects(config):
                     wrist = rest.joint(f"{side}_wrist")
                     assert np.linalg.norm(cuff.mean(0) - wrist) < 0.06
         offsets = garment_offsets(subject.garments, rest, 0.5, 1.0)
+        layered = 0
         for i, inner in enumerate(subject.garments):
             for j in range(i + 1, len(subject.garments)):
                 overlap = (inner.region() < 0) & (subject.garments[j].region() < 0)
                 gap = offsets[j][overlap] - offsets[i][overlap]
                 assert gap.size == 0 or gap.min() >= inner.params.thickness + 0.003 - 1e-9
-        tops = [g for g in subject.garments if g.params.type != "shoes"]
-        assert ((tops[0].region() < 0) & (tops[1].region() < 0)).any()  # shirt over waistband
+                layered += gap.size > 0
+        assert layered   # e.g. a shirt over the waistband
+
+
+def test_a_garment_left_out_is_made_but_not_worn(tmp_path):
+    """``leave_out``: the same subject and motion, the hair made (its ground truth written) but
+    not scanned, so the take is the one with hair less the hair."""
+    runs = {}
+    for name, leave in (("with", ()), ("without", ("hair",))):
+        synthesize(tmp_path / name, SynthConfig(garments="hair_longsleeve_longpants_shoes",
+                                                frames=1, points=8000, seed=2, leave_out=leave))
+        runs[name] = _frame(tmp_path / name, 0)
+    hair = 4
+    assert (runs["with"]["labels"] == hair).sum() > 300 and (runs["without"]["labels"] == hair
+                                                             ).sum() == 0
+    assert np.array_equal(runs["with"]["body_vertices"], runs["without"]["body_vertices"])
+    assert np.array_equal(runs["with"]["garment_upper"], runs["without"]["garment_upper"])
+    from clothcap_torch.errors import ConfigError
+    with pytest.raises(ConfigError, match="leave_out"):
+        synthesize(tmp_path / "bad", SynthConfig(garments="tshirt_longpants", frames=1,
+                                                 points=3000, leave_out=("hair",)))
 
 
 def _hand_steps(model, poses, drift):

@@ -65,6 +65,15 @@ class GarmentConfig:
         """One prior per label (skin first)."""
         return (self.skin_prior,) + tuple(g.prior for g in self.garments)
 
+    def coverable_rings(self, index: int) -> tuple[str, ...]:
+        """The rings of garment ``index`` (0 innermost) that a garment worn over it may hide: an
+        outer garment is likely on one of the parts the ring crosses and not unlikely on any
+        (a shirt's cuffs and hem under an open jacket, trousers' waist under a shirt)."""
+        outer = self.garments[index + 1:]
+        return tuple(ring for ring, parts in self.garments[index].rings if any(
+            any(g.prior.level(p) == "likely" for p in parts)
+            and all(g.prior.level(p) != "unlikely" for p in parts) for g in outer))
+
     @property
     def ring_table(self) -> tuple[tuple[str, str], ...]:
         """Every (garment, ring) pair in configuration order; its index is the ring id."""

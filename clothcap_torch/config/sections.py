@@ -80,6 +80,7 @@ class SynthConfig:
     #                                         known pattern of synth.generator.known_pattern)
     lighting: str = "directional"     # or "flat": scan colour = albedo + camera noise (no shading)
     cuts: tuple[str, ...] = ()        # cuts other than the configuration assumes (synth CUTS)
+    leave_out: tuple[str, ...] = ()   # garments made but not worn: the same take without them
     motion: str = "capture"           # a motion of synth.motion.MOTIONS
     speed: float = 1.0                # motion speed factor (hands move this much farther a frame)
     start: float = 0.0                # seconds of the motion (natural speed) before frame 0

@@ -60,22 +60,40 @@ def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
               garment_vertices: dict[str, np.ndarray], points: np.ndarray, labels: np.ndarray
               ) -> tuple[dict[tuple[str, str], np.ndarray], dict[tuple[str, str], bool]]:
     """The true hem curve of every (garment, ring) in one frame, and whether it is hidden: a
-    hem no scanner sees (under an outer garment) is replaced by the nearest hem of an outer
-    garment, the boundary the scan shows there. ``points``, ``labels``: the frame's true scan
+    hem no scanner sees (under an outer garment) is replaced by the nearest seen hem of an outer
+    garment, the boundary the scan shows there, or left out where the garment does not show
+    next to that hem (then no boundary of it can be found). ``points``, ``labels``: the frame's true scan
     points and classes."""
     curves, hidden = {}, {}
     for (g, r), ring_ids in true_rings.items():
+        hidden[(g, r)] = not _visible(garment_vertices[g][ring_ids], names.index(g), points,
+                                      labels)
+    for (g, r), ring_ids in true_rings.items():
         curve = garment_vertices[g][ring_ids]
         label = names.index(g)
-        hidden[(g, r)] = not _visible(curve, label, points, labels)
         if hidden[(g, r)]:
-            outer = [k for k in true_rings if names.index(k[0]) > label]
+            outer = [k for k in true_rings if names.index(k[0]) > label and not hidden[k]]
             if outer:
                 nearest = min(outer, key=lambda k: np.linalg.norm(
                     garment_vertices[k[0]][true_rings[k]].mean(0) - curve.mean(0)))
                 curve = garment_vertices[nearest[0]][true_rings[nearest]]
+                if not _borders(curve, label, points, labels):
+                    continue    # no boundary of the garment shows there: a shirt's cuff
+                    # under a jacket's sleeve, where the hand comes next
         curves[(g, r)] = curve
     return curves, hidden
+
+
+def _borders(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarray,
+             radius: float = 0.03) -> bool:
+    """Whether the garment ``label`` shows next to an outer garment's hem ``curve``: at least
+    30% of the hem has one of its scan points within ``radius`` (trousers below a shirt's
+    hem)."""
+    mine = points[labels == label]
+    if len(mine) == 0:
+        return False
+    dist, _ = KDTree(mine).query(np.ascontiguousarray(curve), distance_upper_bound=radius)
+    return bool((dist < radius).mean() >= 0.3)
 
 
 def label_scores(labels: np.ndarray, truth: np.ndarray, names: list[str]) -> dict[str, float]:

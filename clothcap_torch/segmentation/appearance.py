@@ -144,7 +144,8 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
     colour clusters with the face is not a shirt sample. Where two classes look alike (a beige
     shirt on light skin) their clusters belong to both, and each class learns from where the
     prior makes it the likely one. A class left without a cluster takes the cluster where its
-    share is largest.
+    share is largest; a class that is nowhere the one most likely (an inner layer) learns from
+    the colours no class owns where it ties (:func:`_layered_votes`).
     """
     n, num_classes = prior_weight.shape
     rng = np.random.default_rng(seed)
@@ -163,7 +164,29 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
         if not owns[:, c].any() and share[:, c].max() > 0:
             owns[np.argmax(share[:, c]), c] = True
     labels = np.where(unique & owns[cluster, vote], vote, -1)
+    for c in np.flatnonzero(votes.sum(axis=0) == 0):   # likely only where another class is
+        labels = _layered_votes(labels, c, cluster, prior_weight, share)
     return labels.astype(np.int64)
+
+
+def _layered_votes(labels: np.ndarray, c: int, cluster: np.ndarray, prior_weight: np.ndarray,
+                   share: np.ndarray, contrast: float = 2.0) -> np.ndarray:
+    """Training labels for class ``c`` that is never the one most likely class: a garment worn
+    under another that is likely on the same parts (a shirt under an open jacket). Where ``c``
+    ties for most likely, a colour cluster is ``c``'s if its share of those points is at least
+    ``contrast`` times every other class's share in it (``share (K, C)``, of each class's own
+    voters): the jacket's colour is as common on its sleeves, where it alone is likely, as where
+    the two tie, and the skin's on the head and hands; what is common only where they tie is the
+    shirt showing between."""
+    top = prior_weight.max(axis=1)
+    tied = (prior_weight[:, c] == top) & (top > 0) & (labels < 0)
+    if not tied.any():
+        return labels
+    tied_share = np.bincount(cluster[tied], minlength=len(share)) / tied.sum()
+    mine = tied_share > contrast * np.delete(share, c, axis=1).max(axis=1)
+    out = labels.copy()
+    out[tied & mine[cluster]] = c
+    return out
 
 
 def balanced_samples(features: np.ndarray, labels: np.ndarray, num_classes: int,

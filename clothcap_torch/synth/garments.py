@@ -104,10 +104,12 @@ GARMENT_RINGS = {
     "shortpants": ("waist", "thigh_l", "thigh_r"),
     "skirt": ("waist", "hem"),
     "shoes": ("ankle_l", "ankle_r"),
+    "hair": ("hairline",),
+    "outer": ("opening", "sleeve_l", "sleeve_r"),
 }
 GARMENT_TYPES = tuple(GARMENT_RINGS)
 #: garment types whose sleeve (leg) hems are a fraction of the arm (leg), not metres
-_FRACTION_HEMS = ("longsleeve", "longpants", "shorts", "shortpants", "shoes")
+_FRACTION_HEMS = ("longsleeve", "outer", "longpants", "shorts", "shortpants", "shoes")
 
 
 @dataclass(frozen=True)
@@ -123,6 +125,9 @@ class GarmentParams:
     fold_amplitude: float
     neck_tilt: float = 0.35
     wave: float = 0.01
+    width: float = 0.0            # hair: half the width it falls over the back with; outer:
+    #                               half the width of the open front at the hem
+    sole: float = 0.0             # shoes: the sole, extra ease under the foot (metres)
 
 
 def sample_garment_params(garment_type: str, rng: np.random.Generator) -> GarmentParams:
@@ -168,8 +173,27 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
         opening = u(0.006, 0.012)
         return GarmentParams(garment_type, {"ankle_l": height, "ankle_r": height},
                              {"ankle_l": opening, "ankle_r": opening},
-                             {"ankle_l": 0.05, "ankle_r": 0.05}, base_ease=u(0.006, 0.01),
-                             thickness=0.003, fold_amplitude=u(0.0003, 0.0008))
+                             {"ankle_l": 0.05, "ankle_r": 0.05}, base_ease=u(0.006, 0.012),
+                             thickness=0.003, fold_amplitude=u(0.0003, 0.0008),
+                             sole=u(0.012, 0.025))
+    if garment_type == "outer":
+        # a jacket open at the front: "opening" is one boundary from the collar down the front
+        # and round the hem (hem: metres below the pelvis joint); sleeves to the wrists
+        sleeve = u(0.94, 0.99)
+        return GarmentParams(garment_type, {"opening": u(0.05, 0.12), "sleeve_l": sleeve,
+                                            "sleeve_r": sleeve},
+                             {"opening": u(0.02, 0.035), "sleeve_l": u(0.015, 0.025),
+                              "sleeve_r": u(0.015, 0.025)},
+                             {"opening": 0.15, "sleeve_l": 0.1, "sleeve_r": 0.1},
+                             base_ease=u(0.012, 0.02), thickness=0.003,
+                             fold_amplitude=u(0.003, 0.006), neck_tilt=u(0.2, 0.4),
+                             width=u(0.04, 0.08))
+    if garment_type == "hair":
+        # hem: how far below the neck joint long hair falls down the back (to the shoulder
+        # blades); ease: its volume over the scalp, growing towards the ends
+        return GarmentParams(garment_type, {"hairline": u(0.12, 0.2)}, {"hairline": u(0.02, 0.03)},
+                             {"hairline": 0.06}, base_ease=u(0.008, 0.014), thickness=0.004,
+                             fold_amplitude=u(0.002, 0.004), width=u(0.09, 0.12))
     if garment_type == "skirt":
         # hem: metres above the knees; hem_ease: distance from the body at the waist and the
         # extra flare (m) the hem stands away beyond the legs' envelope
@@ -200,13 +224,15 @@ def _leggings(p: GarmentParams, rng: np.random.Generator) -> GarmentParams:
 #: along the arm from the shoulder joint (the default t-shirt's: 0.10-0.17, past the deltoid;
 #: the upper arm is about 0.28); leg lengths a fraction of hip to ankle (the knee at ~0.5; the
 #: default shorts: 0.35-0.45); the crop top's hem 0.15-0.21 m above the pelvis joint (the
-#: default: -0.03-0.05), above the navel; leggings: 1-3 mm of ease (long pants: 15-30 mm).
+#: default: -0.03-0.05), above the navel; leggings: 1-3 mm of ease (long pants: 15-30 mm); a
+#: long skirt's hem 0.2-0.3 m below the knees, mid-calf (the default: 0-0.12 m above them).
 _SLEEVES, _THIGHS = ("sleeve_l", "sleeve_r"), ("thigh_l", "thigh_r")
 CUTS = {
     "cap_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.03, 0.06)),
     "three_quarter_sleeves": (("tshirt", "jersey"), _hems(_SLEEVES, 0.38, 0.45)),
     "crop_top": (("tshirt", "jersey", "longsleeve"), _hems(("waist",), 0.15, 0.21)),
     "long_shorts": (("shorts", "shortpants"), _hems(_THIGHS, 0.56, 0.64)),
+    "long_skirt": (("skirt",), _hems(("hem",), -0.3, -0.2)),
     "leggings": (("longpants",), _leggings),
 }
 
@@ -253,6 +279,38 @@ def _limb(body: RestBody, word: str, arm: bool) -> tuple[list[str], np.ndarray]:
     return joints[:3], body.weight(*joints)
 
 
+def _hair_region(body: RestBody, params: GarmentParams) -> np.ndarray:
+    """Long hair: the scalp behind a hairline plane over the forehead and in front of the ears,
+    the back of the neck and a strip of the upper back ``params.width`` to either side of the
+    spine (widening above the neck joint, so the head's sides are never cut), down to ``params.hem["hairline"]`` below the neck joint; never on the arms.
+    Negative inside (metres)."""
+    v = body.vertices
+    normal = np.array([0.0, -0.55, 1.0]) / np.linalg.norm([0.0, -0.55, 1.0])
+    hairline = body.joint("head") + np.array([0.0, 0.07, 0.08])
+    arms = sum(_limb(body, side, arm=True)[1] for side in ("left", "right"))
+    return np.max(np.stack([(v - hairline) @ normal,
+                            body.joint("neck")[1] - params.hem["hairline"] - v[:, 1],
+                            np.abs(v[:, 0] - body.joint("neck")[0]) - params.width
+                            - 2.0 * np.maximum(0.0, v[:, 1] - body.joint("neck")[1]),
+                            arms - 0.3]), axis=0)
+
+
+def _open_front(body: RestBody, params: GarmentParams, wave: np.ndarray) -> np.ndarray:
+    """An open jacket's one boundary: below a collar just under the neck joint, above a hem
+    ``params.hem["opening"]`` below the pelvis joint, and outside a strip down the front
+    ``params.width`` to either side of the middle at the hem, widening upwards (lapels).
+    Negative inside (metres)."""
+    v = body.vertices
+    normal = np.array([0.0, 1.0, params.neck_tilt]) / np.hypot(1.0, params.neck_tilt)
+    collar = (v - (body.joint("neck") + np.array([0.0, -0.01, 0.02]))) @ normal
+    pelvis = body.joint("pelvis")
+    hem = (pelvis[1] - params.hem["opening"] + wave) - v[:, 1]
+    half = params.width + 0.15 * np.maximum(0.0, v[:, 1] - pelvis[1])
+    front = np.where(v[:, 2] > body.joint("spine3")[2], half - np.abs(v[:, 0] - pelvis[0]),
+                     -0.3)
+    return np.max(np.stack([collar, hem, front]), axis=0)
+
+
 def boundary_functions(body: RestBody, params: GarmentParams) -> dict[str, np.ndarray]:
     """Per subdivided vertex, one function per ring of the garment, negative inside (metres,
     roughly the distance to the boundary)."""
@@ -263,7 +321,11 @@ def boundary_functions(body: RestBody, params: GarmentParams) -> dict[str, np.nd
     out: dict[str, np.ndarray] = {}
     far = -0.3
     for ring in GARMENT_RINGS[params.type]:
-        if ring == "neck":
+        if ring == "hairline":
+            out[ring] = _hair_region(body, params)
+        elif ring == "opening":
+            out[ring] = _open_front(body, params, wave)
+        elif ring == "neck":
             normal = np.array([0.0, 1.0, params.neck_tilt])
             normal /= np.linalg.norm(normal)
             point = body.joint("neck") + np.array([0.0, -params.hem["neck"], 0.02])
@@ -493,6 +555,7 @@ def make_garment(name: str, body: RestBody, params: GarmentParams,
     for c in centres:
         d2 = ((body.vertices - c) ** 2).sum(1)
         ease += rng.uniform(-0.002, 0.003) * np.exp(-d2 / (2 * 0.08 ** 2))
+    ease += params.sole * np.clip(-body.normals[:, 1], 0.0, 1.0) ** 2   # under the feet
     ease = np.maximum(ease, params.thickness + 0.0015)
     folds = random_folds(rng, 4, (0.06, 0.15), params.fold_amplitude)
     return Garment(name=name, params=params, embedding=cut.embedding, faces=cut.faces,

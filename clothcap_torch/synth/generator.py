@@ -52,6 +52,9 @@ GARMENT_COLOURS = {
     "denim": (0.20, 0.30, 0.50), "khaki": (0.65, 0.58, 0.42), "beige": (0.85, 0.74, 0.62),
     "yellow": (0.90, 0.75, 0.20), "pink": (0.90, 0.60, 0.70), "teal": (0.10, 0.50, 0.50),
 }
+HAIR_COLOURS = {"black": (0.05, 0.04, 0.04), "dark_brown": (0.20, 0.12, 0.07),
+                "brown": (0.40, 0.26, 0.15), "auburn": (0.50, 0.22, 0.10),
+                "blonde": (0.82, 0.68, 0.42)}
 COVERED_MAX_DEPTH = 0.06
 INNER_MAX_DEPTH = 0.10
 
@@ -141,6 +144,10 @@ def _appearance(config: GarmentConfig, settings: SynthConfig, skin: np.ndarray,
         base = np.array(GARMENT_COLOURS[names[chosen[2 * k]]])
         second = np.array(GARMENT_COLOURS[names[chosen[2 * k + 1]]])
         pattern = str(rng.choice(["solid", "stripes", "print"], p=[0.4, 0.35, 0.25]))
+        if g.type in ("hair", "shoes"):   # one colour (hair: a hair colour)
+            pattern = "solid"
+        if g.type == "hair":
+            base = np.array(list(HAIR_COLOURS.values())[rng.integers(len(HAIR_COLOURS))])
         if g.name == settings.skin_like_garment:   # one colour, about 5 RGB levels off the skin
             base, pattern = np.clip(skin + rng.uniform(-0.02, 0.02, size=3), 0, 1), "solid"
         if g.name in colours:
@@ -229,6 +236,9 @@ class Generator:
                               expected=str([g.name for g in garments.garments]),
                               got=repr(settings.skin_like_garment))
         names = [g.name for g in garments.garments]
+        if not set(settings.leave_out) <= set(names):
+            raise ConfigError("synth.leave_out", expected=f"garments of {names}",
+                              got=repr(sorted(set(settings.leave_out) - set(names))))
         for key, entries in (("garment_colours", settings.garment_colours),
                              ("garment_patterns", settings.garment_patterns)):
             chosen = [e.split("=", 1)[0] for e in entries]
@@ -278,7 +288,7 @@ class Generator:
     # ----- geometry of one frame ---------------------------------------------------------
     def pose_frame(self, k: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """Posed body (V, 3), posed garments [(2 Vg, 3)], translation (3,) of frame k, with the
-        feet on the floor (y = 0)."""
+        feet (or the shoes' soles) on the floor (y = 0)."""
         model, subject = self.model, self.subject
         betas = torch.as_tensor(subject.betas)[None]
         pose = torch.as_tensor(self.poses[k])[None]
@@ -298,7 +308,7 @@ class Generator:
                                      g.params.thickness + 0.003)
             garments.append(posed)
         transl = self.transl[k].copy()
-        transl[1] = -body[:, 1].min()
+        transl[1] = -min([body[:, 1].min()] + [g[:, 1].min() for g in garments])  # soles
         return body + transl, [g + transl for g in garments], transl
 
     def surfaces(self, body: np.ndarray, garments: list[np.ndarray]) -> list[Surface]:
@@ -306,7 +316,9 @@ class Generator:
         garment's inner and outer sheet. No garments: the body alone, nothing covered."""
         subject = self.subject
         rest = subject.rest
-        regions = [g.region() for g in subject.garments] if garments else []
+        worn = [g.name not in self.settings.leave_out for g in subject.garments]
+        regions = [g.region() if on else np.ones(len(rest.vertices))   # left out: nowhere
+                   for g, on in zip(subject.garments, worn)] if garments else []
         sub_body = rest.subdivision @ body
         covered = np.max([np.maximum(0.0, -r) for r in regions], axis=0) if regions else \
             np.zeros(len(sub_body))
@@ -314,6 +326,8 @@ class Generator:
                        covered, COVERED_MAX_DEPTH, rest.vertices)]
         for i, (g, verts, (faces, sheet)) in enumerate(zip(subject.garments, garments,
                                                            self.garment_faces)):
+            if not worn[i]:
+                continue
             n = g.num_vertices
             base = self.garment_base[i]
             outer_cover = np.zeros(n)

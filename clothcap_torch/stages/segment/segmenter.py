@@ -539,10 +539,13 @@ class Segmenter:
             else 0.0
         fractions = np.bincount(plabels[labelled], minlength=self.num_classes) / max(
             labelled.sum(), 1)
-        expected = sum(len(g.rings) for g in self.garments.garments)
         found = sum(len(r.named) for r in rings)
-        for garment, r in zip(self.garments.garments, rings):
-            missing = [name for name in garment.ring_names if name not in r.named]
+        expected = found
+        for g, (garment, r) in enumerate(zip(self.garments.garments, rings)):
+            coverable = self.garments.coverable_rings(g)   # not missed where not found
+            missing = [name for name in garment.ring_names
+                       if name not in r.named and name not in coverable]
+            expected += len(missing)
             if missing:
                 warnings.append(f"{garment.name}: rings {missing} not found")
         for c, share in enumerate(fractions):
