@@ -303,11 +303,17 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=commands.cmd_report)
 
     ev = sub.add_parser("evaluate", help="every finished stage against the ground truth of a "
-                        "synthetic sequence")
+                        "synthetic sequence, or the segmentation against the scans' own "
+                        "label files (4D-DRESS)")
     ev.add_argument("out", type=Path, help="the output folder of clothcap run (or of the "
                     "stages run one by one)")
-    ev.add_argument("--truth", type=Path, required=True,
-                    help="synthetic sequence folder (or its ground_truth/)")
+    against = ev.add_mutually_exclusive_group(required=True)
+    against.add_argument("--truth", type=Path,
+                         help="synthetic sequence folder (or its ground_truth/)")
+    against.add_argument("--labels", action="store_true",
+                         help="the segmentation against the per-point label files named in "
+                         "the sequence's sequence.json (a 4D-DRESS take imported with its "
+                         "Semantic/labels), classes matched by name")
     _common(ev)
     ev.set_defaults(func=commands.cmd_evaluate)
     return parser

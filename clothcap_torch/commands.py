@@ -306,8 +306,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     config = _config(args)
     config.runtime.apply()
-    model = load_body_model(config.body.model, num_betas=config.body.num_betas)
     out, truth = Path(args.out), args.truth
+    if args.labels:
+        from .eval.segmentation import evaluate_segmentation_labels
+
+        metrics = {"segmentation": _evaluate_stage(out, "segment",
+                                                   lambda: evaluate_segmentation_labels(out))}
+        write_json(out / "metrics.json", metrics)
+        print(json.dumps({"segmentation": metrics["segmentation"]["summary"]}, indent=2))
+        return 0
+    model = load_body_model(config.body.model, num_betas=config.body.num_betas)
     evaluators = {"align": ("alignment", lambda: evaluate_alignment(out, truth, model)),
                   "segment": ("segmentation", lambda: evaluate_segmentation(out, truth)),
                   "track_garments": ("garments", lambda: evaluate_garments(out, truth, model)),

@@ -315,6 +315,57 @@ def test_segmentation_against_ground_truth(segmented):
     assert metrics["summary"]["ring_error_mean_mm"]["max"] < 30.0
 
 
+def test_evaluate_against_the_scans_label_files_matches_classes_by_name(segmented, tmp_path,
+                                                                        capsys):
+    """``clothcap evaluate --labels``: the scans' own label files (4D-DRESS's kind) in another
+    class order and with a class the configuration lacks give the ground truth's scores on the
+    points of the shared classes, and the lacking class's share."""
+    seq, out, _ = segmented
+    copy_seq, copy_out = tmp_path / "seq", tmp_path / "out"
+    shutil.copytree(seq, copy_seq)
+    shutil.copytree(out, copy_out)
+    manifest = json.loads((copy_seq / "sequence.json").read_text())
+    manifest["label_set"] = {"names": ["tshirt", "skin", "hair", "longpants"]}
+    ours_to_file = np.array([1, 3, 0])      # skin, longpants, tshirt -> the file's ids
+    hair = {}
+    for item in manifest["frames"]:
+        with np.load(copy_seq / "ground_truth" / "frames" / f"frame_{item['frame_id']:06d}.npz"
+                     ) as gt:
+            truth = gt["labels"].astype(np.int64)
+        labels = np.where(truth >= 0, ours_to_file[np.maximum(truth, 0)], -1)
+        hair[item["frame_id"]] = np.flatnonzero(truth >= 0)[::50]   # 2% relabelled hair
+        labels[hair[item["frame_id"]]] = 2
+        (copy_seq / "labels").mkdir(exist_ok=True)
+        np.save(copy_seq / "labels" / f"{item['frame_id']}.npy", labels.astype(np.int32))
+        item["labels"] = f"labels/{item['frame_id']}.npy"
+    (copy_seq / "sequence.json").write_text(json.dumps(manifest))
+    run = json.loads(stage_manifest(copy_out, "segment").read_text())
+    run["input"]["manifest"] = str(copy_seq / "sequence.json")
+    stage_manifest(copy_out, "segment").write_text(json.dumps(run))
+    assert main(["evaluate", str(copy_out), "--labels"]) == 0
+    got = json.loads((copy_out / "metrics.json").read_text())["segmentation"]
+    assert got["classes_lacking"] == ["hair"] and got["frames_evaluated"] == 4
+    from clothcap_torch.eval.segmentation import label_scores
+
+    for frame in got["frames"]:
+        k = frame["frame_id"]
+        with np.load(copy_seq / "ground_truth" / "frames" / f"frame_{k:06d}.npz") as gt:
+            truth = gt["labels"].astype(np.int64)
+        truth[hair[k]] = -1
+        with np.load(copy_out / "segmentation" / "frames" / f"frame_{k:06d}.npz") as seg:
+            expected = label_scores(seg["point_labels"].astype(np.int64), truth,
+                                    ["skin", "longpants", "tshirt"])
+        for key, value in expected.items():
+            assert frame[key] == pytest.approx(value), key
+        assert frame["unmatched_share"] == pytest.approx(frame["unmatched_hair"])
+        assert 0.015 < frame["unmatched_share"] < 0.025
+    capsys.readouterr()
+    manifest.pop("label_set")
+    (copy_seq / "sequence.json").write_text(json.dumps(manifest))
+    assert main(["evaluate", str(copy_out), "--labels"]) == 2
+    assert "label_set" in capsys.readouterr().err
+
+
 def test_outputs_follow_the_schema_and_the_manifest(segmented):
     _, out, _ = segmented
     run = json.loads((out / "segmentation" / "run.json").read_text())

@@ -1,4 +1,5 @@
-"""Segmentation against the synthetic ground truth (``clothcap evaluate``).
+"""Segmentation against the synthetic ground truth, or against the scans' own label files
+such as 4D-DRESS's (``clothcap evaluate``).
 
 Per frame, over the scan points that are not outliers in the ground truth:
 
@@ -160,16 +161,71 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
             others = [curve_distance_mm(aligned[rings[key]], c) for k, c in curves.items()
                       if k != (g, r) and not np.array_equal(c, curve)]
             found += error < min(others, default=np.inf)
-        record["rings_expected"] = len(true_rings)
+        record["rings_expected"] = len(curves)
         record["rings_found_and_named"] = found
         record["ring_error_mean_mm"] = float(np.mean(errors)) if errors else float("nan")
         frames.append(record)
+    all_rings = all(f["rings_found_and_named"] == f["rings_expected"] for f in frames)
+    return {**_summary(out, frames), "all_rings_found_every_frame": all_rings}
+
+
+def _summary(out: Path, frames: list[dict[str, Any]]) -> dict[str, Any]:
     if not frames:
         raise ClothCapError(f"no segmented frames in {out}", fix="run `clothcap segment` first")
-    keys = [k for k in frames[0] if k != "frame_id"]
+    keys = sorted({k for f in frames for k in f if k != "frame_id"})
     summary = {k: {"mean": float(np.nanmean([f.get(k, np.nan) for f in frames])),
                    "min": float(np.nanmin([f.get(k, np.nan) for f in frames])),
                    "max": float(np.nanmax([f.get(k, np.nan) for f in frames]))} for k in keys}
-    all_rings = all(f["rings_found_and_named"] == f["rings_expected"] for f in frames)
-    return {"frames": frames, "summary": summary, "frames_evaluated": len(frames),
-            "all_rings_found_every_frame": all_rings}
+    return {"frames": frames, "summary": summary, "frames_evaluated": len(frames)}
+
+
+def evaluate_segmentation_labels(out: str | Path) -> dict[str, Any]:
+    """The segmentation against the scans' own per-point label files (a 4D-DRESS take's
+    ``Semantic/labels``, named in ``sequence.json``), classes matched by name through the
+    manifest's ``label_set`` (4D-DRESS: skin, hair, shoe, upper, lower, outer).
+
+    Per frame with a label file: ``accuracy`` and ``iou_<class>`` over the points whose class
+    the garment configuration has; ``unmatched_share`` is the share of labelled points of
+    classes it lacks (``unmatched_<class>`` each), which no segmentation can get right.
+    """
+    out = Path(out)
+    run_path = stage_manifest(out, "segment")
+    if not run_path.is_file():
+        raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
+    run = json.loads(run_path.read_text())
+    names = json.loads(artifact_path(out, "segment", "garments").read_text())["labels"]
+    seq = load_sequence(run["input"]["manifest"])
+    labelled = [e for e in seq.frames if e.labels is not None]
+    if not labelled or seq.label_names is None:
+        raise ClothCapError(f"{seq.manifest} names no per-point label files with class names",
+                            expected="frames with 'labels' and a 'label_set' of class names "
+                            "(clothcap import --layout 4D-DRESS writes both)",
+                            got=f"{len(labelled)} labelled frames, label_set "
+                                f"{list(seq.label_names) if seq.label_names else None}",
+                            fix="import the take with its labels, or evaluate with --truth")
+    to_ours = np.array([names.index(n) if n in names else -2 for n in seq.label_names])
+    lacking = [n for n in seq.label_names if n not in names]
+    done = {f["frame_id"] for f in run["frames"] if f["status"] == "done"}
+    frames = []
+    for entry in labelled:
+        if entry.frame_id not in done:
+            continue
+        truth = seq.read_entry(entry, check=False).labels.astype(np.int64)
+        if truth.max() >= len(to_ours):
+            raise ClothCapError(f"labels of frame {entry.frame_id} ({entry.labels})",
+                                expected=f"class ids below {len(to_ours)} "
+                                         f"({list(seq.label_names)})", got=str(truth.max()),
+                                fix="fix the manifest's label_set")
+        mapped = np.where(truth >= 0, to_ours[np.maximum(truth, 0)], -1)
+        with np.load(artifact_path(out, "segment", "segmentation", entry.frame_id)) as seg:
+            labels = seg["point_labels"].astype(np.int64)
+        known = truth >= 0
+        record: dict[str, Any] = {"frame_id": entry.frame_id,
+                                  **label_scores(labels, np.where(mapped >= 0, mapped, -1),
+                                                 names),
+                                  "unmatched_share": float((mapped[known] == -2).mean())}
+        for n in lacking:
+            record[f"unmatched_{n}"] = float((truth[known] == seq.label_names.index(n)).mean())
+        frames.append(record)
+    return {**_summary(out, frames), "label_names": list(seq.label_names),
+            "classes_lacking": lacking}
