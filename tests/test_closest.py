@@ -85,3 +85,61 @@ def test_edge_differences_and_the_uniform_laplacian_against_their_definitions():
     assert torch.equal(laplacian(x)[-1], x[-1])
     for op in (differences, laplacian):
         assert torch.autograd.gradcheck(op, (x.clone().requires_grad_(True),))
+
+
+def _l_prism():
+    """A closed L-shaped prism (its reflex edge along z at x = y = 1), outward faces."""
+    ring = np.array([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)], float)
+    vertices = np.concatenate([np.c_[ring, np.zeros(6)], np.c_[ring, np.ones(6)]])
+    caps = [(0, k + 1, k) for k in range(1, 5)] + [(6, 6 + k, 6 + k + 1) for k in range(1, 5)]
+    sides = [f for k in range(6) for f in ((k, (k + 1) % 6, 6 + k),
+                                             ((k + 1) % 6, 6 + (k + 1) % 6, 6 + k))]
+    mesh = trimesh.Trimesh(vertices, np.array(caps + sides), process=False)
+    assert mesh.is_watertight and mesh.volume == pytest.approx(3.0)
+    return mesh
+
+
+def test_inside_is_exact_at_creases_and_the_winding_number_is_the_solid_angle():
+    """Depth inside a non-convex closed mesh against the true inside of an L-shaped prism, for
+    points crowding its reflex edge and corners, where the nearest face's normal alone can
+    call an outside point inside; and the fast winding number against the exact sum of solid
+    angles."""
+    from clothcap_torch.geometry.closest import SurfaceIndex, _solid_angles
+
+    mesh = _l_prism()
+    rng = np.random.default_rng(0)
+    points = np.concatenate([np.array([1.0, 1.0, 0.5]) + rng.normal(scale=0.2, size=(2000, 3)),
+                             rng.uniform(-0.3, 2.3, size=(2000, 3))])
+    x, y, z = points.T
+    truth = (z > 0) & (z < 1) & (x > 0) & (y > 0) & (((x < 2) & (y < 1)) | ((x < 1) & (y < 2)))
+    index = SurfaceIndex(mesh.vertices, mesh.faces)
+    depth, normal = index.depth(points)
+    assert np.array_equal(depth > 0, truth)
+    assert np.allclose(np.linalg.norm(normal, axis=1), 1.0)
+    exact = np.array([_solid_angles(np.repeat(p[None], len(mesh.faces), 0),
+                                    mesh.vertices[mesh.faces]).sum() for p in points[:300]])
+    fast = index.winding.numbers(points[:300])
+    assert np.abs(fast - exact / (4 * np.pi)).max() < 0.05
+    assert np.array_equal(fast > 0.5, truth[:300])
+
+
+def test_a_surface_folded_over_itself_has_no_false_inside():
+    """A sphere whose cap is pushed down through its bottom: the surface folds over itself (as
+    a posed body's does at an ankle or knee), leaving pockets of winding number -1. The nearest
+    face's normal calls many points there inside; the depth confirmed by the winding number
+    agrees with the exact solid angles everywhere."""
+    from clothcap_torch.geometry.closest import SurfaceIndex, _solid_angles
+
+    sphere = trimesh.creation.icosphere(3, 1.0)
+    vertices, faces = np.array(sphere.vertices), np.asarray(sphere.faces)
+    vertices[vertices[:, 2] > 0.7, 2] -= 2.2
+    points = np.random.default_rng(0).uniform([-0.8, -0.8, -1.8], [0.8, 0.8, 0.2], (1500, 3))
+    exact = np.array([_solid_angles(np.repeat(p[None], len(faces), 0), vertices[faces]).sum()
+                      for p in points]) / (4 * np.pi)
+    index = SurfaceIndex(vertices, faces)
+    _, _, dist, closest = index.closest(points)
+    nearest_normal = ((points - closest) * index.normals[index.closest(points)[0]]).sum(1) < 0
+    assert (exact < -0.5).sum() > 100 and (nearest_normal & (exact < 0.5)).sum() > 100
+    depth, _ = index.depth(points)
+    assert np.array_equal(depth > 0, exact > 0.5)
+    assert np.allclose(depth[depth > 0], dist[depth > 0])

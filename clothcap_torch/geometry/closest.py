@@ -8,6 +8,8 @@ so a data term can keep the barycentrics fixed and stay differentiable in the me
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -117,6 +119,9 @@ class SurfaceIndex:
         self.faces = np.asarray(faces, dtype=np.int64)
         self.index = MeshIndex(self.vertices, self.faces)
         self.normals = face_normals(self.vertices, self.faces)
+        self.vertex_normals, self.edge_normals = pseudo_normals(self.vertices, self.faces,
+                                                                self.normals)
+        self._winding: WindingIndex | None = None
 
     def closest(self, points: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -129,13 +134,39 @@ class SurfaceIndex:
         return (ids.numpy(), bary.numpy(), (closest - pts).norm(dim=1).numpy(),
                 closest.numpy())
 
-    def depth(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Depth (N,) of points inside this closed, outward-oriented mesh (m; 0 outside) and
-        the outward normal (N, 3) of the nearest face."""
-        face, _, dist, closest = self.closest(points)
+    def normal(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The outward normal (N, 3) at the closest point of each of points (N, 3): the face's
+        inside a face, the angle-weighted pseudo-normal at an edge or a vertex (Baerentzen and
+        Aanaes 2005); and the distance (N,) and closest point (N, 3)."""
+        face, bary, dist, closest = self.closest(points)
+        count = (bary > 1e-9).sum(1)            # the closest point's barycentric support
         normal = self.normals[face]
-        inside = ((np.asarray(points, np.float64) - closest) * normal).sum(1) < 0
+        edge = count == 2                       # on the edge opposite the zero coordinate
+        normal[edge] = self.edge_normals[face[edge], np.argmin(bary[edge], axis=1)]
+        corner = count == 1
+        normal[corner] = self.vertex_normals[self.faces[face[corner],
+                                                        np.argmax(bary[corner], axis=1)]]
+        return normal, dist, closest
+
+    def depth(self, points: np.ndarray, confirm: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (N,) of points inside this closed, outward-oriented mesh (m; 0 outside) and
+        the outward normal (N, 3) at the closest point (:meth:`normal`). With ``confirm`` a
+        point the normal calls inside is confirmed by its winding number: a posed body folds
+        over itself at creases (the front of an ankle, behind a knee), where no normal tells
+        inside from out; without, the normal alone decides (fast, for pushing garments out,
+        where a vertex pushed out of a fold moves a little and no harm is done)."""
+        points = np.asarray(points, np.float64)
+        normal, dist, closest = self.normal(points)
+        inside = ((points - closest) * normal).sum(1) < 0
+        if confirm and inside.any():
+            inside[inside] = self.winding.numbers(points[inside]) > 0.5
         return np.where(inside, dist, 0.0), normal
+
+    @property
+    def winding(self) -> "WindingIndex":
+        if self._winding is None:
+            self._winding = WindingIndex(self.vertices, self.faces)
+        return self._winding
 
 
 def closest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
@@ -143,6 +174,90 @@ def closest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     """Nearest face (N,), barycentrics (N, 3) and distance (N,) of points (N, 3) on a mesh
     (numpy in, numpy out, float64)."""
     return SurfaceIndex(vertices, faces).closest(points)[:3]
+
+
+def _solid_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Signed solid angle (M,) of each triangle ``tri`` (M, 3, 3) seen from its point
+    ``points`` (M, 3) (van Oosterom and Strackee 1983)."""
+    rel = tri - points[:, None, :]
+    a, b, c = rel[:, 0], rel[:, 1], rel[:, 2]
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    det = (a * np.cross(b, c)).sum(-1)
+    den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+    return 2.0 * np.arctan2(det, den)
+
+
+class WindingIndex:
+    """Generalized winding numbers with respect to one triangle mesh (Jacobson et al. 2013): 1
+    inside a closed outward-oriented mesh, 0 outside, -1 in a pocket where a posed body's
+    surface folded over itself (nearly so for a mesh with small holes, the mouth and eyes, far
+    from the points). The faces are grouped in cells of ``cell`` metres; a cell farther than
+    twice its radius from a point counts by its dipole (area vector over the squared distance:
+    Barill et al. 2018, order one), a nearer one triangle by triangle."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell: float = 0.05) -> None:
+        self.tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+        centre = self.tri.mean(1)
+        area = 0.5 * np.cross(self.tri[:, 1] - self.tri[:, 0], self.tri[:, 2] - self.tri[:, 0])
+        _, cell_of = np.unique(np.floor(centre / cell).astype(np.int64), axis=0,
+                               return_inverse=True)
+        cell_of = cell_of.reshape(-1)
+        self.count = np.bincount(cell_of)
+        weight = np.linalg.norm(area, axis=1) + 1e-30
+        self.middle = np.stack([np.bincount(cell_of, weight * centre[:, k]) for k in range(3)],
+                               1) / np.bincount(cell_of, weight)[:, None]
+        self.dipole = np.stack([np.bincount(cell_of, area[:, k]) for k in range(3)], 1)
+        reach = np.linalg.norm(self.tri - self.middle[cell_of][:, None], axis=2).max(1)
+        self.radius = np.zeros(len(self.count))
+        np.maximum.at(self.radius, cell_of, reach)
+        self.order = np.argsort(cell_of, kind="stable")
+        self.first = np.concatenate([[0], np.cumsum(self.count)])
+
+    def numbers(self, points: np.ndarray, chunk: int = 500_000) -> np.ndarray:
+        """Winding numbers (N,) of points (N, 3)."""
+        points = np.asarray(points, np.float64)
+        offset = self.middle[None] - points[:, None]                          # (N, C, 3)
+        dist = np.linalg.norm(offset, axis=2)
+        near = dist < 2.0 * self.radius[None]
+        far = np.where(near, 0.0, (offset * self.dipole[None]).sum(2)
+                       / np.maximum(dist, 1e-12) ** 3)
+        total = far.sum(1)
+        point, near_cell = np.nonzero(near)              # every (point, near cell) pair, then
+        sizes = self.count[near_cell]                    # every (point, face of that cell)
+        starts = np.repeat(self.first[near_cell] - np.cumsum(sizes) + sizes, sizes)
+        face = self.order[np.arange(sizes.sum()) + starts]
+        point = np.repeat(point, sizes)
+        for lo in range(0, len(face), chunk):
+            part = slice(lo, lo + chunk)
+            total += np.bincount(point[part], _solid_angles(points[point[part]],
+                                                            self.tri[face[part]]),
+                                 minlength=len(points))
+        return total / (4.0 * math.pi)
+
+
+def pseudo_normals(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Angle-weighted vertex normals (V, 3) and, per face and corner k, the normal of the edge
+    opposite k (F, 3, 3): the mean of the normals of the faces sharing it (unit; Baerentzen
+    and Aanaes 2005, the normals whose sign test is exact on a closed mesh)."""
+    tri = vertices[faces]
+    vertex = np.zeros_like(vertices)
+    for k in range(3):
+        a = tri[:, (k + 1) % 3] - tri[:, k]
+        b = tri[:, (k + 2) % 3] - tri[:, k]
+        cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
+                                          1e-15)
+        np.add.at(vertex, faces[:, k], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * normals)
+    opposite = np.stack([np.sort(faces[:, [(k + 1) % 3, (k + 2) % 3]], axis=1)
+                         for k in range(3)], axis=1)          # (F, 3, 2)
+    _, inverse = np.unique(opposite.reshape(-1, 2), axis=0, return_inverse=True)
+    summed = np.zeros((inverse.max() + 1, 3))
+    np.add.at(summed, inverse.reshape(-1), np.repeat(normals, 3, axis=0))
+    edge = summed[inverse.reshape(-1)].reshape(len(faces), 3, 3)
+
+    def unit(x: np.ndarray) -> np.ndarray:
+        return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-15)
+    return unit(vertex), unit(edge)
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -155,5 +270,5 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def penetration_depth(points: np.ndarray, body: np.ndarray, faces: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Depth (N,) of points inside a closed, outward-oriented mesh (m; 0 outside) and the
-    outward normal (N, 3) of the nearest face."""
+    outward normal (N, 3) at the closest point (:meth:`SurfaceIndex.depth`)."""
     return SurfaceIndex(body, faces).depth(points)

@@ -43,16 +43,14 @@ def resolve_interpenetration(body: np.ndarray, body_faces: np.ndarray,
     not ``margin`` outside it moves out along the inner garment's normal (the inner garment
     stays on the body, the outer one gives way); an inner vertex still outside the outer
     garment's faces moves in beneath them (the next pass takes it out of the body again if
-    that went too far). ``rounds`` passes. Returns the new vertices."""
+    that went too far). ``rounds`` passes, and where they did not settle a last pass out of the
+    body. Returns the new vertices."""
     skin = SurfaceIndex(body, body_faces)
     out = [np.array(v, np.float64) for v, _ in garments]
     for _ in range(rounds):
         moved = 0
         for g, (_, faces) in enumerate(garments):
-            depth, normal = skin.depth(out[g])
-            inside = depth > 0
-            out[g][inside] += (depth[inside] + margin)[:, None] * normal[inside]
-            moved += int(inside.sum())
+            moved += _out_of_body(out[g], skin, margin)
             for inner in range(g):
                 inner_v = out[inner]
                 s, n, near = _signed_offset(out[g], SurfaceIndex(inner_v, garments[inner][1]),
@@ -68,7 +66,19 @@ def resolve_interpenetration(body: np.ndarray, body_faces: np.ndarray,
                 moved += int(poke.sum())
         if moved == 0:
             break
+    else:   # the last pass may have moved inner vertices in under an outer garment, into
+        for vertices in out:   # the body: the body wins (a shoe's top under tight trousers)
+            _out_of_body(vertices, skin, margin)
     return out
+
+
+def _out_of_body(vertices: np.ndarray, skin: SurfaceIndex, margin: float) -> int:
+    """Move the vertices (V, 3) inside the body out along the normal of their closest body face
+    to ``margin`` outside, in place; how many moved."""
+    depth, normal = skin.depth(vertices, confirm=False)
+    inside = depth > 0
+    vertices[inside] += (depth[inside] + margin)[:, None] * normal[inside]
+    return int(inside.sum())
 
 
 def _signed_offset(points: np.ndarray, surface: SurfaceIndex, skin: SurfaceIndex,
@@ -79,7 +89,7 @@ def _signed_offset(points: np.ndarray, surface: SurfaceIndex, skin: SurfaceIndex
     ends)."""
     face, bary, dist, closest = surface.closest(points)
     n = surface.normals[face]
-    _, body_normal = skin.depth(closest)
+    body_normal, _, _ = skin.normal(closest)
     n = np.where(((n * body_normal).sum(1) < 0)[:, None], -n, n)
     s = ((points - closest) * n).sum(1)
     return s, n, (dist < reach) & _interior(bary)
