@@ -174,16 +174,21 @@ def _layered_votes(labels: np.ndarray, c: int, cluster: np.ndarray, prior_weight
     """Training labels for class ``c`` that is never the one most likely class: a garment worn
     under another that is likely on the same parts (a shirt under an open jacket). Where ``c``
     ties for most likely, a colour cluster is ``c``'s if its share of those points is at least
-    ``contrast`` times every other class's share in it (``share (K, C)``, of each class's own
-    voters): the jacket's colour is as common on its sleeves, where it alone is likely, as where
-    the two tie, and the skin's on the head and hands; what is common only where they tie is the
-    shirt showing between."""
+    ``contrast`` times the share in it of every other class that is possible there
+    (``share (K, C)``, of each class's own voters): the jacket's colour is as common on its
+    sleeves, where it alone is likely, as where the two tie, and the skin's on the head and
+    hands; what is common only where they tie is the shirt showing between. A class unlikely
+    there does not count (trousers of the shirt's stripe colour, on the legs)."""
     top = prior_weight.max(axis=1)
     tied = (prior_weight[:, c] == top) & (top > 0) & (labels < 0)
     if not tied.any():
         return labels
     tied_share = np.bincount(cluster[tied], minlength=len(share)) / tied.sum()
-    mine = tied_share > contrast * np.delete(share, c, axis=1).max(axis=1)
+    possible = (prior_weight[tied] > 0).mean(axis=0) > 0.5   # not unlikely where c ties
+    possible[c] = False
+    if not possible.any():
+        return labels
+    mine = tied_share > contrast * share[:, possible].max(axis=1)
     out = labels.copy()
     out[tied & mine[cluster]] = c
     return out

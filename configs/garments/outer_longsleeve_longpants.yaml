@@ -20,9 +20,9 @@ skin:
 garments:
   - name: lower
     type: longpants
-    prior:
+    prior:            # the jacket covers the waist: not on the torso
       likely: [hips, thigh_l, thigh_r, calf_l, calf_r]
-      agnostic: [torso, foot_l, foot_r]
+      agnostic: [foot_l, foot_r]
     rings:
       waist: [torso, hips]
       ankle_l: [calf_l, foot_l]
