@@ -125,7 +125,8 @@ def test_kmeans_voting_finds_the_classes_without_seeds():
 def test_kmeans_voting_learns_an_inner_layer_from_what_shows_where_it_ties():
     """A shirt (2) under an open jacket (3), both likely on the torso, the jacket alone on the
     arms, skin (0) on the head and hands, trousers (1) on the legs: the shirt is never the one
-    most likely class, yet its colour is found (common on the torso, rare on the arms)."""
+    most likely class, yet its colour is found (common on the torso, rare on the arms) when the
+    configuration says it shares its parts; otherwise it gets no votes (a garment not worn)."""
     rng = np.random.default_rng(7)
     colours = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6], [0.2, 0.4, 0.2]])
     part = rng.choice(["head", "legs", "arms", "torso"], size=6000, p=[0.15, 0.35, 0.2, 0.3])
@@ -136,7 +137,8 @@ def test_kmeans_voting_learns_an_inner_layer_from_what_shows_where_it_ties():
     weight = np.full((6000, 4), 0.1)
     weight[part == "head", 0] = weight[part == "legs", 1] = weight[part == "arms", 3] = 1.0
     weight[part == "torso", 2] = weight[part == "torso", 3] = 1.0
-    labels = kmeans_voting(features, weight, clusters_per_class=2)
+    assert (kmeans_voting(features, weight, clusters_per_class=2) != 2).all()  # not shared
+    labels = kmeans_voting(features, weight, clusters_per_class=2, shared=(2,))
     shirt = labels == 2
     assert shirt.sum() > 0.8 * (truth == 2).sum() and (truth[shirt] == 2).all()
     kept = labels >= 0

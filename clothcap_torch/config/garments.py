@@ -37,6 +37,7 @@ class GarmentEntry:
     type: str
     prior: ClassPrior | None = None
     rings: tuple[tuple[str, tuple[str, ...]], ...] = ()   # (ring name, parts it crosses)
+    shared_parts: bool = False    # likely only where another class is: colours learnt there
 
     @property
     def ring_names(self) -> tuple[str, ...]:
@@ -124,6 +125,7 @@ def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
         raise ConfigError(f"garment configuration {path}: garment names must be unique",
                           got=str(names))
     garments = tuple(GarmentEntry(g["name"], g["type"], _class_prior(g["prior"], g["name"], path),
-                                  tuple((ring, tuple(parts)) for ring, parts in g["rings"].items()))
+                                  tuple((ring, tuple(parts)) for ring, parts in g["rings"].items()),
+                                  bool(g.get("shared_parts", False)))
                      for g in data["garments"])
     return GarmentConfig(data["name"], garments, _class_prior(data["skin"]["prior"], "skin", path))

@@ -124,7 +124,8 @@ class ClassGMMs:
 
 
 def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_class: int,
-                  seed: int = 0, max_samples: int = 40_000, overlap: float = 0.5) -> np.ndarray:
+                  seed: int = 0, max_samples: int = 40_000, overlap: float = 0.5,
+                  shared: tuple[int, ...] = ()) -> np.ndarray:
     """First-frame training labels from k-means clusters and the prior's votes.
 
     Args:
@@ -135,6 +136,8 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
         clusters_per_class: k-means uses ``C * clusters_per_class`` clusters.
         overlap: a cluster belongs to every class whose share in it is at least this fraction
             of the cluster's largest share.
+        shared: classes likely only where another class is too (a garment's ``shared_parts``):
+            without votes of their own they learn where they tie (:func:`_layered_votes`).
     Returns:
         ``(N,)`` int64 class per point, or -1 (the point trains nothing).
 
@@ -144,8 +147,9 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
     colour clusters with the face is not a shirt sample. Where two classes look alike (a beige
     shirt on light skin) their clusters belong to both, and each class learns from where the
     prior makes it the likely one. A class left without a cluster takes the cluster where its
-    share is largest; a class that is nowhere the one most likely (an inner layer) learns from
-    the colours no class owns where it ties (:func:`_layered_votes`).
+    share is largest; a ``shared`` class that is nowhere the one most likely (an inner layer)
+    learns where it ties (:func:`_layered_votes`). Any other class without votes gets none: a
+    garment the configuration names and the scan does not show.
     """
     n, num_classes = prior_weight.shape
     rng = np.random.default_rng(seed)
@@ -164,8 +168,9 @@ def kmeans_voting(features: np.ndarray, prior_weight: np.ndarray, clusters_per_c
         if not owns[:, c].any() and share[:, c].max() > 0:
             owns[np.argmax(share[:, c]), c] = True
     labels = np.where(unique & owns[cluster, vote], vote, -1)
-    for c in np.flatnonzero(votes.sum(axis=0) == 0):   # likely only where another class is
-        labels = _layered_votes(labels, c, cluster, prior_weight, share)
+    for c in shared:     # likely only where another class is
+        if votes[:, c].sum() == 0:
+            labels = _layered_votes(labels, c, cluster, prior_weight, share)
     return labels.astype(np.int64)
 
 

@@ -47,6 +47,7 @@ garments:
       sleeve_r: [forearm_r, hand_r]
   - name: hair
     type: hair
+    shared_parts: true   # likely only where another class is: colours learnt where they tie
     prior:
       likely: [head]
       agnostic: [neck, torso]

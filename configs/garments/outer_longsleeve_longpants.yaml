@@ -29,6 +29,7 @@ garments:
       ankle_r: [calf_r, foot_r]
   - name: upper
     type: longsleeve
+    shared_parts: true   # likely only where another class is: colours learnt where they tie
     prior:
       likely: [torso]
       agnostic: [neck, hips, upper_arm_l, upper_arm_r, forearm_l, forearm_r, hand_l, hand_r]

@@ -362,7 +362,10 @@ class Segmenter:
     def first_appearance(self, features: np.ndarray, near: Attachment) -> ClassGMMs:
         """GMMs of the first frame from k-means voting (no labels needed)."""
         weight = self.vote_weight[near.vertex] * near.attached[:, None]
-        seeds = kmeans_voting(features, weight, self.config.clusters_per_class, seed=self.seed)
+        shared = tuple(c for c, g in enumerate(self.garments.garments, start=1)
+                       if g.shared_parts)
+        seeds = kmeans_voting(features, weight, self.config.clusters_per_class, seed=self.seed,
+                              shared=shared)
         rng = np.random.default_rng(self.seed)
         samples = balanced_samples(features, seeds, self.num_classes, self.config.gmm_samples,
                                    rng)
@@ -395,7 +398,8 @@ class Segmenter:
             if voters < 10 * self.config.gmm_components:
                 reasons.append(f"{names[c]} is the only likely class nowhere (also likely where "
                                f"it is: {also or 'none'}): one of {[names[c]] + rivals[:1]} "
-                               "may not be worn")
+                               "may not be worn (or, worn under it and showing between, it "
+                               "needs shared_parts: true)")
             else:
                 reasons.append(f"the colours where {names[c]} alone is likely cluster with "
                                f"those of other classes ({also or 'none'} of its likely "
