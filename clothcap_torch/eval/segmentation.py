@@ -63,8 +63,8 @@ def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
     """The true hem curve of every (garment, ring) in one frame, and whether it is hidden: a
     hem no scanner sees (under an outer garment) is replaced by the nearest seen hem of an outer
     garment, the boundary the scan shows there, or left out where the garment does not show
-    next to that hem (then no boundary of it can be found). ``points``, ``labels``: the frame's true scan
-    points and classes."""
+    next to that hem (then no boundary of it can be found). ``points``, ``labels``: the
+    frame's true scan points and classes."""
     curves, hidden = {}, {}
     for (g, r), ring_ids in true_rings.items():
         hidden[(g, r)] = not _visible(garment_vertices[g][ring_ids], names.index(g), points,
@@ -115,13 +115,8 @@ def label_scores(labels: np.ndarray, truth: np.ndarray, names: list[str]) -> dic
 
 def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     out, truth = Path(out), Path(truth)
-    run_path = stage_manifest(out, "segment")
-    if not run_path.is_file():
-        raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
-    run = json.loads(run_path.read_text())
-    garments = json.loads(artifact_path(out, "segment", "garments").read_text())
+    run, garments, seq = _segmentation_run(out)
     names = garments["labels"]
-    seq = load_sequence(run["input"]["manifest"])
     gt_dir = ground_truth_dir(truth)
     gt_info = json.loads((gt_dir / "gt.json").read_text())
     if list(gt_info["label_names"]) != list(names):
@@ -169,6 +164,16 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     return {**_summary(out, frames), "all_rings_found_every_frame": all_rings}
 
 
+def _segmentation_run(out: Path) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """A segmentation's manifest, its ``garments.json`` and the sequence it segmented."""
+    run_path = stage_manifest(out, "segment")
+    if not run_path.is_file():
+        raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
+    run = json.loads(run_path.read_text())
+    garments = json.loads(artifact_path(out, "segment", "garments").read_text())
+    return run, garments, load_sequence(run["input"]["manifest"])
+
+
 def _summary(out: Path, frames: list[dict[str, Any]]) -> dict[str, Any]:
     if not frames:
         raise ClothCapError(f"no segmented frames in {out}", fix="run `clothcap segment` first")
@@ -189,12 +194,8 @@ def evaluate_segmentation_labels(out: str | Path) -> dict[str, Any]:
     classes it lacks (``unmatched_<class>`` each), which no segmentation can get right.
     """
     out = Path(out)
-    run_path = stage_manifest(out, "segment")
-    if not run_path.is_file():
-        raise ClothCapError(f"no segmentation in {out}", fix="run `clothcap segment` first")
-    run = json.loads(run_path.read_text())
-    names = json.loads(artifact_path(out, "segment", "garments").read_text())["labels"]
-    seq = load_sequence(run["input"]["manifest"])
+    run, garments, seq = _segmentation_run(out)
+    names = garments["labels"]
     labelled = [e for e in seq.frames if e.labels is not None]
     if not labelled or seq.label_names is None:
         raise ClothCapError(f"{seq.manifest} names no per-point label files with class names",

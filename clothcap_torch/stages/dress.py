@@ -73,8 +73,8 @@ def resolve_interpenetration(body: np.ndarray, body_faces: np.ndarray,
 
 
 def _out_of_body(vertices: np.ndarray, skin: SurfaceIndex, margin: float) -> int:
-    """Move the vertices (V, 3) inside the body out along the normal of their closest body face
-    to ``margin`` outside, in place; how many moved."""
+    """Move the vertices (V, 3) the body's normal test calls inside out along the normal at
+    their closest body point to ``margin`` outside, in place; how many moved."""
     depth, normal = skin.depth(vertices, confirm=False)
     inside = depth > 0
     vertices[inside] += (depth[inside] + margin)[:, None] * normal[inside]
