@@ -119,8 +119,7 @@ class SurfaceIndex:
         self.faces = np.asarray(faces, dtype=np.int64)
         self.index = MeshIndex(self.vertices, self.faces)
         self.normals = face_normals(self.vertices, self.faces)
-        self.vertex_normals, self.edge_normals = pseudo_normals(self.vertices, self.faces,
-                                                                self.normals)
+        self._pseudo: tuple[np.ndarray, np.ndarray] | None = None   # built on first use
         self._winding: WindingIndex | None = None
 
     def closest(self, points: np.ndarray
@@ -139,13 +138,15 @@ class SurfaceIndex:
         inside a face, the angle-weighted pseudo-normal at an edge or a vertex (Baerentzen and
         Aanaes 2005); and the distance (N,) and closest point (N, 3)."""
         face, bary, dist, closest = self.closest(points)
+        if self._pseudo is None:
+            self._pseudo = pseudo_normals(self.vertices, self.faces, self.normals)
+        vertex_normals, edge_normals = self._pseudo
         count = (bary > 1e-9).sum(1)            # the closest point's barycentric support
         normal = self.normals[face]
         edge = count == 2                       # on the edge opposite the zero coordinate
-        normal[edge] = self.edge_normals[face[edge], np.argmin(bary[edge], axis=1)]
+        normal[edge] = edge_normals[face[edge], np.argmin(bary[edge], axis=1)]
         corner = count == 1
-        normal[corner] = self.vertex_normals[self.faces[face[corner],
-                                                        np.argmax(bary[corner], axis=1)]]
+        normal[corner] = vertex_normals[self.faces[face[corner], np.argmax(bary[corner], axis=1)]]
         return normal, dist, closest
 
     def depth(self, points: np.ndarray, confirm: bool = True) -> tuple[np.ndarray, np.ndarray]:
