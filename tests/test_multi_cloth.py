@@ -20,7 +20,7 @@ from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, e
 from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.linear_maps import LinearMap
-from clothcap_torch.geometry.tube import tube_mesh
+from clothcap_torch.geometry.tube import tube_mesh, zip_loops
 from clothcap_torch.io.schema import validate
 from clothcap_torch.io.layout import STAGES
 from clothcap_torch.stages.garments.driver import check_template_labels, track_garments_sequence
@@ -162,6 +162,100 @@ def test_skirt_template_is_an_open_tube_on_the_root_joint():
     assert np.allclose(r_hem, 0.15 + 0.1 * (0.9 - part.rest[part.rings["hem"], 1]), atol=0.01)
     again = parts_from_arrays(template_arrays([part], np.zeros(3), 0))[0]
     assert np.array_equal(again.faces, part.faces) and again.attach == "root"
+
+
+def _directed_edges(faces):
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+@pytest.mark.parametrize("flip_lower", [False, True])
+def test_zip_loops_joins_two_loops_in_one_consistent_outward_band(flip_lower):
+    """Loops of 40 and 23 vertices, started anywhere and walked either way, with a dent that
+    is not star-shaped in azimuth order: one triangle per loop edge, every inner edge shared by
+    two faces walking it opposite ways, the loops' edges used once, all facing outward."""
+    def loop(n, radius, height, start):
+        phi = start + np.arange(n) / n * 2 * np.pi
+        r = radius * (1 + 0.15 * np.sin(5 * phi))
+        return np.stack([r * np.cos(phi) + 0.3, np.full(n, height), r * np.sin(phi) - 0.1], 1)
+
+    upper, lower = loop(40, 0.15, 0.5, 1.0), loop(23, 0.2, 0.45, -2.0)
+    if flip_lower:
+        lower = lower[::-1].copy()
+    faces = zip_loops(upper, lower, np.array([0.3, -0.1]))
+    assert faces.shape == (63, 3)
+    directed = _directed_edges(faces)
+    assert len(np.unique(directed, axis=0)) == len(directed)      # consistently wound
+    undirected, counts = np.unique(np.sort(directed, 1), axis=0, return_counts=True)
+    assert sorted(counts.tolist()) == [1] * 63 + [2] * ((len(directed) - 63) // 2)
+    ring_edges = {tuple(sorted((i, (i + 1) % 40))) for i in range(40)} | \
+        {tuple(sorted((40 + j, 40 + (j + 1) % 23))) for j in range(23)}
+    assert {tuple(e) for e in undirected[counts == 1]} == ring_edges
+    vertices = np.concatenate([upper, lower])
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    radial = tri.mean(1) - np.array([0.3, 0.0, -0.1])
+    assert ((normal[:, [0, 2]] * radial[:, [0, 2]]).sum(1) > 0).mean() > 0.95
+
+
+def test_a_dress_template_is_the_body_top_joined_to_a_skirt(open_model, tmp_path):
+    """A dress labelled on the torso, hips and thighs of the body model, with scan points round
+    the legs: the part keeps the body's top above the hips (source >= 0, the body's weights)
+    and hangs a tube on the root joint below (source -1), joined in one consistently wound
+    piece whose only boundaries are the named neck, armholes and hem."""
+    from clothcap_torch.body.parts import PART_NAMES
+    from clothcap_torch.config import load_garment_config
+    from clothcap_torch.stages.garments.template import cut_template, dress_seam
+
+    yaml = tmp_path / "dress.yaml"
+    yaml.write_text("""name: dress_only
+skin: {prior: {likely: [head, hand_l, hand_r], agnostic: [neck]}}
+garments:
+  - name: dress
+    type: dress
+    prior: {likely: [torso, hips, thigh_l, thigh_r]}
+    rings:
+      neck: [neck, head, torso]
+      sleeve_l: [upper_arm_l, torso]
+      sleeve_r: [upper_arm_r, torso]
+      hem: [thigh_l, thigh_r]
+""")
+    garments = load_garment_config(yaml)
+    data = open_model.data
+    rest = data.v_template.astype(np.float64)
+    worn = [PART_NAMES.index(p) for p in ("torso", "hips", "thigh_l", "thigh_r")]
+    # cap sleeves 10 cm round the shoulder joints: a strap over each shoulder
+    joints = open_model.shape(torch.zeros(1, open_model.num_betas))[1][0].double().numpy()
+    shoulders = [joints[open_model.joint_names.index(f"{s}_shoulder")] for s in ("left", "right")]
+    cap = np.isin(data.part_labels, [PART_NAMES.index("upper_arm_l"),
+                                     PART_NAMES.index("upper_arm_r")]) & \
+        (np.linalg.norm(rest[:, None] - np.stack(shoulders)[None], axis=-1).min(1) < 0.1)
+    labels = (np.isin(data.part_labels, worn) | cap).astype(np.int64)
+    seam = dress_seam(rest, data.part_labels)
+    rng = np.random.default_rng(0)
+    legs = rest[np.isin(data.part_labels, worn[1:]) & (rest[:, 1] < seam)]
+    centre = np.median(legs[:, [0, 2]], axis=0)
+    phi = rng.uniform(-np.pi, np.pi, 6000)
+    y = rng.uniform(legs[:, 1].min(), seam + 0.02, 6000)
+    radius = np.abs(legs[:, [0, 2]] - centre).max() + 0.02
+    points = np.stack([centre[0] + radius * np.cos(phi), y, centre[1] + radius * np.sin(phi)], 1)
+    config = load_config()
+    parts = cut_template(open_model, rest, labels, garments, config.multi_cloth, config.segment,
+                         {1: points})
+    dress = parts[1]
+    assert set(dress.rings) == {"neck", "sleeve_l", "sleeve_r", "hem"}
+    from_body = dress.source >= 0
+    assert from_body.any() and (~from_body).any()
+    assert (rest[dress.source[from_body], 1] >= seam).all()
+    assert np.allclose(dress.weights[~from_body, 0], 1.0)
+    assert np.allclose(dress.weights[from_body], data.weights[dress.source[from_body]])
+    directed = _directed_edges(dress.faces)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    _, counts = np.unique(np.sort(directed, 1), axis=0, return_counts=True)
+    ring_edges = sum(len(r) for r in dress.rings.values()) + sum(len(lp) for lp in dress.loops)
+    assert (counts == 1).sum() == ring_edges and counts.max() == 2
+    assert dress.rest[dress.rings["hem"], 1].max() < seam - 0.1
+    again = parts_from_arrays(template_arrays(parts, np.zeros(3), 0))[1]
+    assert np.array_equal(again.source, dress.source) and set(again.rings) == set(dress.rings)
 
 
 def test_boundary_pulls_every_ring_vertex_near_a_hem_point_only_both_ways(open_model):

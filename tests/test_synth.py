@@ -169,11 +169,12 @@ def test_seeds_differ_and_reruns_resume(synthetic, tmp_path):
 
 @pytest.mark.parametrize("config", ["tshirt_longpants", "tshirt_shorts", "jersey_shortpants",
                                     "longsleeve_longpants_shoes", "outer_longsleeve_longpants",
-                                    "hair_longsleeve_longpants_shoes"])
+                                    "hair_longsleeve_longpants_shoes", "hair_dress_shoes"])
 def test_every_configuration_dresses_several_subjects(config):
     """Each configuration yields closed, layered garments with their named rings for several
     random subjects (the geometry alone, no scanning): shoes in one piece per foot, long sleeves
-    to the wrists, and every garment outside the ones beneath it where they overlap."""
+    to the wrists, a dress in one closed piece whose skirt hangs from the hips on the root
+    joint, and every garment outside the ones beneath it where they overlap."""
     import scipy.sparse as sp
 
     from clothcap_torch.config import load_garment_config
@@ -198,6 +199,8 @@ def test_every_configuration_dresses_several_subjects(config):
                     cuff = g.embedding[g.rings[f"sleeve_{side[0]}"]] @ rest.vertices
                     wrist = rest.joint(f"{side}_wrist")
                     assert np.linalg.norm(cuff.mean(0) - wrist) < 0.06
+            if g.params.type == "dress":
+                _check_dress(g, rest)
         offsets = garment_offsets(subject.garments, rest, 0.5, 1.0)
         layered = 0
         for i, inner in enumerate(subject.garments):
@@ -207,6 +210,22 @@ def test_every_configuration_dresses_several_subjects(config):
                 assert gap.size == 0 or gap.min() >= inner.params.thickness + 0.003 - 1e-9
                 layered += gap.size > 0
         assert layered   # e.g. a shirt over the waistband
+
+
+def _check_dress(dress, rest):
+    """Outer sheet, inner sheet and rims make one closed, consistently wound surface; the hem
+    hangs below the legs' parting, on the root joint alone, and the neckline follows the body."""
+    import trimesh
+
+    faces, _ = dress.surface_faces()
+    surface = trimesh.Trimesh(np.concatenate([dress.template] * 2), faces, process=False)
+    assert surface.is_watertight and surface.is_winding_consistent
+    assert surface.euler_number == 2 - 2 * (len(dress.rings) - 1)   # a sphere with 4 holes, twice
+    hem = dress.rings["hem"]
+    assert dress.template[hem, 1].max() < rest.joint("pelvis")[1] - 0.2
+    assert np.allclose(dress.weights[hem, 0], 1.0)
+    neck = dress.rings["neck"]
+    assert dress.weights[neck, 0].max() < 0.5 and (dress.ease > 0).all()
 
 
 def test_a_garment_left_out_is_made_but_not_worn(tmp_path):

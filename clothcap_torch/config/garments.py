@@ -29,6 +29,9 @@ class ClassPrior:
 
 #: garment types made of separate pieces (a shoe per foot); every other type is one piece
 TYPE_PIECES = {"shoes": 2}
+#: the rings a garment type's skirt template makes itself, by these names
+#: (stages/garments/template.py): a skirt's waist and hem, a dress's hem
+SKIRT_RINGS = {"skirt": ("waist", "hem"), "dress": ("hem",)}
 
 
 @dataclass(frozen=True)
@@ -128,4 +131,12 @@ def load_garment_config(name_or_path: str | os.PathLike) -> GarmentConfig:
                                   tuple((ring, tuple(parts)) for ring, parts in g["rings"].items()),
                                   bool(g.get("shared_parts", False)))
                      for g in data["garments"])
+    for g in garments:
+        missing = [r for r in SKIRT_RINGS.get(g.type, ()) if r not in g.ring_names]
+        if missing:
+            raise ConfigError(f"garment configuration {path}: garment {g.name!r} of type "
+                              f"{g.type} lacks the rings {missing}",
+                              expected=f"rings {list(SKIRT_RINGS[g.type])} (its template makes "
+                              "them by these names)", got=str(list(g.ring_names)),
+                              fix="name the rings so in the YAML")
     return GarmentConfig(data["name"], garments, _class_prior(data["skin"]["prior"], "skin", path))

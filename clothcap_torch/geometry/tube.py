@@ -55,3 +55,48 @@ def tube_mesh(centre: np.ndarray, heights: np.ndarray, radii: np.ndarray
     if normal @ out < 0:
         faces = faces[:, ::-1]
     return vertices, faces.astype(np.int64), ids[0].copy(), ids[-1].copy()
+
+
+def zip_loops(upper: np.ndarray, lower: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """A strip of triangles joining two closed loops around the vertical axis through
+    ``centre`` (x, z): ``upper`` (n, 3) and ``lower`` (m, 3), each ordered along its loop (either
+    way round). Every face joins consecutive vertices of the loops, walked round together by
+    azimuth, so the strip is a manifold band whatever the loops' shapes. Returns (n + m, 3)
+    faces into the stacked vertices ``[upper, lower]``, facing away from the axis: a garment's
+    top cut from the body joined to its skirt tube (a dress)."""
+    def walk(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The loop's ids counter-clockwise (seen from above, in x-z) from its vertex of least
+        azimuth, and their azimuths unwrapped along the loop."""
+        rel = points[:, [0, 2]] - centre
+        area = (rel[:, 0] * np.roll(rel[:, 1], -1) - np.roll(rel[:, 0], -1) * rel[:, 1]).sum()
+        order = np.arange(len(points)) if area > 0 else np.arange(len(points))[::-1]
+        phi = np.arctan2(rel[order, 1], rel[order, 0])
+        order = np.roll(order, -int(np.argmin(phi)))
+        phi = np.arctan2(rel[order, 1], rel[order, 0])
+        step = (np.diff(phi) + np.pi) % (2 * np.pi) - np.pi
+        return order, phi[0] + np.concatenate([[0.0], np.cumsum(step)])
+
+    (up, up_phi), (lo, lo_phi) = walk(upper), walk(lower)
+    n, m = len(up), len(lo)
+    lo = lo + n
+    faces = []
+    i = j = 0
+    while i < n or j < m:
+        # the next angle of each loop, once round the circle past its last vertex
+        next_up = up_phi[(i + 1) % n] + 2 * np.pi * ((i + 1) // n)
+        next_lo = lo_phi[(j + 1) % m] + 2 * np.pi * ((j + 1) // m)
+        if j >= m or (i < n and next_up <= next_lo):
+            faces.append((up[i % n], up[(i + 1) % n], lo[j % m]))
+            i += 1
+        else:
+            faces.append((up[i % n], lo[(j + 1) % m], lo[j % m]))
+            j += 1
+    faces = np.array(faces, dtype=np.int64)
+    vertices = np.concatenate([upper, lower])
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    radial = tri.mean(1) - np.array([centre[0], 0.0, centre[1]])
+    radial[:, 1] = 0.0
+    if (normal * radial).sum() < 0:
+        faces = faces[:, ::-1]
+    return faces

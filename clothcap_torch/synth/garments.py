@@ -104,6 +104,7 @@ GARMENT_RINGS = {
     "shorts": ("waist", "thigh_l", "thigh_r"),
     "shortpants": ("waist", "thigh_l", "thigh_r"),
     "skirt": ("waist", "hem"),
+    "dress": ("neck", "sleeve_l", "sleeve_r", "hem"),
     "shoes": ("ankle_l", "ankle_r"),
     "hair": ("hairline",),
     "outer": ("opening", "sleeve_l", "sleeve_r"),
@@ -202,6 +203,9 @@ def sample_garment_params(garment_type: str, rng: np.random.Generator) -> Garmen
                              {"waist": u(0.004, 0.008), "hem": u(0.03, 0.07)},
                              {"waist": 0.04, "hem": 0.1}, base_ease=u(0.004, 0.008),
                              thickness=0.0015, fold_amplitude=u(0.002, 0.005))
+    if garment_type == "dress":
+        from .dress import sample_dress_params   # made of this module's parts
+        return sample_dress_params(rng)
     raise ConfigError("garment type", expected=f"one of {list(GARMENT_TYPES)}",
                       got=repr(garment_type), fix="use a type the generator knows")
 
@@ -378,6 +382,9 @@ class Garment:
                                         # body point, for fields on the body)
     template_normals: np.ndarray | None = None
     attach: str = "body"                # "root": posed rigidly with the pelvis (paper 6.1)
+    weights: np.ndarray | None = None   # (Vg, K) skinning weights of a template garment that
+                                        # follows the body in part (a dress); None: from
+                                        # ``attach``
 
     @property
     def num_vertices(self) -> int:
@@ -417,12 +424,15 @@ def random_folds(rng: np.random.Generator, count: int, wavelength: tuple[float, 
     return folds
 
 
-def make_garment(name: str, body: RestBody, params: GarmentParams,
-                 rng: np.random.Generator) -> Garment:
-    functions = boundary_functions(body, params)
+def cut_garment(name: str, body: RestBody, functions: dict[str, np.ndarray],
+                expected: tuple[str, ...], pieces: int = 1):
+    """The body surface where every function of ``functions`` is negative, kept in its
+    ``pieces`` largest pieces, and its boundary loops named after the function that cut most
+    of each (ordered as ``expected``): (CutMesh, ring name -> loop). Raises ConfigError unless
+    exactly the rings ``expected`` came out."""
     names = list(functions)
     cut = largest_component(cut_surface(body.faces, np.stack([functions[n] for n in names])),
-                            TYPE_PIECES.get(params.type, 1))
+                            pieces)
     rings: dict[str, np.ndarray] = {}
     for loop in boundary_loops(cut.faces):
         votes = cut.active[loop]
@@ -433,16 +443,34 @@ def make_garment(name: str, body: RestBody, params: GarmentParams,
         if ring in rings:
             ring = f"{ring}_{len(rings)}"
         rings[ring] = loop
-    expected = GARMENT_RINGS[params.type]
     missing = [r for r in expected if r not in rings]
     if missing or len(rings) != len(expected):
-        raise ConfigError(f"garment '{name}' ({params.type}) came out with rings "
-                          f"{sorted(rings)}", expected=str(list(expected)),
+        raise ConfigError(f"garment {name} came out with rings {sorted(rings)}",
+                          expected=str(list(expected)),
                           fix="the body shape or garment parameters cut the cloth apart; "
                               "try another seed")
-    # ease: base plus extra towards each ring, smooth random variation
+    return cut, {r: rings[r] for r in expected}
+
+
+def make_garment(name: str, body: RestBody, params: GarmentParams,
+                 rng: np.random.Generator) -> Garment:
+    functions = boundary_functions(body, params)
+    expected = GARMENT_RINGS[params.type]
+    cut, rings = cut_garment(f"{name!r} ({params.type})", body, functions, expected,
+                             TYPE_PIECES.get(params.type, 1))
+    ease = garment_ease(body, params, functions, expected, rng)   # before the folds' draws
+    folds = random_folds(rng, 4, (0.06, 0.15), params.fold_amplitude)
+    return Garment(name=name, params=params, embedding=cut.embedding, faces=cut.faces,
+                   rings=rings, functions=functions, ease=ease, folds=folds)
+
+
+def garment_ease(body: RestBody, params: GarmentParams, functions: dict[str, np.ndarray],
+                 rings: tuple[str, ...], rng: np.random.Generator) -> np.ndarray:
+    """(S,) cloth-to-body distance before folds (m): the base ease plus the extra towards each
+    of ``rings`` (``hem_ease``, fading over ``hem_scale`` inside), a smooth random variation,
+    the sole under the feet, and never less than the cloth's thickness + 1.5 mm."""
     ease = np.full(len(body.vertices), params.base_ease)
-    for ring in expected:
+    for ring in rings:
         extra = params.hem_ease[ring] - params.base_ease
         ease += extra * np.exp(np.minimum(functions[ring], 0.0) / params.hem_scale[ring])
     centres = body.vertices[rng.choice(len(body.vertices), size=6, replace=False)]
@@ -450,11 +478,7 @@ def make_garment(name: str, body: RestBody, params: GarmentParams,
         d2 = ((body.vertices - c) ** 2).sum(1)
         ease += rng.uniform(-0.002, 0.003) * np.exp(-d2 / (2 * 0.08 ** 2))
     ease += params.sole * np.clip(-body.normals[:, 1], 0.0, 1.0) ** 2   # under the feet
-    ease = np.maximum(ease, params.thickness + 0.0015)
-    folds = random_folds(rng, 4, (0.06, 0.15), params.fold_amplitude)
-    return Garment(name=name, params=params, embedding=cut.embedding, faces=cut.faces,
-                   rings={r: rings[r] for r in expected},
-                   functions={k: v for k, v in functions.items()}, ease=ease, folds=folds)
+    return np.maximum(ease, params.thickness + 0.0015)
 
 
 def garment_offsets(garments: list[Garment], body: RestBody, time: float,

@@ -41,6 +41,7 @@ from ..io.writer import write_json, write_npz
 from .garments import (CUTS, GARMENT_TYPES, Garment, RestBody, apply_cuts, garment_offsets,
                        garment_rest_vertices, make_garment, make_skirt, rest_body,
                        sample_garment_params)
+from .dress import make_dress
 from .motion import FIRST_POSES, MOTIONS, capture_motion
 from .scanner import Samples, Surface, camera_ring, sample_surfaces, shade, visibility
 
@@ -174,7 +175,8 @@ def make_subject(model: BodyModel, config: GarmentConfig, settings: SynthConfig,
     body_faces = surface_face_mask(data.faces, data.interior_mask)
     rest = rest_body(rest_vertices, data.faces, data.weights, joints, data.joint_names,
                      keep_faces=body_faces)
-    garments = [(make_skirt if g.type == "skirt" else make_garment)(
+    makers = {"skirt": make_skirt, "dress": make_dress}
+    garments = [makers.get(g.type, make_garment)(
         g.name, rest, apply_cuts(sample_garment_params(g.type, rng), settings.cuts, rng), rng)
         for g in config.garments]
     tone = rng.integers(len(SKIN_TONES))
@@ -276,7 +278,8 @@ class Generator:
         self.camera_rotation = float(self.rng.uniform(0, 2 * math.pi))
         root = np.zeros(self.model.num_joints)
         root[0] = 1.0
-        weights = [np.tile(root, (g.num_vertices, 1)) if g.attach == "root"
+        weights = [g.weights if g.weights is not None else
+                   np.tile(root, (g.num_vertices, 1)) if g.attach == "root"
                    else np.asarray(g.embedding @ self.subject.rest.weights)
                    for g in self.subject.garments]
         self.garment_weights = [np.concatenate([w, w]) for w in weights]
@@ -303,9 +306,11 @@ class Generator:
             rest = torch.as_tensor(garment_rest_vertices(g, subject.rest, off))[None]
             with torch.no_grad():
                 posed = lbs.skin(rest, torch.as_tensor(w), transforms)[0].numpy()
-            if g.attach == "root":   # a rigid skirt: the legs push it out where they swing
-                posed = push_outside(posed, body, subject.body_faces,
-                                     g.params.thickness + 0.003)
+            # a skirt (a dress's) on the root joint: the legs push it out where they swing
+            rigid = (w[:, 0] > 1.0 - 1e-9) & (g.template is not None)
+            if rigid.any():
+                posed[rigid] = push_outside(posed[rigid], body, subject.body_faces,
+                                            g.params.thickness + 0.003)
             garments.append(posed)
         transl = self.transl[k].copy()
         transl[1] = -min([body[:, 1].min()] + [g[:, 1].min() for g in garments])  # soles

@@ -61,8 +61,7 @@ class _Packed:
         for part, start in zip(parts, offsets):
             faces.append(as_long(part.faces + start))
             local = unique_edges(part.faces)
-            firm = np.zeros(part.num_vertices, dtype=bool) if part.attach != "body" else \
-                extremity[part.source]
+            firm = (part.source >= 0) & extremity[np.maximum(part.source, 0)]   # -1: none
             vertex_weights.append(np.where(firm, extremity_weight, 1.0))
             edge_weights.append(np.where(firm[local].any(1), extremity_weight, 1.0))
             edges.append(local + start)

@@ -16,9 +16,11 @@ import numpy as np
 import scipy.sparse as sp
 from ...body import BodyModel
 from ...config import GarmentConfig, MultiClothConfig, SegmentConfig
+from ...config.garments import SKIRT_RINGS
 from ...errors import ClothCapError
 from ...geometry.topology import surface_face_mask, unique_edges
-from ...geometry.tube import radial_envelope, tube_mesh
+from ...body.parts import PART_NAMES
+from ...geometry.tube import radial_envelope, tube_mesh, zip_loops
 from ...segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 
 
@@ -152,21 +154,25 @@ def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
     return out
 
 
-#: garment types whose topology is not the body's: a template mesh on the root joint (6.1)
-TEMPLATE_TYPES = ("skirt",)
+#: garment types whose topology is not the body's, built from their rest-pose scan points: a
+#: skirt (a template mesh on the root joint, paper 6.1) and a dress (a top cut from the body
+#: joined to a skirt)
+TEMPLATE_TYPES = ("skirt", "dress")
 
 
 def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = "skirt",
-                   columns: int = 64, row_step: float = 0.015) -> Part:
-    """A skirt's template (paper 6.1): a tube around the vertical axis between the top and the
-    bottom of ``points`` (M, 3), the garment's scan points of the first frame brought into the
-    rest pose by the root joint, as wide in every direction as they reach and never narrower
-    going down; rings ``waist`` and ``hem``; skinned to the root joint alone."""
+                   columns: int = 64, row_step: float = 0.015, top: float | None = None
+                   ) -> Part:
+    """A skirt's template (paper 6.1): a tube around the vertical axis between the top (or
+    ``top``) and the bottom of ``points`` (M, 3), the garment's scan points of the first frame
+    brought into the rest pose by the root joint, as wide in every direction as they reach and
+    never narrower going down; rings ``waist`` and ``hem``; skinned to the root joint alone."""
     if len(points) < 50:
         raise MultiClothError(f"the {name} covers too little of the first frame for its "
                               "template", expected="at least 50 of its scan points",
                               got=str(len(points)), fix="check the segmentation")
-    top, bottom = np.quantile(points[:, 1], [0.99, 0.01])
+    high, bottom = np.quantile(points[:, 1], [0.99, 0.01])
+    top = high if top is None else top
     rows = max(6, int(round((top - bottom) / row_step)) + 1)
     heights = np.linspace(top, bottom, rows)
     centre = np.median(points[:, [0, 2]], axis=0)
@@ -178,6 +184,34 @@ def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = 
     weights[:, 0] = 1.0
     return Part(name, label, -np.ones(len(vertices), dtype=np.int64), faces,
                 {"waist": waist, "hem": hem}, [], weights, vertices, attach="root")
+
+
+def dress_seam(rest: np.ndarray, part_labels: np.ndarray) -> float:
+    """The height (m, rest pose) where a dress's top cut from the body meets its skirt: half way
+    up the body model's ``hips`` part, above where the legs part and below the waist."""
+    hips = rest[part_labels == PART_NAMES.index("hips"), 1]
+    return float(0.5 * (hips.min() + hips.max()))
+
+
+def dress_template(top: Part, seam_loop: np.ndarray, points: np.ndarray, seam: float,
+                   num_joints: int) -> Part:
+    """A dress's template: ``top``, its part cut from the body above the height ``seam``, joined
+    along ``seam_loop`` (its boundary there) to a skirt tube from just below the
+    seam to the bottom of ``points`` (the dress's rest-pose scan points, as
+    :func:`skirt_template`'s). The top's vertices follow the body; the tube's, skinned to the
+    root joint, hang from the hips (``source`` -1). Rings: the top's and ``hem``."""
+    skirt = skirt_template(points[points[:, 1] < seam + 0.03], top.label, num_joints,
+                           top.name, top=seam - 0.015)
+    n = top.num_vertices
+    centre = np.median(points[:, [0, 2]], axis=0)
+    strip = zip_loops(top.rest[seam_loop], skirt.rest[skirt.rings["waist"]], centre)
+    faces = np.concatenate([top.faces, np.concatenate([seam_loop, n + skirt.rings["waist"]])[
+        strip], n + skirt.faces])
+    hem = next(lp for lp in boundary_loops(faces) if n + skirt.rings["hem"][0] in lp)
+    return Part(top.name, top.label, np.concatenate([top.source, skirt.source]), faces,
+                {**top.rings, "hem": hem}, top.loops,
+                np.concatenate([top.weights, skirt.weights]),
+                np.concatenate([top.rest, skirt.rest]))
 
 
 def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
@@ -197,14 +231,18 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
     adjacency = vertex_adjacency(unique_edges(data.faces), data.num_vertices)
     parts = []
     for label, name in enumerate(names):
-        if label > 0 and garments.garments[label - 1].type in TEMPLATE_TYPES:
-            if not template_points or label not in template_points:
-                raise MultiClothError(f"garment {name} needs its template's points",
-                                      expected="its rest-pose scan points (template_points)")
+        kind = garments.garments[label - 1].type if label > 0 else "skin"
+        if kind in TEMPLATE_TYPES and (not template_points or label not in template_points):
+            raise MultiClothError(f"garment {name} needs its template's points",
+                                  expected="its rest-pose scan points (template_points)")
+        if kind == "skirt":
             parts.append(skirt_template(template_points[label], label, model.num_joints,
                                         name))
             continue
-        piece = faces[labels == label]
+        piece, seam_loop = faces[labels == label], None
+        if kind == "dress":   # the top above the seam here, the skirt below it after
+            seam = dress_seam(rest, data.part_labels)
+            piece, seam_loop = _above(piece, rest, seam, name)
         if len(piece) == 0:
             raise MultiClothError(f"the segmented template has no {name} part",
                                   expected=f"faces labelled {name} in the first frame",
@@ -215,18 +253,57 @@ def cut_template(model: BodyModel, rest: np.ndarray, vertex_labels: np.ndarray,
             other = [lp for lp in loops if len(lp) >= 3]
         else:
             entry = garments.garments[label - 1]
-            found = name_rings(loops, entry.rings, data.part_labels, adjacency,
+            specs = entry.rings
+            if seam_loop is not None:   # named by the skirt: the hem; never the seam
+                loops = [lp for lp in loops if set(lp.tolist()) != set(seam_loop.tolist())]
+                specs = tuple((r, parts) for r, parts in specs
+                              if r not in SKIRT_RINGS[kind])
+            found = name_rings(loops, specs, data.part_labels, adjacency,
                                segment.ring_band_hops, segment.ring_min_vertices,
                                segment.ring_min_share, data.v_template)
             rings, other = found.named, [lp for lp in found.unnamed if len(lp) >= 3]
         used = np.unique(piece)
         local = -np.ones(data.num_vertices, dtype=np.int64)
         local[used] = np.arange(len(used))
-        parts.append(Part(name, label, used, local[piece], {r: local[lp] for r, lp in
-                                                            rings.items()},
-                          [local[lp] for lp in other], data.weights[used].astype(np.float64),
-                          rest[used].astype(np.float64)))
+        part = Part(name, label, used, local[piece], {r: local[lp] for r, lp in rings.items()},
+                    [local[lp] for lp in other], data.weights[used].astype(np.float64),
+                    rest[used].astype(np.float64))
+        if seam_loop is not None:
+            part = dress_template(part, local[seam_loop], template_points[label], seam,
+                                  model.num_joints)
+        parts.append(part)
     return parts
+
+
+def _above(piece: np.ndarray, rest: np.ndarray, seam: float, name: str
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """A dress's faces (F, 3) with every vertex above the height ``seam`` in the rest body
+    (V, 3), their largest connected piece, and the boundary loop along the seam (the one of
+    most vertices next to the faces left out). Raises MultiClothError unless the cut goes
+    round the hips in one loop."""
+    high = (rest[piece, 1] >= seam).all(1)
+    kept = piece[high]
+    if len(kept) == 0:
+        raise MultiClothError(f"the {name} has no faces above the hips", fix="check the "
+                              "segmentation of the first frame")
+    adj = face_adjacency(kept)
+    _, comp = sp.csgraph.connected_components(adj, directed=False)
+    kept = kept[comp == np.bincount(comp).argmax()]
+    below = np.zeros(len(rest), bool)
+    below[piece[~high].reshape(-1)] = True
+    loops = boundary_loops(kept)
+    share = [below[lp].mean() for lp in loops]
+    seam_loop = loops[int(np.argmax(share))]
+    centre = np.median(rest[seam_loop][:, [0, 2]], axis=0)
+    rel = rest[seam_loop][:, [0, 2]] - centre
+    turn = np.abs(np.diff(np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))).sum())
+    if max(share, default=0.0) < 0.8 or turn < np.pi:
+        raise MultiClothError(f"the {name}'s cut at the hips is not one loop round the body",
+                              expected="the dress labelled all round the hips in the first "
+                              "frame", got=f"{len(loops)} boundary loops, the best "
+                              f"{max(share, default=0.0):.0%} along the seam",
+                              fix="check the segmentation of the first frame")
+    return kept, seam_loop
 
 
 # ----- the template on disk ----------------------------------------------------------------
