@@ -125,6 +125,30 @@ def test_targets_and_their_errors(open_model, tmp_path):
 
 
 # ----- the stage end to end ---------------------------------------------------------------------
+def test_a_frame_posed_with_other_betas_keeps_its_body_in_place(open_model):
+    """The tracking's translation goes with the tracking's betas: undressing with the MCS's
+    betas moves it so the body's centroid stays where the tracking's body was, whatever the
+    pose; the unchanged translation would put it J_0(a) - J_0(b) off (the root joint)."""
+    from clothcap_torch.config import load_config
+    from clothcap_torch.stages.undress import FrameCloth, Undresser
+
+    gen = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(1, open_model.num_betas, generator=gen) * 1.5 for _ in range(2))
+    pose = 0.3 * torch.randn(1, 3 * open_model.num_joints, generator=gen)
+    transl = torch.tensor([[0.1, 0.9, -0.2]])
+    frame = FrameCloth(0, pose, transl, [], np.zeros((0, 3)), a)
+    undresser = Undresser(open_model, load_config().retarget,
+                          np.zeros(open_model.num_vertices, bool))
+    moved = undresser.transl_for(frame, b)
+    centre = lambda betas, t: open_model(betas, pose, t).vertices[0].mean(0)  # noqa: E731
+    assert torch.allclose(centre(b, moved), centre(a, transl), atol=1e-5)
+    assert (centre(b, transl) - centre(a, transl)).norm() > 0.005   # 5 mm and more apart
+    assert torch.allclose(undresser.transl_for(frame, a), transl)
+    beta = b.clone().requires_grad_(True)       # differentiable in the betas (the MCS fit)
+    grad, = torch.autograd.grad(undresser.transl_for(frame, beta).sum(), beta)
+    assert torch.isfinite(grad).all() and grad.abs().max() > 0
+
+
 def test_the_generator_writes_a_minimally_clothed_scan(tracked):
     seq = tracked[0]
     manifest = json.loads((seq / "sequence.json").read_text())

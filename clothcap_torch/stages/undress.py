@@ -91,6 +91,20 @@ class Undresser:
             ~covered & ~model.data.interior_mask)
         self.skin_ids = torch.as_tensor(np.flatnonzero(usable), device=ref.device)
 
+    def transl_for(self, frame: "FrameCloth", betas: torch.Tensor,
+                   transl: torch.Tensor | None = None) -> torch.Tensor:
+        """The translation (1, 3) that puts a body of ``betas`` (1, S), posed with ``frame``'s
+        pose, where ``frame``'s translation (or ``transl``, one of the frame's betas) put the
+        frame's own body: their centroids coincide. The translation moves the root joint
+        J_0(beta), which moves with the shape, so the same translation puts a body of other
+        betas centimetres off (a tracking whose legs were shortened to stand in thick-soled
+        shoes, against the MCS's true legs: 25 mm, docs/decisions.md)."""
+        start = frame.transl if transl is None else transl
+        centroid = lambda b: self.model(b, frame.pose).vertices[0].mean(0)  # noqa: E731
+        with torch.no_grad():
+            own = centroid(frame.betas)
+        return start + (own - centroid(betas))[None]
+
     # ----- correspondences ---------------------------------------------------------------
     def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
                      ) -> ClothTarget | None:
@@ -177,12 +191,13 @@ class Undresser:
         transls = [f.transl.detach().clone().requires_grad_(True) for f in frames]
         skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
         optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
+        # each frame's translation moves with beta's root joint (see transl_for)
         history = []
         for sigma in c.mcs_sigmas:
             def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
                 rest = model.shape(beta)[0] + detail
-                posed = [model.pose_vertices(rest, beta, p, t)[0]
-                         for p, t in zip(poses, transls)]
+                posed = [model.pose_vertices(rest, beta, p, self.transl_for(f, beta, t))[0]
+                         for p, t, f in zip(poses, transls, frames)]
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
                         for s, p in zip(skins, posed)]
                 cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
@@ -193,7 +208,8 @@ class Undresser:
                     total: dict[str, torch.Tensor] = {}
                     for f, p, t, s, co, cl, rv in zip(frames, poses, transls, skins, corr,
                                                       cloth, reverse):
-                        posed = model.pose_vertices(rest, beta, p, t)[0]
+                        posed = model.pose_vertices(rest, beta, p,
+                                                    self.transl_for(f, beta, t))[0]
                         for k, v in self._terms(posed, s, co, cl, True, sigma, rv).items():
                             total[k] = total.get(k, 0.0) + v / len(frames)
                         total["pose"] = total.get("pose", 0.0) + c.w_pose * (
@@ -223,7 +239,9 @@ class Undresser:
         the pose (1, P), the translation (1, 3) and the energies of every round."""
         c, topo, model = self.config, self.topology, self.model
         dyna = ((start - mcs) if start is not None else torch.zeros_like(mcs)).detach().clone()
-        pose, transl = frame.pose.detach().clone(), frame.transl.detach().clone()
+        with torch.no_grad():
+            transl = self.transl_for(frame, betas).detach().clone()
+        pose = frame.pose.detach().clone()
         for p in (dyna, pose, transl):
             p.requires_grad_(True)
         skin = self._skin_subset(frame.skin, seed)
@@ -270,13 +288,15 @@ def _vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor
 @dataclass
 class FrameCloth:
     """What undressing needs of one tracked frame: pose (1, P), transl (1, 3), the posed
-    garments ``[(vertices (Vg, 3), faces (Fg, 3))]`` and the skin's scan points (N, 3)."""
+    garments ``[(vertices (Vg, 3), faces (Fg, 3))]``, the skin's scan points (N, 3) and the
+    betas (1, S) the pose and translation were fitted with (the tracking's)."""
 
     frame_id: int
     pose: torch.Tensor
     transl: torch.Tensor
     garments: list[tuple[np.ndarray, np.ndarray]]
     skin: np.ndarray
+    betas: torch.Tensor
 
 
 # ----- the MCS from a minimally clothed scan -------------------------------------------------
@@ -293,10 +313,12 @@ def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
     pts = torch.as_tensor(points, dtype=ref.dtype, device=ref.device)
     aligner = SingleMeshAligner(model, config.align)
     state = aligner.fit_model(aligner.subset(pts))
-    frame = FrameCloth(-1, state.pose.detach(), state.transl.detach(), [], points)
+    frame = FrameCloth(-1, state.pose.detach(), state.transl.detach(), [], points,
+                       state.betas.detach())
     rest, betas, history = undresser.mcs_from_frames([frame], state.betas.detach())
     with torch.no_grad():
-        posed = model.pose_vertices(rest, betas, state.pose, state.transl)[0]
+        posed = model.pose_vertices(rest, betas, state.pose,
+                                    undresser.transl_for(frame, betas))[0]
     residual = scan_to_mesh(pts, posed, aligner.topology.surface_faces)
     stats = {"scan_to_mesh_mean_mm": float(residual.mean() * 1e3),
              "energies": [r.energies for r in history]}
@@ -304,8 +326,9 @@ def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
 
 
 def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
-                model: BodyModel) -> FrameCloth:
-    """Frame ``frame_id``'s tracked garments, pose and skin points (``points`` its scan)."""
+                model: BodyModel, betas: np.ndarray) -> FrameCloth:
+    """Frame ``frame_id``'s tracked garments, pose and skin points (``points`` its scan);
+    ``betas`` (S,) the tracking's."""
     ref = model.v_template
     data = read_arrays(artifact_path(out, "track_garments", "garments", frame_id),
                        ("pose", "transl", *(f"{p.name}__vertices" for p in parts)),
@@ -315,7 +338,7 @@ def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
     t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa: E731
     garments = [(data[f"{p.name}__vertices"], p.faces) for p in parts if p.label > 0]
     return FrameCloth(frame_id, t(data["pose"]), t(data["transl"]), garments,
-                      points[seg["point_labels"] == 0])
+                      points[seg["point_labels"] == 0], t(np.asarray(betas)))
 
 
 def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> str:
@@ -350,7 +373,7 @@ def _make_mcs(out: Path, seq: Any, model: BodyModel, config: Config, undresser: 
         chosen = np.unique(np.linspace(0, len(done) - 1, config.retarget.mcs_frames)
                            .round().astype(int))
         frames = [frame_cloth(out, done[i], parts, seq.read_frame(ids.index(done[i])).points,
-                              model) for i in chosen]
+                              model, track_betas) for i in chosen]
         betas0 = torch.as_tensor(track_betas, dtype=ref.dtype, device=ref.device)[None]
         mcs, betas, history = undresser.mcs_from_frames(frames, betas0)
         stats = {"frames": [f.frame_id for f in frames],
@@ -390,11 +413,13 @@ def _capture_garments(out: Path, frame_id: int, item: dict[str, Any], frame: Fra
 @dataclass
 class Undressing:
     """What the frames of ``clothcap undress`` share: the MCS and its betas (1, V, 3), (1, S),
-    the captured garments and their UV layouts (None until the first frame made them), and
-    the previous frame's undressed shape (the next one's start)."""
+    the tracking's betas (S,) (its poses' and translations'), the captured garments and their
+    UV layouts (None until the first frame made them), and the previous frame's undressed
+    shape (the next one's start)."""
 
     mcs: torch.Tensor
     betas: torch.Tensor
+    track_betas: np.ndarray
     captured: list[CapturedGarment] | None = None
     layouts: dict[str, tuple[Any, Any]] | None = None
     previous: torch.Tensor | None = None
@@ -409,7 +434,8 @@ def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Confi
     frame_id = item["frame_id"]
     garment_parts = [p for p in parts if p.label > 0]
     body_faces = undresser.topology.surface_faces
-    frame = frame_cloth(out, frame_id, parts, item["points"].numpy(), model)
+    frame = frame_cloth(out, frame_id, parts, item["points"].numpy(), model,
+                        shared.track_betas)
     began = time.perf_counter()
     mcs, betas = shared.mcs, shared.betas
     undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame,
@@ -418,7 +444,7 @@ def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Confi
         raise RetargetError(f"frame {frame_id}: the undressed shape is not finite",
                             expected="finite vertices and pose", got="NaN or inf",
                             fix="check the frame's multi-cloth alignment")
-    frame.pose, frame.transl = pose, transl
+    frame.pose, frame.transl, frame.betas = pose, transl, betas
     rest_garments = {}
     with torch.no_grad():
         for p, (verts, _) in zip(garment_parts, frame.garments):
@@ -463,13 +489,13 @@ def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Confi
 
 
 def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, config: Config,
-            parts: list[Part], force: bool) -> tuple[int, Undressing]:
+            parts: list[Part], track_betas: np.ndarray, force: bool) -> tuple[int, Undressing]:
     """The MCS, the captured garments and their layouts where earlier work made them, and
     where an earlier run of the stage left off."""
     ref = model.v_template
     t = lambda a: torch.as_tensor(a, dtype=ref.dtype, device=ref.device)[None]  # noqa: E731
     with np.load(artifact_path(out, "undress", "mcs")) as data:
-        shared = Undressing(t(data["vertices"]), t(data["betas"]))
+        shared = Undressing(t(data["vertices"]), t(data["betas"]), track_betas)
     garments_path = artifact_path(out, "undress", "garments")
     if force:
         return 0, shared
@@ -508,7 +534,7 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     if force or not artifact_path(out, "undress", "mcs").is_file():
         _make_mcs(out, seq, model, config, undresser, source, mcs_scan, parts, done,
                   track_betas)
-    start, shared = _resume(out, run, ids, model, config, parts, force)
+    start, shared = _resume(out, run, ids, model, config, parts, track_betas, force)
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
