@@ -312,6 +312,48 @@ def test_region_report_sees_a_lost_arm(open_model):
     assert limbs_of(["arm_l"]) == ("arm_l",) and limbs_of(["trunk"]) == tuple(LIMBS)
 
 
+def test_surrounded_tells_the_inside_of_a_tube_from_beside_a_wall():
+    from clothcap_torch.stages.align.robust_pose import surrounded
+
+    rng = np.random.default_rng(0)
+    phi, y = rng.uniform(-np.pi, np.pi, 4000), rng.uniform(0.0, 1.0, 4000)
+    tube = np.stack([0.2 * np.cos(phi), y, 0.2 * np.sin(phi)], 1)
+    inside = np.array([[0.05, 0.5, 0.0], [-0.1, 0.3, 0.05]])
+    assert surrounded(inside, tube).all()
+    wall = tube[tube[:, 0] > 0]                               # half the tube: a wall
+    assert not surrounded(np.array([[-0.05, 0.5, 0.0]]), wall).any()
+    assert not surrounded(np.array([[0.0, 1.5, 0.0]]), tube).any()     # no points at its height
+
+
+def test_legs_inside_a_long_skirt_are_hidden_and_a_leg_lifted_out_of_it_is_lost(open_model):
+    """The scan of a body whose legs a long skirt hides (a tube of points from the hips to
+    mid-calf round both legs): the straight legs inside it are far from every point, yet the
+    skirt surrounds them, so they are not lost; a leg the fit lifts out through the skirt is."""
+    model = open_model
+    aligner = SingleMeshAligner(model, load_config().align)
+    body = _posed(model, _pose_with(model)).vertices[0]
+    scan = _surface_points(model, body, n=12000).numpy()
+    _, nearest = KDTree(body.numpy()).query(scan)
+    parts = model.data.part_labels[nearest]
+    legs = np.isin(model.data.part_labels, [PART_INDEX[p] for p in ("thigh_l", "thigh_r")])
+    leg_v = body.numpy()[legs]
+    top = leg_v[:, 1].max()
+    hem = top - 0.6
+    centre = np.median(leg_v[:, [0, 2]], axis=0)
+    radius = np.linalg.norm(leg_v[:, [0, 2]] - centre, axis=1).max() + 0.08
+    hidden = np.isin(parts, [PART_INDEX[p] for p in ("thigh_l", "thigh_r", "calf_l", "calf_r")])
+    keep = scan[~(hidden & (scan[:, 1] > hem))]
+    rng = np.random.default_rng(1)
+    phi, y = rng.uniform(-np.pi, np.pi, 5000), rng.uniform(hem, top, 5000)
+    skirt = np.stack([centre[0] + radius * np.cos(phi), y, centre[1] + radius * np.sin(phi)], 1)
+    points = torch.as_tensor(np.concatenate([keep, skirt]), dtype=torch.float32)
+    straight = aligner.judge(points, body)
+    assert not set(straight.lost) & {"leg_l", "leg_r"}, straight.as_dict()
+    assert straight.far_share["leg_l"] > aligner.config.lost_far_share   # far, yet inside
+    lifted = _posed(model, _pose_with(model, left_hip=(-1.4, 0.0, 0.0))).vertices[0]
+    assert "leg_l" in aligner.judge(points, lifted).lost
+
+
 def test_a_stage_one_mesh_that_leaves_an_arm_unexplained_is_recorded_lost(open_model):
     """The stage-1 frame is judged on its aligned mesh A: an arm A hangs down while the scan's
     is raised is recorded lost with its share of far points; A on the raised arm is not."""

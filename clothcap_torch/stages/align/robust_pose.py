@@ -348,10 +348,37 @@ REGIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: Regions a garment can hide by hanging round them (a long skirt or dress round the legs):
+#: where the scan surrounds their far vertices, those are inside the cloth, not lost.
+HANGING_REGIONS = ("leg_l", "leg_r")
+
+
+def surrounded(vertices: np.ndarray, points: np.ndarray, radius: float = 0.5,
+               band: float = 0.02, max_gap: float = np.pi / 2) -> np.ndarray:
+    """(n,) bool: whether the scan points (N, 3) within ``band`` m of each vertex's height
+    (vertices (n, 3)) and ``radius`` m of it across lie all round it, with no gap in azimuth
+    wider than ``max_gap``: the vertex is inside a tube of cloth (legs in a long skirt), not in
+    the empty space beside the body, where a lost limb's vertices are."""
+    order = np.argsort(points[:, 1])
+    ys = points[order, 1]
+    out = np.zeros(len(vertices), bool)
+    for i, v in enumerate(vertices):
+        lo, hi = np.searchsorted(ys, [v[1] - band, v[1] + band])
+        rel = points[order[lo:hi]][:, [0, 2]] - v[[0, 2]]
+        rel = rel[(rel ** 2).sum(1) < radius ** 2]
+        if len(rel) < 8:
+            continue
+        phi = np.sort(np.arctan2(rel[:, 1], rel[:, 0]))
+        gaps = np.diff(np.concatenate([phi, phi[:1] + 2 * np.pi]))
+        out[i] = gaps.max() < max_gap
+    return out
+
+
 def part_report(point_dist: np.ndarray, point_part: np.ndarray, vertices: np.ndarray,
                 vertex_part: np.ndarray, visible: np.ndarray, scan_tree: KDTree,
                 far: float, max_far_share: float, max_vertex_gap: float,
-                min_points: int = 50) -> PartReport:
+                min_points: int = 50, points: np.ndarray | None = None,
+                sample: int = 200) -> PartReport:
     """Judge a fit per body region (:data:`REGIONS`).
 
     Args:
@@ -364,6 +391,9 @@ def part_report(point_dist: np.ndarray, point_part: np.ndarray, vertices: np.nda
         max_far_share: a part with a larger share of unexplained points (and at least
             ``min_points`` points) is lost.
         max_vertex_gap: a part whose vertices are farther from the scan (median) is lost.
+        points: (N, 3) the scan points, or None: where given, a region of
+            :data:`HANGING_REGIONS` whose vertices farther than ``far`` from the scan are
+            :func:`surrounded` by it (80% of up to ``sample`` of them) is hidden, not lost.
     """
     gap, _ = scan_tree.query(np.ascontiguousarray(vertices[visible], dtype=np.float32))
     gap_part = vertex_part[visible]
@@ -375,10 +405,24 @@ def part_report(point_dist: np.ndarray, point_part: np.ndarray, vertices: np.nda
         own = gap[np.isin(gap_part, ids)]
         median = float(np.median(own)) if len(own) else 0.0
         far_share[name], vertex_gap[name] = share, 1e3 * median
-        if share > max_far_share or median > max_vertex_gap:
+        if (share > max_far_share or median > max_vertex_gap) and not (
+                points is not None and name in HANGING_REGIONS
+                and _hidden(vertices[visible][np.isin(gap_part, ids)], own, far, points,
+                            sample)):
             lost.append(name)
     return PartReport(far_share, vertex_gap, float((point_dist > far).mean()), lost,
                       1e3 * float(np.quantile(point_dist, 0.95)))
+
+
+def _hidden(vertices: np.ndarray, gap: np.ndarray, far: float, points: np.ndarray,
+            sample: int) -> bool:
+    """Whether the region's vertices (n, 3) farther than ``far`` from the scan (``gap`` (n,))
+    are inside cloth the scan ``points`` surround (80% of an even sample of ``sample``)."""
+    off = vertices[gap > far]
+    if len(off) == 0:
+        return False
+    pick = np.linspace(0, len(off) - 1, min(sample, len(off))).round().astype(int)
+    return bool(surrounded(off[pick], points).mean() >= 0.8)
 
 
 def limbs_of(regions: list[str]) -> tuple[str, ...]:
@@ -389,5 +433,5 @@ def limbs_of(regions: list[str]) -> tuple[str, ...]:
     return tuple(r for r in regions if r in LIMBS)
 
 
-__all__ = ["LIMBS", "LIMB_RESET", "REGIONS", "PartReport", "ScanMatch", "limbs_of", "part_report",
-           "search_limbs", "search_root"]
+__all__ = ["HANGING_REGIONS", "LIMBS", "LIMB_RESET", "REGIONS", "PartReport", "ScanMatch",
+           "limbs_of", "part_report", "search_limbs", "search_root", "surrounded"]

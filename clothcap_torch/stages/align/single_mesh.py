@@ -428,7 +428,8 @@ class SingleMeshAligner:
         point_part = parts[faces[corr.face_ids, 0].cpu().numpy()]
         tree = KDTree(np.ascontiguousarray(points.cpu().numpy(), dtype=np.float32))
         return part_report(dist, point_part, surface.detach().cpu().numpy(), parts,
-                           self.visible, tree, c.lost_far, c.lost_far_share, c.lost_vertex_gap)
+                           self.visible, tree, c.lost_far, c.lost_far_share, c.lost_vertex_gap,
+                           points=points.detach().cpu().numpy())
 
     def doubtful_regions(self, points: torch.Tensor, surface: torch.Tensor
                          ) -> tuple[PartReport, list[str]]:
