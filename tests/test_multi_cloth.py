@@ -164,6 +164,27 @@ def test_skirt_template_is_an_open_tube_on_the_root_joint():
     assert np.array_equal(again.faces, part.faces) and again.attach == "root"
 
 
+def test_only_the_skin_is_held_firmly_on_hands_feet_and_head():
+    """The coupling and Laplacian hold the skin's hand, foot and head vertices 50x more firmly
+    (their small triangles would follow the noise); a garment cut from the same vertices (a
+    shoe, hair) is cloth standing off them by a sole or a volume, and is held as any garment;
+    a template vertex of no body vertex (-1) never is."""
+    from clothcap_torch.stages.garments.aligner import _Packed
+    from clothcap_torch.stages.garments.template import Part
+
+    extremity = np.array([True, True, True, False])
+    faces = np.array([[0, 1, 2]])
+
+    def part(label, source):
+        return Part("p", label, np.array(source), faces, {}, [np.arange(3)], np.zeros((3, 2)),
+                    np.zeros((3, 3)))
+
+    packed = _Packed.of([part(0, [0, 1, 2]), part(1, [0, 1, 2]), part(2, [-1, -1, 3])],
+                        extremity, 50.0, f64, torch.device("cpu"))
+    assert packed.vertex_weights.tolist() == [50.0] * 3 + [1.0] * 6
+    assert packed.edge_weights.tolist() == [50.0] * 3 + [1.0] * 6
+
+
 def _directed_edges(faces):
     return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
 

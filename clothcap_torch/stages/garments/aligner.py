@@ -51,8 +51,10 @@ class _Packed:
     def of(cls, parts: list[Part], extremity: np.ndarray, extremity_weight: float,
            dtype: torch.dtype, device: torch.device) -> "_Packed":
         """``extremity`` (V,) bool marks the body model's hand, foot and head vertices, whose
-        part vertices are held ``extremity_weight`` times more firmly by the coupling and the
-        Laplacian (as the coupling of paper 5.1)."""
+        skin part vertices are held ``extremity_weight`` times more firmly by the coupling and
+        the Laplacian (as the coupling of paper 5.1). A garment's vertices on them are not:
+        shoes and hair stand off the feet and head by a sole and a volume the body model's
+        shape cannot hold (held firmly, the shoe missed its sole by 8.5 mm, docs/decisions.md)."""
         offsets = np.cumsum([0] + [p.num_vertices for p in parts]).tolist()
         as_long = lambda a: torch.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa
         as_float = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa
@@ -61,7 +63,7 @@ class _Packed:
         for part, start in zip(parts, offsets):
             faces.append(as_long(part.faces + start))
             local = unique_edges(part.faces)
-            firm = (part.source >= 0) & extremity[np.maximum(part.source, 0)]   # -1: none
+            firm = (part.label == 0) & (part.source >= 0) & extremity[np.maximum(part.source, 0)]
             vertex_weights.append(np.where(firm, extremity_weight, 1.0))
             edge_weights.append(np.where(firm[local].any(1), extremity_weight, 1.0))
             edges.append(local + start)
