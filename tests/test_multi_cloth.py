@@ -429,6 +429,29 @@ def test_multi_cloth_against_ground_truth(tracked_100k):
             assert frame[f"drift_mm_{garment}"] <= 10.0
 
 
+def test_a_dress_and_shoes_end_to_end(open_model, tmp_path):
+    """A dress over shoes, 2 frames of 30k points, through alignment, segmentation and
+    multi-cloth: the dress is one part, its top cut from the body and its skirt a template of
+    its own, fitted within 2.5 mm with its hem within 8 mm; the shoes reach their soles."""
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.synth import synthesize
+
+    seq, out = tmp_path / "seq", tmp_path / "out"
+    synthesize(seq, SynthConfig(garments="dress_shoes", frames=2, points=30_000, seed=0))
+    assert main(["run", str(seq), "--garments", "dress_shoes", "--out", str(out)]) in (0, 1)
+    with np.load(out / ARTIFACTS["template"]["path"]) as data:
+        dress = {p.name: p for p in parts_from_arrays(dict(data))}["upper"]
+    assert (dress.source >= 0).any() and (dress.source < 0).any()
+    assert set(dress.rings) == {"neck", "sleeve_l", "sleeve_r", "hem"}
+    metrics = evaluate_garments(out, seq, open_model)
+    assert metrics["frames_evaluated"] == 2
+    for frame in metrics["frames"]:
+        assert frame["scan_to_mesh_mm_upper"] <= 2.5, frame
+        assert frame["scan_to_mesh_mm_shoe"] <= 4.0, frame     # 8.5 held like the feet
+        assert frame["ring_error_mm_upper__hem"] <= 8.0, frame
+        assert frame["flipped_faces_upper"] == 0
+
+
 def test_outputs_follow_the_schema_resume_and_round_trip(tracked):
     seq, out, model = tracked
     run = json.loads((out / "garments" / "run.json").read_text())
