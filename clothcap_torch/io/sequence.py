@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ClothCapError
-from .scans import (SCAN_FORMATS, Scan, ScanError, check_scan, guess_units, read_scan,
+from .scans import (SCAN_FORMATS, Scan, check_scan, guess_units, read_scan,
                     read_scan_raw, scan_format_of)
 from .pickles import load_pickle
 from .schema import SchemaError, validate

@@ -415,11 +415,11 @@ class MultiClothAligner:
         def cloth() -> torch.Tensor:
             return self.pose(rest, state.pose, state.transl)
 
-        prior = None
-        if c.w_spine_evenness:
-            def prior() -> dict[str, torch.Tensor]:
-                return {"spine_evenness": c.w_spine_evenness
-                        * chain_unevenness(state.pose, self.spine)[0]}
+        def spine_prior() -> dict[str, torch.Tensor]:
+            return {"spine_evenness": c.w_spine_evenness
+                    * chain_unevenness(state.pose, self.spine)[0]}
+
+        prior = spine_prior if c.w_spine_evenness else None
 
         optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
         for sigma in c.track_pose_sigmas:   # the parts' data (L = C(L_bar, theta)), the spine
