@@ -228,17 +228,19 @@ class Undresser:
 
     # ----- one frame -------------------------------------------------------------------------
     def undress_frame(self, mcs: torch.Tensor, betas: torch.Tensor, frame: "FrameCloth",
-                      start: torch.Tensor | None = None, seed: int = 0
+                      seed: int = 0
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[RoundRecord]]:
         """``N_bar_k`` (1, V, 3) in the rest pose: inside ``frame``'s cloth, on its skin, close
-        to the MCS ``mcs`` (1, V, 3) (Eq. 22: ``D_dyna_k = N_bar_k - N_bar_mcs``); warm
-        started from ``start`` (the previous frame's, or the MCS). The pose and translation
+        to the MCS ``mcs`` (1, V, 3) (Eq. 22: ``D_dyna_k = N_bar_k - N_bar_mcs``), started
+        from the MCS. Each frame starts there, not from the previous frame's: warm started,
+        D_dyna grew frame after frame under cloth no data holds (a dress's skirt, shoes; 2 to
+        12 mm over 30 frames, docs/decisions.md). The pose and translation
         are refined with it, held near the tracking's by ``w_pose``: the tracking posed the
         single-mesh fit's skeleton, and on the MCS's joints its hands and feet land a little
         off (docs/decisions.md). Returns ``N_bar_k``,
         the pose (1, P), the translation (1, 3) and the energies of every round."""
         c, topo, model = self.config, self.topology, self.model
-        dyna = ((start - mcs) if start is not None else torch.zeros_like(mcs)).detach().clone()
+        dyna = torch.zeros_like(mcs)
         with torch.no_grad():
             transl = self.transl_for(frame, betas).detach().clone()
         pose = frame.pose.detach().clone()
@@ -414,15 +416,13 @@ def _capture_garments(out: Path, frame_id: int, item: dict[str, Any], frame: Fra
 class Undressing:
     """What the frames of ``clothcap undress`` share: the MCS and its betas (1, V, 3), (1, S),
     the tracking's betas (S,) (its poses' and translations'), the captured garments and their
-    UV layouts (None until the first frame made them), and the previous frame's undressed
-    shape (the next one's start)."""
+    UV layouts (None until the first frame made them)."""
 
     mcs: torch.Tensor
     betas: torch.Tensor
     track_betas: np.ndarray
     captured: list[CapturedGarment] | None = None
     layouts: dict[str, tuple[Any, Any]] | None = None
-    previous: torch.Tensor | None = None
 
 
 def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Config,
@@ -438,8 +438,7 @@ def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Confi
                         shared.track_betas)
     began = time.perf_counter()
     mcs, betas = shared.mcs, shared.betas
-    undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame,
-                                                               shared.previous, frame_id)
+    undressed, pose, transl, history = undresser.undress_frame(mcs, betas, frame, frame_id)
     if not (torch.isfinite(undressed).all() and torch.isfinite(pose).all()):
         raise RetargetError(f"frame {frame_id}: the undressed shape is not finite",
                             expected="finite vertices and pose", got="NaN or inf",
@@ -484,7 +483,6 @@ def undress_one(out: Path, item: dict[str, Any], model: BodyModel, config: Confi
                "seconds_optimising": time.perf_counter() - began}
     for k, v in history[-1].energies.items():
         metrics[f"energy_{k}"] = v
-    shared.previous = undressed
     return metrics
 
 
@@ -502,10 +500,7 @@ def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, confi
     if garments_path.is_file():
         shared.captured = load_captured_garments(garments_path, parts)
         shared.layouts = garment_layouts(out, shared.captured, config.retarget.uv_resolution)
-    start, good = resume_walk(run, ids, lambda i: frame_finished(out, "undress", i))
-    if good:
-        with np.load(artifact_path(out, "undress", "undressed", good[-1])) as data:
-            shared.previous = t(data["undressed"])
+    start, _ = resume_walk(run, ids, lambda i: frame_finished(out, "undress", i))
     return start, shared
 
 

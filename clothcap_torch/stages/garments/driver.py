@@ -109,16 +109,18 @@ def _check_fit(frame_id: int, state: ClothState, stats: dict[str, Any], config: 
         raise MultiClothError(f"frame {frame_id}: the multi-cloth fit is not finite",
                               expected="finite vertices and pose", got="NaN or inf",
                               fix="check the frame's scan and segmentation")
-    means = [p["scan_to_mesh_mean_mm"] for p in stats["parts"].values()
-             if "scan_to_mesh_mean_mm" in p]       # (a part without points has none)
-    worst = float(np.max(means)) if means else 0.0   # np.max keeps a NaN
+    means = {name: p["scan_to_mesh_mean_mm"] for name, p in stats["parts"].items()
+             if "scan_to_mesh_mean_mm" in p}       # (a part without points has none)
+    worst = float(np.max(list(means.values()))) if means else 0.0   # np.max keeps a NaN
     limit = 1e3 * config.multi_cloth.max_mean_residual
     if not worst <= limit:
+        over = ", ".join(f"{name} {value:.1f} mm" for name, value in means.items()
+                         if not value <= limit)
         raise MultiClothError(f"frame {frame_id}: implausible multi-cloth fit"
                               + (" of the template frame: no frame can be tracked"
                                  if templating else ""),
                               expected=f"every part's mean scan-to-mesh distance below "
-                              f"{limit:.0f} mm", got=f"{worst:.1f} mm",
+                              f"{limit:.0f} mm", got=over,
                               fix="check the segmentation")
     return worst
 
