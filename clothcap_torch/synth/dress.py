@@ -15,11 +15,10 @@ import numpy as np
 import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
 
-from ..errors import ConfigError
-from ..geometry.tube import radial_envelope, tube_mesh, zip_loops
+from ..geometry.tube import zip_loops
 from .cutting import boundary_loops
 from .garments import (GARMENT_RINGS, Garment, GarmentParams, RestBody, boundary_functions,
-                       cut_garment, garment_ease, random_folds, vertex_normals)
+                       cut_garment, garment_ease, random_folds, skirt_tube, vertex_normals)
 
 #: how far above the seam the top's skinning weights blend onto the root joint (m)
 SEAM_BLEND = 0.12
@@ -44,34 +43,6 @@ def sample_dress_params(rng: np.random.Generator) -> GarmentParams:
                          fold_amplitude=u(0.002, 0.005), neck_tilt=u(0.25, 0.45))
 
 
-def _skirt_tube(name: str, body: RestBody, params: GarmentParams, seam: float, columns: int,
-                row_step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                          np.ndarray, np.ndarray]:
-    """The skirt part: a tube one row below the seam down to the hem around the envelope of
-    the hips and legs, easing out towards the hem. Returns vertices, faces, top and bottom
-    rows, the axis centre (x, z) and the body vertices that are not arms."""
-    v = body.vertices
-    legs = body.weight("left_shoulder", "left_elbow", "left_wrist", "left_hand",
-                       "right_shoulder", "right_elbow", "right_wrist", "right_hand") < 0.2
-    knee_y = 0.5 * (body.joint("left_knee")[1] + body.joint("right_knee")[1])
-    bottom = knee_y + params.hem["hem"]
-    rows = max(8, int(round((seam - bottom) / row_step)))
-    heights = np.linspace(seam - row_step, bottom, rows)
-    centre = np.median(v[legs & (np.abs(v[:, 1] - seam) < 0.02)][:, [0, 2]], axis=0)
-    envelope = radial_envelope(v[legs], centre, heights, columns, band=0.015)
-    if np.isnan(envelope).any():
-        raise ConfigError(f"dress '{name}': the body has no hips or legs between its seam and "
-                          "hem", fix="try another seed")
-    kernel = np.ones(5) / 5   # smooth around the circle, then never narrower going down
-    envelope = np.stack([np.convolve(np.concatenate([r[-2:], r, r[:2]]), kernel, "valid")
-                         for r in envelope])
-    envelope = np.maximum.accumulate(envelope, axis=0)
-    t = np.linspace(0.0, 1.0, rows)[:, None]
-    radii = envelope + params.hem_ease["waist"] + params.hem_ease["hem"] * t ** 1.5
-    vertices, faces, top, hem = tube_mesh(centre, heights, radii)
-    return vertices, faces, top, hem, centre, legs
-
-
 def make_dress(name: str, body: RestBody, params: GarmentParams, rng: np.random.Generator,
                columns: int = 96, row_step: float = 0.01) -> Garment:
     """The dress of ``params`` (type ``dress``) on the rest body (see the module docstring)."""
@@ -84,8 +55,8 @@ def make_dress(name: str, body: RestBody, params: GarmentParams, rng: np.random.
     normal = cut.embedding @ body.normals
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
     top = cut.embedding @ v + (cut.embedding @ top_ease)[:, None] * normal
-    tube, tube_faces, tube_top, hem, centre, legs = _skirt_tube(name, body, params, seam,
-                                                                columns, row_step)
+    tube, tube_faces, tube_top, hem, centre, legs = skirt_tube(name, body, params, seam,
+                                                               columns, row_step, below=1)
     n = len(top)
     waist = rings["waist"]
     strip = zip_loops(top[waist], tube[tube_top], centre)

@@ -521,33 +521,49 @@ def garment_rest_vertices(garment: Garment, body: RestBody, offset: np.ndarray) 
     return np.concatenate([outer, inner])
 
 
-def make_skirt(name: str, body: RestBody, params: GarmentParams, rng: np.random.Generator,
-               columns: int = 96, row_step: float = 0.01) -> Garment:
-    """A skirt: a tube from the waist (``hem["waist"]`` above the pelvis) to the hem
-    (``hem["hem"]`` above the knees) around the envelope of the hips and legs, easing out
-    towards the hem, posed rigidly with the root joint (paper 6.1)."""
+def skirt_tube(name: str, body: RestBody, params: GarmentParams, top: float,
+               columns: int = 96, row_step: float = 0.01, below: int = 0
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A tube from the height ``top`` (or ``below`` rows under it, centred at ``top``) to the
+    hem (``hem["hem"]`` above the knees) around the
+    envelope of the hips and legs, never narrower going down, easing out towards the hem by
+    ``hem_ease["hem"]`` beyond ``hem_ease["waist"]``: a skirt, or a dress's skirt. Returns its
+    vertices, faces, top and bottom rows, the axis centre (x, z) and the body's (S,) mask of
+    vertices that are not arms."""
     from ..geometry.tube import radial_envelope, tube_mesh
 
     v = body.vertices
     legs = body.weight("left_shoulder", "left_elbow", "left_wrist", "left_hand",
                        "right_shoulder", "right_elbow", "right_wrist", "right_hand") < 0.2
-    top = body.joint("pelvis")[1] + params.hem["waist"]
     knee_y = 0.5 * (body.joint("left_knee")[1] + body.joint("right_knee")[1])
     bottom = knee_y + params.hem["hem"]
-    rows = max(8, int(round((top - bottom) / row_step)) + 1)
-    heights = np.linspace(top, bottom, rows)
+    rows = max(8, int(round((top - bottom) / row_step)) + 1 - below)
+    heights = np.linspace(top - below * row_step, bottom, rows)
     centre = np.median(v[legs & (np.abs(v[:, 1] - top) < 0.02)][:, [0, 2]], axis=0)
     envelope = radial_envelope(v[legs], centre, heights, columns, band=0.015)
     if np.isnan(envelope).any():
-        raise ConfigError(f"skirt '{name}': the body has no hips or legs between its waist and "
-                          "hem", fix="try another seed")
+        raise ConfigError(f"{params.type} '{name}': the body has no hips or legs between its "
+                          "top and hem", fix="try another seed")
     kernel = np.ones(5) / 5   # smooth around the circle, then never narrower going down
     envelope = np.stack([np.convolve(np.concatenate([r[-2:], r, r[:2]]), kernel, "valid")
                          for r in envelope])
     envelope = np.maximum.accumulate(envelope, axis=0)
     t = np.linspace(0.0, 1.0, rows)[:, None]
     radii = envelope + params.hem_ease["waist"] + params.hem_ease["hem"] * t ** 1.5
-    vertices, faces, waist, hem = tube_mesh(centre, heights, radii)
+    vertices, faces, first, hem = tube_mesh(centre, heights, radii)
+    return vertices, faces, first, hem, centre, legs
+
+
+def make_skirt(name: str, body: RestBody, params: GarmentParams, rng: np.random.Generator
+               ) -> Garment:
+    """A skirt: a tube from the waist (``hem["waist"]`` above the pelvis) to the hem
+    (``hem["hem"]`` above the knees) around the envelope of the hips and legs, easing out
+    towards the hem, posed rigidly with the root joint (paper 6.1)."""
+    v = body.vertices
+    top = body.joint("pelvis")[1] + params.hem["waist"]
+    knee_y = 0.5 * (body.joint("left_knee")[1] + body.joint("right_knee")[1])
+    bottom = knee_y + params.hem["hem"]
+    vertices, faces, waist, hem, _, legs = skirt_tube(name, body, params, top)
     # fields on the body: where the skirt covers it, and how far it stands off there
     functions = {"waist": v[:, 1] - top, "hem": bottom - v[:, 1],
                  "_no_arms": np.where(legs, -1.0, 1.0) * 0.5}
