@@ -92,18 +92,24 @@ class Undresser:
         self.skin_ids = torch.as_tensor(np.flatnonzero(usable), device=ref.device)
 
     def transl_for(self, frame: "FrameCloth", betas: torch.Tensor,
-                   transl: torch.Tensor | None = None) -> torch.Tensor:
+                   transl: torch.Tensor | None = None, own: torch.Tensor | None = None
+                   ) -> torch.Tensor:
         """The translation (1, 3) that puts a body of ``betas`` (1, S), posed with ``frame``'s
         pose, where ``frame``'s translation (or ``transl``, one of the frame's betas) put the
         frame's own body: their centroids coincide. The translation moves the root joint
         J_0(beta), which moves with the shape, so the same translation puts a body of other
         betas centimetres off (a tracking whose legs were shortened to stand in thick-soled
-        shoes, against the MCS's true legs: 25 mm, docs/decisions.md)."""
+        shoes, against the MCS's true legs: 25 mm, docs/decisions.md). ``own``: the frame's own
+        body's centroid (3,) where already known (:meth:`posed_centroid`)."""
         start = frame.transl if transl is None else transl
-        centroid = lambda b: self.model(b, frame.pose).vertices[0].mean(0)  # noqa: E731
-        with torch.no_grad():
-            own = centroid(frame.betas)
-        return start + (own - centroid(betas))[None]
+        if own is None:
+            with torch.no_grad():
+                own = self.posed_centroid(frame)
+        return start + (own - self.model(betas, frame.pose).vertices[0].mean(0))[None]
+
+    def posed_centroid(self, frame: "FrameCloth") -> torch.Tensor:
+        """(3,) the centroid of ``frame``'s own body (its betas and pose, no translation)."""
+        return self.model(frame.betas, frame.pose).vertices[0].mean(0)
 
     # ----- correspondences ---------------------------------------------------------------
     def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
@@ -191,13 +197,14 @@ class Undresser:
         transls = [f.transl.detach().clone().requires_grad_(True) for f in frames]
         skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
         optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
-        # each frame's translation moves with beta's root joint (see transl_for)
+        with torch.no_grad():   # each frame's translation keeps its body in place (transl_for)
+            owns = [self.posed_centroid(f) for f in frames]
         history = []
         for sigma in c.mcs_sigmas:
             def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
                 rest = model.shape(beta)[0] + detail
-                posed = [model.pose_vertices(rest, beta, p, self.transl_for(f, beta, t))[0]
-                         for p, t, f in zip(poses, transls, frames)]
+                posed = [model.pose_vertices(rest, beta, p, self.transl_for(f, beta, t, o))[0]
+                         for p, t, f, o in zip(poses, transls, frames, owns)]
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
                         for s, p in zip(skins, posed)]
                 cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
@@ -206,10 +213,10 @@ class Undresser:
                 def energy() -> dict[str, torch.Tensor]:
                     rest = model.shape(beta)[0] + detail
                     total: dict[str, torch.Tensor] = {}
-                    for f, p, t, s, co, cl, rv in zip(frames, poses, transls, skins, corr,
-                                                      cloth, reverse):
+                    for f, p, t, o, s, co, cl, rv in zip(frames, poses, transls, owns, skins,
+                                                         corr, cloth, reverse):
                         posed = model.pose_vertices(rest, beta, p,
-                                                    self.transl_for(f, beta, t))[0]
+                                                    self.transl_for(f, beta, t, o))[0]
                         for k, v in self._terms(posed, s, co, cl, True, sigma, rv).items():
                             total[k] = total.get(k, 0.0) + v / len(frames)
                         total["pose"] = total.get("pose", 0.0) + c.w_pose * (

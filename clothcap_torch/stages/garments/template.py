@@ -156,8 +156,8 @@ def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
 
 #: garment types whose topology is not the body's, built from their rest-pose scan points: a
 #: skirt (a template mesh on the root joint, paper 6.1) and a dress (a top cut from the body
-#: joined to a skirt)
-TEMPLATE_TYPES = ("skirt", "dress")
+#: joined to a skirt); the rings their skirts make are ``config.garments.SKIRT_RINGS``
+TEMPLATE_TYPES = tuple(SKIRT_RINGS)
 
 
 def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = "skirt",
