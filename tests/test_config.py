@@ -91,3 +91,25 @@ def test_cli_refuses_bad_settings_before_any_work(tmp_path, capsys, override):
     out = tmp_path / "out"
     assert main(["align", str(tmp_path), "--out", str(out), "--set", override]) == 2
     assert "config key" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize("kind, rings, missing", [("dress", "neck: [neck, torso]", "hem"),
+                                                  ("skirt", "hem: [thigh_l]", "waist")])
+def test_a_skirt_or_dress_without_the_rings_its_template_makes_is_refused(tmp_path, kind,
+                                                                          rings, missing):
+    """A skirt's template makes rings ``waist`` and ``hem``, a dress's ``hem``: a
+    configuration that does not name them is refused on loading, naming what it lacks."""
+    from clothcap_torch.config import ConfigError, load_garment_config
+
+    path = tmp_path / "outfit.yaml"
+    path.write_text(f"""name: outfit
+skin: {{prior: {{likely: [head]}}}}
+garments:
+  - name: g
+    type: {kind}
+    prior: {{likely: [hips]}}
+    rings:
+      {rings}
+""")
+    with pytest.raises(ConfigError, match=f"lacks the rings \\['{missing}'\\]"):
+        load_garment_config(path)
