@@ -14,6 +14,8 @@ from typing import Any, Callable
 
 import torch
 
+from .timing import timed
+
 
 @dataclass
 class RoundRecord:
@@ -88,12 +90,13 @@ def run_round(optimizer: torch.optim.LBFGS, phase: str, sigma: float,
     and the seconds spent on the refresh, the evaluations and in all."""
     params = optimizer.param_groups[0]["params"]
     start = time.perf_counter()
-    with torch.no_grad():
+    with torch.no_grad(), timed("correspondences"):
         energy = refresh()
     query = time.perf_counter() - start
     for p in params:
         p.requires_grad_(True)
-    terms, evaluating, evaluations = run_lbfgs(optimizer, energy)
+    with timed("optimisation"):
+        terms, evaluating, evaluations = run_lbfgs(optimizer, energy)
     for p in params:
         p.requires_grad_(False)
     return RoundRecord(phase, sigma, optimizer.defaults["max_iter"],

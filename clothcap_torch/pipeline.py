@@ -212,8 +212,8 @@ def _frame_status(docs: dict[str, dict[str, Any]], stages: tuple[str, ...] = STA
                   ) -> list[dict[str, Any]]:
     """Per frame of the stages' manifests ``docs``: done when every stage in ``stages``
     finished it, else failed (the first stage that failed it and why) or pending (also where
-    a stage has no manifest yet: it has not run); the seconds summed and the metrics
-    prefixed."""
+    a stage has no manifest yet: it has not run); the seconds and their timing split summed,
+    the metrics prefixed."""
     by_id = {stage: {f["frame_id"]: f for f in docs[stage]["frames"]} if stage in docs else {}
              for stage in stages}
     frames = []
@@ -231,6 +231,9 @@ def _frame_status(docs: dict[str, dict[str, Any]], stages: tuple[str, ...] = STA
                 break
             record["stage"] = stage
             record["seconds"] += own.get("seconds", 0.0)
+            for part, value in own.get("timing", {}).items():
+                timing = record.setdefault("timing", {})
+                timing[part] = round(timing.get(part, 0.0) + value, 4)
             record["metrics"].update({f"{stage}.{k}": v
                                       for k, v in own.get("metrics", {}).items()})
             if own.get("warnings"):

@@ -56,6 +56,7 @@ import torch
 from clothcap_torch import __version__
 from clothcap_torch.body import load_body_model
 from clothcap_torch.io.layout import stage_manifest
+from clothcap_torch.timing import CATEGORIES
 
 
 def _median_seconds(fn, repeats: int) -> float:
@@ -598,7 +599,10 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
     from the stage manifests' per-frame seconds: the first frame and the mean later frame;
     what the run spent outside the frames (loading, templates, the MCS, manifests, the
     report's inputs) is its own row, so the rows add up to the run's wall time. Ratio: a stage
-    row's share of the whole (a later frame's share of a later frame)."""
+    row's share of the whole (a later frame's share of a later frame). Each stage row also
+    splits its later frame into optimisation, correspondence queries, reading, writing and the
+    rest (the manifests' ``timing``, clothcap_torch/timing.py) and gives its seconds over its
+    floor, the correspondence queries."""
     import json as json_module
     import tempfile
 
@@ -613,17 +617,23 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
         start = time.perf_counter()
         run(seq, "tshirt_longpants", out, load_config(), model)
         wall = time.perf_counter() - start
-        seconds = {stage: {f["frame_id"]: f["seconds"] for f in json_module.loads(
-            stage_manifest(out, stage).read_text())["frames"] if f["status"] == "done"}
-            for stage in STAGES}
+        done = {stage: [f for f in json_module.loads(stage_manifest(out, stage).read_text(
+            ))["frames"] if f["status"] == "done"] for stage in STAGES}
+    seconds = {stage: {f["frame_id"]: f["seconds"] for f in frames}
+               for stage, frames in done.items()}
     first = {stage: per[min(per)] for stage, per in seconds.items()}
     later = {stage: statistics.mean(v for k, v in per.items() if k != min(per))
              for stage, per in seconds.items()}
+    split = {stage: {part: statistics.mean(f["timing"][part] for f in frames
+                                           if f["frame_id"] != min(seconds[stage]))
+                     for part in (*CATEGORIES, "other")} for stage, frames in done.items()}
     per_frame = sum(later.values())
     in_frames = sum(sum(per.values()) for per in seconds.values())
     rows = [{"case": f"run {stage}, later frame ({points} pts, s/frame)",
              "seconds": later[stage], "baseline": "share of a later frame",
-             "ratio": later[stage] / per_frame, "first_frame_s": first[stage]}
+             "ratio": later[stage] / per_frame, "first_frame_s": first[stage],
+             "split_s": split[stage],
+             "floor_ratio": later[stage] / max(split[stage]["correspondences"], 1e-9)}
             for stage in STAGES]
     rows.append({"case": f"run, a later frame, all stages ({points} pts, s/frame)",
                  "seconds": per_frame, "baseline": "first frame",
@@ -688,6 +698,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {r['case']}: 100 frames in {r['total_100_frames_s']:.1f} s")
         if "first_frame_s" in r:
             print(f"  {r['case']}: first frame {r['first_frame_s']:.2f} s")
+        if "split_s" in r:
+            print(f"  {r['case']}: " + ", ".join(f"{k} {v:.3f} s" for k, v in r["split_s"].items())
+                  + f"; {r['floor_ratio']:.1f}x its floor (the correspondence queries)")
         if "vs_every_round" in r:
             print(f"  {r['case']}: {r['vs_every_round']:.2f}x stage 1 with every model round")
         if "vs_previous" in r:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clothcap_torch import batch
+from clothcap_torch import batch, timing
 from clothcap_torch.cli import main
 from clothcap_torch.config import SynthConfig
 from clothcap_torch.errors import ClothCapError
@@ -125,6 +125,10 @@ def test_run_chains_every_stage_into_one_manifest_and_a_rerun_skips(sequences, f
     assert [f["status"] for f in doc["frames"]] == ["done", "done"]
     for frame in doc["frames"]:
         assert frame["stage"] == "undress" and frame["seconds"] > 0
+        # where the seconds went, summed over the stages: the parts add up to the whole
+        assert frame["timing"]["optimisation"] > 0 and frame["timing"]["writing"] > 0
+        assert frame["timing"]["correspondences"] > 0
+        assert sum(frame["timing"].values()) == pytest.approx(frame["seconds"], abs=0.01)
         assert frame["metrics"]["align.scan_to_mesh_mean_mm"] < 5
         assert frame["metrics"]["track_garments.tshirt__scan_to_mesh_mean_mm"] < 5
         assert frame["metrics"]["undress.outside_cloth_share"] < 0.05
@@ -607,3 +611,31 @@ def test_run_json_calls_a_frame_done_only_when_every_stage_finished_it():
     frames = _frame_status({"align": align, "segment": segment})
     assert [f["status"] for f in frames] == ["failed", "failed"]
     assert frames[0]["stage"] == "segment" and frames[1]["stage"] == "align"
+
+
+def test_frame_timing_counts_each_second_once_in_the_innermost_category(monkeypatch):
+    now = [0.0]
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: now[0])
+
+    def spend(seconds: float) -> None:
+        now[0] += seconds
+
+    with timing.timed("writing"):     # outside a frame: nothing is recorded, nothing fails
+        spend(1.0)
+    with timing.frame_clock() as clock:
+        clock.add("reading", 0.5)     # the wait for the scan
+        with timing.timed("optimisation"):
+            spend(2.0)
+            with timing.timed("correspondences"):      # a query inside an LBFGS step
+                spend(0.25)
+                with timing.timed("correspondences"):  # the same category nested: once
+                    spend(0.25)
+            spend(1.0)
+        with timing.timed("writing"):
+            spend(0.125)
+        spend(0.375)                  # claimed by nothing
+    assert clock.split(4.5) == {"optimisation": 3.0, "correspondences": 0.5, "reading": 0.5,
+                                "writing": 0.125, "other": 0.375}
+    with pytest.raises(ValueError, match="timing category"):
+        with timing.timed("thinking"):
+            pass

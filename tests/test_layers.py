@@ -15,6 +15,8 @@ ENTRY = {"pipeline", "batch", "commands", "cli", "demo"}      # the entry points
 LOWER = {"stages", "viz", "eval"} | ENTRY
 FORBIDDEN = {"body": LOWER, "geometry": LOWER, "io": LOWER, "energies": LOWER,
              "segmentation": LOWER, "synth": LOWER, "optim": LOWER, "config": LOWER,
+             "timing": LOWER | {"body", "geometry", "io", "energies", "segmentation", "synth",
+                                "optim", "config"},
              "eval": {"stages", "viz"} | ENTRY, "viz": {"stages", "eval"} | ENTRY,
              "stages": {"viz", "eval"} | ENTRY}
 

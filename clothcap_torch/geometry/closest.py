@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import ClothCapError
+from ..timing import timed
 
 
 class MeshIndex:
@@ -35,11 +36,12 @@ class MeshIndex:
                                 "and at least one face", got=f"{v.shape} vertices, {f.shape} "
                                 "faces")
         self._fcpw = fcpw
-        self.scene = fcpw.scene_3D()
-        self.scene.set_object_count(1)
-        self.scene.set_object_vertices(v, 0)
-        self.scene.set_object_triangles(f, 0)
-        self.scene.build(fcpw.aggregate_type.bvh_surface_area, True)
+        with timed("correspondences"):
+            self.scene = fcpw.scene_3D()
+            self.scene.set_object_count(1)
+            self.scene.set_object_vertices(v, 0)
+            self.scene.set_object_triangles(f, 0)
+            self.scene.build(fcpw.aggregate_type.bvh_surface_area, True)
 
     def nearest_faces(self, points, max_distance: float = float("inf")) -> np.ndarray:
         """(N,) int64 index of the nearest face of each point (-1 beyond ``max_distance``)."""
@@ -48,8 +50,10 @@ class MeshIndex:
         hits = self._fcpw.interaction_3D_list()
         radii = np.full(len(q), max_distance ** 2 if np.isfinite(max_distance) else np.inf,
                         dtype=np.float32)
-        self.scene.find_closest_points(q, radii, hits)
-        return np.fromiter((h.primitive_index for h in hits), dtype=np.int64, count=len(q))
+        with timed("correspondences"):
+            self.scene.find_closest_points(q, radii, hits)
+            return np.fromiter((h.primitive_index for h in hits), dtype=np.int64,
+                               count=len(q))
 
 
 def closest_point_on_triangles(points: torch.Tensor, triangles: torch.Tensor

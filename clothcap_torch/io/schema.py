@@ -9,6 +9,7 @@ from typing import Any
 import jsonschema
 
 from ..errors import ClothCapError
+from ..timing import timed
 
 
 class SchemaError(ClothCapError):
@@ -89,7 +90,7 @@ def read_arrays(path, keys: tuple[str, ...], rerun: str) -> dict[str, Any]:
     import numpy as np
 
     try:
-        with np.load(path) as data:
+        with timed("reading"), np.load(path) as data:
             missing = [k for k in keys if k not in data.files]
             if missing:
                 raise SchemaError(f"{path} lacks arrays {missing}", expected=str(list(keys)),

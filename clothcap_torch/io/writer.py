@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 from ..errors import ClothCapError
+from ..timing import timed
 
 
 class OutputError(ClothCapError, OSError):
@@ -138,7 +139,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     On any exception the temporary file is removed and ``path`` is left as it was.
     """
-    path = Path(path)
+    with timed("writing"):
+        yield from _atomic_path(Path(path))
+
+
+def _atomic_path(path: Path) -> Iterator[Path]:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)

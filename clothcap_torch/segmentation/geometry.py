@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points
+from ..timing import timed
 from .appearance import ClassGMMs
 
 
@@ -171,7 +172,8 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
             energy.backward()
             return energy
 
-        optimizer.step(closure)
+        with timed("optimisation"):
+            optimizer.step(closure)
     return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in params))
 
 

@@ -27,6 +27,7 @@ from ..io.layout import STAGES, stage_manifest
 from ..io.schema import validate
 from ..io.sequence import FrameEntry
 from ..io.writer import OutputError, write_json
+from ..timing import frame_clock
 
 
 def config_changes(old: dict[str, Any], new: dict[str, Any], sections: tuple[str, ...]
@@ -195,7 +196,8 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
                  cannot_go_on: Callable[[], bool] = lambda: False) -> dict[str, Any]:
     """The frame loop every stage shares: frames from index ``start`` through the prefetching
     loader, one progress bar, ``process(item) -> (entry, postfix)`` per frame recorded in
-    ``run`` as done (with its seconds and ``entry``: metrics, warnings) or, on a
+    ``run`` as done (with its seconds, the wait for its scan included, their ``timing`` split
+    by :mod:`clothcap_torch.timing`, and ``entry``: metrics, warnings) or, on a
     ``ClothCapError``, as failed with the reason. A failure is raised on when ``fail_fast`` or
     ``cannot_go_on()`` (no template to track from yet); otherwise the loop goes on. An output
     that cannot be written (:class:`OutputError`: a full disk, a read-only folder) is never a
@@ -209,14 +211,21 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     loader = frame_loader(ScanSequence(sequence, keep_going=True), workers=workers,
                           start=start) \
         if start < total else []
+    items = iter(loader)
     try:
-        for item in loader:
+        while True:
+            waited = time.perf_counter()
+            item = next(items, None)
+            if item is None:
+                break
             frame_id = item["frame_id"]
             began = time.perf_counter()
             try:
                 if "error" in item:         # the scan could not be read
                     raise ClothCapError(item["error"])
-                entry, postfix = process(item)
+                with frame_clock() as clock:
+                    clock.add("reading", began - waited)   # the wait for the scan
+                    entry, postfix = process(item)
             except OutputError:
                 raise
             except ClothCapError as exc:
@@ -229,8 +238,9 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
                 if fail_fast or cannot_go_on():
                     raise
             else:
-                run.set(frame_id, status="done", stage=stage,
-                        seconds=round(time.perf_counter() - began, 3),
+                seconds = time.perf_counter() - waited
+                run.set(frame_id, status="done", stage=stage, seconds=round(seconds, 3),
+                        timing=clock.split(seconds),
                         input=frame_fingerprint(entries[frame_id]), **entry)
                 results["done"].append(frame_id)
                 if "warnings" in entry and "flagged" in results:

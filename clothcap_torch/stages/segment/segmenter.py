@@ -52,6 +52,7 @@ from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
 from ...segmentation.region_growing import grow_labels, point_spacing
 from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
+from ...timing import timed
 
 
 @dataclass
@@ -154,9 +155,10 @@ class Segmenter:
     # ----- the pieces of a frame ------------------------------------------------------------
     def attach(self, vertices: np.ndarray, points: np.ndarray) -> "Attachment":
         """Nearest vertex of every scan point, and which points are within ``assign_radius``."""
-        tree = KDTree(np.ascontiguousarray(vertices, dtype=np.float32))
-        query = np.ascontiguousarray(points, dtype=np.float32)
-        dist, ids = tree.query(query, k=1)
+        with timed("correspondences"):
+            tree = KDTree(np.ascontiguousarray(vertices, dtype=np.float32))
+            query = np.ascontiguousarray(points, dtype=np.float32)
+            dist, ids = tree.query(query, k=1)
         return Attachment(ids.astype(np.int64), dist < self.config.assign_radius, tree, query)
 
     def _log_prior(self, near: "Attachment") -> np.ndarray | None:
@@ -204,7 +206,8 @@ class Segmenter:
             if extra is not None:
                 unary = unary + extra
         weights = self.pair_weights if pair_weights is None else pair_weights
-        labels, value, _ = alpha_expansion(unary, self.edges, weights, init=init)
+        with timed("optimisation"):
+            labels, value, _ = alpha_expansion(unary, self.edges, weights, init=init)
         return labels, unary, value
 
     def boundary_weights(self, offsets: "Offsets", near: "Attachment", num_vertices: int,
