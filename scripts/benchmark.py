@@ -36,7 +36,11 @@ Rows so far:
     body, seconds per dressed frame (writes included) against posing the body and garments
     alone (Eq. 24-25), with the 100-frame total (the 20 s target);
   * ``clothcap run`` end to end (``--only run``): each stage per later frame and the first,
-    from the stage manifests, and the run's time outside the frames.
+    from the stage manifests (split into optimisation, correspondence queries, reading,
+    writing and the rest), and the run's time outside the frames;
+  * scaling (``--only scaling``): ``clothcap run`` in a process of its own on 3 frames of 50k,
+    150k and 500k points, seconds per later frame against the smallest run's (beside the
+    ratio of the point counts) and the run's peak memory (the process's maximum RSS).
 
 Usage: python scripts/benchmark.py [--repeats 20] [--threads 1] [--json benchmark_results.json]
 """
@@ -645,6 +649,52 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
     return rows
 
 
+def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> list[dict]:
+    """``clothcap run`` on ``frames`` frames of each point count, each in a child process (so
+    that its peak RSS is its own: ``os.wait4``), on the same tshirt_longpants arm raise as the
+    run rows. Seconds per later frame (all four stages, from the stage manifests) against the
+    first point count's; the point counts' ratio beside it, since the time should grow no
+    faster than the points."""
+    import json as json_module
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    from clothcap_torch.config import SynthConfig
+    from clothcap_torch.pipeline import STAGES
+    from clothcap_torch.synth import synthesize
+
+    rows: list[dict] = []
+    for points in point_counts:
+        with tempfile.TemporaryDirectory() as tmp:
+            seq, out = Path(tmp) / "seq", Path(tmp) / "out"
+            synthesize(seq, SynthConfig(frames=frames, points=points, seed=0,
+                                        motion="arm_raise"))
+            start = time.perf_counter()
+            child = subprocess.Popen(
+                [sys.executable, "-m", "clothcap_torch.cli", "run", str(seq), "--garments",
+                 "tshirt_longpants", "--out", str(out), "--threads", str(threads)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            _, status, usage = os.wait4(child.pid, 0)
+            wall = time.perf_counter() - start
+            if os.waitstatus_to_exitcode(status) != 0:
+                raise RuntimeError(f"clothcap run at {points} points failed ({status})")
+            later = 0.0
+            for stage in STAGES:
+                done = [f for f in json_module.loads(stage_manifest(out, stage).read_text())[
+                    "frames"] if f["status"] == "done"]
+                first = min(f["frame_id"] for f in done)
+                later += statistics.mean(f["seconds"] for f in done if f["frame_id"] != first)
+        base = rows[0] if rows else None
+        rows.append({"case": f"run, a later frame, all stages ({points} pts, s/frame)",
+                     "seconds": later, "baseline": f"{point_counts[0]} pts",
+                     "ratio": later / base["seconds"] if base else 1.0,
+                     "points_ratio": points / point_counts[0],
+                     "peak_rss_gb": usage.ru_maxrss / 2 ** 20, "run_s": wall})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -656,7 +706,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
     parser.add_argument("--only", choices=["align", "segment", "multi_cloth", "retarget",
-                                           "robust_pose", "run", "data_term"],
+                                           "robust_pose", "run", "data_term", "scaling"],
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
@@ -665,6 +715,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = align_rows(args.align_points)
     elif args.only == "run":
         rows = run_rows(args.points, args.frames)
+    elif args.only == "scaling":
+        rows = scaling_rows(args.align_points, threads=args.threads)
     elif args.only == "segment":
         rows = segment_rows(args.points) + segment_rows(args.points, skin_like=True)
     elif args.only == "multi_cloth":
@@ -686,6 +738,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += multi_cloth_rows(args.points)
         rows += retarget_rows(args.points)
         rows += run_rows(args.points, args.frames)
+        rows += scaling_rows(args.align_points, threads=args.threads)
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
@@ -698,6 +751,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {r['case']}: 100 frames in {r['total_100_frames_s']:.1f} s")
         if "first_frame_s" in r:
             print(f"  {r['case']}: first frame {r['first_frame_s']:.2f} s")
+        if "peak_rss_gb" in r:
+            print(f"  {r['case']}: {r['points_ratio']:.1f}x the points, peak memory "
+                  f"{r['peak_rss_gb']:.2f} GB, the run {r['run_s']:.0f} s")
         if "split_s" in r:
             print(f"  {r['case']}: " + ", ".join(f"{k} {v:.3f} s" for k, v in r["split_s"].items())
                   + f"; {r['floor_ratio']:.1f}x its floor (the correspondence queries)")

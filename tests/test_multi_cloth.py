@@ -15,7 +15,7 @@ import torch
 from clothcap_torch.cli import main
 from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, edge_difference,
-                                           flip_barrier,
+                                           flip_barrier, flip_reference,
                                            garment_laplacian, ring_smoothness, ring_triples)
 from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
@@ -65,6 +65,12 @@ def test_flip_barrier_is_zero_for_the_target_and_pushes_a_turned_face_back():
     assert torch.autograd.gradcheck(lambda v: flip_barrier(v, target, faces), (x,))
     grad, = torch.autograd.grad(flip_barrier(x, target, faces), x)
     assert grad[3].norm() > 0 and grad[0].norm() == 0   # only the turned face pushes
+    # the target's side made once for a round's evaluations: the same value and gradient
+    reference = flip_reference(target, faces)
+    again, = torch.autograd.grad(flip_barrier(x, None, faces, reference=reference), x)
+    assert torch.allclose(again, grad, rtol=1e-12, atol=0)
+    assert float(flip_barrier(turned, None, faces, reference=reference)) == pytest.approx(
+        (0.2 + 0.6) ** 2)
 
 
 def test_boundary_term_distance_gradient_and_closest_segment_parameter():

@@ -96,8 +96,35 @@ def ring_smoothness(vertices: torch.Tensor, prev: torch.Tensor, centre: torch.Te
     return (second ** 2).sum()
 
 
-def flip_barrier(free: torch.Tensor, target: torch.Tensor, faces: torch.Tensor,
-                 margin: float = 0.2, sliver: float = 0.05) -> torch.Tensor:
+@dataclass(frozen=True)
+class FlipReference:
+    """The target's side of :func:`flip_barrier`, fixed while the target is (a round of
+    stage 2): the faces counted (F', 3) and their target normals over their squared length,
+    ``m_f / |m_f|^2`` (F', 3)."""
+
+    faces: torch.Tensor
+    scaled_normals: torch.Tensor
+
+
+def _face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    tri = vertices[faces]
+    return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def flip_reference(target: torch.Tensor, faces: torch.Tensor, sliver: float = 0.05
+                   ) -> FlipReference:
+    """:class:`FlipReference` of ``target`` (V, 3), faces (F, 3): the faces whose target area
+    is at least ``sliver`` times the median (normals undefined below)."""
+    m = _face_normals(target, faces)
+    sq = (m * m).sum(-1)
+    with torch.no_grad():
+        counted = sq.sqrt() > sliver * sq.sqrt().median()
+    return FlipReference(faces[counted], m[counted] / sq[counted, None])
+
+
+def flip_barrier(free: torch.Tensor, target: torch.Tensor | None, faces: torch.Tensor,
+                 margin: float = 0.2, sliver: float = 0.05,
+                 reference: FlipReference | None = None) -> torch.Tensor:
     """E_flip (not in the paper; it keeps triangles from turning over where the data and
     boundary terms pull harder than coupling and Laplacian hold):
     ``sum_f relu(margin - c_f)^2`` with ``c_f = (n_f . m_f) / |m_f|^2``, ``n_f`` and ``m_f``
@@ -105,16 +132,11 @@ def flip_barrier(free: torch.Tensor, target: torch.Tensor, faces: torch.Tensor,
     ``target`` (V, 3), faces (F, 3). ``c_f`` is 1 for a face as the target has it, the area
     ratio times the cosine of the turn otherwise, so the barrier starts where a face turned by
     more than about 78 degrees or shrank below ``margin`` of its area; dimensionless. Faces
-    whose target area is below ``sliver`` times the median (normals undefined) are left out."""
-    def normals(v: torch.Tensor) -> torch.Tensor:
-        tri = v[faces]
-        return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-
-    n, m = normals(free), normals(target)
-    sq = (m * m).sum(-1)
-    with torch.no_grad():
-        counted = sq.sqrt() > sliver * sq.sqrt().median()
-    c = (n * m).sum(-1)[counted] / sq[counted]
+    whose target area is below ``sliver`` times the median (normals undefined) are left out.
+    ``reference``: the target's side made once (:func:`flip_reference`) for the many
+    evaluations of a round; then ``target`` is not read."""
+    ref = flip_reference(target, faces, sliver) if reference is None else reference
+    c = (_face_normals(free, ref.faces) * ref.scaled_normals).sum(-1)
     return torch.relu(margin - c).pow(2).sum()
 
 
@@ -161,13 +183,15 @@ class ClothWeights:
 def multi_cloth_energy(vertices: torch.Tensor, target: torch.Tensor | None,
                        points: Sequence[torch.Tensor], correspondences: Sequence,
                        matches: Sequence, mesh: ClothTopology, weights: ClothWeights,
-                       sigma: float) -> dict[str, torch.Tensor]:
+                       sigma: float, flip_references: Sequence[FlipReference] | None = None
+                       ) -> dict[str, torch.Tensor]:
     """Eq. 15 (stage 1, ``target`` = M(beta, theta)) or Eq. 21 (stage 2, ``target`` =
     C(L_bar, theta_k)) of the packed parts ``vertices`` (P, 3), term by term: the data term
     E'_g of every part's ``points`` with its ``correspondences`` (``surface``, the points'
     barycentric points on the part, and ``valid``; None for a part without points), E_bound
     of the hem ``matches`` ((points, segment starts, ends, t, weights) or None), E''_c,
-    E_lap, E_smth and the flip barrier.
+    E_lap, E_smth and the flip barrier (with each part's ``flip_references`` of the target,
+    when made once for a round).
     Without a target (L = C(L_bar, theta) itself, the pose rounds) only the data term:
     coupling and Laplacian vanish there."""
     data = vertices.new_zeros(())
@@ -183,8 +207,10 @@ def multi_cloth_energy(vertices: torch.Tensor, target: torch.Tensor | None,
             pts, a, b, tt, hem_weights = match
             bound = bound + boundary_term(pts, vertices, a, b, tt, hem_weights)
     lap = garment_laplacian(vertices, target, mesh.laplacian, mesh.vertex_weights)
+    references = flip_references or [None] * len(mesh.faces)
     flip = {} if not weights.flip else {"flip": weights.flip * sum(
-        flip_barrier(vertices, target, faces) for faces in mesh.faces)}
+        flip_barrier(vertices, target, faces, reference=ref)
+        for faces, ref in zip(mesh.faces, references))}
     return {**flip, "data": weights.data * data, "boundary": weights.boundary * bound,
             "coupling": weights.coupling * edge_difference(vertices, target, mesh.differences,
                                                            mesh.edge_weights),

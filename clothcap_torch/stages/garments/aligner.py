@@ -14,7 +14,8 @@ from ...body import BodyModel
 from ...body.parts import PART_INDEX
 from ...config import MultiClothConfig
 from ...energies import MM2
-from ...energies.cloth import ClothWeights, closest_on_segments, multi_cloth_energy
+from ...energies.cloth import (ClothWeights, closest_on_segments, flip_reference,
+                               multi_cloth_energy)
 from ...energies.terms import chain_unevenness
 from ...geometry.closest import closest_on_mesh
 from ...geometry.linear_maps import LinearMap
@@ -257,11 +258,11 @@ class MultiClothAligner:
             return points, seg_start, seg_end, tpar, weights
 
     def _energy(self, vertices: torch.Tensor, target: torch.Tensor | None, frame: FrameData,
-                correspondences: list, matches: list, sigma: float, template: bool
-                ) -> dict[str, torch.Tensor]:
+                correspondences: list, matches: list, sigma: float, template: bool,
+                flips: list | None = None) -> dict[str, torch.Tensor]:
         """Eq. 15 (``template``) or Eq. 21 in the paper's scale
         (:func:`~clothcap_torch.energies.cloth.multi_cloth_energy`); ``vertices``, ``target``
-        (P, 3)."""
+        (P, 3); ``flips`` the round's flip references of the target."""
         c = self.config
         weights = ClothWeights(
             data=c.w_data * frame.scale,
@@ -271,7 +272,7 @@ class MultiClothAligner:
             laplacian=(c.w_laplacian_template if template else c.w_laplacian) * MM2,
             ring_smoothness=c.w_ring_smoothness * MM2, flip=c.w_flip)
         return multi_cloth_energy(vertices, target, frame.points, correspondences, matches,
-                                  self.packed, weights, sigma)
+                                  self.packed, weights, sigma, flips)
 
     def _normaliser(self, frame: FrameData) -> float:
         return self.config.w_data * max(1.0, frame.scale * sum(len(p) for p in frame.points))
@@ -294,10 +295,12 @@ class MultiClothAligner:
             matches = [self._boundary_match(current, hems, i, boundary_radius,
                                             frame.boundary_scale)
                        for i, hems in enumerate(frame.boundary)]
+            flips = None if target is None or not self.config.w_flip else [
+                flip_reference(target[0], faces) for faces in self.packed.faces]
 
             def energy() -> dict[str, torch.Tensor]:
                 terms = self._energy(surface()[0], None if target is None else target[0],
-                                     frame, correspondences, matches, sigma, template)
+                                     frame, correspondences, matches, sigma, template, flips)
                 return {**{k: v / norm for k, v in terms.items()},
                         **({} if prior is None else prior())}
             return energy
