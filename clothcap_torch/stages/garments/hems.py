@@ -85,9 +85,11 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     lower = np.flatnonzero((labels >= 0) & (labels < label) & (True if sure is None else sure))
     candidate = None
     if rings is not None and len(own) and len(lower):
-        near = KDTree(np.ascontiguousarray(rings, dtype=np.float32))
-        d_own, _ = near.query(np.ascontiguousarray(points[own], dtype=np.float32))
-        d_low, _ = near.query(np.ascontiguousarray(points[lower], dtype=np.float32))
+        near = KDTree(np.ascontiguousarray(rings, dtype=np.float32))   # inf beyond the bound
+        d_own, _ = near.query(np.ascontiguousarray(points[own], dtype=np.float32),
+                              distance_upper_bound=band + config.boundary_radius)
+        d_low, _ = near.query(np.ascontiguousarray(points[lower], dtype=np.float32),
+                              distance_upper_bound=band + config.boundary_reach)
         keep = d_own < band + config.boundary_radius
         own, candidate = own[keep], d_own[keep] < band
         lower = lower[d_low < band + config.boundary_reach]
