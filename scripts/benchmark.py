@@ -597,6 +597,15 @@ def retarget_rows(points: int, frames: int = 4, new_frames: int = 100) -> list[d
              "ratio": per_frame / posing, f"total_{new_frames}_frames_s": result["seconds"]}]
 
 
+def _stage_frames(out: Path) -> dict[str, list[dict]]:
+    """Each stage's done frames of the run in ``out``, from its manifest, in frame order (the
+    first frame first: the later frames are the rest)."""
+    from clothcap_torch.pipeline import STAGES
+
+    return {stage: sorted((f for f in json.loads(stage_manifest(out, stage).read_text())[
+        "frames"] if f["status"] == "done"), key=lambda f: f["frame_id"]) for stage in STAGES}
+
+
 def run_rows(points: int, frames: int = 6) -> list[dict]:
     """What a user runs: ``clothcap run`` (:func:`clothcap_torch.pipeline.run`, one process,
     the tqdm bars off) on a tshirt_longpants sequence (moderate arm motion), timed per stage
@@ -607,7 +616,6 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
     splits its later frame into optimisation, correspondence queries, reading, writing and the
     rest (the manifests' ``timing``, clothcap_torch/timing.py) and gives its seconds over its
     floor, the correspondence queries."""
-    import json as json_module
     import tempfile
 
     from clothcap_torch.config import SynthConfig, load_config
@@ -621,18 +629,14 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
         start = time.perf_counter()
         run(seq, "tshirt_longpants", out, load_config(), model)
         wall = time.perf_counter() - start
-        done = {stage: [f for f in json_module.loads(stage_manifest(out, stage).read_text(
-            ))["frames"] if f["status"] == "done"] for stage in STAGES}
-    seconds = {stage: {f["frame_id"]: f["seconds"] for f in frames}
-               for stage, frames in done.items()}
-    first = {stage: per[min(per)] for stage, per in seconds.items()}
-    later = {stage: statistics.mean(v for k, v in per.items() if k != min(per))
-             for stage, per in seconds.items()}
-    split = {stage: {part: statistics.mean(f["timing"][part] for f in frames
-                                           if f["frame_id"] != min(seconds[stage]))
+        done = _stage_frames(out)
+    first = {stage: frames[0]["seconds"] for stage, frames in done.items()}
+    later = {stage: statistics.mean(f["seconds"] for f in frames[1:])
+             for stage, frames in done.items()}
+    split = {stage: {part: statistics.mean(f["timing"][part] for f in frames[1:])
                      for part in (*CATEGORIES, "other")} for stage, frames in done.items()}
     per_frame = sum(later.values())
-    in_frames = sum(sum(per.values()) for per in seconds.values())
+    in_frames = sum(f["seconds"] for frames in done.values() for f in frames)
     rows = [{"case": f"run {stage}, later frame ({points} pts, s/frame)",
              "seconds": later[stage], "baseline": "share of a later frame",
              "ratio": later[stage] / per_frame, "first_frame_s": first[stage],
@@ -655,14 +659,12 @@ def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> 
     run rows. Seconds per later frame (all four stages, from the stage manifests) against the
     first point count's; the point counts' ratio beside it, since the time should grow no
     faster than the points."""
-    import json as json_module
     import os
     import subprocess
     import sys
     import tempfile
 
     from clothcap_torch.config import SynthConfig
-    from clothcap_torch.pipeline import STAGES
     from clothcap_torch.synth import synthesize
 
     rows: list[dict] = []
@@ -680,12 +682,8 @@ def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> 
             wall = time.perf_counter() - start
             if os.waitstatus_to_exitcode(status) != 0:
                 raise RuntimeError(f"clothcap run at {points} points failed ({status})")
-            later = 0.0
-            for stage in STAGES:
-                done = [f for f in json_module.loads(stage_manifest(out, stage).read_text())[
-                    "frames"] if f["status"] == "done"]
-                first = min(f["frame_id"] for f in done)
-                later += statistics.mean(f["seconds"] for f in done if f["frame_id"] != first)
+            later = sum(statistics.mean(f["seconds"] for f in frames[1:])
+                        for frames in _stage_frames(out).values())
         base = rows[0] if rows else None
         rows.append({"case": f"run, a later frame, all stages ({points} pts, s/frame)",
                      "seconds": later, "baseline": f"{point_counts[0]} pts",

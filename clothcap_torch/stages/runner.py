@@ -211,13 +211,9 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
     loader = frame_loader(ScanSequence(sequence, keep_going=True), workers=workers,
                           start=start) \
         if start < total else []
-    items = iter(loader)
+    waited = time.perf_counter()   # since the last frame: the wait for the next scan
     try:
-        while True:
-            waited = time.perf_counter()
-            item = next(items, None)
-            if item is None:
-                break
+        for item in loader:
             frame_id = item["frame_id"]
             began = time.perf_counter()
             try:
@@ -247,6 +243,7 @@ def drive_frames(run: RunManifest, sequence: Any, start: int, stage: str,
                     results["flagged"].append(frame_id)
                 bar.set_postfix(**postfix)
             bar.update(1)
+            waited = time.perf_counter()
     finally:
         bar.close()
     return results
