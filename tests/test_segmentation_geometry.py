@@ -18,7 +18,8 @@ from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
                                                   colour_confusion, fit_inner_body,
                                                   inner_body_energy, label_evidence, offset_costs,
                                                   signed_offsets, signed_residuals)
-from clothcap_torch.stages.segment.segmenter import Offsets, Segmenter
+from clothcap_torch.stages.segment.evidence import Evidence, Offsets
+from clothcap_torch.stages.segment.segmenter import Segmenter
 
 
 def test_signed_offsets_of_points_around_a_sphere():
@@ -227,3 +228,72 @@ def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keep
     again = InnerBody.from_arrays(inner.to_arrays())
     assert again.skin_level == inner.skin_level
     np.testing.assert_allclose(again.levelled(drifted, sure), first)
+
+
+def test_points_at_a_boundary_are_measured_beyond_the_random_subset(open_model):
+    """The unary measures a random subset of the offsets; a point whose label its own
+    evidence chooses (at a boundary) is measured on demand, from the same body and with the
+    same levelling, and only once."""
+    import dataclasses
+
+    from clothcap_torch.segmentation.geometry import InnerBody
+
+    config = dataclasses.replace(load_config().segment, geometry_points=500)
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"), config)
+    body = BodyParameters(np.zeros(open_model.num_betas), np.zeros(open_model.num_joints * 3),
+                          np.zeros(3))
+    vertices = body_vertices(open_model, body)
+    rng = np.random.default_rng(5)
+    points = vertices[rng.choice(len(vertices), 3000)] + rng.normal(0, 0.004, (3000, 3))
+    near = segmenter.attach(vertices, points)
+    full = signed_offsets(points, vertices, segmenter.surface_faces)
+    carried = InnerBody(body.betas, np.zeros_like(body.pose), np.zeros(3))
+    first = segmenter.measure_offsets(points, body, 0, carried, near)
+    assert len(first.rows) == 500
+    np.testing.assert_allclose(first.values, full[first.rows])       # the first sets the level
+    carried.skin_level -= 0.002                                        # a later frame: 2 mm drift
+    later = segmenter.measure_offsets(points, body, 0, carried, near)   # the same subset
+    np.testing.assert_allclose(later.values, full[later.rows] - 0.002)
+    others = np.setdiff1d(np.arange(3000), later.rows)[:40]
+    np.testing.assert_allclose(later.more(others), full[others] - 0.002)
+
+    calls = []
+    done = np.zeros(3000, dtype=bool)
+    done[later.rows] = True
+    seen = Evidence(np.full((3000, 3), 1 / 3), np.zeros((3000, 3)),
+                    measure=lambda rows: calls.append(rows) or np.ones((len(rows), 3)),
+                    measured=done)
+    asked = np.concatenate([later.rows[:10], others[:5]])
+    seen.measure_rows(asked)
+    np.testing.assert_array_equal(calls[0], others[:5])
+    assert seen.point_cost[others[:5]].min() == 1 and seen.point_cost[later.rows[:10]].max() == 0
+    seen.measure_rows(asked)
+    assert len(calls) == 1
+
+
+def test_the_skin_cost_of_standing_off_is_trusted_as_far_as_the_nearest_sure_skin_lies_on(
+        open_model):
+    """Sure skin (head, hands, feet) standing 15 mm off the inner body, as a bulge the body
+    model cannot follow would: the offsets of the skin around it (the neck) no longer call
+    it cloth, while around sure skin that lies on the body (the hands: the forearms) they
+    keep their full say."""
+    config = load_config().segment
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"), config)
+    vertices = body_vertices(open_model, BodyParameters(np.zeros(open_model.num_betas),
+                                                        np.zeros(open_model.num_joints * 3),
+                                                        np.zeros(3)))
+    part = segmenter.part_labels
+    head = part == PART_INDEX["head"]
+    offsets = Offsets(np.arange(len(vertices)), np.where(head, 0.015, 0.001))
+    every = np.arange(len(vertices))
+    reliability = segmenter.skin_reliability(offsets, every, np.ones(len(vertices), bool))
+    neck, forearm = part == PART_INDEX["neck"], part == PART_INDEX["forearm_l"]
+    assert (segmenter.judged_by[neck] == PART_INDEX["head"]).mean() > 0.9
+    assert (segmenter.judged_by[forearm] == PART_INDEX["hand_l"]).mean() > 0.5
+    assert reliability[head].max() < 0.01 and np.median(reliability[neck]) < 0.01
+    by_hand = forearm & (segmenter.judged_by == PART_INDEX["hand_l"])   # p(skin | 1 mm)
+    expected = 1 / (1 + np.exp((0.001 - config.offset_threshold) / config.offset_width))
+    np.testing.assert_allclose(reliability[by_hand], expected)
+    # nothing measured on the sure skin: full trust
+    none = segmenter.skin_reliability(offsets, every, np.zeros(len(vertices), bool))
+    np.testing.assert_array_equal(none, 1.0)

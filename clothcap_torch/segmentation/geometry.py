@@ -63,16 +63,21 @@ class InnerBody:
         return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl)
 
     def levelled(self, offsets: np.ndarray, sure_skin: np.ndarray) -> np.ndarray:
-        """``offsets (M,)`` less the drift of the sure-skin points' median offset (the parts no
-        garment can cover) since the first frame, which sets that level: a later frame's
-        stage-1 fit drifts against the scan, and with it the posed inner body."""
+        """``offsets (M,)`` less :meth:`level_shift`."""
+        return offsets - self.level_shift(offsets, sure_skin)
+
+    def level_shift(self, offsets: np.ndarray, sure_skin: np.ndarray) -> float:
+        """The drift (m) of the sure-skin points' median offset (``sure_skin (M,)`` marks them
+        among ``offsets (M,)``: the parts no garment can cover) since the first frame, which
+        sets that level and gets 0: a later frame's stage-1 fit drifts against the scan, and
+        with it the posed inner body."""
         if not sure_skin.any():
-            return offsets
+            return 0.0
         level = float(np.median(offsets[sure_skin]))
         if np.isnan(self.skin_level):
             self.skin_level = level
-            return offsets
-        return offsets - (level - self.skin_level)
+            return 0.0
+        return level - self.skin_level
 
     def at(self, stage1: BodyParameters) -> BodyParameters:
         """The inner body of a frame whose stage-1 fit is ``stage1``."""
@@ -189,7 +194,11 @@ def body_vertices(model, body: BodyParameters) -> np.ndarray:
 def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """``(N,)`` signed distance (m, positive outside) of each point of ``points (N, 3)`` from
     the closed mesh ``vertices (V, 3)``, ``faces (F, 3)``, along its nearest face's normal."""
-    index = SurfaceIndex(vertices, faces)
+    return offsets_from(SurfaceIndex(vertices, faces), points)
+
+
+def offsets_from(index: SurfaceIndex, points: np.ndarray) -> np.ndarray:
+    """:func:`signed_offsets` from the mesh's built ``index``, for more queries of one mesh."""
     face, _, _, closest = index.closest(points)
     return ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
 
@@ -243,6 +252,22 @@ def label_evidence(confusion: np.ndarray, standoff: np.ndarray | None, confusion
     evidence = np.maximum(colour, geometry)
     evidence[0] = evidence[1:].min(initial=1.0)
     return evidence
+
+
+def evidence_metrics(names: tuple[str, ...] | list[str], confusion: np.ndarray,
+                     standoff: np.ndarray | None, confusion_full: float,
+                     offset_threshold: float) -> dict[str, float]:
+    """A frame's record of each garment (``names``, skin first): its colour confusion with
+    skin, its standoff (mm, where the offsets were measured) and its :func:`label_evidence`,
+    as :func:`labels_in_doubt` reads them."""
+    evidence = label_evidence(confusion, standoff, confusion_full, offset_threshold)
+    metrics = {}
+    for c, name in enumerate(names[1:], start=1):
+        metrics[f"colour_confusion_{name}"] = float(confusion[c])
+        if standoff is not None:
+            metrics[f"standoff_mm_{name}"] = float(1e3 * standoff[c])
+        metrics[f"label_evidence_{name}"] = float(evidence[c])
+    return metrics
 
 
 def labels_in_doubt(metrics: dict[str, float], garments: list[str], min_evidence: float

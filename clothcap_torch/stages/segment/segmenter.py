@@ -11,7 +11,10 @@ Per frame k, with the aligned mesh A_k (model topology), its stage-1 body fit an
 3. geometry (segmentation/geometry.py): each point's signed offset from the inner body (the body
    model refitted on the first frame to lie on the skin, under the cloth; later frames pose it
    with their own stage-1 fit) costs skin where it stands off and a garment where it lies on the
-   body, weighted by how much colour confuses the pair and by how far the garment stands off;
+   body, weighted by how much colour confuses the pair and by how far the garment stands off,
+   and the skin's cost by how well the inner body lies on the nearest sure skin (head, hands,
+   feet: a bulge the body model cannot follow stands off like cloth); points next to a label
+   boundary are all measured, the others a random subset;
 4. the garment prior (Eq. 13) adds a cost per vertex from its body part's level for the class,
    and the time prior ``segment.w_time`` for a label other than the previous frame's;
 5. Potts on mesh edges (Eq. 14), contrast-sensitive where colour is confused: the weight is
@@ -42,17 +45,20 @@ from pykdtree.kdtree import KDTree
 from ...body import BodyModel
 from ...body.parts import PART_NAMES
 from ...config import GarmentConfig, SegmentConfig
+from ...geometry.closest import SurfaceIndex
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
 from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
-                                     colour_confusion, fit_inner_body, label_evidence,
-                                     labels_in_doubt, offset_costs, signed_offsets)
+                                     colour_confusion, evidence_metrics, fit_inner_body,
+                                     labels_in_doubt, offset_costs, offsets_from)
 from ...segmentation.mrf import alpha_expansion
-from ...segmentation.prior import prior_cost, prior_levels, prior_vote_weight
+from ...segmentation.prior import (prior_cost, prior_levels, prior_vote_weight,
+                                    why_no_samples)
 from ...segmentation.region_growing import grow_labels, point_spacing
 from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
 from ...timing import timed
+from .evidence import Evidence, Offsets, softmax_neg
 
 
 @dataclass
@@ -92,40 +98,6 @@ class FrameSegmentation:
     warnings: list[str] = field(default_factory=list)
 
 
-@dataclass
-class Offsets:
-    """The scan points whose offset from the inner body was measured: ``rows (M,)`` into the
-    scan, ``values (M,)`` signed offsets (m, positive outside)."""
-
-    rows: np.ndarray
-    values: np.ndarray
-
-
-@dataclass
-class Evidence:
-    """What a frame's scan says: the ``(N, C)`` colour posterior and, with geometry, the
-    ``(N, C)`` offset costs of each point (0 where not measured), their ``(V, C)`` vertex
-    unary and the ``(E,)`` Potts weights."""
-
-    posterior: np.ndarray
-    point_cost: np.ndarray | None = None
-    vertex_cost: np.ndarray | None = None
-    pair_weights: np.ndarray | None = None
-
-    def scores(self) -> np.ndarray:
-        """``(N, C)`` what each point's own evidence says of its class: the colour posterior
-        times exp(-offset cost), renormalised."""
-        if self.point_cost is None:
-            return self.posterior
-        return _softmax_neg(self.point_cost - np.log(np.maximum(self.posterior, 1e-300)))
-
-
-def _softmax_neg(cost: np.ndarray) -> np.ndarray:
-    z = -(cost - cost.min(axis=1, keepdims=True))
-    p = np.exp(z)
-    return p / p.sum(axis=1, keepdims=True)
-
-
 class Segmenter:
     """The MRF of paper 5.2 on the body model's mesh graph, for one garment configuration."""
 
@@ -143,6 +115,9 @@ class Segmenter:
         self.unlikely = levels == 2
         self.likely = levels == 0
         self.sure_skin = self.likely[:, 0] & self.unlikely[:, 1:].all(axis=1)
+        sure = np.flatnonzero(self.sure_skin)   # each vertex's nearest sure-skin part (rest)
+        self.judged_by = None if not len(sure) else self.part_labels[sure[KDTree(
+            self.rest[sure]).query(self.rest, k=1)[1].astype(np.int64)]]
         self.prior = prior_cost(levels, config.prior_costs)
         self.vote_weight = prior_vote_weight(levels)
         faces = data.faces.astype(np.int64)
@@ -249,15 +224,17 @@ class Segmenter:
         """Signed offsets (m) from the inner body of at most ``segment.geometry_points`` scan
         points (a random subset, drawn with the frame's seed: the closest-point query is the
         geometric evidence's main cost), levelled by the sure skin's drift
-        (:meth:`InnerBody.levelled`)."""
+        (:meth:`InnerBody.level_shift`); more rows on demand (:attr:`Offsets.more`)."""
         n = len(points)
         rows = np.arange(n) if n <= self.config.geometry_points else np.sort(
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
-        values = signed_offsets(points[rows], body_vertices(self.model, inner),
-                                self.surface_faces)
-        sure = near.attached[rows] & self.sure_skin[near.vertex[rows]]
-        return Offsets(rows, carried.levelled(values, sure))
+        index = SurfaceIndex(body_vertices(self.model, inner), self.surface_faces)
+        values = offsets_from(index, points[rows])
+        shift = carried.level_shift(values, near.attached[rows]
+                                    & self.sure_skin[near.vertex[rows]])
+        return Offsets(rows, values - shift,
+                       lambda more: offsets_from(index, points[more]) - shift)
 
     def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
                  gmms: ClassGMMs, near: "Attachment", num_vertices: int,
@@ -277,7 +254,9 @@ class Segmenter:
         confusion = colour_confusion(gmms, seed=self.seed)
         trust = cfg.w_geometry * np.minimum(1.0, confusion / cfg.confusion_full)
         if offsets is None or trust[1:].max(initial=0.0) < 1e-3:
-            self._record_evidence(metrics, confusion, None)
+            if metrics is not None:
+                metrics.update(evidence_metrics(self.garments.label_names, confusion, None,
+                                                cfg.confusion_full, cfg.offset_threshold))
             return Evidence(posterior)
         measured = offsets()
         vertex, attached = near.vertex[measured.rows], near.attached[measured.rows]
@@ -287,46 +266,82 @@ class Segmenter:
             standoff[g] = float(np.median(measured.values[on])) if on.any() else 0.0
         weights = trust * np.clip(standoff / (2.0 * cfg.offset_threshold), 0.0, 1.0)
         weights[0] = weights[1:].max(initial=0.0)
-        cost = offset_costs(measured.values, cfg.offset_threshold, cfg.offset_width, weights,
-                            -np.log(cfg.posterior_floor), cfg.tight_cloth_cost)
+        reliability = self.skin_reliability(measured, vertex, attached)
+
+        def costs(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            cost = offset_costs(values, cfg.offset_threshold, cfg.offset_width, weights,
+                                -np.log(cfg.posterior_floor), cfg.tight_cloth_cost)
+            cost[:, 0] *= reliability[near.vertex[rows]]
+            return cost
+
+        cost = costs(measured.values, measured.rows)
         point_cost = np.zeros_like(posterior)
         point_cost[measured.rows] = cost
+        done = np.zeros(len(posterior), dtype=bool)
+        done[measured.rows] = True
+        measure = None if measured.more is None else (
+            lambda rows: costs(measured.more(rows), rows))
         pairs = self.boundary_weights(measured, near, num_vertices, confusion) \
             if cfg.w_boundary > 0 else None
         if metrics is not None:
             metrics["offset_median_mm"] = float(1e3 * np.median(measured.values[attached])) \
                 if attached.any() else 0.0
-        self._record_evidence(metrics, confusion, standoff)
+            metrics["offset_reliability_least"] = float(reliability.min(initial=1.0))
+            metrics.update(evidence_metrics(self.garments.label_names, confusion, standoff,
+                                            cfg.confusion_full, cfg.offset_threshold))
         return Evidence(posterior, point_cost,
-                        self.vertex_unary(cost, vertex, attached, num_vertices), pairs)
+                        self.vertex_unary(cost, vertex, attached, num_vertices), pairs,
+                        measure, done)
 
-    def _record_evidence(self, metrics: dict | None, confusion: np.ndarray,
-                         standoff: np.ndarray | None) -> None:
-        """Each garment's colour confusion with skin, its standoff (mm, where the offsets were
-        measured) and its :func:`label_evidence` into ``metrics``."""
-        if metrics is None:
-            return
+    def skin_reliability(self, measured: "Offsets", vertex: np.ndarray, attached: np.ndarray
+                         ) -> np.ndarray:
+        """``(V,)`` how far the offsets can be trusted to call a point standing off the body
+        cloth, per vertex: the mean p(skin | offset) (the logistic of :func:`offset_costs`)
+        over the measured points of its nearest sure-skin part (head, hands, feet: no garment
+        covers them), 1 where none was measured. Where the body model cannot follow the skin
+        (a bulge out of its shape space), sure skin stands off it as cloth would, and so may
+        the skin around it."""
+        out = np.ones(len(self.rest))
+        sure = attached & self.sure_skin[vertex]
+        if self.judged_by is None or not sure.any():
+            return out
         cfg = self.config
-        evidence = label_evidence(confusion, standoff, cfg.confusion_full, cfg.offset_threshold)
-        for c, name in enumerate(self.garments.label_names[1:], start=1):
-            metrics[f"colour_confusion_{name}"] = float(confusion[c])
-            if standoff is not None:
-                metrics[f"standoff_mm_{name}"] = float(1e3 * standoff[c])
-            metrics[f"label_evidence_{name}"] = float(evidence[c])
+        z = (measured.values[sure] - cfg.offset_threshold) / cfg.offset_width
+        parts = self.part_labels[vertex[sure]]
+        sums = np.bincount(parts, weights=1.0 / (1.0 + np.exp(np.clip(z, -50, 50))),
+                           minlength=len(PART_NAMES))
+        counts = np.bincount(parts, minlength=len(PART_NAMES))
+        per_part = np.where(counts > 0, sums / np.maximum(counts, 1), 1.0)
+        return per_part[self.judged_by]
 
-    def point_labels(self, vertex_labels: np.ndarray, posterior: np.ndarray,
-                     near: "Attachment") -> np.ndarray:
-        """Nearest-vertex labels, refined at boundaries by the point's own colour: a point next
-        to a vertex on a label boundary takes, of the labels of its
-        ``segment.boundary_neighbours`` nearest vertices, the one its colour favours most
-        (a vertex is next to a boundary within one edge of a differently labelled vertex)."""
-        labels = vertex_labels[near.vertex].copy()
+    def boundary_rows(self, vertex_labels: np.ndarray, near: "Attachment") -> np.ndarray:
+        """The scan points next to a label boundary: on a vertex within one edge of a
+        differently labelled vertex."""
         a, b = self.edges[:, 0], self.edges[:, 1]
         cut = vertex_labels[a] != vertex_labels[b]
         boundary = np.zeros(len(vertex_labels), dtype=bool)
         boundary[a[cut]] = boundary[b[cut]] = True
         boundary |= self.adjacency @ boundary.astype(np.float64) > 0   # one ring wider
-        rows = np.flatnonzero(boundary[near.vertex])
+        return np.flatnonzero(boundary[near.vertex])
+
+    def label_points(self, vertex_labels: np.ndarray, seen: "Evidence", near: "Attachment"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`point_labels` from a frame's evidence, the points at a boundary measured
+        first (:meth:`Evidence.measure_rows`); and the ``(N, C)`` scores used."""
+        rows = self.boundary_rows(vertex_labels, near)
+        seen.measure_rows(rows)
+        scores = seen.scores()
+        return self.point_labels(vertex_labels, scores, near, rows), scores
+
+    def point_labels(self, vertex_labels: np.ndarray, posterior: np.ndarray,
+                     near: "Attachment", rows: np.ndarray | None = None) -> np.ndarray:
+        """Nearest-vertex labels, refined at boundaries by the point's own evidence
+        (``posterior (N, C)``): a point next to a boundary (:meth:`boundary_rows`, or
+        ``rows``) takes, of the labels of its ``segment.boundary_neighbours`` nearest
+        vertices, the one its evidence favours most."""
+        labels = vertex_labels[near.vertex].copy()
+        if rows is None:
+            rows = self.boundary_rows(vertex_labels, near)
         if len(rows):
             _, ids = near.tree.query(near.points[rows], k=self.neighbours)
             candidates = vertex_labels[ids.reshape(len(rows), -1).astype(np.int64)]
@@ -378,36 +393,11 @@ class Segmenter:
             raise SegmentationError(
                 f"garment configuration {self.garments.name}: no colour of the first frame "
                 f"is left to {names}", expected=f"{self.num_classes} distinguishable classes "
-                f"{list(self.garments.label_names)}", got=self._why_short(weight, short),
+                f"{list(self.garments.label_names)}", got=why_no_samples(
+                    self.garments.label_names, weight, short, 10 * self.config.gmm_components),
                 fix="check that the configuration lists the garments the subject wears, "
                     "and no other")
         return ClassGMMs.fit(samples, self.config.gmm_components, self.seed)
-
-    def _why_short(self, weight: np.ndarray, short: list[int]) -> str:
-        """Why classes ``short`` got no first-frame samples, naming the classes they compete
-        with (so that the message points at the pair one of which the subject may not wear,
-        not only at the one that lost). ``weight (N, C)``: the points' prior vote weights."""
-        names = self.garments.label_names
-        top = weight.max(axis=1)
-        alone = ((weight == top[:, None]).sum(axis=1) == 1) & (top > 0)
-        reasons = []
-        for c in short:
-            likely = weight[:, c] >= 1.0
-            voters = int((alone & (weight.argmax(axis=1) == c)).sum())
-            share = {names[d]: float((weight[likely, d] >= 1.0).mean())
-                     for d in range(self.num_classes) if d != c and likely.any()}
-            rivals = sorted((k for k, v in share.items() if v > 0.2), key=lambda k: -share[k])
-            also = ", ".join(f"{k} on {100 * share[k]:.0f}%" for k in rivals)
-            if voters < 10 * self.config.gmm_components:
-                reasons.append(f"{names[c]} is the only likely class nowhere (also likely where "
-                               f"it is: {also or 'none'}): one of {[names[c]] + rivals[:1]} "
-                               "may not be worn (or, worn under it and showing between, it "
-                               "needs shared_parts: true)")
-            else:
-                reasons.append(f"the colours where {names[c]} alone is likely cluster with "
-                               f"those of other classes ({also or 'none'} of its likely "
-                               "parts)")
-        return "; ".join(reasons)
 
     def _inner(self, points: np.ndarray, body: BodyParameters | None,
                state: SegmentState | None, frame_id: int) -> InnerBody | None:
@@ -435,7 +425,7 @@ class Segmenter:
             seen = self.evidence(features, offsets, gmms, near, num_vertices)
             labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
                                       seen.vertex_cost, pair_weights=seen.pair_weights)
-            plabels = self.point_labels(labels, seen.scores(), near)
+            plabels, _ = self.label_points(labels, seen, near)
             gmms = ClassGMMs.fit(self._samples(features, plabels, seen.posterior, near, rng),
                                  cfg.gmm_components, self.seed)
             init = labels
@@ -510,8 +500,7 @@ class Segmenter:
         labels, unary, value = self.solve(posterior, near, num_vertices, init, seen.vertex_cost,
                                           self.time_cost(previous),
                                           pair_weights=seen.pair_weights)
-        scores = seen.scores()
-        plabels = self.point_labels(labels, scores, near)
+        plabels, scores = self.label_points(labels, seen, near)
         rings = self.rings(labels)
         point_ring = self._point_rings(rings, near, num_vertices)
         samples = self._samples(features, plabels, posterior, near, rng)
@@ -524,7 +513,7 @@ class Segmenter:
         metrics.update(self._quality(labels, plabels, scores, rings, near.attached,
                                      warnings))
         metrics["energy"] = value
-        result = FrameSegmentation(labels, plabels, _softmax_neg(unary), scores, rings,
+        result = FrameSegmentation(labels, plabels, softmax_neg(unary), scores, rings,
                                    point_ring, value, metrics, warnings)
         if state is None:
             self._check_first_frame(result)
