@@ -220,14 +220,15 @@ def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keep
     first = rng.normal(0.004, 0.002, 300)
     sure = np.zeros(300, dtype=bool)
     sure[:100] = True
-    np.testing.assert_array_equal(inner.levelled(first, sure), first)   # sets the level
+    np.testing.assert_array_equal(first - inner.level_shift(first, sure), first)   # the level
     assert inner.skin_level == pytest.approx(np.median(first[:100]))
     drifted = first + 0.003            # the posed inner body 3 mm too deep everywhere
-    np.testing.assert_allclose(inner.levelled(drifted, sure), first)
-    np.testing.assert_array_equal(inner.levelled(drifted, np.zeros(300, bool)), drifted)
+    np.testing.assert_allclose(drifted - inner.level_shift(drifted, sure), first)
+    np.testing.assert_array_equal(
+        drifted - inner.level_shift(drifted, np.zeros(300, bool)), drifted)
     again = InnerBody.from_arrays(inner.to_arrays())
     assert again.skin_level == inner.skin_level
-    np.testing.assert_allclose(again.levelled(drifted, sure), first)
+    np.testing.assert_allclose(drifted - again.level_shift(drifted, sure), first)
 
 
 def test_points_at_a_boundary_are_measured_beyond_the_random_subset(open_model):

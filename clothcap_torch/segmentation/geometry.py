@@ -10,7 +10,7 @@ the skin and under the cloth (:func:`inner_body_energy`): scan points close outs
 out, robustly (cloth farther out hardly pulls), and scan points inside it push it in, more
 strongly (a scan cannot be inside the body it was taken of). Later frames pose the inner shape
 with their own stage-1 fit, corrected as the first frame's was (:class:`InnerBody`), and level
-their offsets by the sure skin's (:meth:`InnerBody.levelled`).
+their offsets by the sure skin's (:meth:`InnerBody.level_shift`).
 
 Every scan point then has a signed offset from the inner body (:func:`signed_offsets`, metres,
 positive outside), which :func:`offset_costs` turns into per-class costs, and
@@ -61,10 +61,6 @@ class InnerBody:
     @classmethod
     def between(cls, inner: BodyParameters, stage1: BodyParameters) -> "InnerBody":
         return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl)
-
-    def levelled(self, offsets: np.ndarray, sure_skin: np.ndarray) -> np.ndarray:
-        """``offsets (M,)`` less :meth:`level_shift`."""
-        return offsets - self.level_shift(offsets, sure_skin)
 
     def level_shift(self, offsets: np.ndarray, sure_skin: np.ndarray) -> float:
         """The drift (m) of the sure-skin points' median offset (``sure_skin (M,)`` marks them
@@ -201,6 +197,13 @@ def offsets_from(index: SurfaceIndex, points: np.ndarray) -> np.ndarray:
     """:func:`signed_offsets` from the mesh's built ``index``, for more queries of one mesh."""
     face, _, _, closest = index.closest(points)
     return ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
+
+
+def skin_probability(offsets: np.ndarray, threshold: float, width: float) -> np.ndarray:
+    """``(N,)`` offsets (m) -> p(skin | d) ``= sigmoid((tau - d) / width)``, the logistic
+    :func:`offset_costs` takes the -log of."""
+    z = (np.asarray(offsets, np.float64) - threshold) / width
+    return 1.0 / (1.0 + np.exp(np.clip(z, -50.0, 50.0)))
 
 
 def offset_costs(offsets: np.ndarray, threshold: float, width: float, weights: np.ndarray,

@@ -51,7 +51,8 @@ from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationE
                                        balanced_samples, colour_features, drift, kmeans_voting)
 from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
                                      colour_confusion, evidence_metrics, fit_inner_body,
-                                     labels_in_doubt, offset_costs, offsets_from)
+                                     labels_in_doubt, offset_costs, offsets_from,
+                                     skin_probability)
 from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import (prior_cost, prior_levels, prior_vote_weight,
                                     why_no_samples)
@@ -296,7 +297,7 @@ class Segmenter:
     def skin_reliability(self, measured: "Offsets", vertex: np.ndarray, attached: np.ndarray
                          ) -> np.ndarray:
         """``(V,)`` how far the offsets can be trusted to call a point standing off the body
-        cloth, per vertex: the mean p(skin | offset) (the logistic of :func:`offset_costs`)
+        cloth, per vertex: the mean p(skin | offset) (:func:`skin_probability`)
         over the measured points of its nearest sure-skin part (head, hands, feet: no garment
         covers them), 1 where none was measured. Where the body model cannot follow the skin
         (a bulge out of its shape space), sure skin stands off it as cloth would, and so may
@@ -306,10 +307,10 @@ class Segmenter:
         if self.judged_by is None or not sure.any():
             return out
         cfg = self.config
-        z = (measured.values[sure] - cfg.offset_threshold) / cfg.offset_width
         parts = self.part_labels[vertex[sure]]
-        sums = np.bincount(parts, weights=1.0 / (1.0 + np.exp(np.clip(z, -50, 50))),
-                           minlength=len(PART_NAMES))
+        sums = np.bincount(parts, weights=skin_probability(
+            measured.values[sure], cfg.offset_threshold, cfg.offset_width),
+            minlength=len(PART_NAMES))
         counts = np.bincount(parts, minlength=len(PART_NAMES))
         per_part = np.where(counts > 0, sums / np.maximum(counts, 1), 1.0)
         return per_part[self.judged_by]
