@@ -87,6 +87,40 @@ def test_a_hidden_hem_is_measured_against_the_outer_garments_hem():
     assert not hidden[("pants", "waist")] and np.array_equal(curves[("pants", "waist")], waist)
 
 
+def _tube(radius, bottom, top, n=90, rows=31):
+    """An open cylinder's surface (an outer sheet), its normals outward: vertices, faces."""
+    rings = [_circle(radius, z, n) for z in np.linspace(bottom, top, rows)]
+    idx = np.arange(rows * n).reshape(rows, n)
+    a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    c, d = idx[1:], np.roll(idx[1:], -1, axis=1)
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                            np.stack([a, d, c], -1).reshape(-1, 3)])
+    return np.concatenate(rings), faces
+
+
+def test_a_hem_just_under_an_outer_garment_is_hidden_though_its_cloth_shows_next_to_it():
+    """A shorts' waist 5 mm above a t-shirt's hem and under it: the scan shows the shorts
+    within 1 cm of that waist (below the hem), yet the boundary it shows is the hem's."""
+    names = ["skin", "shorts", "shirt"]
+    shirt, shirt_faces = _tube(0.17, 0.90, 1.20)
+    for waist_z, covered in ((0.905, True), (0.85, False)):
+        waist = _circle(0.15, z=waist_z)
+        vertices = {"shorts": waist, "shirt": shirt}
+        rings = {("shorts", "waist"): np.arange(90), ("shirt", "waist"): np.arange(90)}
+        shown = np.concatenate([_circle(0.15, z) for z in np.arange(waist_z - 0.06,
+                                                                   min(waist_z, 0.899), 0.002)])
+        points = np.concatenate([shirt, shown])
+        labels = np.concatenate([np.full(len(shirt), 2), np.full(len(shown), 1)])
+        _, by_scan = true_hems(names, rings, vertices, points, labels)
+        assert not by_scan[("shorts", "waist")]      # its own cloth within 1 cm: "seen"
+        curves, hidden = true_hems(names, rings, vertices, points, labels,
+                                   {"shirt": shirt_faces})
+        assert hidden[("shorts", "waist")] == covered
+        assert not hidden[("shirt", "waist")]
+        expected = shirt[:90] if covered else waist
+        assert np.array_equal(curves[("shorts", "waist")], expected)
+
+
 def test_a_hand_labelled_cloud_gives_its_accuracy_and_iou():
     truth = np.array([0, 0, 0, 1, 1, 1, 2, 2, -1, -1])      # the last two are outliers
     labels = np.array([0, 0, 1, 1, 1, -1, 2, 2, 0, 0])

@@ -40,7 +40,7 @@ from ..geometry.topology import surface_face_mask
 from ..io.layout import (GROUND_TRUTH, artifact_path, ground_truth_dir, ground_truth_path,
                          stage_manifest)
 from ..io.sequence import load_sequence
-from .segmentation import curve_distance_mm, true_hems
+from .segmentation import curve_distance_mm, outer_sheets, true_hems
 
 TIE_RADIUS = 0.01          # m: part vertices farther from the true garment are not tied
 PENETRATION_LIMIT = 0.005  # m
@@ -104,9 +104,7 @@ class _Truth:
         with np.load(gt_dir / GROUND_TRUTH["subject"]) as subject:
             rings = {(g, r): subject[f"garment_{g}_ring_{r}"] for g in names[1:]
                      for r in template.rings.get(g, {}) if f"garment_{g}_ring_{r}" in subject}
-            sheets = {g: subject[f"garment_{g}_sheet"] for g in names[1:]}
-            faces = {g: subject[f"garment_{g}_faces"][sheets[g] == 0].astype(np.int64)
-                     for g in names[1:]}
+            faces = outer_sheets(subject, names[1:])
         return cls(rings, faces)
 
 
@@ -202,7 +200,7 @@ def evaluate_garments(out: str | Path, truth: str | Path, model: BodyModel) -> d
             record[f"flipped_faces_{name}"] = flipped_faces(
                 torch.as_tensor(parts[name], dtype=reference.dtype), reference, faces)
         curves, hidden = true_hems(names, true.rings, garment_vertices, points[keep],
-                                   gt_labels[keep])
+                                   gt_labels[keep], true.faces)
         for (g, r), curve in curves.items():
             ring = template.rings[g][r]
             record[f"ring_error_mm_{g}__{r}"] = curve_distance_mm(parts[g][ring], curve)

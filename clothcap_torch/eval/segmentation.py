@@ -13,7 +13,8 @@ Per frame, over the scan points that are not outliers in the ground truth:
   multi-cloth stage removes by fitting the rings to the scan.
   A true hem hidden under an outer garment (the waist of trousers under a shirt) cannot be seen
   by any scanner; the visible boundary there is the outer garment's hem, so that is the curve
-  the ring is measured against.
+  the ring is measured against. A hem is hidden where most of it lies under an outer garment's
+  outer sheet, or where the scan does not show it as its garment.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from ..errors import ClothCapError
+from ..geometry.closest import SurfaceIndex
 from ..io.layout import (GROUND_TRUTH, artifact_path, ground_truth_dir, ground_truth_path,
                          stage_manifest)
 from ..io.sequence import load_sequence
@@ -57,18 +59,41 @@ def _visible(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarr
     return bool(near.mean() > 0.3 and (labels[idx[near]] == label).mean() > 0.5)
 
 
+def _covered(curve: np.ndarray, label: int, names: list[str],
+             garment_vertices: dict[str, np.ndarray], outer_faces: dict[str, np.ndarray],
+             reach: float = 0.05) -> bool:
+    """Whether most of a true hem lies under an outer garment (a later class): beneath its
+    outer sheet (on the inner side of the closest point's outward normal) and within ``reach``
+    of it (a layer's gap; 5 cm, like ``segment.assign_radius``). A shorts' waist 1 cm under a
+    t-shirt's hem is covered, though the shorts show within 1 cm of it below that hem; a hem
+    beyond the outer garment's edge has its closest point on that edge and is not."""
+    for g in names[label + 1:]:
+        if g not in outer_faces:
+            continue
+        normal, dist, closest = SurfaceIndex(garment_vertices[g], outer_faces[g]).normal(curve)
+        under = ((curve - closest) * normal).sum(1) < 0
+        if (under & (dist < reach)).mean() > 0.5:
+            return True
+    return False
+
+
 def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
-              garment_vertices: dict[str, np.ndarray], points: np.ndarray, labels: np.ndarray
+              garment_vertices: dict[str, np.ndarray], points: np.ndarray, labels: np.ndarray,
+              outer_faces: dict[str, np.ndarray] | None = None
               ) -> tuple[dict[tuple[str, str], np.ndarray], dict[tuple[str, str], bool]]:
     """The true hem curve of every (garment, ring) in one frame, and whether it is hidden: a
-    hem no scanner sees (under an outer garment) is replaced by the nearest seen hem of an outer
-    garment, the boundary the scan shows there, or left out where the garment does not show
-    next to that hem (then no boundary of it can be found). ``points``, ``labels``: the
-    frame's true scan points and classes."""
+    hem no scanner sees (under an outer garment's outer sheet, :func:`_covered`, or not shown
+    as its garment by the scan) is replaced by the nearest seen hem of an outer garment, the
+    boundary the scan shows there, or left out where the garment does not show next to that
+    hem (then no boundary of it can be found). ``points``, ``labels``: the frame's true scan
+    points and classes; ``outer_faces``: each garment's outer-sheet faces over its vertices
+    (None: only the scan decides)."""
     curves, hidden = {}, {}
     for (g, r), ring_ids in true_rings.items():
-        hidden[(g, r)] = not _visible(garment_vertices[g][ring_ids], names.index(g), points,
-                                      labels)
+        curve, label = garment_vertices[g][ring_ids], names.index(g)
+        hidden[(g, r)] = (not _visible(curve, label, points, labels)
+                          or (outer_faces is not None
+                              and _covered(curve, label, names, garment_vertices, outer_faces)))
     for (g, r), ring_ids in true_rings.items():
         curve = garment_vertices[g][ring_ids]
         label = names.index(g)
@@ -95,6 +120,13 @@ def _borders(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarr
         return False
     dist, _ = KDTree(mine).query(np.ascontiguousarray(curve), distance_upper_bound=radius)
     return bool((dist < radius).mean() >= 0.3)
+
+
+def outer_sheets(subject: Any, garments: list[str]) -> dict[str, np.ndarray]:
+    """Each garment's outer-sheet faces (the generator's garments are two sheets and a rim)
+    from the ground truth's subject file."""
+    return {g: subject[f"garment_{g}_faces"][subject[f"garment_{g}_sheet"] == 0].astype(np.int64)
+            for g in garments}
 
 
 def label_scores(labels: np.ndarray, truth: np.ndarray, names: list[str]) -> dict[str, float]:
@@ -126,6 +158,7 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
     with np.load(gt_dir / GROUND_TRUTH["subject"]) as subject:
         true_rings = {(g, r): subject[f"garment_{g}_ring_{r}"] for g, r in garments["ring_table"]
                       if f"garment_{g}_ring_{r}" in subject}
+        outer_faces = outer_sheets(subject, names[1:])
     frames = []
     for index, entry in enumerate(seq.frames):
         frame_id = entry.frame_id
@@ -144,7 +177,8 @@ def evaluate_segmentation(out: str | Path, truth: str | Path) -> dict[str, Any]:
         keep = gt_labels >= 0
         record: dict[str, Any] = {"frame_id": frame_id,
                                   **label_scores(labels, gt_labels, names)}
-        curves, _ = true_hems(names, true_rings, garment_vertices, points[keep], gt_labels[keep])
+        curves, _ = true_hems(names, true_rings, garment_vertices, points[keep], gt_labels[keep],
+                              outer_faces)
         found, errors = 0, []
         for (g, r), curve in curves.items():
             key = f"{g}__{r}"
