@@ -144,6 +144,8 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   inner_iterations: 20  # LBFGS iterations per round
   inner_points: 15000  # scan points the inner body's fit uses at most
   geometry_points: 50000  # scan points per frame whose offset is measured (a random subset)
+  offset_reach: 0.1    # m; a farther point's offset reads as this far out (the query stops
+                       # there; every offset cost and weight is flat beyond 2 cm)
   w_boundary: 2.0      # extra Potts weight where the offset has no step and colour is confused
   boundary_step: 0.004  # m; an offset step across which the extra weight is gone
   w_time: 1.0          # cost per vertex of a label other than the previous frame's

@@ -102,6 +102,22 @@ def test_gmm_likelihood_matches_scikit_learn():
     assert np.allclose(restored.log_likelihood(query), gmms.log_likelihood(query))
 
 
+def test_a_class_no_point_is_sure_of_keeps_its_colour_model_and_the_others_are_refit():
+    """Hair the colour of the skin: no point of it is sure of its colour, so no sample of it is
+    left to refit from; it keeps the model it had, and the others are refit as before."""
+    rng = np.random.default_rng(5)
+    samples = [rng.normal(size=(400, 3)) * 0.1 + c for c in range(3)]
+    gmms = ClassGMMs.fit(samples, 2)
+    moved = [s + 0.5 for s in samples]
+    refit, kept = gmms.refit(moved, 2)
+    assert kept == [] and np.allclose(refit.means, ClassGMMs.fit(moved, 2).means)
+    short = moved[:2] + [moved[2][:19]]                  # fewer than 10 per component
+    refit, kept = gmms.refit(short, 2, warm=True)
+    assert kept == [2] and np.array_equal(refit.means[2], gmms.means[2])
+    assert np.allclose(refit.means[:2], ClassGMMs.fit(moved[:2], 2, init=ClassGMMs(
+        gmms.weights[:2], gmms.means[:2], gmms.precision_chol[:2])).means)
+
+
 def test_kmeans_voting_finds_the_classes_without_seeds():
     rng = np.random.default_rng(4)
     centres = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6]])
@@ -247,6 +263,35 @@ def test_a_skirt_beyond_the_mesh_takes_its_label_and_an_outlier_stays_unlabelled
     assert point_spacing(points) == pytest.approx(step, rel=1e-3)
     grown = grow_labels(points, labels, 3 * point_spacing(points))
     assert (grown[:-1] == 2).all() and grown[-1] == -1
+
+
+def test_the_segmenter_grows_labels_beyond_the_mesh_as_growing_over_every_point_does(
+        open_model):
+    """Only points at least ``assign_radius`` - radius from A_k can reach an unattached one, so
+    growing over those alone gives the labels growing over the whole scan gives."""
+    import dataclasses
+
+    from clothcap_torch.stages.segment.segmenter import Segmenter
+
+    config = load_config().segment
+    garments = load_garment_config("tshirt_skirt")
+    rng = np.random.default_rng(0)
+    rest = np.asarray(open_model.data.v_template, np.float64)
+    on_mesh = rest[rng.choice(len(rest), 4000)] + rng.normal(0, 0.002, (4000, 3))
+    hip = rest[np.argmin(rest[:, 1] + 5 * np.abs(rest[:, 0] - 0.1))]   # cloth off the side
+    u, v = np.meshgrid(np.arange(0, 0.15, 0.004), np.arange(0, 0.1, 0.004))
+    strip = hip + np.stack([u.ravel() + 0.01, -v.ravel(), np.zeros(u.size)], 1)
+    points = np.concatenate([on_mesh, strip, [hip + [0.0, 0.0, 0.3]]])   # and an outlier
+    vertex_labels = np.where(rest[:, 1] < np.median(rest[:, 1]), 1, 0)
+    posterior = np.full((len(points), 3), 1 / 3)
+    plain = Segmenter(open_model, garments, dataclasses.replace(config, grow_spacings=0.0))
+    near = plain.attach(rest, points)
+    assert (~near.attached).sum() > 300
+    reference = grow_labels(points, plain.point_labels(vertex_labels, posterior, near),
+                            config.grow_spacings * point_spacing(near.points))
+    grown = Segmenter(open_model, garments, config).point_labels(vertex_labels, posterior, near)
+    assert np.array_equal(grown, reference) and grown[-1] == -1 and (grown[len(on_mesh):-1]
+                                                                      >= 0).mean() > 0.9
 
 
 def test_curve_distance_of_a_shifted_circle():

@@ -17,7 +17,8 @@ from clothcap_torch.segmentation.appearance import ClassGMMs, SegmentationError
 from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
                                                   colour_confusion, fit_inner_body,
                                                   inner_body_energy, label_evidence, offset_costs,
-                                                  signed_offsets, signed_residuals)
+                                                  offsets_from, signed_offsets,
+                                                  signed_residuals)
 from clothcap_torch.stages.segment.evidence import Evidence, Offsets
 from clothcap_torch.stages.segment.segmenter import Segmenter
 
@@ -31,6 +32,14 @@ def test_signed_offsets_of_points_around_a_sphere():
     offsets = signed_offsets(directions * (0.1 + depth)[:, None], sphere.vertices, sphere.faces)
     # the polyhedron lies inside the sphere by at most its sagitta (~0.02 mm here)
     np.testing.assert_allclose(offsets, depth, atol=1e-4)
+    # a bounded search: points within reach get the same offsets, farther ones read as reach
+    from clothcap_torch.geometry.closest import SurfaceIndex
+    far = directions * (0.1 + rng.uniform(0.02, 0.2, 500))[:, None]
+    points = np.concatenate([directions * (0.1 + depth)[:, None], far])
+    exact = signed_offsets(points, sphere.vertices, sphere.faces)
+    bounded = offsets_from(SurfaceIndex(sphere.vertices, sphere.faces), points, reach=0.05)
+    assert (exact > 0.05).sum() > 100
+    np.testing.assert_allclose(bounded, np.where(exact > 0.05, 0.05, exact), atol=1e-9)
 
 
 def test_inner_body_energy_and_signed_residuals_gradcheck():

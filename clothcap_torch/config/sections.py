@@ -230,6 +230,8 @@ class SegmentConfig:
     inner_iterations: int = 20        # LBFGS iterations per round
     inner_points: int = 15000         # scan points the inner body's fit uses at most
     geometry_points: int = 50000      # scan points per frame whose offset is measured at most
+    offset_reach: float = 0.1         # m; a farther point's offset reads as this far out (every
+    #                                   offset cost and weight is flat beyond 2 cm)
     # boundary: the extra Potts weight on edges without a step in the offset, where colour is
     # confused (0: plain Potts), and the step (m) across which the extra weight is gone
     w_boundary: float = 2.0
@@ -252,6 +254,7 @@ class SegmentConfig:
         "inner_inside_weight": "non_negative", "inner_pose_weight": "non_negative",
         "inner_shape_weight": "non_negative", "inner_rounds": "count",
         "inner_iterations": "count", "inner_points": "count", "geometry_points": "count",
+        "offset_reach": "positive",
         "w_boundary": "non_negative", "boundary_step": "positive", "w_time": "non_negative"}
 
     def validate(self) -> None:

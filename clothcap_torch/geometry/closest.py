@@ -126,16 +126,21 @@ class SurfaceIndex:
         self._pseudo: tuple[np.ndarray, np.ndarray] | None = None   # built on first use
         self._winding: WindingIndex | None = None
 
-    def closest(self, points: np.ndarray
+    def closest(self, points: np.ndarray, reach: float = float("inf")
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Nearest face (N,), barycentrics (N, 3), distance (N,) and closest point (N, 3) of
-        points (N, 3)."""
+        points (N, 3). A finite ``reach`` (m) bounds the search (faster): a point farther
+        from every face gets face -1, distance inf and NaN barycentrics and closest point."""
         pts = torch.as_tensor(np.asarray(points, dtype=np.float64))
-        ids = torch.as_tensor(self.index.nearest_faces(pts))
-        tri = torch.as_tensor(self.vertices)[torch.as_tensor(self.faces)[ids]]
+        ids = torch.as_tensor(self.index.nearest_faces(pts, reach))
+        found = ids >= 0
+        tri = torch.as_tensor(self.vertices)[torch.as_tensor(self.faces)[ids.clamp(min=0)]]
         closest, bary = closest_point_on_triangles(pts, tri)
-        return (ids.numpy(), bary.numpy(), (closest - pts).norm(dim=1).numpy(),
-                closest.numpy())
+        dist = (closest - pts).norm(dim=1)
+        if not bool(found.all()):
+            closest[~found], bary[~found], dist[~found] = float("nan"), float("nan"), \
+                float("inf")
+        return ids.numpy(), bary.numpy(), dist.numpy(), closest.numpy()
 
     def normal(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The outward normal (N, 3) at the closest point of each of points (N, 3): the face's

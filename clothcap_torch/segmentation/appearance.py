@@ -84,6 +84,22 @@ class ClassGMMs:
             chol.append(gmm.precisions_cholesky_)
         return cls(np.stack(weights), np.stack(means), np.stack(chol))
 
+    def refit(self, samples: list[np.ndarray], components: int, seed: int = 0,
+              warm: bool = False) -> tuple["ClassGMMs", list[int]]:
+        """These GMMs refit by EM to ``samples[c]`` (``warm``: started from these); a class with
+        fewer than ``10 * components`` samples keeps its model here (no point of it is sure of
+        its colour: hair the colour of the skin); and the classes kept."""
+        kept = [c for c, x in enumerate(samples) if len(x) < 10 * components]
+        fit = [c for c in range(len(samples)) if c not in kept]
+        out = ClassGMMs(self.weights.copy(), self.means.copy(), self.precision_chol.copy())
+        if fit:
+            init = ClassGMMs(self.weights[fit], self.means[fit], self.precision_chol[fit])
+            new = ClassGMMs.fit([samples[c] for c in fit], components, seed,
+                                init=init if warm else None)
+            out.weights[fit], out.means[fit], out.precision_chol[fit] = \
+                new.weights, new.means, new.precision_chol
+        return out, kept
+
     def log_likelihood(self, features: np.ndarray) -> np.ndarray:
         """``(N, 3)`` features -> ``(N, C)`` float64 log p(x | class c) (evaluated in float32
         torch: numpy's reductions over the small axes are ~10x slower)."""

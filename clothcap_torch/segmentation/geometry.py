@@ -193,10 +193,13 @@ def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
     return offsets_from(SurfaceIndex(vertices, faces), points)
 
 
-def offsets_from(index: SurfaceIndex, points: np.ndarray) -> np.ndarray:
-    """:func:`signed_offsets` from the mesh's built ``index``, for more queries of one mesh."""
-    face, _, _, closest = index.closest(points)
-    return ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
+def offsets_from(index: SurfaceIndex, points: np.ndarray, reach: float = float("inf")
+                 ) -> np.ndarray:
+    """:func:`signed_offsets` from the mesh's built ``index``, for more queries of one mesh; a
+    point farther than ``reach`` (m) from the mesh reads as ``reach`` outside it."""
+    face, _, _, closest = index.closest(points, reach)
+    out = ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
+    return np.where(face >= 0, out, reach)
 
 
 def skin_probability(offsets: np.ndarray, threshold: float, width: float) -> np.ndarray:

@@ -12,12 +12,16 @@ name. A garment with as many loops as rings has all of them named (they are its 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 
 from ..body.parts import PART_INDEX
+
+if TYPE_CHECKING:
+    from ..config.garments import GarmentConfig
 
 
 def vertex_adjacency(edges: np.ndarray, num_vertices: int) -> sp.csr_matrix:
@@ -153,4 +157,15 @@ def name_rings(loops: list[np.ndarray], rings: tuple[tuple[str, tuple[str, ...]]
             out.scores[rings[j][0]] = float(share[i, j])
             taken.add(i)
     out.unnamed += [loop for i, loop in enumerate(candidates) if i not in taken]
+    return out
+
+
+def vertex_rings(garments: "GarmentConfig", rings: list[GarmentRings], num_vertices: int
+                 ) -> np.ndarray:
+    """``(V,)`` the ring id (``garments.ring_table``) of each vertex on a named ring of
+    ``rings`` (one per garment, in order), else -1."""
+    out = np.full(num_vertices, -1, dtype=np.int64)
+    for garment, found in zip(garments.garments, rings):
+        for name, loop in found.named.items():
+            out[loop] = garments.ring_table.index((garment.name, name))
     return out

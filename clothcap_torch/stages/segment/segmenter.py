@@ -57,7 +57,8 @@ from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import (prior_cost, prior_levels, prior_vote_weight,
                                     why_no_samples)
 from ...segmentation.region_growing import grow_labels, point_spacing
-from ...segmentation.rings import GarmentRings, boundary_loops, name_rings, vertex_adjacency
+from ...segmentation.rings import (GarmentRings, boundary_loops, name_rings, vertex_adjacency,
+                                   vertex_rings)
 from ...timing import timed
 from .evidence import Evidence, Offsets, softmax_neg
 
@@ -80,6 +81,7 @@ class Attachment:
     """Scan points attached to the alignment's vertices."""
 
     vertex: np.ndarray      # (N,) nearest vertex id
+    distance: np.ndarray    # (N,) to it, m
     attached: np.ndarray    # (N,) bool, within segment.assign_radius
     tree: KDTree            # over the vertices, for boundary queries
     points: np.ndarray      # (N, 3) float32 query points
@@ -135,7 +137,8 @@ class Segmenter:
             tree = KDTree(np.ascontiguousarray(vertices, dtype=np.float32))
             query = np.ascontiguousarray(points, dtype=np.float32)
             dist, ids = tree.query(query, k=1)
-        return Attachment(ids.astype(np.int64), dist < self.config.assign_radius, tree, query)
+        return Attachment(ids.astype(np.int64), dist, dist < self.config.assign_radius, tree,
+                          query)
 
     def _log_prior(self, near: "Attachment") -> np.ndarray | None:
         """``(N, C)`` log class weights of each point from its vertex's prior cost (Eq. 13 read
@@ -231,11 +234,12 @@ class Segmenter:
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
         index = SurfaceIndex(body_vertices(self.model, inner), self.surface_faces)
-        values = offsets_from(index, points[rows])
+        reach = self.config.offset_reach
+        values = offsets_from(index, points[rows], reach)
         shift = carried.level_shift(values, near.attached[rows]
                                     & self.sure_skin[near.vertex[rows]])
         return Offsets(rows, values - shift,
-                       lambda more: offsets_from(index, points[more]) - shift)
+                       lambda more: offsets_from(index, points[more], reach) - shift)
 
     def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
                  gmms: ClassGMMs, near: "Attachment", num_vertices: int,
@@ -352,7 +356,10 @@ class Segmenter:
         labels[~near.attached] = -1
         if self.config.grow_spacings > 0 and not near.attached.all() and near.attached.any():
             radius = self.config.grow_spacings * point_spacing(near.points)
-            labels = grow_labels(near.points, labels, radius)
+            # an unlabelled point lies assign_radius or more from A_k, so a point within
+            # radius of it lies assign_radius - radius or more: the others cannot reach it
+            far = np.flatnonzero(near.distance >= self.config.assign_radius - radius)
+            labels[far] = grow_labels(near.points[far], labels[far], radius)
         return labels
 
     def rings(self, vertex_labels: np.ndarray) -> list[GarmentRings]:
@@ -415,8 +422,8 @@ class Segmenter:
             if state is None else state.inner
 
     def _first_gmms(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
-                    near: Attachment, num_vertices: int, rng: np.random.Generator
-                    ) -> tuple[ClassGMMs, np.ndarray | None]:
+                    near: Attachment, num_vertices: int, rng: np.random.Generator,
+                    warnings: list[str]) -> tuple[ClassGMMs, np.ndarray | None]:
         """The first frame's GMMs: from k-means voting, refit from the frame's own MRF labels
         ``segment.first_frame_rounds`` times; and the last labels (the MRF's warm start)."""
         cfg = self.config
@@ -427,10 +434,19 @@ class Segmenter:
             labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
                                       seen.vertex_cost, pair_weights=seen.pair_weights)
             plabels, _ = self.label_points(labels, seen, near)
-            gmms = ClassGMMs.fit(self._samples(features, plabels, seen.posterior, near, rng),
-                                 cfg.gmm_components, self.seed)
+            gmms = self._refit(gmms, self._samples(features, plabels, seen.posterior, near,
+                                                   rng), warnings)
             init = labels
         return gmms, init
+
+    def _refit(self, gmms: ClassGMMs, samples: list[np.ndarray], warnings: list[str],
+               warm: bool = False) -> ClassGMMs:
+        """``gmms`` refit to ``samples`` (:meth:`ClassGMMs.refit`), a warning per class kept."""
+        out, kept = gmms.refit(samples, self.config.gmm_components, self.seed, warm)
+        warnings += [w for w in (f"{self.garments.label_names[c]}: colour model not refit: "
+                                 f"{len(samples[c])} of its points are sure of their colour"
+                                 for c in kept) if w not in warnings]
+        return out
 
     def _updated_gmms(self, state: SegmentState, metrics: dict[str, float],
                       warnings: list[str]) -> ClassGMMs:
@@ -439,7 +455,7 @@ class Segmenter:
         cfg, gmms, pool = self.config, state.gmms, state.pool
         if not pool.recent:
             return gmms
-        candidate = ClassGMMs.fit(pool.samples(), cfg.gmm_components, self.seed, init=gmms)
+        candidate = self._refit(gmms, pool.samples(), warnings, warm=True)
         lost = drift(state.reference, candidate, pool.anchor)
         metrics["appearance_drift_nats"] = float(lost.max())
         if not lost.max() <= cfg.drift_tolerance:   # NaN: refused too
@@ -450,17 +466,6 @@ class Segmenter:
             return gmms
         metrics["appearance_updated"] = 1.0
         return candidate
-
-    def _point_rings(self, rings: list[GarmentRings], near: Attachment, num_vertices: int
-                     ) -> np.ndarray:
-        """(N,) the ring id (``GarmentConfig.ring_table``) of each scan point attached to a
-        ring vertex, else -1."""
-        ring_of_vertex = np.full(num_vertices, -1, dtype=np.int64)
-        table = self.garments.ring_table
-        for garment, found in zip(self.garments.garments, rings):
-            for name, loop in found.named.items():
-                ring_of_vertex[loop] = table.index((garment.name, name))
-        return np.where(near.attached, ring_of_vertex[near.vertex], -1)
 
     def segment(self, vertices: np.ndarray, points: np.ndarray, colors: np.ndarray | None,
                 state: SegmentState | None, frame_id: int = 0,
@@ -490,7 +495,7 @@ class Segmenter:
             functools.cache(lambda: self.measure_offsets(points, inner, frame_id, carried,
                                                          near))
         if state is None:
-            gmms, init = self._first_gmms(features, offsets, near, num_vertices, rng)
+            gmms, init = self._first_gmms(features, offsets, near, num_vertices, rng, warnings)
             reference, pool, previous = gmms, None, None
         else:
             gmms = self._updated_gmms(state, metrics, warnings)
@@ -503,7 +508,8 @@ class Segmenter:
                                           pair_weights=seen.pair_weights)
         plabels, scores = self.label_points(labels, seen, near)
         rings = self.rings(labels)
-        point_ring = self._point_rings(rings, near, num_vertices)
+        point_ring = np.where(near.attached, vertex_rings(
+            self.garments, rings, num_vertices)[near.vertex], -1)
         samples = self._samples(features, plabels, posterior, near, rng)
         if pool is None:
             pool = AppearancePool(samples, history=cfg.history)
@@ -570,17 +576,22 @@ class Segmenter:
         return metrics
 
     def _check_first_frame(self, result: FrameSegmentation) -> None:
-        """A configuration whose garment takes (almost) no part of the A-pose scan is wrong."""
+        """A configuration whose garment takes (almost) no part of the A-pose scan is wrong, or
+        the garment is there but neither its colour nor its offset tells it from skin."""
         names = self.garments.label_names
         empty = [names[c] for c in range(1, self.num_classes)
                  if result.metrics[f"fraction_{names[c]}"] < self.config.min_class_fraction]
         if empty:
+            why = [w for w in result.warnings if w.startswith(tuple(f"{n}: " for n in empty))]
             raise SegmentationError(
                 f"garment configuration {self.garments.name}: {empty} cover (almost) none of "
                 "the first frame", expected=f"every garment of {list(names[1:])} on at least "
                 f"{100 * self.config.min_class_fraction:.1f}% of the scan points",
-                got=", ".join(f"{n} {100 * result.metrics[f'fraction_{n}']:.2f}%"
-                              for n in names),
-                fix="choose the configuration of the garments the subject wears")
+                got=", ".join([f"{n} {100 * result.metrics[f'fraction_{n}']:.2f}%"
+                               for n in names] + why),
+                fix="choose the configuration of the garments the subject wears" + (
+                    "; leave out one worn but told from skin by nothing (hair of the skin's "
+                    "colour): it is then labelled skin, or as the garment it falls over"
+                    if any("labels in doubt" in w for w in why) else ""))
 
 
