@@ -118,6 +118,20 @@ def test_a_class_no_point_is_sure_of_keeps_its_colour_model_and_the_others_are_r
         gmms.weights[:2], gmms.means[:2], gmms.precision_chol[:2])).means)
 
 
+def test_appearance_drift_is_how_much_less_likely_each_class_anchor_is_under_the_new_gmms():
+    from clothcap_torch.segmentation.appearance import drift
+
+    rng = np.random.default_rng(6)
+    anchor = [rng.normal(size=(300 + 50 * c, 3)) * 0.1 + c for c in range(3)]
+    reference = ClassGMMs.fit(anchor, 2)
+    new = ClassGMMs.fit([a + [0.05 * c, 0, 0] for c, a in enumerate(anchor)], 2)
+    slow = [reference.log_likelihood(a)[:, c].mean() - new.log_likelihood(a)[:, c].mean()
+            for c, a in enumerate(anchor)]
+    assert np.allclose(drift(reference, new, anchor), slow, atol=1e-12)
+    assert np.allclose(drift(reference, reference, anchor), 0.0)
+    assert drift(reference, new, [anchor[0], anchor[1][:0], anchor[2]])[1] == 0.0   # none seen
+
+
 def test_kmeans_voting_finds_the_classes_without_seeds():
     rng = np.random.default_rng(4)
     centres = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6]])

@@ -32,11 +32,11 @@ def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
     rgb = np.asarray(rgb, dtype=np.float64)
     if rgb.size and rgb.max() > 1.0:
         rgb = rgb / 255.0
-    high = rgb.max(axis=1)
-    low = rgb.min(axis=1)
+    r, g, b = (np.ascontiguousarray(rgb[:, k]) for k in range(3))
+    high = np.maximum(np.maximum(r, g), b)     # not rgb.max(axis=1): reductions over the
+    low = np.minimum(np.minimum(r, g), b)      # short axis are several times slower
     delta = high - low
     safe = np.where(delta > 0, delta, 1.0)
-    r, g, b = rgb.T
     hue = np.where(high == r, ((g - b) / safe) % 6.0,
                    np.where(high == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0)) / 6.0
     hue = np.where(delta > 0, hue, 0.0)
@@ -276,5 +276,10 @@ class AppearancePool:
 def drift(reference: ClassGMMs, new: ClassGMMs, anchor: list[np.ndarray]) -> np.ndarray:
     """Per class, how much less likely (nats per sample) the anchor samples are under ``new``
     than under ``reference`` (the GMMs of the first frame)."""
-    return np.array([reference.score(a)[c] - new.score(a)[c] if len(a) else 0.0
-                     for c, a in enumerate(anchor)])
+    sizes = np.array([len(a) for a in anchor])
+    if not sizes.sum():
+        return np.zeros(len(anchor))
+    rows = np.concatenate([a for a in anchor if len(a)])
+    owner = np.repeat(np.arange(len(anchor)), sizes)     # one evaluation per model, not per class
+    lost = (reference.log_likelihood(rows) - new.log_likelihood(rows))[np.arange(len(rows)), owner]
+    return np.bincount(owner, weights=lost, minlength=len(anchor)) / np.maximum(sizes, 1)
