@@ -118,6 +118,16 @@ def test_a_class_no_point_is_sure_of_keeps_its_colour_model_and_the_others_are_r
         gmms.weights[:2], gmms.means[:2], gmms.precision_chol[:2])).means)
 
 
+def test_row_reductions_equal_numpys_bit_for_bit():
+    from clothcap_torch.segmentation.appearance import row_max, row_sum
+
+    rng = np.random.default_rng(7)
+    for columns in range(1, 8):
+        a = rng.normal(size=(1000, columns)) * rng.uniform(1e-3, 1e3, (1000, 1))
+        assert np.array_equal(row_max(a), a.max(axis=1, keepdims=True))
+        assert np.array_equal(row_sum(a), a.sum(axis=1, keepdims=True))
+
+
 def test_appearance_drift_is_how_much_less_likely_each_class_anchor_is_under_the_new_gmms():
     from clothcap_torch.segmentation.appearance import drift
 

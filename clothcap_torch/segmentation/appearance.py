@@ -13,6 +13,8 @@ first frame's samples much less likely is refused (the drift guard).
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +27,19 @@ from ..errors import ClothCapError
 
 class SegmentationError(ClothCapError):
     """The garment configuration does not fit what the scans show, or segmentation failed."""
+
+
+def row_max(a: np.ndarray) -> np.ndarray:
+    """``(N, C)`` -> ``(N, 1)`` the largest of each row: ``a.max(axis=1, keepdims=True)``, the
+    same values several times faster for a few columns (numpy reduces a short axis slowly)."""
+    return functools.reduce(np.maximum, (a[:, k] for k in range(a.shape[1])))[:, None]
+
+
+def row_sum(a: np.ndarray) -> np.ndarray:
+    """``(N, C)`` -> ``(N, 1)`` each row's sum, added column by column in order (the same
+    values as ``a.sum(axis=1, keepdims=True)`` for fewer than 8 columns, where numpy adds in
+    order too)."""
+    return functools.reduce(np.add, (a[:, k] for k in range(a.shape[1])))[:, None]
 
 
 def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
@@ -125,9 +140,9 @@ class ClassGMMs:
         logp = self.log_likelihood(features)
         if log_prior is not None:
             logp = logp + log_prior
-        logp -= logp.max(axis=1, keepdims=True)
+        logp -= row_max(logp)
         p = np.exp(logp)
-        return p / p.sum(axis=1, keepdims=True)
+        return p / row_sum(p)
 
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
         return {f"{prefix}weights": self.weights, f"{prefix}means": self.means,

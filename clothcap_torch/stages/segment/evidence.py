@@ -8,6 +8,8 @@ from typing import Callable
 
 import numpy as np
 
+from ...segmentation.appearance import row_max, row_sum
+
 
 @dataclass
 class Offsets:
@@ -53,6 +55,6 @@ class Evidence:
 
 def softmax_neg(cost: np.ndarray) -> np.ndarray:
     """``(N, C)`` costs -> the softmax of their negatives, per row."""
-    z = -(cost - cost.min(axis=1, keepdims=True))
-    p = np.exp(z)
-    return p / p.sum(axis=1, keepdims=True)
+    z = row_max(-cost) + cost       # -(cost - its row's least)
+    p = np.exp(-z)
+    return p / row_sum(p)
