@@ -60,17 +60,16 @@ def _visible(curve: np.ndarray, label: int, points: np.ndarray, labels: np.ndarr
 
 
 def _covered(curve: np.ndarray, label: int, names: list[str],
-             garment_vertices: dict[str, np.ndarray], outer_faces: dict[str, np.ndarray],
-             reach: float = 0.05) -> bool:
+             surfaces: dict[str, SurfaceIndex], reach: float = 0.05) -> bool:
     """Whether most of a true hem lies under an outer garment (a later class): beneath its
     outer sheet (on the inner side of the closest point's outward normal) and within ``reach``
     of it (a layer's gap; 5 cm, like ``segment.assign_radius``). A shorts' waist 1 cm under a
     t-shirt's hem is covered, though the shorts show within 1 cm of it below that hem; a hem
     beyond the outer garment's edge has its closest point on that edge and is not."""
     for g in names[label + 1:]:
-        if g not in outer_faces:
+        if g not in surfaces:
             continue
-        normal, dist, closest = SurfaceIndex(garment_vertices[g], outer_faces[g]).normal(curve)
+        normal, dist, closest = surfaces[g].normal(curve)
         under = ((curve - closest) * normal).sum(1) < 0
         if (under & (dist < reach)).mean() > 0.5:
             return True
@@ -89,11 +88,12 @@ def true_hems(names: list[str], true_rings: dict[tuple[str, str], np.ndarray],
     points and classes; ``outer_faces``: each garment's outer-sheet faces over its vertices
     (None: only the scan decides)."""
     curves, hidden = {}, {}
+    surfaces = {g: SurfaceIndex(garment_vertices[g], f) for g, f in (outer_faces or {}).items()
+                if any(names.index(k[0]) < names.index(g) for k in true_rings)}   # built once
     for (g, r), ring_ids in true_rings.items():
         curve, label = garment_vertices[g][ring_ids], names.index(g)
         hidden[(g, r)] = (not _visible(curve, label, points, labels)
-                          or (outer_faces is not None
-                              and _covered(curve, label, names, garment_vertices, outer_faces)))
+                          or _covered(curve, label, names, surfaces))
     for (g, r), ring_ids in true_rings.items():
         curve = garment_vertices[g][ring_ids]
         label = names.index(g)
