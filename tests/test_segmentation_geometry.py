@@ -40,6 +40,11 @@ def test_signed_offsets_of_points_around_a_sphere():
     bounded = offsets_from(SurfaceIndex(sphere.vertices, sphere.faces), points, reach=0.05)
     assert (exact > 0.05).sum() > 100
     np.testing.assert_allclose(bounded, np.where(exact > 0.05, 0.05, exact), atol=1e-9)
+    # the height above the nearest face's plane: the offset of the closest point's normal
+    index = SurfaceIndex(sphere.vertices, sphere.faces)
+    face, _, _, closest = index.closest(points)
+    np.testing.assert_allclose(exact, ((points - closest) * index.normals[face]).sum(1),
+                               atol=1e-12)
 
 
 def test_inner_body_energy_and_signed_residuals_gradcheck():

@@ -117,18 +117,23 @@ class ClassGMMs:
 
     def log_likelihood(self, features: np.ndarray) -> np.ndarray:
         """``(N, 3)`` features -> ``(N, C)`` float64 log p(x | class c) (evaluated in float32
-        torch: numpy's reductions over the small axes are ~10x slower)."""
+        torch with the points on the last axis: every reduction, over the 3 dimensions and
+        the K components, adds or compares whole rows, since reductions over a short axis
+        are several times slower in numpy and torch alike)."""
         c, k, d, _ = self.precision_chol.shape
-        chol = self.precision_chol.transpose(2, 0, 1, 3).reshape(d, -1)       # (3, C K 3)
-        offset = np.einsum("ckd,ckde->cke", self.means, self.precision_chol).reshape(-1)
+        chol = self.precision_chol.transpose(0, 1, 3, 2).reshape(-1, d)         # (C K 3, 3)
+        offset = np.einsum("ckd,ckde->cke", self.means, self.precision_chol).reshape(-1, 1)
         log_norm = (np.log(np.diagonal(self.precision_chol, axis1=-2, axis2=-1)).sum(-1)
                     + np.log(self.weights) - 0.5 * d * np.log(2 * np.pi))     # (C, K)
-        x = torch.as_tensor(np.asarray(features), dtype=torch.float32)
-        # y = (x - mu) L with precision L L^T, for every class and component at once
-        y = (x @ torch.as_tensor(chol, dtype=torch.float32)
-             - torch.as_tensor(offset, dtype=torch.float32)).view(len(x), c, k, d)
-        log_prob = -0.5 * y.square().sum(-1) + torch.as_tensor(log_norm, dtype=torch.float32)
-        return torch.logsumexp(log_prob, dim=2).double().numpy()
+        x = torch.as_tensor(np.ascontiguousarray(np.asarray(features, np.float32).T))
+        # y = L^T (x - mu) with precision L L^T, for every class and component at once
+        y = (torch.as_tensor(chol, dtype=torch.float32) @ x
+             - torch.as_tensor(offset, dtype=torch.float32)).view(c, k, d, -1).square_()
+        log_prob = functools.reduce(torch.add, (y[:, :, e] for e in range(d))).mul_(-0.5)
+        log_prob += torch.as_tensor(log_norm, dtype=torch.float32)[..., None]   # (C, K, N)
+        top = functools.reduce(torch.maximum, (log_prob[:, j] for j in range(k)))
+        total = functools.reduce(torch.add, (torch.exp(log_prob[:, j] - top) for j in range(k)))
+        return np.ascontiguousarray((total.log_() + top).double().numpy().T)
 
     def score(self, features: np.ndarray) -> np.ndarray:
         """``(C,)`` mean log-likelihood of ``features`` under each class."""

@@ -21,6 +21,8 @@ colours keep deciding where they separate.
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,9 +198,15 @@ def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
 def offsets_from(index: SurfaceIndex, points: np.ndarray, reach: float = float("inf")
                  ) -> np.ndarray:
     """:func:`signed_offsets` from the mesh's built ``index``, for more queries of one mesh; a
-    point farther than ``reach`` (m) from the mesh reads as ``reach`` outside it."""
-    face, _, _, closest = index.closest(points, reach)
-    out = ((np.asarray(points, np.float64) - closest) * index.normals[face]).sum(1)
+    point farther than ``reach`` (m) from the mesh reads as ``reach`` outside it. The offset
+    along the nearest face's normal is the point's height above that face's plane, so any
+    corner of the face gives it and the closest point itself is not needed."""
+    points = np.asarray(points, np.float64)
+    face = index.index.nearest_faces(points, reach)
+    mine = face.clip(min=0)
+    corner, normal = index.vertices[index.faces[mine, 0]], index.normals[mine]
+    out = functools.reduce(np.add, ((points[:, k] - corner[:, k]) * normal[:, k]
+                                    for k in range(3)))
     return np.where(face >= 0, out, reach)
 
 
