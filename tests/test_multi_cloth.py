@@ -26,8 +26,9 @@ from clothcap_torch.io.layout import STAGES
 from clothcap_torch.stages.garments.driver import check_template_labels, track_garments_sequence
 from clothcap_torch.stages.garments.hems import (cloth_labels, colour_sure, ring_openings,
                                                 scan_boundary_points)
-from clothcap_torch.stages.garments.template import (face_labels, parts_from_arrays,
-                                                    skirt_template, template_arrays)
+from clothcap_torch.stages.garments.template import (face_labels, hem_heights,
+                                                    parts_from_arrays, skirt_template,
+                                                    template_arrays)
 
 ARTIFACTS = STAGES["track_garments"].artifacts
 
@@ -168,6 +169,29 @@ def test_skirt_template_is_an_open_tube_on_the_root_joint():
     assert np.allclose(r_hem, 0.15 + 0.1 * (0.9 - part.rest[part.rings["hem"], 1]), atol=0.01)
     again = parts_from_arrays(template_arrays([part], np.zeros(3), 0))[0]
     assert np.array_equal(again.faces, part.faces) and again.attach == "root"
+
+
+def test_a_skirt_templates_hem_follows_a_tilted_hem():
+    """A skirt whose points came into the rest pose with the pelvis tilted: its hem is a tilted
+    plane, and the template's hem ring lies on it (a level tube's would be 14 mm off at the
+    front and back); a level hem keeps the level tube's height, the 1% quantile of the
+    points."""
+    rng = np.random.default_rng(1)
+    n = 6000
+    phi = rng.uniform(-np.pi, np.pi, n)
+    t = rng.uniform(0.0, 1.0, n)
+    tilt = 0.07 * 0.2 * np.cos(phi)              # 0.07 rad about z: +-14 mm at 0.2 m
+    y = 0.9 - t * (0.9 - (0.55 + tilt))
+    pts = np.stack([0.2 * np.cos(phi), y, 0.2 * np.sin(phi)], 1)
+    part = skirt_template(pts, 1, 24)
+    hem = part.rest[part.rings["hem"]]
+    residual = hem[:, 1] - (0.55 + 0.07 * hem[:, 0])   # above the plane at each hem vertex:
+    assert np.ptp(residual) < 0.004                     # parallel to it, and by the 1% of
+    assert 0.0 < residual.mean() < 0.005                # the points below (3.5 mm here)
+    assert np.ptp(hem[:, 1]) > 0.02
+    level = np.stack([0.2 * np.cos(phi), 0.9 - t * 0.35, 0.2 * np.sin(phi)], 1)
+    heights = hem_heights(level, np.zeros(2), 64)
+    assert np.abs(heights - np.quantile(level[:, 1], 0.01)).max() < 0.002
 
 
 def test_only_the_skin_is_held_firmly_on_hands_feet_and_head():

@@ -6,18 +6,27 @@ from __future__ import annotations
 import numpy as np
 
 
+def azimuth_sectors(points: np.ndarray, centre: np.ndarray, columns: int) -> np.ndarray:
+    """``(N,)`` the azimuth sector (of ``columns``, from -pi) of each point of ``points``
+    (N, 3) around the vertical axis through ``centre`` (x, z): the columns of
+    :func:`tube_mesh`."""
+    rel = points[:, [0, 2]] - centre
+    sector = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * columns).astype(int)
+    return np.clip(sector, 0, columns - 1)
+
+
 def radial_envelope(points: np.ndarray, centre: np.ndarray, heights: np.ndarray,
                     columns: int, band: float) -> np.ndarray:
     """``(R, C)`` the largest horizontal distance from ``centre`` (x, z) of ``points`` (N, 3)
-    within ``band`` m of each height ``heights`` (R,) and in each of ``columns`` azimuth
-    sectors; sectors without points take their neighbours' values (nan if a row is empty)."""
+    within ``band`` m of each height ``heights`` (R,), or of each sector's own (R, C), and in
+    each of ``columns`` azimuth sectors (:func:`azimuth_sectors`); sectors without points take
+    their neighbours' values (nan if a row is empty)."""
     rel = points[:, [0, 2]] - centre
     radius = np.linalg.norm(rel, axis=1)
-    sector = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * columns).astype(int)
-    sector = np.clip(sector, 0, columns - 1)
+    sector = azimuth_sectors(points, centre, columns)
     out = np.full((len(heights), columns), np.nan)
     for r, y in enumerate(heights):
-        near = np.abs(points[:, 1] - y) < band
+        near = np.abs(points[:, 1] - (y[sector] if np.ndim(y) else y)) < band
         if not near.any():
             continue
         row = np.full(columns, -np.inf)
@@ -34,14 +43,14 @@ def radial_envelope(points: np.ndarray, centre: np.ndarray, heights: np.ndarray,
 
 def tube_mesh(centre: np.ndarray, heights: np.ndarray, radii: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A tube through rings of radii ``radii`` (R, C) at ``heights`` (R,) (top first) around
-    ``centre`` (x, z): vertices (R C, 3), outward-facing triangles, and the top and bottom
-    rings as ordered vertex ids."""
+    """A tube through rings of radii ``radii`` (R, C) at ``heights`` (R,) (top first), or at
+    each column's own heights (R, C), around ``centre`` (x, z): vertices (R C, 3),
+    outward-facing triangles, and the top and bottom rings as ordered vertex ids."""
     R, C = radii.shape
     phi = np.arange(C) / C * 2 * np.pi - np.pi + np.pi / C
     x = centre[0] + radii * np.cos(phi)[None]
     z = centre[1] + radii * np.sin(phi)[None]
-    y = np.repeat(heights[:, None], C, 1)
+    y = np.broadcast_to(heights if np.ndim(heights) == 2 else heights[:, None], (R, C))
     vertices = np.stack([x, y, z], -1).reshape(-1, 3)
     ids = np.arange(R * C).reshape(R, C)
     a, b = ids[:-1], np.roll(ids[:-1], -1, 1)

@@ -20,7 +20,7 @@ from ...config.garments import SKIRT_RINGS
 from ...errors import ClothCapError
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...body.parts import PART_NAMES
-from ...geometry.tube import radial_envelope, tube_mesh, zip_loops
+from ...geometry.tube import azimuth_sectors, radial_envelope, tube_mesh, zip_loops
 from ...segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 
 
@@ -160,6 +160,34 @@ def face_labels(faces: np.ndarray, vertex_labels: np.ndarray, num_classes: int,
 TEMPLATE_TYPES = tuple(SKIRT_RINGS)
 
 
+def hem_heights(points: np.ndarray, centre: np.ndarray, columns: int,
+                low: float = 0.01, sectors: int = 16) -> np.ndarray:
+    """``(C,)`` the height of a skirt's hem in each of ``columns`` azimuth sectors around
+    ``centre`` (x, z), from its rest-pose points (M, 3): a plane ``y = c + a cos(phi) + b
+    sin(phi)``, its tilt ``a, b`` fitted to the ``low`` quantile of height in each of
+    ``sectors`` coarser sectors (those with 1 / ``low`` points or more), its level ``c`` the
+    ``low`` quantile of the points' heights less the tilt. The points come into the
+    rest pose by the root joint, so a fit whose pelvis is tilted by a few degrees tilts the
+    hem: a level tube then starts its hem centimetres off the scan's at the front and back,
+    beyond the boundary term's reach (the dress of tests/test_multi_cloth.py, seed 0: 11 mm
+    from the true hem against 2.4 mm; docs/decisions.md). An untilted hem gives the level
+    tube's height, ``low`` of all the points."""
+    azimuth = lambda n: np.arange(n) / n * 2 * np.pi - np.pi + np.pi / n  # noqa: E731
+    coarse = azimuth_sectors(points, centre, sectors)
+    have = np.flatnonzero(np.bincount(coarse, minlength=sectors) >= np.ceil(1.0 / low))
+    a = b = 0.0
+    if len(have) >= 3:     # else too few sectors seen to tell a tilt: a level hem
+        lows = np.array([np.quantile(points[coarse == c, 1], low) for c in have])
+        phi = azimuth(sectors)[have]
+        basis = np.stack([np.ones(len(have)), np.cos(phi), np.sin(phi)], 1)
+        _, a, b = np.linalg.lstsq(basis, lows, rcond=None)[0]
+    rel = points[:, [0, 2]] - centre
+    angle = np.arctan2(rel[:, 1], rel[:, 0])
+    level = np.quantile(points[:, 1] - a * np.cos(angle) - b * np.sin(angle), low)
+    phi = azimuth(columns)                                       # tube_mesh's columns
+    return level + a * np.cos(phi) + b * np.sin(phi)
+
+
 def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = "skirt",
                    columns: int = 64, row_step: float = 0.015, top: float | None = None
                    ) -> Part:
@@ -171,11 +199,12 @@ def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = 
         raise MultiClothError(f"the {name} covers too little of the first frame for its "
                               "template", expected="at least 50 of its scan points",
                               got=str(len(points)), fix="check the segmentation")
-    high, bottom = np.quantile(points[:, 1], [0.99, 0.01])
+    high = np.quantile(points[:, 1], 0.99)
     top = high if top is None else top
-    rows = max(6, int(round((top - bottom) / row_step)) + 1)
-    heights = np.linspace(top, bottom, rows)
     centre = np.median(points[:, [0, 2]], axis=0)
+    bottom = hem_heights(points, centre, columns)
+    rows = max(6, int(round((top - bottom.min()) / row_step)) + 1)
+    heights = top + (bottom - top)[None] * np.linspace(0.0, 1.0, rows)[:, None]   # (R, C)
     envelope = radial_envelope(points, centre, heights, columns, band=row_step)
     envelope = np.where(np.isnan(envelope), np.nanmax(envelope), envelope)
     envelope = np.maximum.accumulate(envelope, axis=0)
