@@ -79,6 +79,35 @@ def test_skin_matches_per_vertex_loop_and_unskin_inverts_it():
     assert torch.allclose(lbs.unskin(posed, weights, transforms), rest, atol=1e-10)
 
 
+def test_sparse_skinning_equals_dense_and_gradchecks():
+    """The sparse weights' skinning (the fits' fast path): the dense form's values and
+    gradients, batched and with an expanded rest, and first derivatives in float64."""
+    V, K, B = 40, 6, 3
+    weights = torch.rand(V, K, dtype=torch.float64)
+    weights[weights < 0.6] = 0.0                          # a vertex follows a few joints
+    weights[:, 0] += 0.01
+    weights /= weights.sum(1, keepdim=True)
+    sparse = lbs.sparse_weights(weights)
+    rot = lbs.axis_angle_to_matrix(0.5 * torch.randn(B, K, 3, dtype=torch.float64))
+    transforms = torch.cat([rot, torch.randn(B, K, 3, 1, dtype=torch.float64)], -1)
+    for rest in (torch.randn(B, V, 3, dtype=torch.float64),
+                 torch.randn(1, V, 3, dtype=torch.float64).expand(B, -1, -1)):
+        grads = []
+        for w in (weights, sparse):
+            r = rest.detach().clone().requires_grad_(True)
+            t = transforms.detach().clone().requires_grad_(True)
+            posed = lbs.skin(r, w, t)
+            (posed * torch.linspace(-1, 1, 3 * V * B, dtype=torch.float64).view(B, V, 3)
+             ).sum().backward()
+            grads.append((posed.detach(), r.grad, t.grad))
+        for dense, fast in zip(*grads):
+            assert torch.allclose(dense, fast, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda r, t: lbs.skin(r, sparse, t),
+                                    (torch.randn(B, V, 3, dtype=torch.float64,
+                                                 requires_grad=True),
+                                     transforms.clone().requires_grad_(True)))
+
+
 def test_shape_and_pose_blend_are_linear_sums():
     betas = torch.randn(2, 4, dtype=torch.float64)
     dirs = torch.randn(6, 3, 4, dtype=torch.float64)

@@ -22,6 +22,9 @@ import itertools
 from typing import Sequence
 
 import torch
+from torch.autograd.function import once_differentiable
+
+from ..geometry.linear_maps import LinearMap
 
 _SMALL_ANGLE_SQ = 1e-6
 
@@ -156,17 +159,65 @@ def blend_transforms(weights: torch.Tensor, transforms: torch.Tensor) -> torch.T
     return torch.einsum("vk,bkij->bvij", weights, transforms)
 
 
-def skin(rest_vertices: torch.Tensor, weights: torch.Tensor,
+def sparse_weights(weights: torch.Tensor) -> LinearMap:
+    """``(V, K)`` skinning weights as a :class:`LinearMap` (CSR and its transpose), for
+    :func:`skin` at every evaluation of a fit: a vertex follows one to four joints, and the
+    two sparse products of the blend and its gradient cost a fraction of the dense ones."""
+    return LinearMap.from_dense(weights)
+
+
+class _SparseSkin(torch.autograd.Function):
+    """:func:`skin` with ``weights`` a :class:`LinearMap`: the blend ``W [G | t]`` one sparse
+    product, its gradient ``W^T`` (the outer products of the output's gradient with the
+    homogeneous rest vertices) another, and no zero-filled (B, V, 3, 4) gradients of the
+    blend's slices (torch's backward of the dense form spends most of its time there)."""
+
+    @staticmethod
+    def forward(ctx, rest: torch.Tensor, transforms: torch.Tensor, weights: LinearMap
+                ) -> torch.Tensor:
+        b, v, _ = rest.shape
+        k = transforms.shape[1]
+        blended = (weights.matrix @ transforms.permute(1, 0, 2, 3).reshape(k, 12 * b)
+                   ).view(v, b, 3, 4).transpose(0, 1).reshape(b * v, 3, 4)
+        points = rest.reshape(b * v, 3, 1)
+        ctx.save_for_backward(points, blended)
+        ctx.weights, ctx.shape = weights, (b, v, k)
+        return torch.baddbmm(blended[:, :, 3:], blended[:, :, :3], points).view(b, v, 3)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        points, blended = ctx.saved_tensors
+        (b, v, k), weights = ctx.shape, ctx.weights
+        grad = grad.reshape(b * v, 3, 1)
+        grad_rest = grad_transforms = None
+        if ctx.needs_input_grad[0]:
+            grad_rest = torch.bmm(blended[:, :, :3].transpose(1, 2), grad).view(b, v, 3)
+        if ctx.needs_input_grad[1]:   # the outer products grad x [rest | 1], per vertex
+            outer = grad.new_empty(v, b, 3, 4)
+            mine, rest = outer.transpose(0, 1), points.view(b, v, 1, 3)
+            for i in range(3):    # (a batched (3, 1) x (1, 4) bmm is several times slower)
+                torch.mul(rest[..., 0, :], grad.view(b, v, 3, 1)[:, :, i], out=mine[:, :, i, :3])
+            mine[..., 3] = grad.view(b, v, 3)
+            grad_transforms = (weights.transposed @ outer.view(v, 12 * b)).view(
+                k, b, 3, 4).transpose(0, 1)
+        return grad_rest, grad_transforms, None
+
+
+def skin(rest_vertices: torch.Tensor, weights: torch.Tensor | LinearMap,
          transforms: torch.Tensor) -> torch.Tensor:
     """Linear blend skinning of rest-pose vertices.
 
     Args:
         rest_vertices: ``(B, V, 3)`` in metres (pose correctives already added).
-        weights: ``(V, K)``.
+        weights: ``(V, K)``, dense or as :func:`sparse_weights` (the same values to rounding;
+            faster where a fit evaluates it many times; first derivatives only).
         transforms: ``(B, K, 3, 4)``.
     Returns:
         ``(B, V, 3)`` posed vertices (before global translation).
     """
+    if isinstance(weights, LinearMap):
+        return _SparseSkin.apply(rest_vertices, transforms, weights)
     blended = blend_transforms(weights, transforms)
     return (blended[..., :3] @ rest_vertices[..., None])[..., 0] + blended[..., 3]
 

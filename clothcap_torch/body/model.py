@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..errors import BodyModelFileError, ParameterShapeError
+from ..geometry.linear_maps import LinearMap
 from . import lbs
 from .parts import PART_NAMES
 from .priors import GaussianPrior, standard_normal_prior
@@ -266,6 +267,15 @@ class BodyModel(torch.nn.Module):
         v_shaped = self.v_template + lbs.shape_blend(betas, self.shapedirs[..., :betas.shape[1]])
         return v_shaped, self.joints(betas)
 
+    @property
+    def skinning_weights(self) -> LinearMap:
+        """``weights`` as :func:`.lbs.sparse_weights` (what every posing of a fit skins with),
+        made once per device and dtype."""
+        key = (self.weights.device, self.weights.dtype, self.weights.data_ptr())
+        if getattr(self, "_sparse_key", None) != key:
+            self._sparse_weights, self._sparse_key = lbs.sparse_weights(self.weights), key
+        return self._sparse_weights
+
     def joints(self, betas: torch.Tensor) -> torch.Tensor:
         """Rest joints ``J(beta)`` ``(B, K, 3)``."""
         return self.J_template + lbs.shape_blend(betas, self.J_shapedirs[..., :betas.shape[1]])
@@ -288,7 +298,7 @@ class BodyModel(torch.nn.Module):
         v_shaped, rest_joints = self.shape(betas)
         posed_joints, transforms, offsets = self._posing(rest_joints, pose, use_pose_blendshapes)
         rest = v_shaped if offsets is None else v_shaped + offsets
-        vertices = lbs.skin(rest, self.weights, transforms) + transl[:, None]
+        vertices = lbs.skin(rest, self.skinning_weights, transforms) + transl[:, None]
         return BodyOutput(vertices=vertices, joints=posed_joints + transl[:, None],
                           v_shaped=v_shaped, rest_joints=rest_joints, transforms=transforms)
 
@@ -322,7 +332,7 @@ class BodyModel(torch.nn.Module):
         betas, pose, transl = self._check(betas, pose, transl)
         _, transforms, offsets = self._posing(self.joints(betas), pose, use_pose_blendshapes)
         rest = rest_vertices if offsets is None else rest_vertices + offsets
-        return lbs.skin(rest, self.weights, transforms) + transl[:, None]
+        return lbs.skin(rest, self.skinning_weights, transforms) + transl[:, None]
 
     def unpose(self, posed_vertices: torch.Tensor, betas: torch.Tensor | None = None,
                pose: torch.Tensor | None = None, transl: torch.Tensor | None = None,
@@ -344,14 +354,15 @@ class BodyModel(torch.nn.Module):
         rest = lbs.unskin(posed_vertices - transl[:, None], self.weights, transforms)
         return rest if offsets is None else rest - offsets
 
-    def _part_posing(self, weights: torch.Tensor, vertex_ids: torch.Tensor | None,
+    def _part_posing(self, weights: torch.Tensor | LinearMap, vertex_ids: torch.Tensor | None,
                      betas: torch.Tensor | None, pose: torch.Tensor | None,
                      transl: torch.Tensor | None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
         betas, pose, transl = self._check(betas, pose, transl)
-        if weights.ndim != 2 or weights.shape[1] != self.num_joints:
+        shape = tuple((weights.matrix if isinstance(weights, LinearMap) else weights).shape)
+        if len(shape) != 2 or shape[1] != self.num_joints:
             raise ParameterShapeError("skinning weights", expected=f"(P, {self.num_joints})",
-                                      got=str(tuple(weights.shape)))
+                                      got=str(shape))
         _, transforms, offsets = self._posing(self.joints(betas), pose,
                                               vertex_ids is not None)
         if offsets is not None:  # pose correctives of the model vertices the points came from
@@ -359,7 +370,7 @@ class BodyModel(torch.nn.Module):
             offsets = offsets[:, ids] * (vertex_ids >= 0).to(offsets.dtype)[None, :, None]
         return betas, transforms, offsets, transl
 
-    def pose_points(self, rest_points: torch.Tensor, weights: torch.Tensor,
+    def pose_points(self, rest_points: torch.Tensor, weights: torch.Tensor | LinearMap,
                     vertex_ids: torch.Tensor | None = None, betas: torch.Tensor | None = None,
                     pose: torch.Tensor | None = None, transl: torch.Tensor | None = None
                     ) -> torch.Tensor:
@@ -369,7 +380,8 @@ class BodyModel(torch.nn.Module):
         Args:
             rest_points: ``(B, P, 3)`` in the model's rest pose, metres.
             weights: ``(P, K)`` skinning weights (a body vertex's, or one-hot on the root
-                joint for a skirt, paper 6.1).
+                joint for a skirt, paper 6.1), dense or as :func:`.lbs.sparse_weights` (for
+                a fit that poses the same points at every evaluation).
             vertex_ids: ``(P,)`` the body model vertex each point was cut from, whose pose
                 correctives it takes (-1: none); None for no correctives.
         Returns:

@@ -78,6 +78,13 @@ class LinearMap:
         return cls(_csr(rows, corners.reshape(-1), values, (n, num_vertices)))
 
     @classmethod
+    def from_dense(cls, matrix: torch.Tensor) -> "LinearMap":
+        """The map of a dense (N, V) ``matrix``, its zeros left out (skinning weights: a vertex
+        follows a few of the joints)."""
+        with _quiet_csr():
+            return cls(matrix.detach().to_sparse_csr())
+
+    @classmethod
     def _from_entries(cls, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
                       shape: tuple[int, int]) -> "LinearMap":
         coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape,

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ...body import BodyModel
+from ...body.lbs import sparse_weights
 from ...body.parts import PART_INDEX
 from ...config import MultiClothConfig
 from ...energies import MM2
@@ -148,6 +149,7 @@ class MultiClothAligner:
         self.rest = self._rest_of(parts)          # coupling target in the rest pose
         self.spine = spine_chain(model, config)
         self.templated = False                    # True once rest is L_bar
+        self._skinning: tuple[torch.Tensor, LinearMap] | None = None
 
     def _rest_of(self, parts: list[Part]) -> torch.Tensor:
         ref = self.model.v_template
@@ -158,7 +160,9 @@ class MultiClothAligner:
     def pose(self, rest: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor
              ) -> torch.Tensor:
         """C(rest, theta) + transl of every part (1, P, 3)."""
-        return self.model.pose_points(rest, self.packed.weights, self.packed.source,
+        if self._skinning is None or self._skinning[0] is not self.packed.weights:
+            self._skinning = (self.packed.weights, sparse_weights(self.packed.weights))
+        return self.model.pose_points(rest, self._skinning[1], self.packed.source,
                                       self.betas, pose, transl)
 
     def unpose(self, posed: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor
