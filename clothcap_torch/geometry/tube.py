@@ -15,6 +15,12 @@ def azimuth_sectors(points: np.ndarray, centre: np.ndarray, columns: int) -> np.
     return np.clip(sector, 0, columns - 1)
 
 
+def column_azimuths(columns: int) -> np.ndarray:
+    """``(C,)`` the azimuth (radians, from -pi) at the middle of each of ``columns`` sectors of
+    :func:`azimuth_sectors`: where :func:`tube_mesh` puts its columns."""
+    return np.arange(columns) / columns * 2 * np.pi - np.pi + np.pi / columns
+
+
 def radial_envelope(points: np.ndarray, centre: np.ndarray, heights: np.ndarray,
                     columns: int, band: float) -> np.ndarray:
     """``(R, C)`` the largest horizontal distance from ``centre`` (x, z) of ``points`` (N, 3)
@@ -47,7 +53,7 @@ def tube_mesh(centre: np.ndarray, heights: np.ndarray, radii: np.ndarray
     each column's own heights (R, C), around ``centre`` (x, z): vertices (R C, 3),
     outward-facing triangles, and the top and bottom rings as ordered vertex ids."""
     R, C = radii.shape
-    phi = np.arange(C) / C * 2 * np.pi - np.pi + np.pi / C
+    phi = column_azimuths(C)
     x = centre[0] + radii * np.cos(phi)[None]
     z = centre[1] + radii * np.sin(phi)[None]
     y = np.broadcast_to(heights if np.ndim(heights) == 2 else heights[:, None], (R, C))

@@ -20,7 +20,8 @@ from ...config.garments import SKIRT_RINGS
 from ...errors import ClothCapError
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...body.parts import PART_NAMES
-from ...geometry.tube import azimuth_sectors, radial_envelope, tube_mesh, zip_loops
+from ...geometry.tube import (azimuth_sectors, column_azimuths, radial_envelope, tube_mesh,
+                              zip_loops)
 from ...segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 
 
@@ -172,19 +173,18 @@ def hem_heights(points: np.ndarray, centre: np.ndarray, columns: int,
     beyond the boundary term's reach (the dress of tests/test_multi_cloth.py, seed 0: 11 mm
     from the true hem against 2.4 mm; docs/decisions.md). An untilted hem gives the level
     tube's height, ``low`` of all the points."""
-    azimuth = lambda n: np.arange(n) / n * 2 * np.pi - np.pi + np.pi / n  # noqa: E731
     coarse = azimuth_sectors(points, centre, sectors)
     have = np.flatnonzero(np.bincount(coarse, minlength=sectors) >= np.ceil(1.0 / low))
     a = b = 0.0
     if len(have) >= 3:     # else too few sectors seen to tell a tilt: a level hem
         lows = np.array([np.quantile(points[coarse == c, 1], low) for c in have])
-        phi = azimuth(sectors)[have]
+        phi = column_azimuths(sectors)[have]
         basis = np.stack([np.ones(len(have)), np.cos(phi), np.sin(phi)], 1)
         _, a, b = np.linalg.lstsq(basis, lows, rcond=None)[0]
     rel = points[:, [0, 2]] - centre
     angle = np.arctan2(rel[:, 1], rel[:, 0])
     level = np.quantile(points[:, 1] - a * np.cos(angle) - b * np.sin(angle), low)
-    phi = azimuth(columns)                                       # tube_mesh's columns
+    phi = column_azimuths(columns)
     return level + a * np.cos(phi) + b * np.sin(phi)
 
 
