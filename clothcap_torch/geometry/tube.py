@@ -4,6 +4,9 @@
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 
 def azimuth_sectors(points: np.ndarray, centre: np.ndarray, columns: int) -> np.ndarray:
@@ -19,6 +22,23 @@ def column_azimuths(columns: int) -> np.ndarray:
     """``(C,)`` the azimuth (radians, from -pi) at the middle of each of ``columns`` sectors of
     :func:`azimuth_sectors`: where :func:`tube_mesh` puts its columns."""
     return np.arange(columns) / columns * 2 * np.pi - np.pi + np.pi / columns
+
+
+def largest_sheet(points: np.ndarray, reach: float = 4.0) -> np.ndarray:
+    """``(N,)`` bool: the points of ``points`` (N, 3) in its largest connected piece, two points
+    joined when closer than ``reach`` times the median distance from a point to its nearest
+    neighbour (the scan's sampling, whatever its density). A garment's points are one sheet;
+    a few points of the legs the segmentation gave to a skirt are not part of it, and a hem
+    taken from the lowest points would hang down to them (docs/decisions.md)."""
+    if len(points) < 3:
+        return np.ones(len(points), dtype=bool)
+    tree = cKDTree(points)
+    nearest = tree.query(points, k=2)[0][:, 1]
+    pairs = tree.query_pairs(reach * float(np.median(nearest)), output_type="ndarray")
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                          shape=(len(points), len(points)))
+    _, piece = connected_components(graph, directed=False)
+    return piece == np.bincount(piece).argmax()
 
 
 def radial_envelope(points: np.ndarray, centre: np.ndarray, heights: np.ndarray,
