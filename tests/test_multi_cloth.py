@@ -20,7 +20,7 @@ from clothcap_torch.energies.cloth import (boundary_term, closest_on_segments, e
 from clothcap_torch.errors import ClothCapError
 from clothcap_torch.eval.garments import evaluate_garments
 from clothcap_torch.geometry.linear_maps import LinearMap
-from clothcap_torch.geometry.tube import largest_sheet, tube_mesh, zip_loops
+from clothcap_torch.geometry.tube import sheet_points, tube_mesh, zip_loops
 from clothcap_torch.io.schema import validate
 from clothcap_torch.io.layout import STAGES
 from clothcap_torch.stages.garments.driver import check_template_labels, track_garments_sequence
@@ -198,7 +198,7 @@ def test_a_skirt_templates_hem_is_not_pulled_down_to_leg_points_labelled_as_it()
     """A few points of the legs below the hem labelled as the skirt (8% of the back's points,
     as the segmentation's strays on a printed dress, docs/decisions.md): they are not part of
     the skirt's sheet, and the hem stays at the sheet's bottom; unfiltered, the back's lowest
-    1% reach 2 cm or more down the legs."""
+    1% reach 2 cm or more down the legs. A sheet in two large pieces keeps both."""
     rng = np.random.default_rng(2)
     n, strays = 6000, 60
     phi = rng.uniform(-np.pi, np.pi, n)
@@ -209,11 +209,14 @@ def test_a_skirt_templates_hem_is_not_pulled_down_to_leg_points_labelled_as_it()
     legs = np.stack([side + 0.06 * np.cos(around), rng.uniform(0.1, 0.54, strays),
                      0.06 * np.sin(around)], 1)
     points = np.concatenate([sheet, legs])
-    kept = largest_sheet(points)
+    kept = sheet_points(points)
     assert kept[:n].mean() > 0.999 and kept[n:].mean() < 0.1
     part = skirt_template(points, 1, 24)
     assert np.abs(part.rest[part.rings["hem"], 1] - 0.55).max() < 0.006
     assert hem_heights(points, np.zeros(2), 64).min() < 0.53      # unfiltered
+    halves = sheet[np.abs(sheet[:, 0]) > 0.03]   # a strip missed at the front and the back:
+    kept = sheet_points(np.concatenate([halves, legs]))      # two pieces, both kept
+    assert kept[:len(halves)].mean() > 0.999 and kept[len(halves):].mean() < 0.1
 
 
 def test_only_the_skin_is_held_firmly_on_hands_feet_and_head():

@@ -24,12 +24,13 @@ def column_azimuths(columns: int) -> np.ndarray:
     return np.arange(columns) / columns * 2 * np.pi - np.pi + np.pi / columns
 
 
-def largest_sheet(points: np.ndarray, reach: float = 4.0) -> np.ndarray:
-    """``(N,)`` bool: the points of ``points`` (N, 3) in its largest connected piece, two points
-    joined when closer than ``reach`` times the median distance from a point to its nearest
-    neighbour (the scan's sampling, whatever its density). A garment's points are one sheet;
-    a few points of the legs the segmentation gave to a skirt are not part of it, and a hem
-    taken from the lowest points would hang down to them (docs/decisions.md)."""
+def sheet_points(points: np.ndarray, reach: float = 4.0, least: float = 0.05) -> np.ndarray:
+    """``(N,)`` bool: the points of ``points`` (N, 3) in connected pieces of at least ``least``
+    of them (the largest piece always), two points joined when closer than ``reach`` times the
+    median distance from a point to its nearest neighbour (the scan's sampling, whatever its
+    density). A garment's points are one sheet, or a few large pieces where the scan missed a
+    strip; a few points of the legs the segmentation gave to a skirt are small pieces of their
+    own, and a hem taken from the lowest points would hang down to them (docs/decisions.md)."""
     if len(points) < 3:
         return np.ones(len(points), dtype=bool)
     tree = cKDTree(points)
@@ -38,7 +39,8 @@ def largest_sheet(points: np.ndarray, reach: float = 4.0) -> np.ndarray:
     graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
                           shape=(len(points), len(points)))
     _, piece = connected_components(graph, directed=False)
-    return piece == np.bincount(piece).argmax()
+    size = np.bincount(piece)
+    return size[piece] >= min(least * len(points), size.max())
 
 
 def radial_envelope(points: np.ndarray, centre: np.ndarray, heights: np.ndarray,

@@ -20,8 +20,8 @@ from ...config.garments import SKIRT_RINGS
 from ...errors import ClothCapError
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...body.parts import PART_NAMES
-from ...geometry.tube import (azimuth_sectors, column_azimuths, largest_sheet,
-                              radial_envelope, tube_mesh, zip_loops)
+from ...geometry.tube import (azimuth_sectors, column_azimuths, radial_envelope,
+                              sheet_points, tube_mesh, zip_loops)
 from ...segmentation.rings import boundary_loops, name_rings, vertex_adjacency
 
 
@@ -193,15 +193,15 @@ def skirt_template(points: np.ndarray, label: int, num_joints: int, name: str = 
                    ) -> Part:
     """A skirt's template (paper 6.1): a tube around the vertical axis between the top (or
     ``top``) and the bottom of ``points`` (M, 3), the garment's scan points of the first frame
-    brought into the rest pose by the root joint (their largest connected piece:
-    :func:`~clothcap_torch.geometry.tube.largest_sheet`), as wide in every direction as they
+    brought into the rest pose by the root joint (their large connected pieces:
+    :func:`~clothcap_torch.geometry.tube.sheet_points`), as wide in every direction as they
     reach and never narrower going down; rings ``waist`` and ``hem``; skinned to the root
     joint alone."""
     if len(points) < 50:
         raise MultiClothError(f"the {name} covers too little of the first frame for its "
                               "template", expected="at least 50 of its scan points",
                               got=str(len(points)), fix="check the segmentation")
-    points = points[largest_sheet(points)]
+    points = points[sheet_points(points)]
     high = np.quantile(points[:, 1], 0.99)
     top = high if top is None else top
     centre = np.median(points[:, [0, 2]], axis=0)
