@@ -21,18 +21,21 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from .chunks import chunk_folder, chunk_windows, stitch
 from .config import load_garment_config
 from .errors import ClothCapError
+from .io.chunk import Chunk
 from .io.schema import validate
 from .io.sequence import load_sequence
 from .io.writer import atomic_path, write_json
 
 PLAN_NAME = "plan.json"
 SCRIPT_NAME = "clothcap_array.sbatch"
+STITCH_SCRIPT_NAME = "clothcap_stitch.sbatch"
 
 
 class PlanError(ClothCapError):
@@ -46,10 +49,14 @@ class PlanEntry:
     scan_dir: Path
     garments: str
     out: Path
+    chunk: Chunk | None = None     # one chunk of a sequence split across tasks (--chunk N)
 
     def record(self) -> dict[str, Any]:
-        return {"index": self.index, "name": self.name, "scan_dir": str(self.scan_dir),
-                "garments": self.garments, "out": str(self.out)}
+        record = {"index": self.index, "name": self.name, "scan_dir": str(self.scan_dir),
+                  "garments": self.garments, "out": str(self.out)}
+        if self.chunk is not None:
+            record["chunk"] = self.chunk.record()
+        return record
 
 
 def read_manifest(path: str | Path, root: str | Path, garments: str | None = None
@@ -92,10 +99,31 @@ def read_manifest(path: str | Path, root: str | Path, garments: str | None = Non
     return entries
 
 
-def make_plan(manifest: str | Path, root: str | Path, garments: str | None = None
-              ) -> Path:
-    """Write ``root/plan.json`` for ``manifest`` and return its path."""
+def chunked(entries: list[PlanEntry], size: int, overlap: int) -> list[PlanEntry]:
+    """Each sequence of ``entries`` split into chunks of ``size`` frames (later chunks tracked
+    from ``overlap`` frames earlier, :mod:`clothcap_torch.chunks`), into
+    ``OUT/chunks/chunk_<k>``: every sequence's chunk 0 first (the tasks that make the
+    templates), then the later chunks."""
+    first, later = [], []
+    for entry in entries:
+        ids = [f.frame_id for f in load_sequence(entry.scan_dir).frames]
+        windows = chunk_windows(ids, size, overlap)
+        seed = chunk_folder(entry.out, 0)
+        for k, (start_id, last, start) in enumerate(windows):
+            chunk = Chunk(k, len(windows), start_id, last, start, entry.out,
+                          seed if k else None)
+            (later if k else first).append((entry, chunk))
+    return [PlanEntry(i, e.name, e.scan_dir, e.garments, chunk_folder(e.out, c.index), c)
+            for i, (e, c) in enumerate(first + later)]
+
+
+def make_plan(manifest: str | Path, root: str | Path, garments: str | None = None,
+              chunk: int | None = None, overlap: int = 3) -> Path:
+    """Write ``root/plan.json`` for ``manifest`` and return its path; with ``chunk``, every
+    sequence split into chunks of that many frames (:func:`chunked`)."""
     entries = read_manifest(manifest, root, garments)
+    if chunk is not None:
+        entries = chunked(entries, chunk, overlap)
     doc = {"schema_version": "1.0", "manifest": str(Path(manifest).resolve()),
            "root": str(Path(root).resolve()), "entries": [e.record() for e in entries]}
     validate(doc, "plan", str(Path(root) / PLAN_NAME))
@@ -112,8 +140,8 @@ def load_plan(path: str | Path) -> list[PlanEntry]:
         raise PlanError(f"no plan {path}", fix="write it with `clothcap plan MANIFEST --out ROOT`")
     doc = json.loads(path.read_text())
     validate(doc, "plan", str(path))
-    return [PlanEntry(e["index"], e["name"], Path(e["scan_dir"]), e["garments"], Path(e["out"]))
-            for e in doc["entries"]]
+    return [PlanEntry(e["index"], e["name"], Path(e["scan_dir"]), e["garments"], Path(e["out"]),
+                      Chunk.of(e["chunk"]) if "chunk" in e else None) for e in doc["entries"]]
 
 
 def array_index(given: int | None) -> int:
@@ -159,9 +187,13 @@ def _check_sbatch_value(flag: str, value: str, pattern: re.Pattern) -> None:
 
 
 def sbatch_script(plan: Path, count: int, partition: str | None, time_limit: str, cpus: int,
-                  mem: str | None, max_parallel: int | None, extra: list[str]) -> str:
+                  mem: str | None, max_parallel: int | None, extra: list[str],
+                  stitch: bool = False) -> str:
     """The sbatch array script that runs entry ``$SLURM_ARRAY_TASK_ID`` of ``plan`` with this
-    very Python (its virtual environment), one task per sequence."""
+    very Python (its virtual environment), one task per sequence (per chunk: the array then
+    covers the chunk-0 tasks, and the later chunks are the same script submitted with
+    ``--array`` over their indices, :func:`submit_plan`); with ``stitch``, the one-task job
+    that stitches the chunks (``clothcap stitch``)."""
     root = plan.parent
     throttle = f"%{max_parallel}" if max_parallel else ""
     _check_sbatch_value("--time", time_limit, _SLURM_TIME)
@@ -169,44 +201,56 @@ def sbatch_script(plan: Path, count: int, partition: str | None, time_limit: str
         _check_sbatch_value("--partition", partition, _SLURM_PARTITION)
     if mem:
         _check_sbatch_value("--mem", mem, _SLURM_MEM)
-    log = str(root / "logs" / "%A_%a.out")
+    log = str(root / "logs" / ("%j_stitch.out" if stitch else "%A_%a.out"))
     if any(c in log for c in '"\n\r\\'):
         raise PlanError(f"output folder {root!r} cannot be named in an sbatch script",
                         expected="a path without quotes, backslashes or line breaks",
                         fix="choose another --out")
-    lines = ["#!/bin/bash",
-             "#SBATCH --job-name=clothcap",
-             f"#SBATCH --array=0-{count - 1}{throttle}",
-             "#SBATCH --ntasks=1",
-             f"#SBATCH --cpus-per-task={int(cpus)}",
-             f"#SBATCH --time={time_limit}",
-             f'#SBATCH --output="{log}"']     # sbatch reads quoted #SBATCH values
+    lines = ["#!/bin/bash", "#SBATCH --job-name=clothcap" + ("_stitch" if stitch else "")]
+    if not stitch:
+        lines.append(f"#SBATCH --array=0-{count - 1}{throttle}")
+    lines += ["#SBATCH --ntasks=1", f"#SBATCH --cpus-per-task={1 if stitch else int(cpus)}",
+              f"#SBATCH --time={time_limit}",
+              f'#SBATCH --output="{log}"']     # sbatch reads quoted #SBATCH values
     if partition:
         lines.append(f"#SBATCH --partition={partition}")
     if mem:
         lines.append(f"#SBATCH --mem={mem}")
-    command = [sys.executable, "-m", "clothcap_torch.cli", "run", "--plan", str(plan),
-               "--threads", "${SLURM_CPUS_PER_TASK:-1}"] + extra
+    command = [sys.executable, "-m", "clothcap_torch.cli"] + (
+        ["stitch", str(plan)] if stitch else
+        ["run", "--plan", str(plan), "--threads", "${SLURM_CPUS_PER_TASK:-1}"] + extra)
     quoted = " ".join(c if c.startswith("${") else shlex.quote(c) for c in command)
     lines += ["set -euo pipefail", f"exec {quoted}", ""]
     return "\n".join(lines)
 
 
+def _task_groups(entries: list[PlanEntry]) -> tuple[list[int], list[int]]:
+    """The plan's indices that run first (whole sequences, chunk 0s) and those that wait for
+    them (later chunks)."""
+    first = [e.index for e in entries if e.chunk is None or e.chunk.seed is None]
+    return first, [e.index for e in entries if e.index not in first]
+
+
 def write_sbatch(manifest: str | Path, root: str | Path, garments: str | None = None,
                  partition: str | None = None, time_limit: str = "04:00:00", cpus: int = 2,
                  mem: str | None = None, max_parallel: int | None = None,
-                 extra: list[str] | None = None) -> tuple[Path, int]:
-    """Plan ``manifest`` into ``root`` and write the array script beside the plan; returns the
-    script's path and the number of tasks."""
-    plan = make_plan(manifest, root, garments)
-    count = len(load_plan(plan))
+                 extra: list[str] | None = None, chunk: int | None = None, overlap: int = 3
+                 ) -> tuple[Path, int]:
+    """Plan ``manifest`` into ``root`` (with ``chunk``, split into chunks) and write the array
+    script beside the plan (and, for a chunked plan, the stitch job's); returns the script's
+    path and the number of tasks."""
+    plan = make_plan(manifest, root, garments, chunk, overlap)
+    entries = load_plan(plan)
+    first, later = _task_groups(entries)
     (Path(root) / "logs").mkdir(parents=True, exist_ok=True)
-    script = Path(root) / SCRIPT_NAME
-    with atomic_path(script) as tmp:
-        tmp.write_text(sbatch_script(plan.resolve(), count, partition, time_limit, cpus, mem,
-                                     max_parallel, extra or []))
-        tmp.chmod(0o755)
-    return script, count
+    scripts = {SCRIPT_NAME: False, STITCH_SCRIPT_NAME: True} if chunk is not None \
+        else {SCRIPT_NAME: False}
+    for name, stitches in scripts.items():
+        with atomic_path(Path(root) / name) as tmp:
+            tmp.write_text(sbatch_script(plan.resolve(), len(first), partition, time_limit,
+                                         cpus, mem, max_parallel, extra or [], stitches))
+            tmp.chmod(0o755)
+    return Path(root) / SCRIPT_NAME, len(entries)
 
 
 def _slurm_command(name: str) -> str:
@@ -217,14 +261,53 @@ def _slurm_command(name: str) -> str:
     return found
 
 
-def submit(script: Path) -> str:
-    """``sbatch --parsable script``: the array job's id."""
-    done = subprocess.run([_slurm_command("sbatch"), "--parsable", str(script)],
+def submit(script: Path, *flags: str) -> str:
+    """``sbatch --parsable [flags] script``: the job's id."""
+    done = subprocess.run([_slurm_command("sbatch"), "--parsable", *flags, str(script)],
                           capture_output=True, text=True)
     if done.returncode != 0:
         raise PlanError(f"sbatch refused {script}", got=done.stderr.strip()[:300],
                         fix="check the partition, time and resources flags")
     return done.stdout.strip().split(";")[0]
+
+
+def submit_plan(script: Path, max_parallel: int | None = None) -> list[str]:
+    """Submit the plan beside ``script``: its array; for a chunked plan, then the later
+    chunks as a second array that starts once the first has succeeded
+    (``--dependency=afterok``) and the stitch job after them. Returns the job ids in order
+    (the last is the one to wait for)."""
+    entries = load_plan(script.parent / PLAN_NAME)
+    first, later = _task_groups(entries)
+    jobs = [submit(script)]
+    if not any(e.chunk is not None for e in entries):
+        return jobs
+    after = ["--kill-on-invalid-dep=yes"]     # a failed task cancels what waits on it
+    if later:
+        throttle = f"%{max_parallel}" if max_parallel else ""
+        jobs.append(submit(script, f"--array={later[0]}-{later[-1]}{throttle}",
+                           f"--dependency=afterok:{jobs[-1]}", *after))
+    jobs.append(submit(script.parent / STITCH_SCRIPT_NAME, f"--dependency=afterok:{jobs[-1]}",
+                       *after))
+    return jobs
+
+
+def stitch_plan(plan: str | Path) -> list[dict[str, Any]]:
+    """Stitch every chunked sequence of ``plan`` (:func:`clothcap_torch.chunks.stitch`)."""
+    by_sequence: dict[Path, list[PlanEntry]] = {}
+    for entry in load_plan(plan):
+        if entry.chunk is not None:
+            by_sequence.setdefault(entry.chunk.stitched, []).append(entry)
+    if not by_sequence:
+        raise PlanError(f"the plan {plan} has no chunks to stitch",
+                        fix="plan with --chunk N")
+    for group in by_sequence.values():
+        for entry in group:
+            if not (entry.out / "run.json").is_file():
+                raise PlanError(f"chunk {entry.chunk.index} of {entry.name}: {entry.out} has "
+                                "not run", fix=f"clothcap run --plan {plan} --array-index "
+                                f"{entry.index}, then stitch")
+    return [stitch([e.out for e in sorted(group, key=lambda e: e.chunk.index)])
+            for group in by_sequence.values()]
 
 
 def wait(job_id: str, poll: float = 1.0, timeout: float | None = None) -> None:
@@ -244,20 +327,29 @@ def wait(job_id: str, poll: float = 1.0, timeout: float | None = None) -> None:
 
 
 def plan_status(plan: str | Path) -> list[dict[str, Any]]:
-    """Per entry: its output folder's ``run.json`` outcome (missing when it never ran)."""
+    """Per entry: its output folder's ``run.json`` outcome (missing when it never ran); a
+    chunk's row also says whether its sequence has been stitched."""
     rows = []
     for entry in load_plan(plan):
         manifest = entry.out / "run.json"
+        rows_extra: dict[str, Any] = {}
+        if entry.chunk is not None:
+            whole = entry.chunk.stitched / "run.json"
+            rows_extra = {"chunk": entry.chunk.index, "stitched": whole.is_file()
+                          and "chunks" in json.loads(whole.read_text())}
+            entry = replace(entry, chunk=None)   # the row: the entry's own fields
         if not manifest.is_file():
-            rows.append({**entry.record(), "status": "missing"})
+            rows.append({**entry.record(), **rows_extra, "status": "missing"})
             continue
         frames = json.loads(manifest.read_text())["frames"]
         states = [f["status"] for f in frames]
-        rows.append({**entry.record(), "frames": len(frames), "done": states.count("done"),
+        rows.append({**entry.record(), **rows_extra, "frames": len(frames),
+                     "done": states.count("done"),
                      "failed": states.count("failed"), "pending": states.count("pending"),
                      "status": "done" if states.count("done") == len(frames) else "incomplete"})
     return rows
 
 
 __all__ = ["PlanEntry", "PlanError", "array_index", "load_plan", "make_plan", "plan_entry",
-           "plan_status", "read_manifest", "submit", "wait", "write_sbatch"]
+           "plan_status", "read_manifest", "stitch_plan", "submit", "submit_plan", "wait",
+           "write_sbatch"]

@@ -62,6 +62,12 @@ def _manifest_args(parser: argparse.ArgumentParser) -> None:
                         help="text file, one 'SCAN_DIR [GARMENTS [NAME]]' per line")
     parser.add_argument("--out", type=Path, required=True, help="ROOT: one output folder each")
     parser.add_argument("--garments", default=None, help="for lines that name none")
+    parser.add_argument("--chunk", type=int, default=None, metavar="N",
+                        help="split each sequence into chunks of N frames, one task each "
+                        "(chunk 0 makes the templates; the later ones track with them)")
+    parser.add_argument("--overlap", type=int, default=3,
+                        help="with --chunk: frames a later chunk tracks before its own "
+                        "(default 3)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -252,6 +258,11 @@ def build_parser() -> argparse.ArgumentParser:
     planp = sub.add_parser("plan", help="a job table (ROOT/plan.json) of many sequences")
     _manifest_args(planp)
     planp.set_defaults(func=commands.cmd_plan)
+
+    stitchp = sub.add_parser("stitch", help="stitch the chunks of a chunked plan's "
+                             "sequences into ROOT/NAME (after every chunk is done)")
+    stitchp.add_argument("plan", type=Path, help="ROOT/plan.json of clothcap plan --chunk N")
+    stitchp.set_defaults(func=commands.cmd_stitch)
 
     slurm = sub.add_parser("slurm", help="plan + sbatch array script, optionally submitted")
     _manifest_args(slurm)

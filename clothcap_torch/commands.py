@@ -350,6 +350,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         entry = plan_entry(args.plan, args.array_index)
         scan_dir, garments, out = entry.scan_dir, entry.garments, entry.out
         log.info("run: plan entry %d (%s) -> %s", entry.index, entry.name, out)
+        if entry.chunk is not None:
+            from .chunks import prepare_chunk
+
+            prepare_chunk(out, entry.chunk)
     else:
         missing = [name for name, value in (("SCAN_DIR", args.scan_dir),
                                             ("--garments", args.garments),
@@ -384,16 +388,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_plan(args: argparse.Namespace) -> int:
     from .batch import load_plan, make_plan
 
-    plan = make_plan(args.manifest, args.out, args.garments)
+    plan = make_plan(args.manifest, args.out, args.garments, args.chunk, args.overlap)
     entries = load_plan(plan)
-    print(json.dumps({"plan": str(plan), "entries": len(entries),
-                      "run": f"clothcap run --plan {plan} --array-index I  "
-                             f"(I in 0..{len(entries) - 1})"}))
+    report = {"plan": str(plan), "entries": len(entries),
+              "run": f"clothcap run --plan {plan} --array-index I  "
+                     f"(I in 0..{len(entries) - 1})"}
+    if args.chunk is not None:
+        later = [e.index for e in entries if e.chunk.seed is not None]
+        report["run"] += (f"; the indices from {later[0]} on only once every chunk 0 "
+                          f"(0..{later[0] - 1}) is done" if later else "")
+        report["stitch"] = f"clothcap stitch {plan}  (once every entry is done)"
+    print(json.dumps(report))
+    return 0
+
+
+def cmd_stitch(args: argparse.Namespace) -> int:
+    from .batch import stitch_plan
+
+    print(json.dumps({"stitched": stitch_plan(args.plan)}))
     return 0
 
 
 def cmd_slurm(args: argparse.Namespace) -> int:
-    from .batch import plan_status, submit, wait, write_sbatch
+    from .batch import plan_status, submit_plan, wait, write_sbatch
 
     extra = [] if args.config is None else ["--config", str(args.config.resolve())]
     for override in args.overrides:
@@ -401,20 +418,23 @@ def cmd_slurm(args: argparse.Namespace) -> int:
     if args.device is not None:
         extra += ["--device", args.device]
     script, count = write_sbatch(args.manifest, args.out, args.garments, args.partition,
-                                 args.time, args.cpus, args.mem, args.max_parallel, extra)
+                                 args.time, args.cpus, args.mem, args.max_parallel, extra,
+                                 args.chunk, args.overlap)
     report: dict[str, object] = {"script": str(script), "tasks": count}
     code = 0
     if args.submit or args.wait:
-        job = submit(script)
-        report["job_id"] = job
-        log.info("slurm: submitted array job %s (%d tasks)", job, count)
+        jobs = submit_plan(script, args.max_parallel)
+        report["job_id"], report["jobs"] = jobs[0], jobs
+        log.info("slurm: submitted %s (%d tasks)", ", ".join(jobs), count)
         if args.wait:
-            wait(job, timeout=args.timeout)
+            wait(jobs[-1], timeout=args.timeout)
             rows = plan_status(script.parent)
             report["entries"] = rows
-            code = 0 if all(r["status"] == "done" for r in rows) else 3
+            code = 0 if all(r["status"] == "done" and r.get("stitched", True)
+                            for r in rows) else 3
     else:
-        report["submit"] = f"sbatch {script}"
+        report["submit"] = f"sbatch {script}" if args.chunk is None else \
+            "clothcap slurm ... --submit (the chunks after chunk 0 wait for it)"
     print(json.dumps(report))
     return code
 

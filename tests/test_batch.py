@@ -639,3 +639,78 @@ def test_frame_timing_counts_each_second_once_in_the_innermost_category(monkeypa
     with pytest.raises(ValueError, match="timing category"):
         with timing.timed("thinking"):
             pass
+
+
+def test_chunk_windows_own_every_frame_once_and_overlap_before_their_own():
+    from clothcap_torch.chunks import chunk_windows
+    from clothcap_torch.io.chunk import ChunkError
+
+    assert chunk_windows(list(range(10)), 4, 2) == [(0, 3, 0), (4, 7, 2), (8, 9, 6)]
+    assert chunk_windows([3, 5, 8], 2, 1) == [(3, 5, 3), (8, 8, 5)]
+    assert chunk_windows(list(range(4)), 10, 3) == [(0, 3, 0)]
+    with pytest.raises(ChunkError, match="shorter than a chunk"):
+        chunk_windows(list(range(10)), 3, 3)
+
+
+def test_a_chunked_plan_tracks_later_chunks_with_chunk_0s_templates_and_stitches(
+        sequences, tmp_path, capsys):
+    """Issue 22: a sequence split into chunks; chunk 1 waits for chunk 0, tracks with copies
+    of its templates from a re-initialised first frame, and the stitched folder is one run of
+    the whole sequence, evaluated against its ground truth."""
+    from clothcap_torch.io.chunk import read_chunk
+
+    seq, garments = sequences["a"]          # 3 frames: chunk 0 owns 0-1, chunk 1 owns 2
+    manifest = tmp_path / "manifest.txt"
+    manifest.write_text(f"{seq} {garments}\n")
+    root = tmp_path / "root"
+    assert main(["plan", str(manifest), "--out", str(root), "--chunk", "2",
+                 "--overlap", "1"]) == 0
+    capsys.readouterr()
+    entries = batch.load_plan(root / "plan.json")
+    assert [(e.chunk.first, e.chunk.last, e.chunk.start) for e in entries] == [(0, 1, 0),
+                                                                              (2, 2, 1)]
+    plan = ["run", "--plan", str(root / "plan.json"), "--threads", "1", *A_POSE]
+    assert main(plan + ["--array-index", "1"]) == 2          # before chunk 0: refused
+    assert "chunk_000 has not run" in capsys.readouterr().err
+    assert not (entries[1].out / "alignment").exists()
+    assert main(plan + ["--array-index", "0"]) == 0
+    assert main(["stitch", str(root / "plan.json")]) == 2    # chunk 1 not run yet
+    assert "chunk_001 has not run" in capsys.readouterr().err
+    assert main(plan + ["--array-index", "1"]) == 0
+    assert read_chunk(entries[1].out).seed == entries[0].out
+    first, later = entries[0].out, entries[1].out
+    for rel in ("alignment/template.npz", "garments/template.npz", "undress/mcs.npz",
+                "undress/garments.npz"):
+        assert (first / rel).read_bytes() == (later / rel).read_bytes(), rel
+    align = json.loads((later / "alignment" / "run.json").read_text())
+    assert [f["frame_id"] for f in align["frames"]] == [1, 2]      # the overlap frame first
+    energies = json.loads((later / "alignment" / "frames" / "frame_000001_energies.json")
+                          .read_text())
+    assert any(r["phase"].startswith("reinit_") for r in energies)  # posed from no pose
+    capsys.readouterr()
+    assert main(plan + ["--array-index", "1"]) == 0                 # a rerun skips
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["stages"][0][
+        "skipped"] == 2
+
+    assert main(["stitch", str(root / "plan.json")]) == 0
+    stitched = root / seq.name
+    doc = json.loads((stitched / "run.json").read_text())
+    validate(doc, "run")
+    assert [(f["frame_id"], f["status"]) for f in doc["frames"]] == [(0, "done"), (1, "done"),
+                                                                     (2, "done")]
+    seam = doc["chunks"][1]["seam"]
+    assert seam["frame_id"] == 1 and set(seam["garments_mm"]) == {"skin", "tshirt",
+                                                                   "longpants"}
+    assert max(seam["garments_mm"].values()) < 10.0 and seam["alignment_mm"] < 10.0
+    for frame_id, owner in ((1, first), (2, later)):    # each frame from the chunk owning it
+        name = f"garments/frames/frame_{frame_id:06d}.npz"
+        assert (stitched / name).read_bytes() == (owner / name).read_bytes()
+    with np.load(stitched / "garments" / "frames" / "frame_000002.npz") as a, \
+            np.load(stitched / "garments" / "frames" / "frame_000000.npz") as b:
+        assert {k: a[k].shape for k in a} == {k: b[k].shape for k in b}   # one topology
+    for stage in ("alignment", "segmentation", "garments", "undress"):
+        frames = json.loads((stitched / stage / "run.json").read_text())["frames"]
+        assert [f["frame_id"] for f in frames] == [0, 1, 2], stage
+    assert main(["evaluate", str(stitched), "--truth", str(seq)]) == 0
+    metrics = json.loads((stitched / "metrics.json").read_text())
+    assert len(metrics["garments"]["frames"]) == 3

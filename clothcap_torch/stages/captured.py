@@ -15,6 +15,7 @@ from pykdtree.kdtree import KDTree
 
 from ..body import BodyModel
 from ..errors import ClothCapError
+from ..io.chunk import windowed
 from ..io.layout import artifact_path, load_stage_run, stage_manifest
 from ..io.sequence import load_sequence
 from ..io.writer import write_npz
@@ -111,7 +112,7 @@ def tracked_garments(out: Path, model: BodyModel
                          f"clothcap track-garments {out}")
     with np.load(artifact_path(out, "track_garments", "template")) as data:
         arrays = dict(data)
-    seq = load_sequence(run["input"]["manifest"])
+    seq = windowed(load_sequence(run["input"]["manifest"]), out)
     status = {f["frame_id"]: f["status"] for f in run["frames"]}
     return seq, parts_from_arrays(arrays), arrays["betas"], status
 

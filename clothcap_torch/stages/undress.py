@@ -54,6 +54,7 @@ from ..geometry.uv import bake
 from ..io.exr import write_vector_map
 from ..io.schema import read_arrays
 from ..io.writer import locks_output, write_npz, write_ply
+from ..io.chunk import is_seeded
 from ..io.layout import artifact_path, frame_finished
 from ..optim import RoundRecord, make_lbfgs, run_round
 from .align.correspondences import Topology, find_correspondences
@@ -533,10 +534,16 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     run = RunManifest(out, "undress", seq, model, config, force, seq.label_names,
                       inputs={"mcs": source})
     undresser = Undresser(model, config.retarget, covered_vertices(parts, model))
-    if force or not artifact_path(out, "undress", "mcs").is_file():
+    seeded = is_seeded(out)    # a later chunk: chunk 0's MCS and garments, even with force
+    if seeded and not artifact_path(out, "undress", "garments").is_file():
+        raise RetargetError(f"{out}: a seeded chunk without chunk 0's MCS and garments",
+                            expected="undress/mcs.npz and garments.npz copied from chunk 0",
+                            fix="run the chunk through its plan (clothcap run --plan)")
+    if (force and not seeded) or not artifact_path(out, "undress", "mcs").is_file():
         _make_mcs(out, seq, model, config, undresser, source, mcs_scan, parts, done,
                   track_betas)
-    start, shared = _resume(out, run, ids, model, config, parts, track_betas, force)
+    start, shared = _resume(out, run, ids, model, config, parts, track_betas,
+                            force and not seeded)
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:

@@ -13,6 +13,7 @@ import torch
 
 from ...body import BodyModel
 from ...config import Config, GarmentConfig
+from ...io.chunk import is_seeded
 from ...io.layout import artifact_path, frame_finished
 from ...io.schema import read_arrays
 from ...io.writer import locks_output, write_json, write_npz, write_ply
@@ -71,22 +72,32 @@ class Tracking:
     before: ClothState | None = None
 
 
-def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, config: Config
-            ) -> tuple[int, Tracking]:
-    """Where an earlier run of the stage left off: the index to start at and the state."""
+def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel, config: Config,
+            force: bool) -> tuple[int, Tracking]:
+    """Where an earlier run of the stage left off: the index to start at and the state. A
+    seeded chunk (a later chunk of a sequence split across array tasks) always tracks with
+    chunk 0's template, which it holds a copy of, even with ``force``; its first frame has no
+    frame before it."""
     template = artifact_path(out, "track_garments", "template")
-    if not template.is_file():
+    seeded = is_seeded(out)
+    if seeded and not template.is_file():
+        raise MultiClothError(f"{out}: a seeded chunk without the multi-cloth template",
+                              expected="garments/template.npz copied from chunk 0",
+                              fix="run the chunk through its plan (clothcap run --plan)")
+    if (force and not seeded) or not template.is_file():
         return 0, Tracking()
     with np.load(template) as data:
         arrays = dict(data)
     aligner = MultiClothAligner(model, parts_from_arrays(arrays),
                                 torch.as_tensor(arrays["betas"])[None], config.multi_cloth)
     aligner.templated = True
+    if force:
+        return 0, Tracking(aligner)
     start, good = resume_walk(run, ids, lambda i: frame_finished(out, "track_garments", i))
     if not good:
         # a run killed after writing the template but before recording its frame: the
         # template is unfinished work, made again from the first frame
-        return 0, Tracking()
+        return (start, Tracking(aligner)) if seeded else (0, Tracking())
     return start, Tracking(aligner, _load_state(out, good[-1], aligner),
                            _load_state(out, good[-2], aligner) if len(good) > 1 else None)
 
@@ -176,11 +187,16 @@ def track_frame(out: Path, frame_id: int, points: np.ndarray, model: BodyModel,
         state = current.fit_template(frame, *fit)
     else:
         current = track.aligner
-        frame = current.frame_data(points, labels, probabilities, seed=frame_id,
-                                   previous=track.previous)
         _, pose, transl = _first_fit(out, frame_id, model)
-        state = current.track_frame(frame, track.previous, track.before,
-                                    proposal=(pose, transl))
+        previous = track.previous
+        if previous is None:   # the first frame of a seeded chunk: L_bar posed with the
+            # single-mesh fit of this frame, from no frame before it
+            with torch.no_grad():
+                previous = ClothState(pose.clone(), transl.clone(),
+                                      current.pose(current.rest, pose, transl))
+        frame = current.frame_data(points, labels, probabilities, seed=frame_id,
+                                   previous=previous)
+        state = current.track_frame(frame, previous, track.before, proposal=(pose, transl))
     stats = current.summary(state, frame)
     worst = _check_fit(frame_id, state, stats, config, templating)
     if templating:   # the template only from a frame that passed the checks
@@ -217,7 +233,7 @@ def track_garments_sequence(out: str | Path, model: BodyModel, config: Config,
     ids = [f.frame_id for f in seq.frames]
     run = RunManifest(out, "track_garments", seq, model, config, force, garments.label_names,
                       inputs={"garments": garments.name})
-    start, track = (0, Tracking()) if force else _resume(out, run, ids, model, config)
+    start, track = _resume(out, run, ids, model, config, force)
     run.write()
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:

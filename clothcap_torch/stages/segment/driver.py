@@ -12,6 +12,7 @@ import numpy as np
 from ...body import BodyModel
 from ...config import Config, GarmentConfig, load_garment_config
 from ...errors import ClothCapError
+from ...io.chunk import read_chunk, windowed
 from ...io.layout import artifact_path, load_stage_run, stage_manifest
 from ...io.schema import read_arrays
 from ...io.sequence import load_sequence
@@ -37,7 +38,7 @@ def segment_run(out: str | Path, model: BodyModel) -> tuple[Any, GarmentConfig, 
                             f"{out} was segmented", expected=str(used["labels"]),
                             got=str(list(garments.label_names)),
                             fix="segment again (clothcap segment --force)")
-    seq = load_sequence(doc["input"]["manifest"])
+    seq = windowed(load_sequence(doc["input"]["manifest"]), out)
     return seq, garments, {f["frame_id"]: f["status"] for f in doc["frames"]}, doc
 
 
@@ -92,7 +93,7 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     aligned = load_stage_run(stage_manifest(out, "align"), model,
                              f"clothcap align SCAN_DIR --out {out}")
     config_garments = load_garment_config(garments)
-    seq = load_sequence(aligned["input"]["manifest"])
+    seq = windowed(load_sequence(aligned["input"]["manifest"]), out)
     ids = [f.frame_id for f in seq.frames]
     status = {f["frame_id"]: f["status"] for f in aligned["frames"]}
     config_doc = {"name": config_garments.name, "labels": list(config_garments.label_names),
@@ -110,6 +111,10 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
         if last in ids and all(run.frame(i)["status"] in ("done", "failed")
                                for i in ids[:ids.index(last) + 1]):
             state, start = loaded, ids.index(last) + 1
+    chunk = read_chunk(out)
+    if state is None and chunk is not None and chunk.seed is not None:
+        # a later chunk starts from the appearance state chunk 0 ended with
+        state, _ = _load_state(artifact_path(chunk.seed, "segment", "state"))
     run.write()
     faces = model.data.faces
 
