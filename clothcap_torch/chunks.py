@@ -101,10 +101,12 @@ def _statuses(out: Path) -> dict[int, str]:
     return {f["frame_id"]: f["status"] for f in json.loads(manifest.read_text())["frames"]}
 
 
-def prepare_chunk(out: Path, chunk: Chunk) -> None:
+def prepare_chunk(out: Path, chunk: Chunk, force: bool = False) -> None:
     """Write ``out/chunk.json`` and, for a later chunk, copy chunk 0's templates into ``out``
-    (chunk 0 must have finished its template frame in every stage). A folder made for another
-    chunk is refused."""
+    (chunk 0 must have run, no frame of it pending). A folder made for another chunk is
+    refused, and so is one whose copies differ from chunk 0's templates (chunk 0 was run
+    again since) unless ``force``, which copies them again (the chunk's frames are then redone
+    by the stages' ``force``)."""
     existing = read_chunk(out) if (out / "chunk.json").is_file() else None
     if existing is not None and existing != chunk:
         raise ChunkError(f"{out} holds chunk {existing.index} of another plan",
@@ -122,8 +124,19 @@ def prepare_chunk(out: Path, chunk: Chunk) -> None:
                              fix="run chunk 0 first (clothcap slurm submits the later chunks "
                                  "with --dependency=afterok on it)")
         out.mkdir(parents=True, exist_ok=True)
-        globs = [_globs(p) for p in _artifacts(per_frame=False) if not p.endswith("state.npz")]
-        _copy_matching(chunk.seed, out, globs)
+        changed = []
+        for pattern in _artifacts(per_frame=False):
+            for path in [] if pattern.endswith("state.npz") else \
+                    sorted(chunk.seed.glob(_globs(pattern))):
+                target = out / path.relative_to(chunk.seed)
+                if force or not target.is_file():
+                    _place(path, target)
+                elif target.read_bytes() != path.read_bytes():
+                    changed.append(target.relative_to(out).as_posix())
+        if changed:
+            raise ChunkError(f"{out}: chunk 0's templates changed since this chunk ran",
+                             got=", ".join(changed[:4]),
+                             fix="run this chunk again with --force")
     write_chunk(out, chunk)
 
 

@@ -353,7 +353,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if entry.chunk is not None:
             from .chunks import prepare_chunk
 
-            prepare_chunk(out, entry.chunk)
+            prepare_chunk(out, entry.chunk, args.force)
     else:
         missing = [name for name, value in (("SCAN_DIR", args.scan_dir),
                                             ("--garments", args.garments),

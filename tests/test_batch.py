@@ -344,6 +344,32 @@ def test_a_slurm_array_runs_every_sequence(sequences, tmp_path, capsys):
     assert len(logs) == 3
 
 
+@pytest.mark.skipif(not _SLURM and os.environ.get("CLOTHCAP_REQUIRE_SLURM") != "1",
+                    reason="no Slurm cluster (scripts/slurm_local.sh start; CI requires one)")
+def test_a_chunked_slurm_plan_runs_the_later_chunks_after_chunk_0_then_stitches(
+        sequences, tmp_path, capsys):
+    """Issue 22: three chained jobs on a real Slurm: chunk 0, the later chunks once it has
+    succeeded (--dependency=afterok), the stitch job after them."""
+    assert _SLURM, "CLOTHCAP_REQUIRE_SLURM=1 but no sbatch / SLURM_CONF"
+    seq, garments = sequences["a"]
+    manifest = tmp_path / "manifest.txt"
+    manifest.write_text(f"{seq} {garments}\n")
+    root = tmp_path / "root"
+    assert main(["slurm", str(manifest), "--out", str(root), "--cpus", "1", "--chunk", "1",
+                 "--overlap", "0", "--wait", "--timeout", "900", *A_POSE]) == 0, \
+        capsys.readouterr().err
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["tasks"] == 3 and len(report["jobs"]) == 3     # chunk 0, chunks 1-2, stitch
+    assert [(r["chunk"], r["status"], r["stitched"]) for r in report["entries"]] == [
+        (0, "done", True), (1, "done", True), (2, "done", True)]
+    doc = json.loads((root / seq.name / "run.json").read_text())
+    assert [f["status"] for f in doc["frames"]] == ["done"] * 3
+    assert [c["first"] for c in doc["chunks"]] == [0, 1, 2]
+    logs = {p.name for p in (root / "logs").iterdir()}
+    assert f"{report['jobs'][0]}_0.out" in logs and f"{report['jobs'][2]}_stitch.out" in logs
+    assert {f"{report['jobs'][1]}_1.out", f"{report['jobs'][1]}_2.out"} <= logs
+
+
 _CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 

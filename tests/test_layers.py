@@ -11,7 +11,7 @@ from pathlib import Path
 import clothcap_torch
 
 ROOT = Path(clothcap_torch.__file__).parent
-ENTRY = {"pipeline", "batch", "commands", "cli", "demo"}      # the entry points
+ENTRY = {"pipeline", "batch", "chunks", "commands", "cli", "demo"}      # the entry points
 LOWER = {"stages", "viz", "eval"} | ENTRY
 FORBIDDEN = {"body": LOWER, "geometry": LOWER, "io": LOWER, "energies": LOWER,
              "segmentation": LOWER, "synth": LOWER, "optim": LOWER, "config": LOWER,
