@@ -333,7 +333,9 @@ def plan_status(plan: str | Path) -> list[dict[str, Any]]:
     for entry in load_plan(plan):
         manifest = entry.out / "run.json"
         rows_extra: dict[str, Any] = {}
-        if entry.chunk is not None:
+        window = None
+        if entry.chunk is not None:   # its own frames (chunk 0 aligns the whole sequence)
+            window = (entry.chunk.start, entry.chunk.last)
             whole = entry.chunk.stitched / "run.json"
             rows_extra = {"chunk": entry.chunk.index, "stitched": whole.is_file()
                           and "chunks" in json.loads(whole.read_text())}
@@ -341,7 +343,8 @@ def plan_status(plan: str | Path) -> list[dict[str, Any]]:
         if not manifest.is_file():
             rows.append({**entry.record(), **rows_extra, "status": "missing"})
             continue
-        frames = json.loads(manifest.read_text())["frames"]
+        frames = [f for f in json.loads(manifest.read_text())["frames"]
+                  if window is None or window[0] <= f["frame_id"] <= window[1]]
         states = [f["status"] for f in frames]
         rows.append({**entry.record(), **rows_extra, "frames": len(frames),
                      "done": states.count("done"),

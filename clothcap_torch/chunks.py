@@ -2,11 +2,12 @@
 with chunk 0's templates, and stitching the chunks into one output folder
 (``clothcap plan --chunk N``, ``clothcap stitch``; issue 22).
 
-Chunk 0 runs the pipeline on the first N frames and makes every template; chunk k > 0 owns the
-next N frames and tracks from ``overlap`` frames before them, with copies of chunk 0's templates
-(:mod:`clothcap_torch.io.chunk`), its first frame re-initialised from no pose. So the chunks
-after the first run in parallel once chunk 0 is done, every garment keeps chunk 0's topology and
-template, and the stitched folder ``ROOT/NAME`` looks like the output of one ``clothcap run``
+Chunk 0 tracks the single mesh through the whole sequence and runs the rest of the pipeline
+on the first N frames, making every template; chunk k > 0 owns the next N frames and tracks them
+from ``overlap`` frames before, with copies of chunk 0's templates and of its frames'
+alignments (:mod:`clothcap_torch.io.chunk`). So the chunks after the first run in parallel once
+chunk 0 is done, every garment keeps chunk 0's topology and template, the garments of every
+chunk follow one continuous single-mesh track, and the stitched folder ``ROOT/NAME`` looks like the output of one ``clothcap run``
 over the whole sequence (the report, ``clothcap evaluate`` and the exports read it as such), its
 ``run.json`` listing the chunks and, per seam, how far the two chunks' fits of the last frame
 they share lie apart.
@@ -101,42 +102,65 @@ def _statuses(out: Path) -> dict[int, str]:
     return {f["frame_id"]: f["status"] for f in json.loads(manifest.read_text())["frames"]}
 
 
+def _copy_checked(seed: Path, out: Path, paths: list[Path], force: bool) -> list[str]:
+    """Copy ``paths`` (files under ``seed``) to the same places under ``out`` where missing
+    (all of them with ``force``); returns those already there with other contents."""
+    changed = []
+    for path in paths:
+        target = out / path.relative_to(seed)
+        if force or not target.is_file():
+            _place(path, target)
+        elif target.read_bytes() != path.read_bytes():
+            changed.append(target.relative_to(out).as_posix())
+    return changed
+
+
 def prepare_chunk(out: Path, chunk: Chunk, force: bool = False) -> None:
-    """Write ``out/chunk.json`` and, for a later chunk, copy chunk 0's templates into ``out``
-    (chunk 0 must have run, no frame of it pending). A folder made for another chunk is
-    refused, and so is one whose copies differ from chunk 0's templates (chunk 0 was run
-    again since) unless ``force``, which copies them again (the chunk's frames are then redone
-    by the stages' ``force``)."""
+    """Write ``out/chunk.json`` and, for a later chunk, copy into ``out`` chunk 0's templates
+    and the single-mesh alignments of the chunk's frames, with their manifest (chunk 0 tracks
+    the single mesh through the whole sequence). Chunk 0 must have finished: its own frames
+    and the alignments of this chunk's. A folder made for another chunk is refused, and so is
+    one whose copies differ from chunk 0's (chunk 0 was run again since) unless ``force``,
+    which copies them again (the later stages' ``force`` then redoes the chunk's frames)."""
     existing = read_chunk(out) if (out / "chunk.json").is_file() else None
     if existing is not None and existing != chunk:
         raise ChunkError(f"{out} holds chunk {existing.index} of another plan",
                          expected=str(chunk.record()), got=str(existing.record()),
                          fix="plan into another --out, or remove the folder")
     if chunk.seed is not None:
-        status = _statuses(chunk.seed)
-        pending = [i for i, s in status.items() if s == "pending"]
-        if pending or next(iter(status.values())) != "done":
+        first = read_chunk(chunk.seed)
+        own = {i: s for i, s in _statuses(chunk.seed).items()
+               if first is not None and first.first <= i <= first.last}
+        align = json.loads(stage_manifest(chunk.seed, "align").read_text())
+        window = {f["frame_id"]: f for f in align["frames"]
+                  if chunk.start <= f["frame_id"] <= chunk.last}
+        pending = [i for i, s in own.items() if s == "pending"] + \
+            [i for i, f in window.items() if f["status"] == "pending"]
+        if pending or not own or next(iter(own.values())) != "done":
             raise ChunkError(f"chunk {chunk.index} needs chunk 0 finished",
-                             expected=f"its template frame done and no frame pending in "
-                                      f"{chunk.seed}",
+                             expected=f"its frames and the alignments of frames "
+                                      f"{chunk.start}..{chunk.last} done in {chunk.seed}",
                              got=f"pending frames {pending[:8]}" if pending
-                             else "its template frame failed",
+                             else "its template frame not done",
                              fix="run chunk 0 first (clothcap slurm submits the later chunks "
                                  "with --dependency=afterok on it)")
         out.mkdir(parents=True, exist_ok=True)
-        changed = []
-        for pattern in _artifacts(per_frame=False):
-            for path in [] if pattern.endswith("state.npz") else \
-                    sorted(chunk.seed.glob(_globs(pattern))):
-                target = out / path.relative_to(chunk.seed)
-                if force or not target.is_file():
-                    _place(path, target)
-                elif target.read_bytes() != path.read_bytes():
-                    changed.append(target.relative_to(out).as_posix())
+        paths = [path for pattern in _artifacts(per_frame=False)
+                 if not pattern.endswith("state.npz")
+                 for path in sorted(chunk.seed.glob(_globs(pattern)))]
+        paths += [path for frame_id in window for pattern in _artifacts(per_frame=True)
+                  if pattern.startswith(("alignment/", "body/"))
+                  for path in sorted(chunk.seed.glob(_globs(pattern, frame_id)))]
+        changed = _copy_checked(chunk.seed, out, paths, force)
         if changed:
-            raise ChunkError(f"{out}: chunk 0's templates changed since this chunk ran",
-                             got=", ".join(changed[:4]),
+            raise ChunkError(f"{out}: chunk 0's templates or alignments changed since this "
+                             "chunk ran", got=", ".join(changed[:4]),
                              fix="run this chunk again with --force")
+        manifest = stage_manifest(out, "align")
+        if force or not manifest.is_file():
+            doc = {**align, "frames": list(window.values())}
+            validate(doc, "run", str(manifest))
+            write_json(manifest, doc)
     write_chunk(out, chunk)
 
 

@@ -38,6 +38,9 @@ Rows so far:
   * ``clothcap run`` end to end (``--only run``): each stage per later frame and the first,
     from the stage manifests (split into optimisation, correspondence queries, reading,
     writing and the rest), and the run's time outside the frames;
+  * a sequence split across array tasks (``--only chunks``, not in the default set: 120
+    frames twice): 4 chunks stitched against the whole sequence in one task, the seams'
+    disagreement and drift, one topology, the accuracy of both;
   * scaling (``--only scaling``): ``clothcap run`` in a process of its own on 3 frames of 50k,
     150k and 500k points, seconds per later frame against the smallest run's (beside the
     ratio of the point counts) and the run's peak memory (the process's maximum RSS).
@@ -693,6 +696,73 @@ def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> 
     return rows
 
 
+def chunk_rows(points: int, frames: int = 120, chunks: int = 4, overlap: int = 3
+               ) -> list[dict]:
+    """A sequence split across array tasks (``clothcap plan --chunk``, issue 22): ``frames``
+    frames of the tshirt_longpants capture motion in ``chunks`` chunks, each chunk run in
+    turn in this process (as its array task would), stitched, and both it and the whole
+    sequence run in one task evaluated against the ground truth. Seconds: chunk 0, then the
+    slowest later chunk, then the stitch (the wall time with one task per chunk), against
+    the whole run's. Beside it: each seam's disagreement between the two chunks' fits of the
+    last frame they share, the ground-truth garment drift at the seams' frames, whether
+    every frame's garments have one topology, and the garments' and the alignment's figures
+    for the stitched and the whole run."""
+    import tempfile
+
+    from clothcap_torch.batch import load_plan, make_plan, stitch_plan
+    from clothcap_torch.chunks import prepare_chunk
+    from clothcap_torch.config import SynthConfig, load_config
+    from clothcap_torch.eval.alignment import evaluate_alignment
+    from clothcap_torch.eval.garments import evaluate_garments
+    from clothcap_torch.pipeline import run
+    from clothcap_torch.synth import synthesize
+
+    model, config = load_body_model("open"), load_config()
+    size = -(-frames // chunks)
+    with tempfile.TemporaryDirectory() as tmp:
+        seq, whole = Path(tmp) / "seq", Path(tmp) / "whole"
+        synthesize(seq, SynthConfig(frames=frames, points=points, seed=4))
+        began = time.perf_counter()
+        run(seq, "tshirt_longpants", whole, config, model)
+        whole_s = time.perf_counter() - began
+        (Path(tmp) / "manifest.txt").write_text(f"{seq} tshirt_longpants\n")
+        plan = make_plan(Path(tmp) / "manifest.txt", Path(tmp) / "root", chunk=size,
+                         overlap=overlap)
+        seconds = []
+        for entry in load_plan(plan):
+            began = time.perf_counter()
+            prepare_chunk(entry.out, entry.chunk)
+            run(seq, "tshirt_longpants", entry.out, config, model)
+            seconds.append(time.perf_counter() - began)
+        began = time.perf_counter()
+        stitched = Path(stitch_plan(plan)[0]["stitched"])
+        stitch_s = time.perf_counter() - began
+        doc = json.loads((stitched / "run.json").read_text())
+        figures = {}
+        for name, out in (("stitched", stitched), ("whole", whole)):
+            garments = evaluate_garments(out, seq, model)
+            figures[name] = {**{k: v for k, v in garments["summary"].items()
+                                if k.startswith(("scan_to_mesh_mm", "drift_mm"))},
+                             **{k: v for k, v in evaluate_alignment(out, seq, model)[
+                                 "summary"].items() if k in ("mpjpe_mm", "body_v2v_mean_mm")}}
+            per_frame = {f["frame_id"]: f for f in garments["frames"]}
+            figures[name]["drift_at_seams_mm"] = [
+                max(v for k, v in per_frame[c["first"]].items() if k.startswith("drift_mm"))
+                for c in doc["chunks"][1:]]
+        shapes = set()
+        for path in sorted((stitched / "garments" / "frames").glob("frame_*.npz")):
+            with np.load(path) as data:
+                shapes.add(tuple((k, data[k].shape) for k in sorted(data) if "__" in k))
+    wall = seconds[0] + max(seconds[1:], default=0.0) + stitch_s
+    return [{"case": f"chunked run, {chunks} chunks of {size} frames, overlap {overlap} "
+                     f"({points} pts, wall with a task per chunk)",
+             "seconds": wall, "baseline": f"the {frames} frames in one task",
+             "ratio": wall / whole_s, "chunk_s": seconds, "stitch_s": stitch_s,
+             "whole_s": whole_s,
+             "seams": [c["seam"] for c in doc["chunks"][1:] if "seam" in c],
+             "one_topology": len(shapes) == 1, "figures": figures}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -701,10 +771,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loader-frames", type=int, default=16)
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--frames", type=int, default=6, help="frames of the run rows")
+    parser.add_argument("--chunk-points", type=int, default=20_000,
+                        help="points per frame of the chunked run (--only chunks: 120 frames)")
     parser.add_argument("--align-points", type=int, nargs="*", default=[50_000, 150_000,
                                                                         500_000])
     parser.add_argument("--only", choices=["align", "segment", "multi_cloth", "retarget",
-                                           "robust_pose", "run", "data_term", "scaling"],
+                                           "robust_pose", "run", "data_term", "scaling",
+                                           "chunks"],
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
@@ -713,6 +786,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = align_rows(args.align_points)
     elif args.only == "run":
         rows = run_rows(args.points, args.frames)
+    elif args.only == "chunks":
+        rows = chunk_rows(args.chunk_points)
     elif args.only == "scaling":
         rows = scaling_rows(args.align_points, threads=args.threads)
     elif args.only == "segment":
@@ -755,6 +830,17 @@ def main(argv: list[str] | None = None) -> int:
         if "split_s" in r:
             print(f"  {r['case']}: " + ", ".join(f"{k} {v:.3f} s" for k, v in r["split_s"].items())
                   + f"; {r['floor_ratio']:.1f}x its floor (the correspondence queries)")
+        if "seams" in r:
+            print(f"  {r['case']}: chunks {', '.join(f'{t:.0f}' for t in r['chunk_s'])} s, "
+                  f"stitch {r['stitch_s']:.1f} s, whole {r['whole_s']:.0f} s; one topology: "
+                  f"{r['one_topology']}")
+            for seam in r["seams"]:
+                print(f"    seam at frame {seam['frame_id']}: garments up to "
+                      f"{max(seam['garments_mm'].values()):.2f} mm apart, single mesh "
+                      f"{seam['alignment_mm']:.2f} mm")
+            for name, figures in r["figures"].items():
+                print(f"    {name}: " + ", ".join(
+                    f"{k} {v['mean'] if isinstance(v, dict) else v}" for k, v in figures.items()))
         if "vs_every_round" in r:
             print(f"  {r['case']}: {r['vs_every_round']:.2f}x stage 1 with every model round")
         if "vs_previous" in r:

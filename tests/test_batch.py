@@ -681,8 +681,8 @@ def test_chunk_windows_own_every_frame_once_and_overlap_before_their_own():
 def test_a_chunked_plan_tracks_later_chunks_with_chunk_0s_templates_and_stitches(
         sequences, tmp_path, capsys):
     """Issue 22: a sequence split into chunks; chunk 1 waits for chunk 0, tracks with copies
-    of its templates from a re-initialised first frame, and the stitched folder is one run of
-    the whole sequence, evaluated against its ground truth."""
+    of its templates and alignments from a frame before its own, and the stitched folder is
+    one run of the whole sequence, evaluated against its ground truth."""
     from clothcap_torch.io.chunk import read_chunk
 
     seq, garments = sequences["a"]          # 3 frames: chunk 0 owns 0-1, chunk 1 owns 2
@@ -710,9 +710,11 @@ def test_a_chunked_plan_tracks_later_chunks_with_chunk_0s_templates_and_stitches
         assert (first / rel).read_bytes() == (later / rel).read_bytes(), rel
     align = json.loads((later / "alignment" / "run.json").read_text())
     assert [f["frame_id"] for f in align["frames"]] == [1, 2]      # the overlap frame first
-    energies = json.loads((later / "alignment" / "frames" / "frame_000001_energies.json")
-                          .read_text())
-    assert any(r["phase"].startswith("reinit_") for r in energies)  # posed from no pose
+    for frame_id in (1, 2):    # chunk 0 tracked the single mesh through the whole sequence
+        name = f"alignment/frames/frame_{frame_id:06d}.npz"
+        assert (first / name).read_bytes() == (later / name).read_bytes()
+    garments_doc = json.loads((later / "garments" / "run.json").read_text())
+    assert [f["frame_id"] for f in garments_doc["frames"]] == [1, 2]
     capsys.readouterr()
     assert main(plan + ["--array-index", "1"]) == 0                 # a rerun skips
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["stages"][0][

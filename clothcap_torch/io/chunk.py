@@ -7,8 +7,10 @@ sequence makes every template as a whole run does (the cloth template A_bar, the
 model, the multi-cloth template L_bar, the minimally clothed shape and the captured garments);
 every later chunk is *seeded*: it tracks with chunk 0's templates (copied into its folder, the
 appearance state read from chunk 0's), so the garments keep one topology and one template
-across the sequence, and its first frame is re-initialised from no pose at all instead of
-tracked from a previous frame (:mod:`clothcap_torch.chunks` seeds and stitches).
+across the sequence. The single-mesh alignment is the exception: chunk 0 tracks it through the
+whole sequence, and every later chunk takes its frames' alignments from there, since a frame
+posed from no pose can twist an arm by half a radian with no change to its surface
+(docs/decisions.md); :mod:`clothcap_torch.chunks` seeds and stitches.
 """
 
 from __future__ import annotations
@@ -79,13 +81,17 @@ def is_seeded(out: str | Path) -> bool:
     return chunk is not None and chunk.seed is not None
 
 
-def windowed(sequence: Sequence, out: str | Path) -> Sequence:
+def windowed(sequence: Sequence, out: str | Path, aligning: bool = False) -> Sequence:
     """``sequence`` with only the frames of the chunk ``out`` runs (all of them when ``out``
-    is not a chunk); a window holding no frame of the sequence is an error."""
+    is not a chunk); a window holding no frame of the sequence is an error. With
+    ``aligning`` (the single-mesh stage), chunk 0's window is the whole sequence: the single
+    mesh is tracked through every frame in one task, and the later chunks take their frames'
+    alignments from it."""
     chunk = read_chunk(out)
     if chunk is None:
         return sequence
-    frames = tuple(f for f in sequence.frames if chunk.start <= f.frame_id <= chunk.last)
+    last = sequence.frames[-1].frame_id if aligning and chunk.seed is None else chunk.last
+    frames = tuple(f for f in sequence.frames if chunk.start <= f.frame_id <= last)
     if not frames or frames[-1].frame_id < chunk.first:
         raise ChunkError(f"{out}: chunk {chunk.index} owns no frame of {sequence.manifest}",
                          expected=f"frames {chunk.first}..{chunk.last}",

@@ -19,7 +19,6 @@ tracking continues from the last good frame.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,8 +28,8 @@ import torch
 
 from ...body import BodyModel
 from ...config import Config
-from ...io.chunk import read_chunk, windowed
-from ...io.layout import artifact_path, stage_manifest
+from ...io.chunk import is_seeded, windowed
+from ...io.layout import artifact_path
 from ...io.sequence import load_sequence
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
@@ -111,45 +110,29 @@ def _load_template(out: Path, model: BodyModel, aligner: SingleMeshAligner) -> i
         return int(data["frame_id"])
 
 
-def _reference_p95(out: Path, template_frame: int) -> float:
-    """The stage-1 frame's p95 scan-to-mesh distance (mm) in ``out``'s manifest (NaN if none)."""
-    path = stage_manifest(out, "align")
-    if not path.is_file():
-        return float("nan")
-    frames = {f["frame_id"]: f for f in json.loads(path.read_text())["frames"]}
-    return float(frames.get(template_frame, {}).get("metrics", {}).get(
-        "scan_to_mesh_p95_mm", float("nan")))
-
-
 def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel,
             aligner: SingleMeshAligner, force: bool) -> tuple[int, Tracking]:
     """Where an earlier run of the stage left off: the index to start at and the tracking
-    state there; the cloth template is loaded into ``aligner``. A seeded chunk (a later chunk
-    of a sequence split across array tasks) always tracks with the template of chunk 0, which
-    it holds a copy of, even with ``force``; its first frame has no frame before it."""
-    chunk = read_chunk(out)
-    seeded = chunk is not None and chunk.seed is not None
-    template_frame = _load_template(out, model, aligner) if seeded or not force else None
+    state there; the cloth template is loaded into ``aligner``. A later chunk of a sequence
+    split across array tasks holds chunk 0's template and its frames' alignments (copied:
+    chunk 0 tracks the single mesh through the sequence), so it finds them all done."""
+    seeded = is_seeded(out)
+    template_frame = None if force else _load_template(out, model, aligner)
     if template_frame is None:
         if seeded:
-            raise AlignmentError(f"{out}: a seeded chunk without the cloth template",
-                                 expected=f"alignment/template.npz copied from {chunk.seed}",
+            raise AlignmentError(f"{out}: a later chunk without the cloth template",
+                                 expected="alignment/template.npz copied from chunk 0",
                                  fix="run the chunk through its plan (clothcap run --plan)")
         return 0, Tracking()
-    fresh = Tracking(reference_p95=_reference_p95(chunk.seed, template_frame) if seeded
-                     else float("nan"))
-    if force:
-        return 0, fresh
     start, good = resume_walk(run, ids, lambda i: _frame_done(out, i))
     if not good:
-        if seeded:
-            return start, fresh
+        if seeded:   # nothing to track from: align_frame says so
+            return start, Tracking()
         # the template was written but its frame not (a run killed, or a disk that filled
         # up, in between): the template is unfinished work, made again from that frame
         aligner.template = aligner.betas = None
         return 0, Tracking()
-    track = Tracking(load_fit(out, good[-1], model), previous_index=ids.index(good[-1]),
-                     reference_p95=fresh.reference_p95)
+    track = Tracking(load_fit(out, good[-1], model), previous_index=ids.index(good[-1]))
     if template_frame in ids and "metrics" in run.frame(template_frame):
         track.reference_p95 = run.frame(template_frame)["metrics"]["scan_to_mesh_p95_mm"]
     if len(good) > 1 and ids.index(good[-2]) == track.previous_index - 1:
@@ -185,8 +168,11 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
     first = aligner.template is None
     if first:
         state = aligner.fit_first_frame(points)
-    elif track.previous is None:   # the first frame of a seeded chunk
-        state = aligner.start_frame(points, seed=frame_id, reference_p95_mm=track.reference_p95)
+    elif track.previous is None:
+        raise AlignmentError(f"frame {frame_id}: a later chunk's frame without its alignment",
+                             expected="the alignments of its frames, copied from chunk 0 "
+                                      "(which tracks the single mesh through the sequence)",
+                             fix="run the chunk through its plan (clothcap run --plan)")
     else:   # constant velocity from the last two good frames (consecutive ones), carried
         # over the lost frames since the last (a squat at 4x speed: each lost frame's
         # start fell farther behind)
@@ -233,7 +219,8 @@ def align_sequence(scan_dir: str | Path, out: str | Path, model: BodyModel, conf
                    ) -> dict[str, Any]:
     """Run single-mesh alignment over a sequence folder (see the module docstring)."""
     out = Path(out)
-    seq = windowed(load_sequence(scan_dir), out)
+    seq = windowed(load_sequence(scan_dir), out, aligning=True)
+    force = force and not is_seeded(out)    # a later chunk's alignments are chunk 0's
     ids = [f.frame_id for f in seq.frames]
     run = RunManifest(out, "align", seq, model, config, force, seq.label_names)
     aligner = SingleMeshAligner(model, config.align)

@@ -73,9 +73,11 @@ class SingleMeshAligner:
         self.template: torch.Tensor | None = None   # A_bar (1, V, 3)
         self.betas: torch.Tensor | None = None
         data = model.data
-        self.visible = visible = np.ones(data.num_vertices, bool) \
-            if data.interior_mask is None else ~np.asarray(data.interior_mask, bool)
-        self.match_vertices = np.flatnonzero(visible)[::3]   # for the two-way terms
+        visible = np.ones(data.num_vertices, bool) if data.interior_mask is None else \
+            ~np.asarray(data.interior_mask, bool)
+        self.visible = visible
+        #: the vertices the two-way terms use: every third visible one
+        self.match_vertices = np.flatnonzero(visible)[::3]
         self._match_index = torch.as_tensor(self.match_vertices, device=model.v_template.device)
 
     # energies ----------------------------------------------------------------------------
@@ -494,17 +496,6 @@ class SingleMeshAligner:
             fresh.report = self.judge(points, self.cloth(fresh)[0])
         fresh.history = state.history + fresh.history + [record]
         return fresh
-
-    def start_frame(self, scan_points: torch.Tensor, seed: int = 0,
-                    reference_p95_mm: float = float("inf")) -> FitState:
-        """A frame with no frame before it (a later chunk's first, :mod:`...io.chunk`):
-        posed from no pose as stage 1 poses the first frame (:meth:`fit_model`, the
-        template's betas kept), then tracked (:meth:`track_frame`) from there."""
-        found = self.fit_model(self.subset(scan_points, seed))
-        start = FitState.from_betas(self.betas, found.pose.detach(), found.transl.detach())
-        state = self.track_frame(scan_points, start, seed, reference_p95_mm=reference_p95_mm)
-        state.history[:0] = [replace(r, phase=f"reinit_{r.phase}") for r in found.history]
-        return state
 
     def _start(self, match: ScanMatch, previous: FitState, before: FitState | None,
                latest: FitState | None, frames_since: int
