@@ -701,9 +701,9 @@ def chunk_rows(points: int, frames: int = 120, chunks: int = 4, overlap: int = 3
     """A sequence split across array tasks (``clothcap plan --chunk``, issue 22): ``frames``
     frames of the tshirt_longpants capture motion in ``chunks`` chunks, each chunk run in
     turn in this process (as its array task would), stitched, and both it and the whole
-    sequence run in one task evaluated against the ground truth. Seconds: chunk 0, then the
-    slowest later chunk, then the stitch (the wall time with one task per chunk), against
-    the whole run's. Beside it: each seam's disagreement between the two chunks' fits of the
+    sequence run in one task evaluated against the ground truth. Seconds: chunk 0 (which
+    also tracks the single mesh through the whole sequence), then the slowest later chunk,
+    then the stitch (the wall time with one task per chunk), against the whole run's. Beside it: each seam's disagreement between the two chunks' fits of the
     last frame they share, the ground-truth garment drift at the seams' frames, whether
     every frame's garments have one topology, and the garments' and the alignment's figures
     for the stitched and the whole run."""

@@ -51,10 +51,10 @@ from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
 from ..energies.terms import data_term, geman_mcclure
 from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
 from ..geometry.uv import bake
+from ..io.chunk import is_seeded
 from ..io.exr import write_vector_map
 from ..io.schema import read_arrays
 from ..io.writer import locks_output, write_npz, write_ply
-from ..io.chunk import is_seeded
 from ..io.layout import artifact_path, frame_finished
 from ..optim import RoundRecord, make_lbfgs, run_round
 from .align.correspondences import Topology, find_correspondences
