@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .io.chunk import Chunk, ChunkError, read_chunk, write_chunk
-from .io.layout import STAGES, frame_name, stage_manifest
+from .io.layout import FRAME, STAGES, frame_name, stage_manifest
 from .io.schema import validate
 from .io.writer import atomic_path, output_lock, write_json
 
@@ -54,7 +54,7 @@ def chunk_folder(stitched: Path, index: int) -> Path:
 def _globs(pattern: str, frame_id: int | None = None) -> str:
     """An artifact's path pattern as a glob (its frame given, every other field ``*``)."""
     if frame_id is not None:
-        pattern = pattern.replace("frame_{frame:06d}", frame_name(frame_id))
+        pattern = pattern.replace(FRAME, frame_name(frame_id))
     out, depth = [], 0
     for ch in pattern:
         if ch == "{":
