@@ -73,6 +73,12 @@ def _artifacts(per_frame: bool) -> list[str]:
             if ("{frame" in a["path"]) == per_frame]
 
 
+def _template_globs() -> list[str]:
+    """Chunk 0's sequence-wide files that every chunk shares (the appearance state aside:
+    it changes with every frame)."""
+    return [_globs(p) for p in _artifacts(per_frame=False) if not p.endswith("state.npz")]
+
+
 def _place(source: Path, target: Path) -> None:
     """``target`` becomes a hard link to ``source`` (a copy across file systems), atomically."""
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -83,14 +89,9 @@ def _place(source: Path, target: Path) -> None:
             shutil.copyfile(source, tmp)
 
 
-def _copy_matching(source: Path, target: Path, globs: list[str]) -> list[str]:
-    copied = []
-    for pattern in globs:
-        for path in sorted(source.glob(pattern)):
-            rel = path.relative_to(source)
-            _place(path, target / rel)
-            copied.append(rel.as_posix())
-    return copied
+def _matching(root: Path, globs: list[str]) -> list[Path]:
+    """The files under ``root`` that the globs match, in order."""
+    return [path for pattern in globs for path in sorted(root.glob(pattern))]
 
 
 def _statuses(out: Path) -> dict[int, str]:
@@ -122,7 +123,7 @@ def prepare_chunk(out: Path, chunk: Chunk, force: bool = False) -> None:
     and the alignments of this chunk's. A folder made for another chunk is refused, and so is
     one whose copies differ from chunk 0's (chunk 0 was run again since) unless ``force``,
     which copies them again (the later stages' ``force`` then redoes the chunk's frames)."""
-    existing = read_chunk(out) if (out / "chunk.json").is_file() else None
+    existing = read_chunk(out)
     if existing is not None and existing != chunk:
         raise ChunkError(f"{out} holds chunk {existing.index} of another plan",
                          expected=str(chunk.record()), got=str(existing.record()),
@@ -145,12 +146,10 @@ def prepare_chunk(out: Path, chunk: Chunk, force: bool = False) -> None:
                              fix="run chunk 0 first (clothcap slurm submits the later chunks "
                                  "with --dependency=afterok on it)")
         out.mkdir(parents=True, exist_ok=True)
-        paths = [path for pattern in _artifacts(per_frame=False)
-                 if not pattern.endswith("state.npz")
-                 for path in sorted(chunk.seed.glob(_globs(pattern)))]
-        paths += [path for frame_id in window for pattern in _artifacts(per_frame=True)
-                  if pattern.startswith(("alignment/", "body/"))
-                  for path in sorted(chunk.seed.glob(_globs(pattern, frame_id)))]
+        paths = _matching(chunk.seed, _template_globs()) + _matching(chunk.seed, [
+            _globs(pattern, frame_id) for frame_id in window
+            for pattern in _artifacts(per_frame=True)
+            if pattern.startswith(("alignment/", "body/"))])
         changed = _copy_checked(chunk.seed, out, paths, force)
         if changed:
             raise ChunkError(f"{out}: chunk 0's templates or alignments changed since this "
@@ -214,16 +213,15 @@ def stitch(folders: list[Path]) -> dict[str, Any]:
             fix="rerun those plan entries (clothcap run --plan ... --array-index I)")
     stitched = chunks[0].stitched
     with output_lock(stitched):
-        _copy_matching(folders[0], stitched, [_globs(p) for p in _artifacts(per_frame=False)
-                                              if not p.endswith("state.npz")])
-        _copy_matching(folders[-1], stitched, [_globs(STAGES["segment"].artifacts["state"]
-                                                      ["path"])])
+        _copy_checked(folders[0], stitched, _matching(folders[0], _template_globs()), True)
+        state = _globs(STAGES["segment"].artifacts["state"]["path"])
+        _copy_checked(folders[-1], stitched, _matching(folders[-1], [state]), True)
         frame_globs = _artifacts(per_frame=True)
         for folder, chunk in zip(folders, chunks):
             ids = [f["frame_id"] for f in json.loads((folder / "run.json").read_text())
                    ["frames"] if chunk.first <= f["frame_id"] <= chunk.last]
-            for frame_id in ids:
-                _copy_matching(folder, stitched, [_globs(p, frame_id) for p in frame_globs])
+            _copy_checked(folder, stitched, _matching(folder, [
+                _globs(p, frame_id) for frame_id in ids for p in frame_globs]), True)
         for stage in PIPELINE:
             docs = [json.loads(stage_manifest(f, stage).read_text()) for f in folders]
             doc = _merged(docs, chunks)
