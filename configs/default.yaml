@@ -89,6 +89,16 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # loose garments raise every frame's p95 alike)
   lost_max_joint_step: 0.25           # m per frame: a joint that jumped farther is lost (15 m/s
                                       # at 60 fps; a limb whose points vanished goes anywhere)
+  search_same_pose: 0.002             # m: a search run for a p95 jump alone (no limb far)
+                                      # that moved no joint farther kept the pose: the residual
+                                      # is the cloth's slow change from the template, not a
+                                      # turn (a 60-frame capture's drift was searched every
+                                      # frame from 30 on, moving joints 0.4-1.8 mm; a 4x
+                                      # walk-turn's 5.5-33 mm, a 4x squat's from 1.3) ...
+  search_trust_frames: 8              # ... and the jump test is left out for the next 1, 2,
+                                      # 4 ... frames after such searches in a row, at most this
+                                      # many; a search that moves a joint farther or a lost
+                                      # frame ends it (0: the jump test runs every frame)
   search_pose_passes: 3               # a searched frame's pose rounds are run again while a
                                       # pass lowers their data term by more than 1% (a fast
                                       # frame is not converged after one: 4x walk-turn frame

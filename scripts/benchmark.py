@@ -289,14 +289,9 @@ def align_rows(point_counts: list[int], frames: int = 4) -> list[dict]:
                 states = run()
                 first = states[0]
             else:
-                states, prev, before = [], first, None
                 reference = _first_p95(aligner, first, scans[0])
                 start = time.perf_counter()
-                for scan in scans[1:]:
-                    state = aligner.track_frame(scan, prev, before=before,
-                                                reference_p95_mm=reference)
-                    states.append(state)
-                    before, prev = prev, state
+                states = _track(aligner, scans[1:], first, reference)
             total = (time.perf_counter() - start) / len(states)
             rows.append(_fit_row(f"align {stage}, {points} pts (s/frame)", states, total))
         rows.append(_checks_row(aligner, states[-1], scans[-1], points))
@@ -356,6 +351,22 @@ def _first_p95(aligner, state, scan) -> float:
     return fit_summary(aligner, state, scan)["scan_to_mesh_p95_mm"]
 
 
+def _track(tracker, scans: list, first, reference: float) -> list:
+    """Stage 2 over ``scans`` from the stage-1 fit ``first``, as ``clothcap align`` tracks:
+    from the last two frames, the jump test against ``reference`` (``inf``: none) left out
+    while the searches so far let it be (checks.JumpTrust)."""
+    from clothcap_torch.stages.align.checks import JumpTrust
+
+    states, prev, before, trust = [], first, None, JumpTrust()
+    for scan in scans:
+        state = tracker.track_frame(scan, prev, before=before,
+                                    jump_reference_mm=float("inf") if trust.skip else reference)
+        trust = trust.after(state.search and state.search.as_dict(), False, tracker.config)
+        states.append(state)
+        before, prev = prev, state
+    return states
+
+
 def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
     """Robust pose (stages/align/robust_pose.py): stage 1 from two non-A-pose first frames
     (a T-pose mid jumping jack, which needs the limb search, and arms half raised mid arm
@@ -408,13 +419,8 @@ def robust_pose_rows(points: int, frames: int = 6) -> list[dict]:
             tracker = SingleMeshAligner(model, config)
             tracker.template, tracker.betas = aligner.template, aligner.betas
             start = time.perf_counter()
-            states, prev, before = [], first, None
-            for scan in scans[1:]:
-                state = tracker.track_frame(  # (the previous release had no jump check)
-                    scan, prev, before=before,
-                    reference_p95_mm=reference if name == "robust" else float("inf"))
-                states.append(state)
-                before, prev = prev, state
+            states = _track(tracker, scans[1:], first,  # (the previous release: no jump test)
+                            reference if name == "robust" else float("inf"))
             total = (time.perf_counter() - start) / len(states)
             if name not in fastest or total < fastest[name][0]:
                 fastest[name] = (total, states)

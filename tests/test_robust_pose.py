@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -240,7 +241,8 @@ def test_a_searched_frame_runs_its_pose_rounds_again_until_they_converge(open_mo
     """A frame tracked from a pose left behind (turned 0.15 rad, an arm 0.5 rad down), its
     search forced (a reference p95 of 0): with ``align.search_pose_passes`` 3 the pose rounds
     after the search run again while they still lower the data term, at most three passes,
-    and end closer to the scan than one pass."""
+    and end closer to the scan than one pass; the search moved joints farther than
+    ``align.search_same_pose``."""
     model = open_model
     gen = torch.Generator().manual_seed(5)
     betas = 0.5 * torch.randn(1, model.num_betas, generator=gen)
@@ -258,7 +260,9 @@ def test_a_searched_frame_runs_its_pose_rounds_again_until_they_converge(open_mo
         aligner = SingleMeshAligner(model, config)
         aligner.betas, aligner.template = betas, model.shape(betas)[0]
         previous = FitState.from_betas(betas, behind.clone(), transl.clone())
-        state = aligner.track_frame(points, previous, reference_p95_mm=0.0)
+        state = aligner.track_frame(points, previous, jump_reference_mm=0.0)
+        # a turn found, not the pose kept: no trust (checks.JumpTrust)
+        assert state.search.joint_move_mm > 1e3 * config.search_same_pose, state.search
         phases = [r.phase for r in state.history]
         after_search = phases[phases.index("limb_search") + 1:]
         rounds = after_search.count("track_pose") // len(config.track_sigmas)
@@ -397,6 +401,63 @@ def test_only_limbs_are_searched_below_the_lost_threshold(open_model):
         assert doubtful == ([] if region == "head" else ["arm_l"]), (region, doubtful)
 
 
+def test_searches_that_kept_the_pose_leave_the_jump_test_out_for_1_2_4_frames():
+    """checks.JumpTrust by hand: searches run for the jump alone that moved no joint more
+    than align.search_same_pose (2 mm), one after another, leave the jump test out for 1,
+    then 2, then 4 ... frames (at most align.search_trust_frames); a frame without a search
+    spends one; a search that moved a joint farther, or a lost frame, ends the trust; a
+    search for a far limb that kept the pose neither grows nor ends it."""
+    from clothcap_torch.stages.align.checks import JumpTrust
+
+    c = load_config().align
+    kept = {"regions": [], "p95_before_mm": 7.6, "p95_after_mm": 7.5, "joint_move_mm": 1.8}
+    trust = JumpTrust()
+    skips = []
+    for search in (kept, None, kept, None, None, kept, None):
+        trust = trust.after(search, False, c)
+        skips.append(trust.skip)
+    assert skips == [1, 0, 2, 1, 0, 4, 3], skips
+    assert trust.after({**kept, "joint_move_mm": 5.5}, False, c) == JumpTrust()   # a turn
+    assert trust.after(None, True, c) == JumpTrust()                               # lost
+    assert trust.after({**kept, "regions": ["arm_l"]}, False, c) == JumpTrust(3, 2)
+    assert trust.after({**kept, "joint_move_mm": 2.5}, False, c) == JumpTrust()
+    long = JumpTrust(9, 0).after(kept, False, c)
+    assert long.skip == c.search_trust_frames == 8
+    assert JumpTrust().after(kept, False, replace(c, search_trust_frames=0)).skip == 0
+
+
+def test_a_jump_from_cloth_not_pose_is_searched_and_the_pose_kept(open_model):
+    """A scan whose trunk points stand 6 mm off the body (cloth that drifted from the
+    template's shape), tracked from its true pose against a 1 mm reference: the p95 jump
+    runs the searches, which find the pose where it was (no joint moved 2 mm), so the jump
+    test is left out for the next frame (checks.JumpTrust), and that frame is not searched."""
+    from clothcap_torch.stages.align.checks import JumpTrust
+
+    model = open_model
+    config = load_config().align
+    aligner = SingleMeshAligner(model, config)
+    betas = torch.zeros(1, model.num_betas)
+    aligner.betas, aligner.template = betas, model.shape(betas)[0]
+    pose = _pose_with(model, left_shoulder=(0.0, 0.0, -0.6), right_shoulder=(0.0, 0.0, 0.6))
+    body = _posed(model, pose).vertices[0]
+    scan = _surface_points(model, body, 10_000)
+    _, nearest = KDTree(body.double().numpy()).query(scan.double().numpy())
+    trunk = np.isin(model.data.part_labels[nearest], [PART_INDEX["torso"], PART_INDEX["hips"]])
+    normals = torch.as_tensor(trimesh.Trimesh(body.numpy(), model.data.faces, process=False)
+                              .vertex_normals[nearest], dtype=torch.float32)
+    scan[trunk] += 0.006 * normals[trunk]
+    previous = FitState.from_betas(betas, pose.clone(), torch.zeros(1, 3))
+    state = aligner.track_frame(scan, previous, jump_reference_mm=1.0)
+    search = state.search.as_dict()
+    assert search["regions"] == [] and search["p95_before_mm"] > 4.0, search
+    assert search["joint_move_mm"] < 1e3 * config.search_same_pose, search
+    trust = JumpTrust().after(search, False, config)
+    assert trust.skip == 1
+    again = aligner.track_frame(scan, state,
+                                jump_reference_mm=float("inf") if trust.skip else 1.0)
+    assert again.search is None, again.search
+
+
 def test_a_frame_whose_whole_body_was_left_behind_is_fitted_again_from_no_pose(open_model):
     """Tracking from a previous frame 40 cm away and turned 1.5 rad (a squat or turn faster
     than the tracker): the trunk is lost after the pose rounds and the limb search, and the
@@ -488,7 +549,7 @@ def test_the_whole_pipeline_runs_from_a_t_pose_first_frame(tmp_path):
 
 
 @pytest.mark.parametrize("setting", ["align.search_pose_passes=0", "align.lost_far=nan",
-                                     "align.search_candidates=0"])
+                                     "align.search_candidates=0", "align.search_same_pose=0"])
 def test_a_robust_pose_setting_out_of_range_is_a_config_error(setting):
     from clothcap_torch.errors import ConfigError
 

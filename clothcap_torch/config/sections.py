@@ -154,6 +154,10 @@ class AlignConfig:
     lost_vertex_gap: float = 0.03     # a part whose vertices are farther from the scan: lost
     lost_p95_margin: float = 0.003    # a frame whose A_k's p95 exceeds stage 1's by more is lost
     lost_max_joint_step: float = 0.25  # m per frame: a joint that moved farther is lost
+    search_same_pose: float = 0.002   # m: a jump's search that moved no joint farther kept
+                                      # the pose ...
+    search_trust_frames: int = 8      # ... and the jump test is left out for 1, 2, 4 ... (at
+                                      # most this many) frames after such searches in a row
     search_pose_passes: int = 3       # pose-round passes at most on a searched frame, repeated
                                       # while one lowers the data term by > 1%
     # sanity
@@ -174,7 +178,9 @@ class AlignConfig:
         "search_sigma": "positive", "wide_round_skip": "non_negative", "lost_far": "positive",
         "lost_far_share": "share",
         "search_far_share": "share", "lost_vertex_gap": "positive", "lost_p95_margin": "positive",
-        "lost_max_joint_step": "positive", "search_pose_passes": "count", "min_coverage": "share",
+        "lost_max_joint_step": "positive", "search_same_pose": "positive",
+        "search_trust_frames": "count_or_zero",
+        "search_pose_passes": "count", "min_coverage": "share",
         "max_body_residual": "positive", "max_mean_residual": "positive"}
 
     def validate(self) -> None:

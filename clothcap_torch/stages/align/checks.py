@@ -6,6 +6,7 @@ and finite parameters; and the errors a frame that fails them raises."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -113,6 +114,34 @@ def implausible_fit(stats: dict[str, Any], state: FitState, config: AlignConfig)
     return reasons
 
 
+@dataclass(frozen=True)
+class JumpTrust:
+    """How far tracking trusts its pose rounds after searches that kept the pose: ``streak``
+    searches run for a p95 jump alone in a row moved no joint more than
+    ``align.search_same_pose``, and the jump test is left out for the next ``skip`` frames
+    (the regions' tests and the lost check are not)."""
+
+    streak: int = 0
+    skip: int = 0
+
+    def after(self, search: dict[str, Any] | None, lost: bool, config: AlignConfig
+              ) -> "JumpTrust":
+        """The trust after a tracked frame whose searches did ``search``
+        (:meth:`.robust_pose.SearchRecord.as_dict`, its ``run.json`` entry; None: none ran)
+        and that was judged ``lost`` or not. A search for the jump alone that kept the pose
+        doubles the frames left out (1, 2, 4, ... at most ``align.search_trust_frames``): the
+        residual that set the test off is the cloth's slow change from the template's shape,
+        not a turn. A search that moved a joint farther, or a lost frame, ends the trust; any
+        other frame spends one of the frames left out."""
+        if lost or (search is not None
+                    and not search["joint_move_mm"] <= 1e3 * config.search_same_pose):
+            return JumpTrust()
+        if search is not None and not search["regions"]:
+            streak = self.streak + 1
+            return JumpTrust(streak, min(2 ** (streak - 1), config.search_trust_frames))
+        return JumpTrust(self.streak, max(self.skip - 1, 0))
+
+
 def lost_reason(config: AlignConfig, state: FitState, stats: dict[str, Any],
                 reference_p95_mm: float) -> dict[str, Any] | None:
     """Why a tracked frame counts as lost (``{"reason", "parts", ...}``), or None: a body
@@ -173,4 +202,4 @@ def first_frame_lost(aligner: SingleMeshAligner, state: FitState, points: torch.
 
 
 __all__ = ["COVERAGE_RADIUS", "AlignmentError", "LostFrame", "first_frame_lost", "fit_summary",
-           "implausible_fit", "lost_reason", "surface_centroid"]
+           "JumpTrust", "implausible_fit", "lost_reason", "surface_centroid"]

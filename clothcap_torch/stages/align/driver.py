@@ -19,6 +19,7 @@ tracking continues from the last good frame.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from ...io.sequence import load_sequence
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
 from ..runner import RunManifest, drive_frames, resume_walk
-from .checks import first_frame_lost, fit_summary, implausible_fit, lost_reason
+from .checks import JumpTrust, first_frame_lost, fit_summary, implausible_fit, lost_reason
 from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner
 
 #: The files that make a finished frame (the npz is written last).
@@ -87,14 +88,16 @@ def load_fit(out: Path, frame_id: int, model: BodyModel) -> FitState:
 class Tracking:
     """What one frame of the sequence hands the next: the last good fit ``previous`` (at
     index ``previous_index``), the good one before it if consecutive (``before``, for the
-    constant-velocity prediction), a lost frame tracked since (``latest``) and the stage-1
-    frame's p95 scan-to-mesh distance (mm), the reference of the lost check."""
+    constant-velocity prediction), a lost frame tracked since (``latest``), the stage-1
+    frame's p95 scan-to-mesh distance (mm), the reference of the lost check and of the jump
+    test, and how far the searches so far let the jump test be left out (``trust``)."""
 
     previous: FitState | None = None
     before: FitState | None = None
     previous_index: int = -10
     latest: FitState | None = None
     reference_p95: float = float("nan")
+    trust: JumpTrust = JumpTrust()
 
 
 def _load_template(out: Path, model: BodyModel, aligner: SingleMeshAligner) -> int | None:
@@ -135,6 +138,11 @@ def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel,
     track = Tracking(load_fit(out, good[-1], model), previous_index=ids.index(good[-1]))
     if template_frame in ids and "metrics" in run.frame(template_frame):
         track.reference_p95 = run.frame(template_frame)["metrics"]["scan_to_mesh_p95_mm"]
+    for frame_id in ids[:start]:   # the trust as the frames were tracked (align_frame)
+        entry = run.frame(frame_id)
+        if entry["status"] == "done" or "lost" in entry:
+            track.trust = track.trust.after(entry.get("search"), entry["status"] != "done",
+                                            aligner.config)
     if len(good) > 1 and ids.index(good[-2]) == track.previous_index - 1:
         track.before = load_fit(out, good[-2], model)
     return start, track
@@ -179,7 +187,8 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
         state = aligner.track_frame(points, track.previous, seed=frame_id, before=track.before,
                                     latest=track.latest,
                                     frames_since=index - track.previous_index,
-                                    reference_p95_mm=track.reference_p95)
+                                    jump_reference_mm=float("inf") if track.trust.skip
+                                    else track.reference_p95)
     stats = fit_summary(aligner, state, points)
     reasons = implausible_fit(stats, state, config.align)
     if reasons:
@@ -196,6 +205,10 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
     if state.report is not None:   # stage 1 judges the body model (loose cloth leaves points
         # far from it), tracking the posed cloth template C(A_bar, theta)
         metrics["body_far_share" if first else "far_share"] = float(state.report.far_share_all)
+    if state.search is not None:   # why a frame took long, and the jump test's reference
+        entry["search"] = state.search.as_dict()
+        if math.isfinite(track.reference_p95) and not track.trust.skip:
+            entry["search"]["reference_mm"] = round(track.reference_p95, 2)
     if first:
         track.reference_p95 = stats["scan_to_mesh_p95_mm"]
         mesh_report, first_lost = first_frame_lost(aligner, state, points)
@@ -207,7 +220,9 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
     if lost is not None and not first:
         # written for inspection, recorded failed: later stages skip it, and the next
         # frame is tracked from the last good one
+        track.trust = track.trust.after(None, True, config.align)
         raise LostFrame(frame_id, lost, metrics)
+    track.trust = track.trust.after(entry.get("search"), False, config.align)
     track.before = track.previous if track.previous_index == index - 1 else None
     track.previous, track.previous_index = state, index
     return entry

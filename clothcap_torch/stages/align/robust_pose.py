@@ -340,6 +340,23 @@ class PartReport:
                 "p95_mm": round(self.p95_mm, 2)}
 
 
+@dataclass
+class SearchRecord:
+    """What the searches of one tracked frame did (:meth:`SingleMeshAligner.track_frame`): the
+    regions they were run for (none: the p95 jumped, no region far), the p95 distance of the
+    scan to C(A_bar, theta) before and after them, and the largest joint move they made."""
+
+    regions: list[str]
+    p95_before_mm: float
+    p95_after_mm: float
+    joint_move_mm: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {"regions": self.regions, "p95_before_mm": round(self.p95_before_mm, 2),
+                "p95_after_mm": round(self.p95_after_mm, 2),
+                "joint_move_mm": round(self.joint_move_mm, 2)}
+
+
 #: The regions a fit is judged by: each limb whole (a hand or foot alone holds too few points
 #: to judge, and its fingers or toes are merged into it), the trunk and the head.
 REGIONS: dict[str, tuple[str, ...]] = {
@@ -434,4 +451,4 @@ def limbs_of(regions: list[str]) -> tuple[str, ...]:
 
 
 __all__ = ["HANGING_REGIONS", "LIMBS", "LIMB_RESET", "REGIONS", "PartReport", "ScanMatch",
-           "limbs_of", "part_report", "search_limbs", "search_root", "surrounded"]
+           "SearchRecord", "limbs_of", "part_report", "search_limbs", "search_root", "surrounded"]

@@ -20,8 +20,8 @@ from ...energies.terms import data_term, displacement_laplacian, edge_coupling, 
 from ...optim import RoundRecord, make_lbfgs, run_round
 from .checks import AlignmentError, LostFrame, surface_centroid
 from .correspondences import ReverseMatch, Topology, find_correspondences
-from .robust_pose import (LIMBS, PartReport, ScanMatch, limbs_of, part_report, search_limbs,
-                          search_root)
+from .robust_pose import (LIMBS, PartReport, ScanMatch, SearchRecord, limbs_of, part_report,
+                          search_limbs, search_root)
 
 
 #: A searched frame's pose rounds are run again while a pass lowers their data term by more
@@ -47,6 +47,7 @@ class FitState:
     joint_step: float = 0.0            # largest joint displacement from the start frame, m
     frames_since: int = 1              # frames since the frame tracking started from
     chamfer: float = float("nan")      # two-way chamfer of C(A_bar, theta) on its own scan
+    search: SearchRecord | None = None  # what the tracking's searches did, if they ran
 
     @classmethod
     def from_betas(cls, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
@@ -73,9 +74,8 @@ class SingleMeshAligner:
         self.template: torch.Tensor | None = None   # A_bar (1, V, 3)
         self.betas: torch.Tensor | None = None
         data = model.data
-        visible = np.ones(data.num_vertices, bool) if data.interior_mask is None else \
-            ~np.asarray(data.interior_mask, bool)
-        self.visible = visible
+        self.visible = visible = np.ones(data.num_vertices, bool) \
+            if data.interior_mask is None else ~np.asarray(data.interior_mask, bool)
         #: the vertices the two-way terms use: every third visible one
         self.match_vertices = np.flatnonzero(visible)[::3]
         self._match_index = torch.as_tensor(self.match_vertices, device=model.v_template.device)
@@ -528,7 +528,7 @@ class SingleMeshAligner:
 
     def track_frame(self, scan_points: torch.Tensor, previous: FitState, seed: int = 0,
                     before: FitState | None = None, latest: FitState | None = None,
-                    frames_since: int = 1, reference_p95_mm: float = float("inf")
+                    frames_since: int = 1, jump_reference_mm: float = float("inf")
                     ) -> FitState:
         """Stage 2 for one frame, warm-started from ``previous`` (the last good frame), or
         from whichever of these matches the scan better (two-way chamfer, :meth:`_start`):
@@ -541,13 +541,11 @@ class SingleMeshAligner:
         The pose rounds match both ways (scan to C(A_bar, theta) and its vertices to the scan).
         Their result is judged per body region (:meth:`doubtful_regions`): a region judged
         lost (every limb for the trunk or head), or a limb with more than
-        ``align.search_far_share`` of its points far, has the body turned and shifted whole by
-        the root search (:meth:`place_root`), its limbs placed again by the grid search and the
-        pose rounds repeated until they converge (:meth:`_converge_pose`); so has every limb
-        when the p95 distance of its points jumped more than ``align.lost_p95_margin`` above
-        ``reference_p95_mm`` (the stage-1 frame's, mm). A trunk still lost, the frame is fitted
-        again from no pose (:meth:`_reinitialise`). The free-form rounds follow;
-        ``state.report`` holds the last judgement."""
+        ``align.search_far_share`` of its points far, is searched (:meth:`_search`); every
+        limb is when the p95 distance of the scan to C(A_bar, theta) jumped more than
+        ``align.lost_p95_margin`` above ``jump_reference_mm`` (:func:`.checks.jump_reference`).
+        A trunk still lost, the frame is fitted again from no pose (:meth:`_reinitialise`).
+        The free-form rounds follow; ``state.report`` holds the last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
@@ -560,21 +558,13 @@ class SingleMeshAligner:
         self._pose_rounds(points, state, reverse, wide)
         with torch.no_grad():
             state.report, doubtful = self.doubtful_regions(points, self.cloth(state)[0])
-        # the residual jumped: p95 past the lost margin over the stage-1 frame's, although no
-        # limb has many points far (a fast turn: the body a few degrees off everywhere)
-        jumped = state.report.p95_mm > reference_p95_mm + 1e3 * c.lost_p95_margin
+        # the residual jumped, no limb far (a fast turn: a few degrees off everywhere)
+        jumped = state.report.p95_mm > jump_reference_mm + 1e3 * c.lost_p95_margin
         if doubtful or jumped:   # searched when in doubt, judged lost only past the thresholds
-            self.place_root(state, match, lambda pose: self.cloth_poses(pose, state.transl))
-            self.place_limbs(state, match, self.posed_surface(self.template, self.betas,
-                                                              state.transl),
-                             limbs_of(doubtful) if doubtful else tuple(LIMBS), passes=1)
-            self._converge_pose(points, state, reverse)
-            with torch.no_grad():
-                state.report = self.judge(points, self.cloth(state)[0])
+            state.search = self._search(points, state, match, reverse, doubtful)
         if c.any_pose and "trunk" in state.report.lost:
             state = self._reinitialise(points, state, match, reverse)
-        with torch.no_grad():
-            state.free = self.cloth(state).clone()
+        state.free = self.cloth(state).detach().clone()
         self._free_rounds(points, state, (c.track_sigmas[-1],), (c.track_coupling,),
                           c.track_free_iterations, "track_free", lambda: self.cloth(state),
                           priors=False)
@@ -586,6 +576,25 @@ class SingleMeshAligner:
         with torch.no_grad():
             state.chamfer = float(match.cost(self.cloth(state))[0])
         return state
+
+    def _search(self, points: torch.Tensor, state: FitState, match: ScanMatch,
+                reverse: ReverseMatch | None, doubtful: list[str]) -> SearchRecord:
+        """The searches of a tracked frame, on ``state`` in place: the root search
+        (:meth:`place_root`), the grid search of the ``doubtful`` regions' limbs (all if none),
+        and the pose rounds repeated until they converge (:meth:`_converge_pose`)."""
+        before = state.report.p95_mm
+        with torch.no_grad():
+            joints = self.model(self.betas, state.pose, state.transl).joints.clone()
+        self.place_root(state, match, lambda pose: self.cloth_poses(pose, state.transl))
+        surface = self.posed_surface(self.template, self.betas, state.transl)
+        self.place_limbs(state, match, surface, limbs_of(doubtful) if doubtful else tuple(LIMBS),
+                         passes=1)
+        self._converge_pose(points, state, reverse)
+        with torch.no_grad():
+            state.report = self.judge(points, self.cloth(state)[0])
+            moved = self.model(self.betas, state.pose, state.transl).joints - joints
+        return SearchRecord(list(doubtful), before, state.report.p95_mm,
+                            1e3 * float(moved.norm(dim=-1).max()))
 
 
 __all__ = ["AlignmentError", "FitState", "LostFrame", "SingleMeshAligner"]
