@@ -426,6 +426,25 @@ def test_searches_that_kept_the_pose_leave_the_jump_test_out_for_1_2_4_frames():
     assert JumpTrust().after(kept, False, replace(c, search_trust_frames=0)).skip == 0
 
 
+def test_a_resumed_run_rebuilds_the_trust_tracking_left():
+    """checks.resumed_trust over run.json entries gives what JumpTrust.after gave frame by
+    frame: done frames by their search, a lost frame ends the trust, a frame failed for
+    another reason (no "lost" entry: align_frame raised before judging it) leaves it."""
+    from clothcap_torch.stages.align.checks import JumpTrust, resumed_trust
+
+    c = load_config().align
+    kept = {"regions": [], "p95_before_mm": 7.6, "p95_after_mm": 7.5, "joint_move_mm": 1.0}
+    done = lambda search=None: {"status": "done", **({"search": search} if search else {})}  # noqa: E731
+    entries = [done(), done(kept), done(), done(kept), {"status": "failed", "error": "x"},
+               done()]
+    live = JumpTrust()
+    for search in (None, kept, None, kept, None):   # the failed frame: never judged
+        live = live.after(search, False, c)
+    assert resumed_trust(entries, c) == live == JumpTrust(2, 1)
+    lost = {"status": "failed", "lost": {"reason": "arm", "parts": ["arm_l"]}}
+    assert resumed_trust(entries + [lost], c) == JumpTrust()
+
+
 def test_a_jump_from_cloth_not_pose_is_searched_and_the_pose_kept(open_model):
     """A scan whose trunk points stand 6 mm off the body (cloth that drifted from the
     template's shape), tracked from its true pose against a 1 mm reference: the p95 jump

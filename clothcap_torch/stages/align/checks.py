@@ -142,6 +142,17 @@ class JumpTrust:
         return JumpTrust(self.streak, max(self.skip - 1, 0))
 
 
+def resumed_trust(entries: list[dict[str, Any]], config: AlignConfig) -> JumpTrust:
+    """The :class:`JumpTrust` after the frames whose ``run.json`` entries are ``entries``, in
+    order, as tracking left it: a done frame by its ``search``; a frame failed as lost ends
+    it; one failed otherwise (an implausible fit, an unreadable scan) leaves it."""
+    trust = JumpTrust()
+    for entry in entries:
+        if entry["status"] == "done" or "lost" in entry:
+            trust = trust.after(entry.get("search"), entry["status"] != "done", config)
+    return trust
+
+
 def lost_reason(config: AlignConfig, state: FitState, stats: dict[str, Any],
                 reference_p95_mm: float) -> dict[str, Any] | None:
     """Why a tracked frame counts as lost (``{"reason", "parts", ...}``), or None: a body
@@ -202,4 +213,4 @@ def first_frame_lost(aligner: SingleMeshAligner, state: FitState, points: torch.
 
 
 __all__ = ["COVERAGE_RADIUS", "AlignmentError", "LostFrame", "first_frame_lost", "fit_summary",
-           "JumpTrust", "implausible_fit", "lost_reason", "surface_centroid"]
+           "JumpTrust", "implausible_fit", "lost_reason", "resumed_trust", "surface_centroid"]

@@ -35,7 +35,8 @@ from ...io.sequence import load_sequence
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...optim import records
 from ..runner import RunManifest, drive_frames, resume_walk
-from .checks import JumpTrust, first_frame_lost, fit_summary, implausible_fit, lost_reason
+from .checks import (JumpTrust, first_frame_lost, fit_summary, implausible_fit, lost_reason,
+                     resumed_trust)
 from .single_mesh import AlignmentError, FitState, LostFrame, SingleMeshAligner
 
 #: The files that make a finished frame (the npz is written last).
@@ -138,11 +139,7 @@ def _resume(out: Path, run: RunManifest, ids: list[int], model: BodyModel,
     track = Tracking(load_fit(out, good[-1], model), previous_index=ids.index(good[-1]))
     if template_frame in ids and "metrics" in run.frame(template_frame):
         track.reference_p95 = run.frame(template_frame)["metrics"]["scan_to_mesh_p95_mm"]
-    for frame_id in ids[:start]:   # the trust as the frames were tracked (align_frame)
-        entry = run.frame(frame_id)
-        if entry["status"] == "done" or "lost" in entry:
-            track.trust = track.trust.after(entry.get("search"), entry["status"] != "done",
-                                            aligner.config)
+    track.trust = resumed_trust([run.frame(i) for i in ids[:start]], aligner.config)
     if len(good) > 1 and ids.index(good[-2]) == track.previous_index - 1:
         track.before = load_fit(out, good[-2], model)
     return start, track
