@@ -533,6 +533,7 @@ def test_a_frame_without_its_arm_is_flagged_and_the_arm_found_again(tmp_path, op
     run = json.loads(stage_manifest(out, "align").read_text())
     frames = {f["frame_id"]: f for f in run["frames"]}
     assert frames[2]["lost"]["reason"] and "lost" in frames[2]["error"]
+    assert frames[2]["search"]["regions"], frames[2]   # the arm was searched, in vain
     assert (out / "alignment" / "frames" / "frame_000002.npz").is_file()  # for inspection
     p95 = [frames[i]["metrics"]["scan_to_mesh_p95_mm"] for i in (0, 1, 3, 4)]
     assert max(p95[2:]) < max(p95[:2]) + 1.5, p95

@@ -29,9 +29,11 @@ class AlignmentError(ClothCapError):
 
 class LostFrame(AlignmentError):
     """Tracking lost the body (or a part of it) in a frame, and re-initialising did not find it
-    again. ``record`` goes into the frame's ``run.json`` entry."""
+    again. ``record`` goes into the frame's ``run.json`` entry (with what the searches did on
+    it, if they ran)."""
 
-    def __init__(self, frame_id: int, lost: dict[str, Any], metrics: dict[str, float]) -> None:
+    def __init__(self, frame_id: int, lost: dict[str, Any], metrics: dict[str, float],
+                 search: dict[str, Any] | None = None) -> None:
         super().__init__(f"frame {frame_id}: tracking lost ({lost['reason']})",
                          expected="every body part near its scan points",
                          got=", ".join(lost["parts"]) or "a large residual",
@@ -39,7 +41,7 @@ class LostFrame(AlignmentError):
                          "tracked from the last good one. If many frames are lost, check the "
                          "scans (missing limbs, other people) or raise align.track_pose_"
                          "iterations")
-        self.record = {"lost": lost, "metrics": metrics}
+        self.record = {"lost": lost, "metrics": metrics, **({"search": search} if search else {})}
 
 
 # ----- measurements ------------------------------------------------------------------------

@@ -218,7 +218,7 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
         # written for inspection, recorded failed: later stages skip it, and the next
         # frame is tracked from the last good one
         track.trust = track.trust.after(None, True, config.align)
-        raise LostFrame(frame_id, lost, metrics)
+        raise LostFrame(frame_id, lost, metrics, entry.get("search"))
     track.trust = track.trust.after(entry.get("search"), False, config.align)
     track.before = track.previous if track.previous_index == index - 1 else None
     track.previous, track.previous_index = state, index
