@@ -360,7 +360,7 @@ def _track(tracker, scans: list, first, reference: float) -> list:
     states, prev, before, trust = [], first, None, JumpTrust()
     for scan in scans:
         state = tracker.track_frame(scan, prev, before=before,
-                                    jump_reference_mm=float("inf") if trust.skip else reference)
+                                    jump_reference_mm=trust.reference(reference))
         trust = trust.after(state.search and state.search.as_dict(), False, tracker.config)
         states.append(state)
         before, prev = prev, state
@@ -709,8 +709,9 @@ def chunk_rows(points: int, frames: int = 120, chunks: int = 4, overlap: int = 3
     turn in this process (as its array task would), stitched, and both it and the whole
     sequence run in one task evaluated against the ground truth. Seconds: chunk 0 (which
     also tracks the single mesh through the whole sequence), then the slowest later chunk,
-    then the stitch (the wall time with one task per chunk), against the whole run's. Beside it: each seam's disagreement between the two chunks' fits of the
-    last frame they share, the ground-truth garment drift at the seams' frames, whether
+    then the stitch (the wall time with one task per chunk), against the whole run's.
+    Beside it: each seam's disagreement between the two chunks' fits of the last frame they
+    share, the ground-truth garment drift at the seams' frames, whether
     every frame's garments have one topology, and the garments' and the alignment's figures
     for the stitched and the whole run."""
     import tempfile

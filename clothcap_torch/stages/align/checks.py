@@ -126,6 +126,11 @@ class JumpTrust:
     streak: int = 0
     skip: int = 0
 
+    def reference(self, reference_mm: float) -> float:
+        """The jump test's reference for the next frame: ``reference_mm``, or ``inf`` (no
+        jump test) while frames are left out."""
+        return float("inf") if self.skip else reference_mm
+
     def after(self, search: dict[str, Any] | None, lost: bool, config: AlignConfig
               ) -> "JumpTrust":
         """The trust after a tracked frame whose searches did ``search``

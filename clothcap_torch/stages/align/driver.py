@@ -184,8 +184,7 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
         state = aligner.track_frame(points, track.previous, seed=frame_id, before=track.before,
                                     latest=track.latest,
                                     frames_since=index - track.previous_index,
-                                    jump_reference_mm=float("inf") if track.trust.skip
-                                    else track.reference_p95)
+                                    jump_reference_mm=track.trust.reference(track.reference_p95))
     stats = fit_summary(aligner, state, points)
     reasons = implausible_fit(stats, state, config.align)
     if reasons:
@@ -204,7 +203,7 @@ def align_frame(out: Path, frame_id: int, index: int, points: torch.Tensor, mode
         metrics["body_far_share" if first else "far_share"] = float(state.report.far_share_all)
     if state.search is not None:   # why a frame took long, and the jump test's reference
         entry["search"] = state.search.as_dict()
-        if math.isfinite(track.reference_p95) and not track.trust.skip:
+        if math.isfinite(track.trust.reference(track.reference_p95)):
             entry["search"]["reference_mm"] = round(track.reference_p95, 2)
     if first:
         track.reference_p95 = stats["scan_to_mesh_p95_mm"]

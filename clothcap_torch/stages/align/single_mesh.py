@@ -543,9 +543,10 @@ class SingleMeshAligner:
         lost (every limb for the trunk or head), or a limb with more than
         ``align.search_far_share`` of its points far, is searched (:meth:`_search`); every
         limb is when the p95 distance of the scan to C(A_bar, theta) jumped more than
-        ``align.lost_p95_margin`` above ``jump_reference_mm`` (:func:`.checks.jump_reference`).
-        A trunk still lost, the frame is fitted again from no pose (:meth:`_reinitialise`).
-        The free-form rounds follow; ``state.report`` holds the last judgement."""
+        ``align.lost_p95_margin`` above ``jump_reference_mm`` (``inf``: no jump test, see
+        :class:`.checks.JumpTrust`). A trunk still lost, the frame is fitted again from no
+        pose (:meth:`_reinitialise`). The free-form rounds follow; ``state.report`` holds the
+        last judgement."""
         if self.template is None:
             raise AlignmentError("tracking needs the cloth template of stage 1",
                                  fix="run fit_first_frame on the A-pose frame first")
@@ -558,13 +559,13 @@ class SingleMeshAligner:
         self._pose_rounds(points, state, reverse, wide)
         with torch.no_grad():
             state.report, doubtful = self.doubtful_regions(points, self.cloth(state)[0])
-        # the residual jumped, no limb far (a fast turn: a few degrees off everywhere)
-        jumped = state.report.p95_mm > jump_reference_mm + 1e3 * c.lost_p95_margin
-        if doubtful or jumped:   # searched when in doubt, judged lost only past the thresholds
+        # searched in doubt, or when the residual jumped (a fast turn: no limb far)
+        if doubtful or state.report.p95_mm > jump_reference_mm + 1e3 * c.lost_p95_margin:
             state.search = self._search(points, state, match, reverse, doubtful)
         if c.any_pose and "trunk" in state.report.lost:
             state = self._reinitialise(points, state, match, reverse)
-        state.free = self.cloth(state).detach().clone()
+        with torch.no_grad():
+            state.free = self.cloth(state).clone()
         self._free_rounds(points, state, (c.track_sigmas[-1],), (c.track_coupling,),
                           c.track_free_iterations, "track_free", lambda: self.cloth(state),
                           priors=False)
@@ -579,9 +580,8 @@ class SingleMeshAligner:
 
     def _search(self, points: torch.Tensor, state: FitState, match: ScanMatch,
                 reverse: ReverseMatch | None, doubtful: list[str]) -> SearchRecord:
-        """The searches of a tracked frame, on ``state`` in place: the root search
-        (:meth:`place_root`), the grid search of the ``doubtful`` regions' limbs (all if none),
-        and the pose rounds repeated until they converge (:meth:`_converge_pose`)."""
+        """A tracked frame's searches, on ``state`` in place: :meth:`place_root`, the limb grid
+        search (the ``doubtful`` regions' limbs, all if none) and :meth:`_converge_pose`."""
         before = state.report.p95_mm
         with torch.no_grad():
             joints = self.model(self.betas, state.pose, state.transl).joints.clone()
