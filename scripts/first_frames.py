@@ -99,6 +99,7 @@ def measure(index: int, points: int, overrides: list[str], garments: str | None 
             "mesh_far_share": mesh_report.far_share,
             "refit_kept": any(r.phase == "refit" and r.energies.get("kept") for r in
                               state.history),
+            "refit": next((r.energies for r in state.history if r.phase == "refit"), None),
             "within_goal": bool(mean <= GOAL_MEAN_MM and mpjpe <= GOAL_MPJPE_MM),
             "seconds": seconds}
 
