@@ -5,6 +5,8 @@ Each row is the median over repeats of one operation; every ratio is against a b
 in the same run (absolute times on shared machines are noisy).
 
 Rows so far:
+  * first, the first torch optimizer of the process: it imports ``torch._dynamo`` (about 2 s,
+    once a process), so the rows after it time their stages without that;
   * forward (betas, pose, transl -> vertices) of the open model, B = 1 and B = 16, float32,
     with denormal flushing (the default) and without it (the baseline the flag fixes);
   * forward + backward (gradients w.r.t. all parameters, as in an LBFGS step);
@@ -770,6 +772,22 @@ def chunk_rows(points: int, frames: int = 120, chunks: int = 4, overlap: int = 3
              "one_topology": len(shapes) == 1, "figures": figures}]
 
 
+def optimizer_import_rows() -> list[dict]:
+    """The first torch optimizer of a process imports ``torch._dynamo`` (torch.optim wraps its
+    methods in ``torch._disable_dynamo``, which imports it on first use): about 2 s once a
+    process, which the first fit timed would otherwise carry. Measured before every other
+    row, so that those time their stages alone."""
+    import sys
+
+    imported = "torch._dynamo" in sys.modules
+    start = time.perf_counter()
+    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
+    seconds = time.perf_counter() - start
+    return [{"case": "first torch optimizer of a process (imports torch._dynamo; once)",
+             "seconds": seconds, "baseline": "-", "ratio": 1.0,
+             "already_imported": imported}]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
@@ -789,6 +807,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="run only these rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    first = optimizer_import_rows()
     if args.only == "align":
         rows = align_rows(args.align_points)
     elif args.only == "run":
@@ -819,6 +838,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += retarget_rows(args.points)
         rows += run_rows(args.points, args.frames)
         rows += scaling_rows(args.align_points, threads=args.threads)
+    rows = first + rows
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
     for r in rows:
