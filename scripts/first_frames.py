@@ -12,7 +12,8 @@ default settings, ``--set`` overrides), and the true (non-outlier) scan points a
 against the aligned mesh A (mean, p95, and the share beyond 10 mm), the body model's joints
 against the true joints (MPJPE), the regions the stage judged lost on its body model, and those
 it records lost on the aligned mesh A (``clothcap align``'s ``lost`` entry of a stage-1 frame,
-flagged ``align.lost``). Prints a table and saves JSON.
+flagged ``align.lost``). Prints a table and saves JSON (which also holds each frame's refit
+record: the two-way chamfer before and after it, and whether it was kept).
 
 Usage: python scripts/first_frames.py [--frames 0-19] [--points 60000] [--threads 1]
            [--garments NAME] [--set align.KEY=VALUE ...] [--json first_frames.json]
