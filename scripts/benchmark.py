@@ -356,7 +356,8 @@ def _first_p95(aligner, state, scan) -> float:
 def _track(tracker, scans: list, first, reference: float) -> list:
     """Stage 2 over ``scans`` from the stage-1 fit ``first``, as ``clothcap align`` tracks:
     from the last two frames, the jump test against ``reference`` (``inf``: none) left out
-    while the searches so far let it be (checks.JumpTrust)."""
+    while the searches so far let it be (checks.JumpTrust). No frame is judged lost here, so
+    none ends the trust as a lost frame would in ``clothcap align``."""
     from clothcap_torch.stages.align.checks import JumpTrust
 
     states, prev, before, trust = [], first, None, JumpTrust()

@@ -87,6 +87,7 @@ def measure(index: int, points: int, overrides: list[str], garments: str | None 
     mean = float(dist.mean())
     mesh_report, mesh_lost = first_frame_lost(aligner, state, points_t)
     names = load_garment_config(settings.garments).label_names
+    refit = next((r.energies for r in state.history if r.phase == "refit"), None)
     by_class = {name: float(dist[true_labels == c].mean()) for c, name in enumerate(names)
                 if (true_labels == c).any()}
     return {"frame": index, "seed": settings.seed, "motion": settings.motion,
@@ -98,9 +99,7 @@ def measure(index: int, points: int, overrides: list[str], garments: str | None 
             "lost": list(state.report.lost) if state.report is not None else [],
             "mesh_lost": mesh_lost["parts"] if mesh_lost is not None else [],
             "mesh_far_share": mesh_report.far_share,
-            "refit_kept": any(r.phase == "refit" and r.energies.get("kept") for r in
-                              state.history),
-            "refit": next((r.energies for r in state.history if r.phase == "refit"), None),
+            "refit_kept": bool(refit and refit.get("kept")), "refit": refit,
             "within_goal": bool(mean <= GOAL_MEAN_MM and mpjpe <= GOAL_MPJPE_MM),
             "seconds": seconds}
 
