@@ -32,11 +32,13 @@ class RoundRecord:
     evaluations: int = 0
 
 
-def make_lbfgs(params: list[torch.Tensor], iterations: int) -> torch.optim.LBFGS:
-    """``torch.optim.LBFGS`` with strong-Wolfe line search. One optimiser is kept over all the
-    rounds of a phase: its curvature history survives the correspondence updates (which change
-    the energy only a little), and that is what lets it scale pose and shape steps."""
-    return torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, history_size=20,
+def make_lbfgs(params: list[torch.Tensor], iterations: int, history: int = 20
+               ) -> torch.optim.LBFGS:
+    """``torch.optim.LBFGS`` with strong-Wolfe line search and ``history`` curvature pairs.
+    One optimiser is kept over all the rounds of a phase: its curvature history survives the
+    correspondence updates (which change the energy only a little), and that is what lets it
+    scale pose and shape steps."""
+    return torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, history_size=history,
                              line_search_fn="strong_wolfe", tolerance_grad=1e-12,
                              tolerance_change=1e-14)
 

@@ -256,7 +256,10 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   undress_sigmas: [0.015, 0.01, 0.005, 0.005]  # per frame: one round (correspondence update)
                        # of the undressed shape N_bar_k per skin-term bandwidth (m), coarse to
                        # fine (measured: 3 rounds at 5 mm left hands and feet 4-8 mm off)
-  undress_iterations: 40
+  undress_iterations: 30  # LBFGS iterations per round
+  undress_history: 50  # LBFGS curvature pairs kept: D_dyna is 3V unknowns under a stiff
+                       # Laplacian (measured: 30 iterations with 50 pairs end where 40 with
+                       # 20 did, 0.74x the evaluations; docs/decisions.md)
   skin_points: 20000   # skin scan points per frame the optimiser uses
   w_skin: 100.0        # skin scan points on the body (tight to visible skin)
   w_skin_reverse: 20.0 # skin vertices on their nearest skin scan point, robust: the skin term

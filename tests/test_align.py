@@ -156,3 +156,21 @@ def test_lbfgs_rounds_undo_a_step_into_nan():
                                              + torch.log(1.2 - x).sum()})
     assert torch.isfinite(x).all() and math.isfinite(terms["e"])
     assert x.item() <= 1.2
+
+
+def test_lbfgs_keeps_the_curvature_pairs_asked_for():
+    """A quadratic in 6 unknowns with curvatures 1..10^5 (ill-conditioned, as undressing's
+    D_dyna under its Laplacian), 20 LBFGS iterations keeping 1, 2 or 6 curvature pairs
+    (``history``; undressing keeps ``retarget.undress_history``): measured 75.8, 19.1 and 8.8
+    from 111,111 at the start, so the more pairs kept, the lower it ends."""
+    from clothcap_torch.optim import make_lbfgs, run_lbfgs
+
+    scales = torch.logspace(0, 5, 6, dtype=torch.float64)
+    ends = []
+    for history in (1, 2, 6):
+        x = torch.ones(6, dtype=torch.float64, requires_grad=True)
+        optimizer = make_lbfgs([x], 20, history)
+        assert optimizer.defaults["history_size"] == history
+        terms, _, _ = run_lbfgs(optimizer, lambda: {"e": (scales * x ** 2).sum()})
+        ends.append(terms["e"])
+    assert ends[2] < ends[1] < ends[0] < 1e-3 * float(scales.sum())

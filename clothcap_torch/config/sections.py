@@ -378,7 +378,9 @@ class RetargetConfig:
     mcs_iterations: int = 30        # LBFGS iterations per round
     undress_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # per frame: one round (a
                                     # correspondence update) per skin-term bandwidth (m)
-    undress_iterations: int = 40
+    undress_iterations: int = 30
+    undress_history: int = 50       # LBFGS curvature pairs kept (D_dyna: 3V unknowns under a
+                                    # stiff Laplacian; docs/decisions.md)
     skin_points: int = 20000        # skin scan points per frame the optimiser uses
     w_skin: float = 100.0           # skin scan points on the body (tight to visible skin)
     w_skin_reverse: float = 20.0    # skin vertices on their nearest skin scan point: the skin
@@ -398,6 +400,7 @@ class RetargetConfig:
 
     RANGES: ClassVar[dict[str, str]] = {"mcs_frames": "count", "mcs_sigmas": "positive",
         "mcs_iterations": "count", "undress_sigmas": "positive", "undress_iterations": "count",
+        "undress_history": "count",
         "skin_points": "count", "w_skin": "non_negative", "w_skin_reverse": "non_negative",
         "w_outside": "non_negative", "w_tight": "non_negative", "tight_sigma": "positive",
         "w_mcs": "non_negative", "w_pose": "non_negative", "w_detail": "non_negative",

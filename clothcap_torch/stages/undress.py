@@ -255,7 +255,8 @@ class Undresser:
         for p in (dyna, pose, transl):
             p.requires_grad_(True)
         skin = self._skin_subset(frame.skin, seed)
-        optimizer = make_lbfgs([dyna, pose, transl], c.undress_iterations)
+        optimizer = make_lbfgs([dyna, pose, transl], c.undress_iterations,
+                               c.undress_history)
         history = []
         for sigma in c.undress_sigmas:
             def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
