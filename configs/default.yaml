@@ -190,12 +190,17 @@ multi_cloth:           # multi-cloth alignment (paper 5.3): the paper's weights,
   template_boundary_radii: [0.05, 0.03, 0.02, 0.015, 0.015]  # hem points farther from their
                                       # ring are left out of E_bound (m)
   template_iterations: 30
+  lbfgs_history: 50    # LBFGS curvature pairs every fit of the stage keeps (torch's default is
+                       # 100, the other stages keep 20): with 50, 25 pose iterations end lower
+                       # than 40 did with 20 (docs/decisions.md)
   # -- stage 2, tracking: pose rounds, then free rounds
   track_pose_sigmas: [0.03, 0.01, 0.005]  # stage 2 per frame: pose-only rounds
-  track_pose_iterations: 40  # LBFGS iterations per pose round: the pose was not converged at
+  track_pose_iterations: 25  # LBFGS iterations per pose round: the pose was not converged at
                              # 20, and the cloth drifts along its unconverged directions
-                             # (measured, 30 frames: tangential drift 20 -> 40 iterations,
-                             # shirt 2.33 -> 2.20 mm, jersey 2.92 -> 2.87, 80: 2.82)
+                             # (measured, 30 frames, 20 pairs: tangential drift 20 -> 40
+                             # iterations, shirt 2.33 -> 2.20 mm, jersey 2.92 -> 2.87, 80: 2.82;
+                             # 50 pairs and 25 iterations against 20 and 40: drift 6.93 -> 6.72
+                             # and 4.91 -> 4.78 mm, 0.73x the evaluations)
   track_velocity: 0.8  # the warm start adds this share of the last frame's pose change: a fast
                        # knee bend outran the pose rounds without it (measured, 150 frames:
                        # drift 33 mm at 0, 16 at 0.5, 9 at 0.8); on slow motion it carries the

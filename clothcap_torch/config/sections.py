@@ -313,8 +313,9 @@ class MultiClothConfig:
     template_sigmas: tuple = (0.01, 0.005, 0.003, 0.003, 0.003)  # stage 1 rounds (m)
     template_boundary_radii: tuple = (0.05, 0.03, 0.02, 0.015, 0.015)  # m, per round
     template_iterations: int = 30
+    lbfgs_history: int = 50           # LBFGS curvature pairs kept by every fit of the stage
     track_pose_sigmas: tuple = (0.03, 0.01, 0.005)  # stage 2: pose-only rounds per frame
-    track_pose_iterations: int = 40   # per pose round (see configs/default.yaml)
+    track_pose_iterations: int = 25   # per pose round (see configs/default.yaml)
     track_velocity: float = 0.8       # share of the last frame's pose change in the warm start
     w_spine_evenness: float = 1.0     # the spine joints' unevenness in the pose rounds (per
                                       # rad^2, against the mean data cost per point)
@@ -350,6 +351,7 @@ class MultiClothConfig:
         "w_ring_smoothness": "non_negative", "w_flip": "non_negative",
         "single_mesh_start_tolerance": "positive", "template_sigmas": "positive",
         "template_boundary_radii": "positive", "template_iterations": "count",
+        "lbfgs_history": "count",
         "track_pose_sigmas": "positive", "track_pose_iterations": "count",
         "track_velocity": "share", "w_spine_evenness": "non_negative", "track_sigmas": "positive",
         "track_boundary_radii": "positive", "track_iterations": "count",

@@ -331,7 +331,7 @@ class MultiClothAligner:
                            self.initial_vertices(aligned, pose, transl).clone())
         with torch.no_grad():   # the pose stays theta_0 (see the module docstring)
             target = self.pose(self.rest, state.pose, state.transl)
-        optimizer = make_lbfgs([state.vertices], c.template_iterations)
+        optimizer = make_lbfgs([state.vertices], c.template_iterations, c.lbfgs_history)
         for sigma, radius in zip(c.template_sigmas, c.template_boundary_radii):
             self._round(frame, state, optimizer, "template", lambda: state.vertices, target,
                         sigma, radius, template=True)
@@ -428,14 +428,15 @@ class MultiClothAligner:
 
         prior = spine_prior if c.w_spine_evenness else None
 
-        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
+        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations,
+                               c.lbfgs_history)
         for sigma in c.track_pose_sigmas:   # the parts' data (L = C(L_bar, theta)), the spine
             self._round(frame, state, optimizer, "track_pose", cloth, None, sigma, 0.0,
                         template=False, prior=prior)
         with torch.no_grad():
             target = cloth()
             state.vertices = target.clone()
-        optimizer = make_lbfgs([state.vertices], c.track_iterations)
+        optimizer = make_lbfgs([state.vertices], c.track_iterations, c.lbfgs_history)
         for sigma, radius in zip(c.track_sigmas, c.track_boundary_radii):
             self._round(frame, state, optimizer, "track", lambda: state.vertices, target,
                         sigma, radius, template=False)
