@@ -66,6 +66,7 @@ align:                 # single-mesh alignment (paper 5.1); metres; energies are
                                       # brings back limbs that moved far (fast motion)
   track_pose_iterations: 20
   track_free_iterations: 20
+  lbfgs_history: 20    # LBFGS curvature pairs every fit of the stage keeps
   track_coupling: 0.5
   any_pose: true                      # stage 1 searches the limbs' poses: no A-pose needed
   search_candidates: 2                # facings (best by two-way chamfer) whose limbs are searched

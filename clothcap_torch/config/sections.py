@@ -139,6 +139,7 @@ class AlignConfig:
     track_sigmas: tuple = (0.1, 0.03, 0.01, 0.005)  # the first wide: fast limbs come back
     track_pose_iterations: int = 20
     track_free_iterations: int = 20
+    lbfgs_history: int = 20           # LBFGS curvature pairs kept by every fit of the stage
     track_coupling: float = 0.5
     # robust pose (stages/align/robust_pose.py; not in the paper)
     any_pose: bool = True             # stage 1 searches the limbs' poses (no A-pose needed)
@@ -172,7 +173,7 @@ class AlignConfig:
         "beta_scale": "positive", "w_pose_prior": "non_negative", "w_shape_prior": "non_negative",
         "free_sigmas": "positive", "free_couplings": "non_negative", "free_iterations": "count",
         "coupling_extremity_weight": "non_negative", "w_laplacian": "non_negative",
-        "track_sigmas": "positive", "track_pose_iterations": "count",
+        "track_sigmas": "positive", "track_pose_iterations": "count", "lbfgs_history": "count",
         "track_free_iterations": "count", "track_coupling": "non_negative",
         "search_candidates": "count", "w_model_to_scan": "non_negative",
         "search_sigma": "positive", "wide_round_skip": "non_negative", "lost_far": "positive",

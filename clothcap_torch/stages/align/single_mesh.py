@@ -133,7 +133,7 @@ class SingleMeshAligner:
         than ``align.model_round_tolerance`` of the round before's (0: never; the energies of
         one bandwidth are comparable, those of two are not)."""
         params = [state.pose, state.transl] + ([state.shape] if with_shape else [])
-        optimizer = make_lbfgs(params, iterations)
+        optimizer = make_lbfgs(params, iterations, self.config.lbfgs_history)
         tolerance = 0.0 if every_round else self.config.model_round_tolerance
         for sigma in sigmas:
             previous = math.inf
@@ -155,7 +155,7 @@ class SingleMeshAligner:
         ``couplings[k]`` in round k."""
         topo = self.topology
         params = [state.free] + ([state.pose, state.transl] if with_pose else [])
-        optimizer = make_lbfgs(params, iterations)
+        optimizer = make_lbfgs(params, iterations, self.config.lbfgs_history)
         for sigma, coupling in zip(sigmas, couplings):
             def extra(free: torch.Tensor, coupling: float = coupling
                       ) -> dict[str, torch.Tensor]:
@@ -446,10 +446,10 @@ class SingleMeshAligner:
                      reverse: ReverseMatch | None, wide: bool = True) -> None:
         """Stage 2's pose rounds, one per ``align.track_sigmas``; without ``wide`` the first."""
         c = self.config
-        optimizer = make_lbfgs([state.pose, state.transl], c.track_pose_iterations)
+        lbfgs = make_lbfgs([state.pose, state.transl], c.track_pose_iterations, c.lbfgs_history)
         for sigma in (c.track_sigmas if wide or len(c.track_sigmas) < 2 else
                       c.track_sigmas[1:]):
-            self._round(points, state, sigma, optimizer, "track_pose",
+            self._round(points, state, sigma, lbfgs, "track_pose",
                         lambda: self.cloth(state)[0], reverse=reverse)
 
     def _converge_pose(self, points: torch.Tensor, state: FitState,
