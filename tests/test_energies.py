@@ -7,7 +7,7 @@ import torch
 
 from clothcap_torch.energies.terms import (chain_unevenness, data_term, displacement_laplacian,
                                            edge_coupling, geman_mcclure, point_to_surface)
-from clothcap_torch.geometry.linear_maps import LinearMap
+from clothcap_torch.geometry.linear_maps import LinearMap, gather_rows
 
 
 def _mesh(seed=0):
@@ -103,3 +103,32 @@ def test_chain_unevenness_is_zero_for_an_even_twist_and_passes_gradcheck():
     pose = torch.randn(2, 72, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda p: chain_unevenness(p, chain), (pose,))
 
+
+
+def test_gather_rows_is_indexing_with_a_gradient_that_does_not_depend_on_the_threads():
+    """``gather_rows`` against ``x[index]``: the same rows, the same gradient (the rows of a
+    vertex in several faces summed), and that gradient bit for bit the same on every run with
+    2 threads and with 1 (``x[index]``'s backward is not: its sum of repeated rows follows the
+    threads' timing); gradcheck in float64."""
+    gen = torch.Generator().manual_seed(0)
+    values = torch.randn(20000, 3, generator=gen, requires_grad=True)
+    index = torch.randint(0, 20000, (100000, 3), generator=gen)
+    weights = torch.randn(100000, 3, 3, generator=gen)
+    assert torch.equal(gather_rows(values, index), values[index])
+    threads = torch.get_num_threads()
+    grads = []
+    try:
+        for n in (2, 2, 2, 1):
+            torch.set_num_threads(n)
+            values.grad = None
+            (gather_rows(values, index) * weights).sum().backward()
+            grads.append(values.grad.clone())
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(grads[0], g) for g in grads[1:])
+    values.grad = None
+    (values[index] * weights).sum().backward()
+    torch.testing.assert_close(grads[0], values.grad, rtol=1e-5, atol=1e-4)
+    small = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
+    faces = torch.tensor([[0, 1, 2], [2, 1, 3], [3, 4, 5], [0, 5, 4]])
+    assert torch.autograd.gradcheck(lambda v: gather_rows(v, faces), (small,))

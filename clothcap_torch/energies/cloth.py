@@ -13,6 +13,7 @@ from typing import Callable, Protocol, Sequence
 
 import torch
 
+from ..geometry.linear_maps import gather_rows
 from .terms import geman_mcclure, point_to_surface
 
 
@@ -32,7 +33,8 @@ def ring_points(vertices: torch.Tensor, seg_start: torch.Tensor, seg_end: torch.
                 t: torch.Tensor) -> torch.Tensor:
     """Points ``(1 - t) v_a + t v_b`` (N, 3) on ring segments ``(seg_start, seg_end)`` (N,) of
     ``vertices`` (V, 3), at fixed parameters ``t`` (N,) in [0, 1]."""
-    return (1 - t)[:, None] * vertices[seg_start] + t[:, None] * vertices[seg_end]
+    return ((1 - t)[:, None] * gather_rows(vertices, seg_start)
+            + t[:, None] * gather_rows(vertices, seg_end))
 
 
 def closest_on_segments(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor
@@ -92,7 +94,8 @@ def ring_smoothness(vertices: torch.Tensor, prev: torch.Tensor, centre: torch.Te
     along ordered, closed rings of ``vertices`` (V, 3). ``centre`` (R,) lists every ring's
     vertices in order, ``prev`` and ``nxt`` (R,) their neighbours on the ring (for one ring
     ``ids``: ``roll(ids, 1)``, ``ids``, ``roll(ids, -1)``; see :func:`ring_triples`)."""
-    second = vertices[prev] - 2 * vertices[centre] + vertices[nxt]
+    second = (gather_rows(vertices, prev) - 2 * gather_rows(vertices, centre)
+              + gather_rows(vertices, nxt))
     return (second ** 2).sum()
 
 
@@ -107,7 +110,7 @@ class FlipReference:
 
 
 def _face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    tri = vertices[faces]
+    tri = gather_rows(vertices, faces)
     return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 

@@ -14,6 +14,9 @@ A map holds its (N, V) CSR matrix ``W`` and the transpose, so that the gradient 
 ``W^T g``. On a CPU a gather ``x[ids]`` or ``index_add_`` and their scatter-add backward cost
 several times the two sparse products (``scripts/benchmark.py --only data_term``;
 docs/decisions.md has the figures).
+
+Where a term needs the rows themselves (a face's corners, a ring's neighbours), it takes them
+with :func:`gather_rows`, not ``x[ids]``.
 """
 
 from __future__ import annotations
@@ -126,4 +129,16 @@ class LinearMap:
         return _Apply.apply(values, self.matrix, self.transposed)
 
 
-__all__ = ["LinearMap"]
+def gather_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values[index]``: rows of ``values`` (V, D) at ``index`` (any shape of ints), shape
+    ``(*index.shape, D)``, by ``index_select``. Its backward adds the gradient rows with
+    ``index_add_``, deterministic on a CPU; the backward of ``values[index]`` accumulates with
+    ``index_put_``, whose sum of repeated rows (a vertex in several faces) depends on the
+    threads' timing with more than one thread, so two runs of one fit ended apart (measured on
+    the segmentation's inner body, 2 threads: a share of points labelled right 0.9893 and
+    0.9913 on one input; docs/decisions.md). It is also about half the time."""
+    flat = values.index_select(0, index.reshape(-1))
+    return flat.reshape(*index.shape, values.shape[-1])
+
+
+__all__ = ["LinearMap", "gather_rows"]

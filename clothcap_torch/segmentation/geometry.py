@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points
+from ..geometry.linear_maps import gather_rows
 from ..timing import timed
 from .appearance import ClassGMMs
 
@@ -110,7 +111,7 @@ def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.
     Returns:
         (N,) metres, differentiable in ``vertices``.
     """
-    tri = vertices[faces[face_ids]]
+    tri = gather_rows(vertices, faces[face_ids])
     surface = (bary[..., None] * tri).sum(1)
     normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
     normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-12)
