@@ -479,7 +479,13 @@ def test_the_report_shows_metrics_previews_and_the_garments_in_3d(finished, sequ
     coloured = (view.max(-1) - view.min(-1)) > 60     # garments in their part colours
     assert coloured.mean() > 0.01
     # the view plays the sequence: its time advances, and frames 0 and 1 differ on screen
-    played = re.search(r'data-time="([0-9.]+)"', _chromium("--dump-dom", url + "?play=1").stdout)
+    # (up to three loads: once, in a full test run on two busy cores, the DOM was dumped at
+    # time 0.000, before the viewer had drawn a frame; the test run alone, twice, it played)
+    for _ in range(3):
+        played = re.search(r'data-time="([0-9.]+)"',
+                           _chromium("--dump-dom", url + "?play=1").stdout)
+        if played and float(played.group(1)) > 0:
+            break
     assert played and float(played.group(1)) > 0, "the animation did not play"
     fps = json.loads((out / "alignment" / "run.json").read_text())["fps"]
     held = re.search(r'data-time="([0-9.]+)"', _chromium("--dump-dom", url + "?frame=1").stdout)
