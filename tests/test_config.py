@@ -75,8 +75,8 @@ def test_zero_where_meaningless_is_refused():
     for override in ("align.model_rounds=0", "align.model_iterations=0",
                      "align.free_iterations=0", "align.track_pose_iterations=0",
                      "multi_cloth.template_iterations=0", "segment.inner_iterations=0",
-                     "retarget.undress_iterations=0", "retarget.undress_history=0", "multi_cloth.lbfgs_history=0",
-                     "align.max_mean_residual=0",
+                     "retarget.undress_iterations=0", "retarget.undress_history=0",
+                     "multi_cloth.lbfgs_history=0", "align.max_mean_residual=0",
                      "multi_cloth.track_sigmas=[0.003, 0]", "runtime.threads=0",
                      "align.model_sigmas=[]", "retarget.undress_sigmas=[]",
                      "align.model_rounds=nan"):

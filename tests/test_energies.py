@@ -104,7 +104,6 @@ def test_chain_unevenness_is_zero_for_an_even_twist_and_passes_gradcheck():
     assert torch.autograd.gradcheck(lambda p: chain_unevenness(p, chain), (pose,))
 
 
-
 def test_gather_rows_is_indexing_with_a_gradient_that_does_not_depend_on_the_threads():
     """``gather_rows`` against ``x[index]``: the same rows, the same gradient (the rows of a
     vertex in several faces summed), and that gradient bit for bit the same on every run with
