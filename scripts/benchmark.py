@@ -64,6 +64,7 @@ import torch
 
 from clothcap_torch import __version__
 from clothcap_torch.body import load_body_model
+from clothcap_torch.config import RuntimeConfig
 from clothcap_torch.io.layout import stage_manifest
 from clothcap_torch.timing import CATEGORIES
 
@@ -793,6 +794,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--blas-threads", type=int, default=1,
+                        help="numpy's and scipy's BLAS threads (runtime.blas_threads)")
     parser.add_argument("--json", type=Path, default=Path("benchmark_results.json"))
     parser.add_argument("--loader-frames", type=int, default=16)
     parser.add_argument("--points", type=int, default=150_000)
@@ -807,7 +810,7 @@ def main(argv: list[str] | None = None) -> int:
                         default=None,
                         help="run only these rows")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    RuntimeConfig(threads=args.threads, blas_threads=args.blas_threads).apply()
     first = optimizer_import_rows()
     if args.only == "align":
         rows = align_rows(args.align_points)

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from clothcap_torch.body import load_body_model
-from clothcap_torch.config import SynthConfig, load_config, load_garment_config
+from clothcap_torch.config import RuntimeConfig, SynthConfig, load_config, load_garment_config
 from clothcap_torch.geometry.metrics import scan_to_mesh
 from clothcap_torch.io.layout import GROUND_TRUTH, ground_truth_dir, ground_truth_path
 from clothcap_torch.io.sequence import load_sequence
@@ -120,7 +120,7 @@ def main() -> None:
                         metavar="SECTION.KEY=VALUE")
     parser.add_argument("--json", type=Path, default=Path("first_frames.json"))
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    RuntimeConfig(threads=args.threads).apply()
     rows = []
     print(f"{'frame':>5} {'motion':<13} {'first pose':<10} {'garments':<18} {'mean':>6} "
           f"{'p95':>6} {'>10mm':>6} {'MPJPE':>6} {'s':>6}  lost (body; mesh)  mean by class")

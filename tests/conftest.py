@@ -10,8 +10,10 @@ import pytest
 import torch
 
 from clothcap_torch.body import load_body_model
+from clothcap_torch.config.sections import limit_blas_threads
 
 torch.set_flush_denormal(True)
+limit_blas_threads(1)   # as runs do (runtime.blas_threads): spinning BLAS threads slow torch's
 # Under pytest-xdist (the README's ``-n 2``) the workers share the cores: torch gets its share
 # in each, not every core in every worker.
 _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))

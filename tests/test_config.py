@@ -4,6 +4,7 @@ a checked range (issue 18: a NaN, negative or meaningless zero is a config error
 from __future__ import annotations
 
 import pytest
+import torch
 import yaml
 
 from clothcap_torch.cli import main
@@ -78,13 +79,35 @@ def test_zero_where_meaningless_is_refused():
                      "retarget.undress_iterations=0", "retarget.undress_history=0",
                      "multi_cloth.lbfgs_history=0", "align.max_mean_residual=0",
                      "multi_cloth.track_sigmas=[0.003, 0]", "runtime.threads=0",
-                     "align.model_sigmas=[]", "retarget.undress_sigmas=[]",
+                     "runtime.blas_threads=0", "align.model_sigmas=[]",
+                     "retarget.undress_sigmas=[]",
                      "align.model_rounds=nan"):
         with pytest.raises(ConfigError):
             load_config(overrides=[override])
     # zero where it means "off" stays allowed
     load_config(overrides=["segment.w_geometry=0", "segment.first_frame_rounds=0",
                            "align.w_pose_prior=0"])
+
+
+def test_runtime_sets_the_threads_of_numpy_and_scipy_blas_too():
+    """runtime.blas_threads reaches the OpenBLAS of numpy and of scipy (threadpoolctl), and
+    runtime.threads torch; both are put back as the suite runs (conftest: BLAS 1)."""
+    from threadpoolctl import threadpool_info
+
+    from clothcap_torch.config import RuntimeConfig
+    from clothcap_torch.config.sections import limit_blas_threads
+
+    torch_threads = torch.get_num_threads()
+    try:
+        RuntimeConfig(threads=1, blas_threads=2).apply()
+        blas = {i["filepath"]: i["num_threads"] for i in threadpool_info()
+                if i["user_api"] == "blas"}
+        assert len(blas) >= 2 and set(blas.values()) == {2}, blas   # numpy's and scipy's
+        assert torch.get_num_threads() == 1
+    finally:
+        limit_blas_threads(1)
+        torch.set_num_threads(torch_threads)
+    assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == {1}
 
 
 @pytest.mark.parametrize("override", ["align.w_pose_prior=-1", "align.max_mean_residual=nan"])

@@ -5,6 +5,7 @@ fields (``validate``)."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -15,14 +16,24 @@ from ..errors import ConfigError
 from .ranges import check_at_least, check_same_lengths
 
 
+def limit_blas_threads(threads: int) -> None:
+    """At most ``threads`` threads in the BLAS of numpy and scipy (threadpoolctl; torch's own
+    threads are :func:`torch.set_num_threads`'), for the rest of the process."""
+    from threadpoolctl import threadpool_limits
+
+    importlib.import_module("scipy.linalg")   # loads scipy's OpenBLAS, so that it is limited too
+    threadpool_limits(limits=threads, user_api="blas")
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1
+    blas_threads: int = 1
     flush_denormal: bool = True
 
-    RANGES: ClassVar[dict[str, str]] = {"threads": "count"}
+    RANGES: ClassVar[dict[str, str]] = {"threads": "count", "blas_threads": "count"}
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -38,8 +49,15 @@ class RuntimeConfig:
                               got=repr(self.device)) from exc
 
     def apply(self) -> torch.device:
-        """Set torch's thread count and denormal flushing; return the device."""
+        """Set torch's thread count, numpy's and scipy's BLAS threads and denormal flushing;
+        return the device.
+
+        BLAS gets ``blas_threads`` (1 by default): after each call OpenBLAS's threads spin for
+        a while, waiting for the next one, and take the cores from torch's threads (a colour
+        model's log-likelihood took 60-90 ms right after an EM refit, 2.5 ms otherwise), while
+        the library's numpy products are (N, 3) by (3, 3) and gain nothing from threads."""
         torch.set_num_threads(self.threads)
+        limit_blas_threads(self.blas_threads)
         if self.flush_denormal:
             torch.set_flush_denormal(True)
         device = torch.device(self.device)
