@@ -89,24 +89,27 @@ def test_zero_where_meaningless_is_refused():
                            "align.w_pose_prior=0"])
 
 
-def test_runtime_sets_the_threads_of_numpy_and_scipy_blas_too():
-    """runtime.blas_threads reaches the OpenBLAS of numpy and of scipy (threadpoolctl), and
-    runtime.threads torch; both are put back as the suite runs (conftest: BLAS 1)."""
+def test_runtime_sets_the_threads_of_numpy_and_scipy_blas_and_of_openexr_too():
+    """runtime.blas_threads reaches the OpenBLAS of numpy and of scipy (threadpoolctl),
+    runtime.threads torch and OpenEXR's compression; all are put back afterwards (conftest:
+    BLAS 1)."""
+    import OpenEXR
     from threadpoolctl import threadpool_info
 
     from clothcap_torch.config import RuntimeConfig
     from clothcap_torch.config.sections import limit_blas_threads
 
-    torch_threads = torch.get_num_threads()
+    torch_threads, exr_threads = torch.get_num_threads(), OpenEXR.global_thread_count()
     try:
-        RuntimeConfig(threads=1, blas_threads=2).apply()
+        RuntimeConfig(threads=3, blas_threads=2).apply()
         blas = {i["filepath"]: i["num_threads"] for i in threadpool_info()
                 if i["user_api"] == "blas"}
         assert len(blas) >= 2 and set(blas.values()) == {2}, blas   # numpy's and scipy's
-        assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 3 and OpenEXR.global_thread_count() == 3
     finally:
         limit_blas_threads(1)
         torch.set_num_threads(torch_threads)
+        OpenEXR.set_global_thread_count(exr_threads)
     assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == {1}
 
 

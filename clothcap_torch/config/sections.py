@@ -49,14 +49,17 @@ class RuntimeConfig:
                               got=repr(self.device)) from exc
 
     def apply(self) -> torch.device:
-        """Set torch's thread count, numpy's and scipy's BLAS threads and denormal flushing;
-        return the device.
+        """Set torch's thread count (OpenEXR's compression threads too), numpy's and scipy's
+        BLAS threads and denormal flushing; return the device.
 
         BLAS gets ``blas_threads`` (1 by default): after each call OpenBLAS's threads spin for
         a while, waiting for the next one, and take the cores from torch's threads (a colour
         model's log-likelihood took 60-90 ms right after an EM refit, 2.5 ms otherwise), while
         the library's numpy products are (N, 3) by (3, 3) and gain nothing from threads."""
+        import OpenEXR
+
         torch.set_num_threads(self.threads)
+        OpenEXR.set_global_thread_count(self.threads)   # a 1024^2 map's ZIP: 95 -> 55 ms at 2
         limit_blas_threads(self.blas_threads)
         if self.flush_denormal:
             torch.set_flush_denormal(True)
