@@ -102,11 +102,13 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     dist, idx = KDTree(p).query(q, k=k, distance_upper_bound=config.boundary_radius)
     valid = np.isfinite(dist)
     count = valid.sum(1)
-    neighbours = p[np.where(valid, idx, 0)]
-    centroid = (neighbours * valid[..., None]).sum(1) / np.maximum(count, 1)[:, None]
+    # pykdtree numbers a neighbour beyond the bound len(p): that row is zeros here
+    padded = np.concatenate([p, np.zeros((1, 3), dtype=p.dtype)])
+    centroid = padded[idx].sum(1) / np.maximum(count, 1)[:, None]
     offset = centroid - q
     size = np.linalg.norm(offset, axis=1)
-    spread = np.where(valid, dist, 0.0).sum(1) / np.maximum(count - 1, 1)  # self at distance 0
+    dist[~valid] = 0.0
+    spread = dist.sum(1) / np.maximum(count - 1, 1)  # self at distance 0
     edge = (size > config.boundary_offset * spread) & (count >= k // 2)
     if sure is not None:      # the hem point itself sure of its label (skin the segmentation
         edge &= sure[tested]  # gave to a sleeve has an edge too: docs/decisions.md)
