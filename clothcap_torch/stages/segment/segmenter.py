@@ -348,7 +348,8 @@ class Segmenter:
         if rows is None:
             rows = self.boundary_rows(vertex_labels, near)
         if len(rows):
-            _, ids = near.tree.query(near.points[rows], k=self.neighbours)
+            with timed("correspondences"):   # the nearest vertices, as in attach
+                _, ids = near.tree.query(near.points[rows], k=self.neighbours)
             candidates = vertex_labels[ids.reshape(len(rows), -1).astype(np.int64)]
             allowed = np.zeros((len(rows), self.num_classes), dtype=bool)
             allowed[np.arange(len(rows))[:, None], candidates] = True
