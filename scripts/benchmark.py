@@ -666,7 +666,8 @@ def run_rows(points: int, frames: int = 6) -> list[dict]:
     return rows
 
 
-def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> list[dict]:
+def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1,
+                 blas_threads: int = 1) -> list[dict]:
     """``clothcap run`` on ``frames`` frames of each point count, each in a child process (so
     that its peak RSS is its own: ``os.wait4``), on the same tshirt_longpants arm raise as the
     run rows. Seconds per later frame (all four stages, from the stage manifests) against the
@@ -689,7 +690,8 @@ def scaling_rows(point_counts: list[int], frames: int = 3, threads: int = 1) -> 
             start = time.perf_counter()
             child = subprocess.Popen(
                 [sys.executable, "-m", "clothcap_torch.cli", "run", str(seq), "--garments",
-                 "tshirt_longpants", "--out", str(out), "--threads", str(threads)],
+                 "tshirt_longpants", "--out", str(out), "--threads", str(threads),
+                 "--set", f"runtime.blas_threads={blas_threads}"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             _, status, usage = os.wait4(child.pid, 0)
             wall = time.perf_counter() - start
@@ -819,7 +821,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.only == "chunks":
         rows = chunk_rows(args.chunk_points)
     elif args.only == "scaling":
-        rows = scaling_rows(args.align_points, threads=args.threads)
+        rows = scaling_rows(args.align_points, args.threads, args.blas_threads)
     elif args.only == "segment":
         rows = segment_rows(args.points) + segment_rows(args.points, skin_like=True)
     elif args.only == "multi_cloth":
@@ -841,7 +843,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += multi_cloth_rows(args.points)
         rows += retarget_rows(args.points)
         rows += run_rows(args.points, args.frames)
-        rows += scaling_rows(args.align_points, threads=args.threads)
+        rows += scaling_rows(args.align_points, args.threads, args.blas_threads)
     rows = first + rows
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}}  {'median s':>10}  {'ratio':>7}  baseline")
@@ -881,7 +883,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"updates), evaluations {r['evaluation_s']:.3f} s ({r['evaluations']:.0f}), "
                   f"rest {r['other_s']:.3f} s")
     result = {"clothcap_torch": __version__, "torch": torch.__version__,
-              "threads": args.threads, "repeats": args.repeats,
+              "threads": args.threads, "blas_threads": args.blas_threads,
+              "repeats": args.repeats,
               "machine": platform.machine(), "processor": platform.processor(), "rows": rows}
     args.json.write_text(json.dumps(result, indent=2) + "\n")
     print(f"saved {args.json}")
