@@ -149,6 +149,36 @@ def test_a_frame_posed_with_other_betas_keeps_its_body_in_place(open_model):
     assert torch.isfinite(grad).all() and grad.abs().max() > 0
 
 
+def test_the_mcs_fit_poses_all_its_frames_in_one_batch_as_one_by_one(open_model):
+    """:meth:`Undresser.pose_frames` (the MCS fit's one batched posing of its frames) gives
+    what posing each frame with its own :meth:`transl_for` gives, and the same gradients."""
+    from clothcap_torch.config import load_config
+    from clothcap_torch.stages.undress import FrameCloth, Undresser
+
+    gen = torch.Generator().manual_seed(1)
+    own = torch.randn(1, open_model.num_betas, generator=gen)
+    frames = [FrameCloth(i, 0.3 * torch.randn(1, 3 * open_model.num_joints, generator=gen),
+                         torch.randn(1, 3, generator=gen), [], np.zeros((0, 3)), own)
+              for i in range(3)]
+    undresser = Undresser(open_model, load_config().retarget,
+                          np.zeros(open_model.num_vertices, bool))
+    owns = [undresser.posed_centroid(f) for f in frames]
+    beta = torch.randn(1, open_model.num_betas, generator=gen).requires_grad_(True)
+    rest = open_model.shape(beta)[0] + 0.002 * torch.randn(1, open_model.num_vertices, 3,
+                                                           generator=gen)
+    one_by_one = torch.stack([open_model.pose_vertices(
+        rest, beta, f.pose, undresser.transl_for(f, beta, f.transl, o))[0]
+        for f, o in zip(frames, owns)])
+    batched = undresser.pose_frames(rest, beta, torch.cat([f.pose for f in frames]),
+                                    torch.cat([f.transl for f in frames]), torch.stack(owns))
+    assert batched.shape == one_by_one.shape
+    assert torch.allclose(batched, one_by_one, atol=1e-6)
+    weights = torch.randn(one_by_one.shape, generator=gen)
+    expected, = torch.autograd.grad((one_by_one * weights).sum(), beta, retain_graph=True)
+    got, = torch.autograd.grad((batched * weights).sum(), beta)
+    assert torch.allclose(got, expected, rtol=1e-4, atol=1e-5)
+
+
 def test_the_generator_writes_a_minimally_clothed_scan(tracked):
     seq = tracked[0]
     manifest = json.loads((seq / "sequence.json").read_text())

@@ -108,6 +108,16 @@ class Undresser:
                 own = self.posed_centroid(frame)
         return start + (own - self.model(betas, frame.pose).vertices[0].mean(0))[None]
 
+    def pose_frames(self, rest: torch.Tensor, betas: torch.Tensor, poses: torch.Tensor,
+                    starts: torch.Tensor, owns: torch.Tensor) -> torch.Tensor:
+        """(F, V, 3): ``rest`` (1, V, 3) of ``betas`` (1, S) posed with each of F frames' poses
+        (F, P), each translated as :meth:`transl_for` does from ``starts`` (F, 3) and the
+        frames' own centroids ``owns`` (F, 3): one batched posing of all the frames."""
+        many = betas.expand(len(poses), -1)
+        centroid = self.model(many, poses).vertices.mean(1)
+        return self.model.pose_vertices(rest.expand(len(poses), -1, -1), many, poses,
+                                        starts + owns - centroid)
+
     def posed_centroid(self, frame: "FrameCloth") -> torch.Tensor:
         """(3,) the centroid of ``frame``'s own body (its betas and pose, no translation)."""
         return self.model(frame.betas, frame.pose).vertices[0].mean(0)
@@ -199,26 +209,26 @@ class Undresser:
         skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
         optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
         with torch.no_grad():   # each frame's translation keeps its body in place (transl_for)
-            owns = [self.posed_centroid(f) for f in frames]
+            owns = torch.stack([self.posed_centroid(f) for f in frames])
+
+        def posed() -> torch.Tensor:   # (F, V, 3), all the frames in one batch
+            return self.pose_frames(model.shape(beta)[0] + detail, beta, torch.cat(poses),
+                                    torch.cat(transls), owns)
+
         history = []
         for sigma in c.mcs_sigmas:
             def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
-                rest = model.shape(beta)[0] + detail
-                posed = [model.pose_vertices(rest, beta, p, self.transl_for(f, beta, t, o))[0]
-                         for p, t, f, o in zip(poses, transls, frames, owns)]
+                bodies = posed()
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
-                        for s, p in zip(skins, posed)]
-                cloth = [self.cloth_target(p, f.garments) for p, f in zip(posed, frames)]
-                reverse = [self._reverse(p, s) for p, s in zip(posed, skins)]
+                        for s, p in zip(skins, bodies)]
+                cloth = [self.cloth_target(p, f.garments) for p, f in zip(bodies, frames)]
+                reverse = [self._reverse(p, s) for p, s in zip(bodies, skins)]
 
                 def energy() -> dict[str, torch.Tensor]:
-                    rest = model.shape(beta)[0] + detail
                     total: dict[str, torch.Tensor] = {}
-                    for f, p, t, o, s, co, cl, rv in zip(frames, poses, transls, owns, skins,
-                                                         corr, cloth, reverse):
-                        posed = model.pose_vertices(rest, beta, p,
-                                                    self.transl_for(f, beta, t, o))[0]
-                        for k, v in self._terms(posed, s, co, cl, True, sigma, rv).items():
+                    for f, p, body, s, co, cl, rv in zip(frames, poses, posed(), skins, corr,
+                                                         cloth, reverse):
+                        for k, v in self._terms(body, s, co, cl, True, sigma, rv).items():
                             total[k] = total.get(k, 0.0) + v / len(frames)
                         total["pose"] = total.get("pose", 0.0) + c.w_pose * (
                             (p - f.pose) ** 2).sum() / len(frames)
