@@ -118,41 +118,55 @@ def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.
     return ((points - surface) * normal).sum(1)
 
 
-def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: float
+def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: float,
+                      anchored: torch.Tensor | None = None, anchor_weight: float = 1.0
                       ) -> torch.Tensor:
     """The inner body's data term: mean over scan points of
-    ``rho(max(r, 0)) + w_in rho(max(-r, 0))`` with the Geman-McClure ``rho`` of bandwidth
+    ``w_out rho(max(r, 0)) + w_in rho(max(-r, 0))`` with the Geman-McClure ``rho`` of bandwidth
     ``sigma`` (paper Eq. 4's robustifier).
 
     Points just outside pull the surface out to them; cloth far outside hardly pulls; points
     inside push it in, ``inside_weight`` times as hard, and robustly, so that the few places the
-    model's shape cannot follow (a face's features) do not shrink the whole body.
+    model's shape cannot follow (a face's features) do not shrink the whole body. Points on
+    sure skin (``anchored``: parts no garment covers) are skin wherever they lie, so they pull
+    from outside ``anchor_weight`` times as hard (``w_out``; 1 for the others): without them a
+    limb the shape cannot make thin enough turns off the scan, its points inside the body
+    costing more than outside it.
 
     Args:
-        residuals: (N,) signed distances (m, positive outside); sigma: metres.
+        residuals: (N,) signed distances (m, positive outside); sigma: metres;
+        anchored: (N,) bool or None.
     Returns:
-        a scalar in [0, 1 + w_in).
+        a scalar in [0, max(1, w_anchor) + w_in).
     """
     outside = torch.relu(residuals) ** 2
     inside = torch.relu(-residuals) ** 2
     s2 = sigma * sigma
-    return (outside / (outside + s2) + inside_weight * inside / (inside + s2)).mean()
+    pull = outside / (outside + s2)
+    if anchored is not None:
+        pull = torch.where(anchored, anchor_weight * pull, pull)
+    return (pull + inside_weight * inside / (inside + s2)).mean()
 
 
 def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.ndarray,
                    sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
-                   rounds: int, iterations: int, max_points: int, seed: int = 0
+                   rounds: int, iterations: int, max_points: int, seed: int = 0,
+                   sure_skin: np.ndarray | None = None, sure_skin_weight: float = 1.0
                    ) -> BodyParameters:
     """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
     fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
     ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
-    on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface."""
+    on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface.
+    ``sure_skin (V,)`` marks the vertices no garment covers: a point whose nearest face has
+    all three is anchored with ``sure_skin_weight`` (:func:`inner_body_energy`)."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:
         gen = torch.Generator().manual_seed(seed)
         pts = pts[torch.randperm(len(pts), generator=gen)[:max_points].to(dev)]
     faces_t = torch.as_tensor(faces, dtype=torch.int64, device=dev)
+    sure_faces = None if sure_skin is None else torch.as_tensor(
+        np.asarray(sure_skin, bool)[np.asarray(faces)].all(axis=1), device=dev)
     betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None].clone()
                            for a in (start.betas, start.pose, start.transl))
     pose0 = pose.clone()
@@ -165,12 +179,13 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
         with torch.no_grad():
             current = model(betas, pose, transl).vertices[0]
             ids, _, bary = closest_points(MeshIndex(current, faces_t), current, faces_t, pts)
+            anchored = None if sure_faces is None else sure_faces[ids]
 
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
             verts = model(betas, pose, transl).vertices[0]
             energy = (inner_body_energy(signed_residuals(pts, verts, faces_t, ids, bary),
-                                        sigma, inside_weight)
+                                        sigma, inside_weight, anchored, sure_skin_weight)
                       + pose_weight * ((pose - pose0) ** 2).sum()
                       + shape_weight * (betas ** 2).sum())
             energy.backward()

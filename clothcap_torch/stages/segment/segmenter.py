@@ -221,7 +221,9 @@ class Segmenter:
         return fit_inner_body(self.model, points, body, self.surface_faces, cfg.inner_sigma,
                               cfg.inner_inside_weight, cfg.inner_pose_weight,
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
-                              cfg.inner_points, seed=self.seed + frame_id)
+                              cfg.inner_points, seed=self.seed + frame_id,
+                              sure_skin=self.sure_skin,
+                              sure_skin_weight=cfg.inner_sure_skin_weight)
 
     def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
