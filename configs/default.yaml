@@ -150,8 +150,9 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   tight_cloth_cost: 4.0  # the most a point on the body costs a garment (cloth can touch it)
   inner_sigma: 0.005   # m; Geman-McClure bandwidth of the inner body's fit
   inner_inside_weight: 10.0  # scan points inside the body push this much harder than outside
-  inner_sure_skin_weight: 10.0  # points on sure skin (no garment covers it) hold the body on
-                       # both sides this hard: a hand pulls its arm back onto the scan
+  inner_limb_end_weight: 10.0  # points on the hands' and feet's sure skin (no garment covers
+                       # it) hold the body on both sides this hard: a hand keeps its arm on
+                       # the scan (the head, whose shape the model follows least, is not one)
   inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
   inner_shape_weight: 0.001  # per unit beta^2
   inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)

@@ -63,7 +63,7 @@ def test_inner_body_energy_and_signed_residuals_gradcheck():
     r = torch.tensor([0.0, 0.5, -0.5], dtype=torch.float64)
     rho = 0.25 / (0.25 + 0.09)
     assert inner_body_energy(r, 0.3, 4.0).item() == pytest.approx((rho + 4 * rho) / 3)
-    # an anchored point (sure skin) pulls from outside as hard as the anchor's weight
+    # an anchored point (a hand's sure skin) pulls from outside as hard as the anchor's weight
     anchored = torch.tensor([False, True, True])
     assert inner_body_energy(r, 0.3, 4.0, anchored, 7.0).item() == pytest.approx(
         (7 * rho + 4 * rho) / 3)
@@ -136,11 +136,12 @@ def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
     assert np.median(after[top]) > 0.010
 
 
-def test_sure_skin_holds_an_arm_thinner_than_the_shape_space_on_the_scan(open_model):
+def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_model):
     """The left arm's skin 10 mm inside the body the model can make (the generator's
     cap-sleeve seed 3, docs/decisions.md), the torso 12 mm out (a top). Its points inside push
-    10 times as hard as outside points pull, so without the hand's sure skin holding it the
-    fit turns the arm off the scan (its hand about 11 cm away); with it the hand stays."""
+    10 times as hard as outside points pull, so without the hands' and feet's sure skin
+    holding it the fit turns the arm off the scan (its hand about 11 cm away); with it the hand
+    stays."""
     data = open_model.data
     faces = data.faces.astype(np.int64)
     surface = faces[surface_face_mask(faces, data.interior_mask)]
@@ -155,16 +156,17 @@ def test_sure_skin_holds_an_arm_thinner_than_the_shape_space_on_the_scan(open_mo
     top = part == PART_INDEX["torso"]
     thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
     points = points + mesh.face_normals[face] * np.select([top, thin], [0.012, -0.010])[:, None]
-    sure = Segmenter(open_model, load_garment_config("tshirt_shorts"),
-                     load_config().segment).sure_skin
+    ends = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                     load_config().segment).limb_ends
     hand = data.part_labels == PART_INDEX["hand_l"]
-    assert sure[hand].all() and not sure[data.part_labels == PART_INDEX["upper_arm_l"]].any()
+    assert ends[hand].all() and not ends[data.part_labels == PART_INDEX["upper_arm_l"]].any()
+    assert not ends[data.part_labels == PART_INDEX["head"]].any()
     moved = {}
     for weight in (1.0, 10.0):   # 1: the outside pull of every other point (no anchor)
         fit = fit_inner_body(open_model, points, start, surface, sigma=0.005,
                              inside_weight=10.0, pose_weight=1.0, shape_weight=1e-3, rounds=6,
-                             iterations=20, max_points=8000, sure_skin=sure,
-                             sure_skin_weight=weight)
+                             iterations=20, max_points=8000, anchors=ends,
+                             anchor_weight=weight)
         v = body_vertices(open_model, fit)
         moved[weight] = float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
     assert moved[1.0] > 0.05

@@ -19,6 +19,8 @@ PART_NAMES: tuple[str, ...] = (
     "thigh_l", "thigh_r", "calf_l", "calf_r", "foot_l", "foot_r",
 )
 PART_INDEX: dict[str, int] = {name: i for i, name in enumerate(PART_NAMES)}
+#: the parts at the ends of the limbs (the kinematic chains' last parts)
+LIMB_ENDS: tuple[int, ...] = tuple(PART_INDEX[p] for p in ("hand_l", "hand_r", "foot_l", "foot_r"))
 
 #: SMPL's 24 joints, in SMPL order (also the order of the open default model).
 SMPL_JOINT_NAMES: tuple[str, ...] = (

@@ -128,10 +128,10 @@ def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: floa
     Points just outside pull the surface out to them; cloth far outside hardly pulls; points
     inside push it in, ``inside_weight`` times as hard, and robustly, so that the few places the
     model's shape cannot follow (a face's features) do not shrink the whole body. Points on
-    sure skin (``anchored``: parts no garment covers) are skin wherever they lie, so they pull
-    from outside ``anchor_weight`` times as hard (``w_out``; 1 for the others): without them a
-    limb the shape cannot make thin enough turns off the scan, its points inside the body
-    costing more than outside it.
+    the limbs' ends (``anchored``: the hands and feet where no garment covers them) are skin
+    wherever they lie, so they pull from outside ``anchor_weight`` times as hard (``w_out``; 1
+    for the others): without them a limb the shape cannot make thin enough turns off the
+    scan, its points inside the body costing more than outside it.
 
     Args:
         residuals: (N,) signed distances (m, positive outside); sigma: metres;
@@ -151,22 +151,23 @@ def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: floa
 def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.ndarray,
                    sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
                    rounds: int, iterations: int, max_points: int, seed: int = 0,
-                   sure_skin: np.ndarray | None = None, sure_skin_weight: float = 1.0
+                   anchors: np.ndarray | None = None, anchor_weight: float = 1.0
                    ) -> BodyParameters:
     """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
     fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
     ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
     on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface.
-    ``sure_skin (V,)`` marks the vertices no garment covers: a point whose nearest face has
-    all three is anchored with ``sure_skin_weight`` (:func:`inner_body_energy`)."""
+    ``anchors (V,)`` marks the vertices that hold the body on both sides (the sure skin of the
+    hands and feet): a point whose nearest face has all three is anchored with
+    ``anchor_weight`` (:func:`inner_body_energy`)."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:
         gen = torch.Generator().manual_seed(seed)
         pts = pts[torch.randperm(len(pts), generator=gen)[:max_points].to(dev)]
     faces_t = torch.as_tensor(faces, dtype=torch.int64, device=dev)
-    sure_faces = None if sure_skin is None else torch.as_tensor(
-        np.asarray(sure_skin, bool)[np.asarray(faces)].all(axis=1), device=dev)
+    anchor_faces = None if anchors is None else torch.as_tensor(
+        np.asarray(anchors, bool)[np.asarray(faces)].all(axis=1), device=dev)
     betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None].clone()
                            for a in (start.betas, start.pose, start.transl))
     pose0 = pose.clone()
@@ -179,13 +180,13 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
         with torch.no_grad():
             current = model(betas, pose, transl).vertices[0]
             ids, _, bary = closest_points(MeshIndex(current, faces_t), current, faces_t, pts)
-            anchored = None if sure_faces is None else sure_faces[ids]
+            anchored = None if anchor_faces is None else anchor_faces[ids]
 
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
             verts = model(betas, pose, transl).vertices[0]
             energy = (inner_body_energy(signed_residuals(pts, verts, faces_t, ids, bary),
-                                        sigma, inside_weight, anchored, sure_skin_weight)
+                                        sigma, inside_weight, anchored, anchor_weight)
                       + pose_weight * ((pose - pose0) ** 2).sum()
                       + shape_weight * (betas ** 2).sum())
             energy.backward()

@@ -43,7 +43,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from ...body import BodyModel
-from ...body.parts import PART_NAMES
+from ...body.parts import LIMB_ENDS, PART_NAMES
 from ...config import GarmentConfig, SegmentConfig
 from ...geometry.closest import SurfaceIndex
 from ...geometry.topology import surface_face_mask, unique_edges
@@ -118,6 +118,7 @@ class Segmenter:
         self.unlikely = levels == 2
         self.likely = levels == 0
         self.sure_skin = self.likely[:, 0] & self.unlikely[:, 1:].all(axis=1)
+        self.limb_ends = self.sure_skin & np.isin(data.part_labels, LIMB_ENDS)  # hold limbs
         sure = np.flatnonzero(self.sure_skin)   # each vertex's nearest sure-skin part (rest)
         self.judged_by = None if not len(sure) else self.part_labels[sure[KDTree(
             self.rest[sure]).query(self.rest, k=1)[1].astype(np.int64)]]
@@ -222,8 +223,7 @@ class Segmenter:
                               cfg.inner_inside_weight, cfg.inner_pose_weight,
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
                               cfg.inner_points, seed=self.seed + frame_id,
-                              sure_skin=self.sure_skin,
-                              sure_skin_weight=cfg.inner_sure_skin_weight)
+                              anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight)
 
     def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
