@@ -345,3 +345,37 @@ def test_coincident_vertices_get_texels_of_their_own():
     values = np.random.default_rng(1).normal(size=(len(vertices), 3))
     back = vertex_values(layout, bake(layout, values), len(vertices))
     assert np.abs(back - values).max() < 1e-6
+
+
+def test_a_frames_cloth_is_built_once_and_its_closest_points_are_the_garments_own(open_model):
+    """:meth:`FrameCloth.cloth` joins the garments into one mesh with one BVH, built on first
+    use and kept for the frame's rounds; :meth:`Undresser.cloth_target` finds on it the same
+    closest points as a brute-force search over each garment's triangles."""
+    import trimesh
+
+    from clothcap_torch.config import load_config
+    from clothcap_torch.geometry.closest import closest_point_on_triangles
+    from clothcap_torch.stages.undress import FrameCloth, Undresser
+
+    body = open_model.v_template.detach()
+    covered = np.zeros(open_model.num_vertices, bool)
+    covered[::50] = True
+    garments = []
+    for centre in ((0.0, 0.3, 0.0), (0.0, -0.4, 0.0)):   # two shells around the body
+        shell = trimesh.creation.icosphere(3, 0.45)
+        garments.append((shell.vertices + np.array(centre), shell.faces))
+    frame = FrameCloth(0, torch.zeros(1, 3 * open_model.num_joints), torch.zeros(1, 3),
+                       garments, np.zeros((0, 3)), torch.zeros(1, open_model.num_betas))
+    cloth = frame.cloth(body)
+    assert frame.cloth(body) is cloth and len(cloth.vertices) == 2 * len(garments[0][0])
+    target = Undresser(open_model, load_config().retarget, covered).cloth_target(body, cloth)
+    mine = body[target.vertices].double()
+    tri = torch.cat([torch.as_tensor(v)[torch.as_tensor(f)] for v, f in garments])  # (F, 3, 3)
+    n, f = len(mine), len(tri)
+    closest, _ = closest_point_on_triangles(mine.repeat_interleave(f, 0), tri.repeat(n, 1, 1))
+    brute = (closest - mine.repeat_interleave(f, 0)).norm(dim=1).view(n, f).min(1).values
+    found = (target.closest.double() - mine).norm(dim=1)
+    assert n > 100 and torch.allclose(found, brute, atol=1e-5)
+    assert frame.cloth(body) is cloth   # the same mesh and BVH for every later round
+    assert FrameCloth(0, frame.pose, frame.transl, [], frame.skin, frame.betas).cloth(
+        body) is None

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -123,26 +123,17 @@ class Undresser:
         return self.model(frame.betas, frame.pose).vertices[0].mean(0)
 
     # ----- correspondences ---------------------------------------------------------------
-    def cloth_target(self, body: torch.Tensor, garments: list[tuple[np.ndarray, np.ndarray]]
+    def cloth_target(self, body: torch.Tensor, cloth: "ClothMesh | None"
                      ) -> ClothTarget | None:
-        """The closest points on the union of the posed garments ``[(vertices, faces)]`` of
-        the covered vertices of ``body`` (V, 3), normals oriented like the body's; None
+        """The closest points on ``cloth`` (a frame's posed garments, :meth:`FrameCloth.cloth`)
+        of the covered vertices of ``body`` (V, 3), normals oriented like the body's; None
         without garments (a minimally clothed scan)."""
-        if not garments:
+        if cloth is None:
             return None
-        ref = body
-        offset, verts, faces = 0, [], []
-        for v, f in garments:
-            verts.append(np.asarray(v, np.float64))
-            faces.append(np.asarray(f, np.int64) + offset)
-            offset += len(v)
-        cloth = torch.as_tensor(np.concatenate(verts), dtype=ref.dtype, device=ref.device)
-        cloth_faces = torch.as_tensor(np.concatenate(faces), device=ref.device)
         with torch.no_grad():
             mine = body.detach()[self.covered]
-            ids = torch.as_tensor(MeshIndex(cloth.cpu(), cloth_faces.cpu()).nearest_faces(
-                mine.cpu()), device=ref.device)
-            tri = cloth[cloth_faces[ids]]
+            ids = torch.as_tensor(cloth.index.nearest_faces(mine.cpu()), device=body.device)
+            tri = cloth.vertices[cloth.faces[ids]]
             closest, _ = closest_point_on_triangles(mine, tri)
             normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-15)
@@ -173,18 +164,23 @@ class Undresser:
                                                             c.tight_sigma)
         return terms
 
-    def _reverse(self, posed: torch.Tensor, skin: torch.Tensor
+    def _reverse(self, posed: torch.Tensor, skin: torch.Tensor, tree: KDTree | None
                  ) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The reverse skin correspondences: the uncovered vertices of ``posed`` (V, 3) and
-        their nearest skin scan points (no_grad); with the skin term they make the data term
-        two-sided, so the body cannot grow where the scan has no point (robust, with the
-        round's bandwidth: a sole on the floor, far from every point, costs little)."""
-        if not len(skin):
+        their nearest skin scan points (no_grad; ``tree`` over ``skin``, :meth:`_skin_tree`);
+        with the skin term they make the data term two-sided, so the body cannot grow where
+        the scan has no point (robust, with the round's bandwidth: a sole on the floor, far
+        from every point, costs little)."""
+        if tree is None:
             return None
         ids = self.skin_ids
-        _, nearest = KDTree(skin.detach().cpu().numpy().astype(np.float64)).query(
-            posed.detach()[ids].cpu().numpy().astype(np.float64))
+        _, nearest = tree.query(posed.detach()[ids].cpu().numpy().astype(np.float64))
         return ids, skin[torch.as_tensor(nearest.astype(np.int64), device=skin.device)]
+
+    @staticmethod
+    def _skin_tree(skin: torch.Tensor) -> KDTree | None:
+        """A kd-tree over a frame's skin points (M, 3), built once for its rounds."""
+        return KDTree(skin.detach().cpu().numpy().astype(np.float64)) if len(skin) else None
 
     def _skin_subset(self, skin: np.ndarray, seed: int) -> torch.Tensor:
         ref = self.model.v_template
@@ -207,6 +203,7 @@ class Undresser:
         poses = [f.pose.detach().clone().requires_grad_(True) for f in frames]
         transls = [f.transl.detach().clone().requires_grad_(True) for f in frames]
         skins = [self._skin_subset(f.skin, i) for i, f in enumerate(frames)]
+        trees = [self._skin_tree(s) for s in skins]
         optimizer = make_lbfgs([beta, detail, *poses, *transls], c.mcs_iterations)
         with torch.no_grad():   # each frame's translation keeps its body in place (transl_for)
             owns = torch.stack([self.posed_centroid(f) for f in frames])
@@ -221,8 +218,8 @@ class Undresser:
                 bodies = posed()
                 corr = [find_correspondences(s, p, topo.surface_faces, 0.05)
                         for s, p in zip(skins, bodies)]
-                cloth = [self.cloth_target(p, f.garments) for p, f in zip(bodies, frames)]
-                reverse = [self._reverse(p, s) for p, s in zip(bodies, skins)]
+                cloth = [self.cloth_target(p, f.cloth(p)) for p, f in zip(bodies, frames)]
+                reverse = [self._reverse(p, s, t) for p, s, t in zip(bodies, skins, trees)]
 
                 def energy() -> dict[str, torch.Tensor]:
                     total: dict[str, torch.Tensor] = {}
@@ -265,6 +262,7 @@ class Undresser:
         for p in (dyna, pose, transl):
             p.requires_grad_(True)
         skin = self._skin_subset(frame.skin, seed)
+        tree = self._skin_tree(skin)
         optimizer = make_lbfgs([dyna, pose, transl], c.undress_iterations,
                                c.undress_history)
         history = []
@@ -272,8 +270,8 @@ class Undresser:
             def refresh(sigma: float = sigma) -> Callable[[], dict[str, torch.Tensor]]:
                 posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
                 corr = find_correspondences(skin, posed, topo.surface_faces, 0.05)
-                cloth = self.cloth_target(posed, frame.garments)
-                reverse = self._reverse(posed, skin)
+                cloth = self.cloth_target(posed, frame.cloth(posed))
+                reverse = self._reverse(posed, skin, tree)
 
                 def energy() -> dict[str, torch.Tensor]:
                     posed = model.pose_vertices(mcs + dyna, betas, pose, transl)[0]
@@ -292,7 +290,7 @@ class Undresser:
                       ) -> float:
         """Share of the covered vertices near the cloth that lie outside it by more than
         ``tolerance`` (m)."""
-        cloth = self.cloth_target(posed, frame.garments)
+        cloth = self.cloth_target(posed, frame.cloth(posed))
         s = signed_cloth_distance(posed[cloth.vertices], cloth.closest, cloth.normals)
         return float((s > tolerance).to(torch.float64).mean()) if len(s) else 0.0
 
@@ -318,6 +316,30 @@ class FrameCloth:
     garments: list[tuple[np.ndarray, np.ndarray]]
     skin: np.ndarray
     betas: torch.Tensor
+    _cloth: "ClothMesh | None" = field(default=None, repr=False, compare=False)
+
+    def cloth(self, like: torch.Tensor) -> "ClothMesh | None":
+        """The union of the garments in ``like``'s dtype and device with its BVH, built on first
+        use: the garments stay where they are while a body is fitted inside them."""
+        if self._cloth is None and self.garments:
+            offsets = np.cumsum([0] + [len(v) for v, _ in self.garments[:-1]])
+            verts = torch.as_tensor(np.concatenate([np.asarray(v, np.float64)
+                                                    for v, _ in self.garments]),
+                                    dtype=like.dtype, device=like.device)
+            faces = torch.as_tensor(np.concatenate([np.asarray(f, np.int64) + o for (_, f), o
+                                                    in zip(self.garments, offsets)]),
+                                    device=like.device)
+            self._cloth = ClothMesh(verts, faces, MeshIndex(verts.cpu(), faces.cpu()))
+        return self._cloth
+
+
+@dataclass
+class ClothMesh:
+    """A frame's posed garments as one mesh: vertices (Vc, 3), faces (Fc, 3), its BVH."""
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    index: MeshIndex
 
 
 # ----- the MCS from a minimally clothed scan -------------------------------------------------
