@@ -105,20 +105,29 @@ def test_label_evidence_is_the_better_of_colour_and_offset():
     np.testing.assert_allclose(off, [0.0, 0.0, 0.75, 0.0, 0.0])   # geometry off: colour's
 
 
+def _sampled_body(model):
+    """A body of drawn betas in the zero pose (BodyParameters), the model's surface faces, the
+    body's mesh, 12,000 points sampled evenly on it with their faces, and the generator that
+    drew the betas."""
+    data = model.data
+    faces = data.faces.astype(np.int64)
+    surface = faces[surface_face_mask(faces, data.interior_mask)]
+    rng = np.random.default_rng(3)
+    betas = np.zeros(model.num_betas)
+    betas[:4] = rng.normal(0, 0.5, 4)
+    body = BodyParameters(betas, np.zeros(model.num_joints * 3), np.zeros(3))
+    mesh = trimesh.Trimesh(body_vertices(model, body), surface, process=False)
+    points, face = trimesh.sample.sample_surface_even(mesh, 12000, seed=3)
+    return body, surface, mesh, points, face, rng
+
+
 def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
     """Scan points on a known body, those of the torso and upper arms 12 mm out (a top); the
     fit starts from another shape and a shifted body, and must come back onto the skin
     without being pulled out to the cloth."""
     data = open_model.data
-    faces = data.faces.astype(np.int64)
-    surface = faces[surface_face_mask(faces, data.interior_mask)]
-    rng = np.random.default_rng(3)
-    betas = np.zeros(open_model.num_betas)
-    betas[:4] = rng.normal(0, 0.5, 4)
-    pose = np.zeros(open_model.num_joints * 3)
-    mesh = trimesh.Trimesh(body_vertices(open_model, BodyParameters(betas, pose, np.zeros(3))),
-                           surface, process=False)
-    points, face = trimesh.sample.sample_surface_even(mesh, 12000, seed=3)
+    body, surface, mesh, points, face, rng = _sampled_body(open_model)
+    betas, pose = body.betas, body.pose
     top = np.isin(data.part_labels[surface[face, 0]],
                   [PART_INDEX[p] for p in ("torso", "upper_arm_l", "upper_arm_r")])
     points = points + mesh.face_normals[face] * np.where(top, 0.012, 0.0)[:, None]
@@ -143,15 +152,8 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
     holding it the fit turns the arm off the scan (its hand about 11 cm away); with it the hand
     stays."""
     data = open_model.data
-    faces = data.faces.astype(np.int64)
-    surface = faces[surface_face_mask(faces, data.interior_mask)]
-    rng = np.random.default_rng(3)
-    betas = np.zeros(open_model.num_betas)
-    betas[:4] = rng.normal(0, 0.5, 4)
-    start = BodyParameters(betas, np.zeros(open_model.num_joints * 3), np.zeros(3))
-    truth = body_vertices(open_model, start)
-    mesh = trimesh.Trimesh(truth, surface, process=False)
-    points, face = trimesh.sample.sample_surface_even(mesh, 12000, seed=3)
+    start, surface, mesh, points, face, _ = _sampled_body(open_model)
+    truth = np.asarray(mesh.vertices)
     part = data.part_labels[surface[face, 0]]
     top = part == PART_INDEX["torso"]
     thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
