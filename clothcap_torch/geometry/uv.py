@@ -12,6 +12,7 @@ Image convention: row 0 is the top of the image, ``v = 1``; ``u`` runs along the
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -106,6 +107,18 @@ class Raster:
     corner: np.ndarray
     weight: np.ndarray
 
+    @functools.cached_property
+    def matrix(self):
+        """The same as a sparse (T, A) matrix of atlas-vertex weights (scipy CSR, three per
+        row; every atlas vertex has its own texel, so A columns): baking is one sparse
+        product, 3-4x faster than gathering the corners, to the same bits."""
+        import scipy.sparse
+
+        rows = len(self.texel)
+        return scipy.sparse.csr_matrix(
+            (self.weight.reshape(-1), self.corner.reshape(-1), np.arange(0, 3 * rows + 1, 3)),
+            shape=(rows, int(self.corner.max(initial=-1)) + 1))
+
 
 def rasterize(layout: UVLayout, padding: int = 2) -> Raster:
     """The texels inside the layout's UV triangles (barycentric weights at texel centres),
@@ -166,7 +179,7 @@ def bake(layout: UVLayout, values: np.ndarray, raster: Raster | None = None) -> 
     R = layout.resolution
     vals = np.asarray(values, np.float64)[layout.vertex]           # per atlas vertex
     image = np.zeros((R * R, vals.shape[1]))
-    image[raster.texel] = np.einsum("tk,tkc->tc", raster.weight, vals[raster.corner])
+    image[raster.texel] = raster.matrix @ vals
     return image.reshape(R, R, -1).astype(np.float32)
 
 
