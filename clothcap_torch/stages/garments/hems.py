@@ -98,7 +98,18 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
         return np.zeros(0, dtype=np.int64)
     p = np.ascontiguousarray(points[own], dtype=np.float32)
     tested = own if candidate is None else own[candidate]   # their neighbours: all of own
-    q = p if candidate is None else np.ascontiguousarray(p[candidate])
+    q = p if candidate is None else p[candidate]
+    beneath = np.ascontiguousarray(points[lower], dtype=np.float32)
+    beneath_tree = KDTree(beneath)
+    # only a point sure of its label (skin the segmentation gave to a sleeve has an edge too:
+    # docs/decisions.md), with skin or an inner garment within reach (asked again below), can
+    # be a hem point: the others' neighbourhoods are not looked at
+    reach, _ = beneath_tree.query(np.ascontiguousarray(q), distance_upper_bound=config
+                                  .boundary_reach)
+    able = np.isfinite(reach) & (True if sure is None else sure[tested])
+    tested, q = tested[able], np.ascontiguousarray(q[able])
+    if not len(q):
+        return np.zeros(0, dtype=np.int64)
     dist, idx = KDTree(p).query(q, k=k, distance_upper_bound=config.boundary_radius)
     valid = np.isfinite(dist)
     count = valid.sum(1)
@@ -110,8 +121,6 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
     dist[~valid] = 0.0
     spread = dist.sum(1) / np.maximum(count - 1, 1)  # self at distance 0
     edge = (size > config.boundary_offset * spread) & (count >= k // 2)
-    if sure is not None:      # the hem point itself sure of its label (skin the segmentation
-        edge &= sure[tested]  # gave to a sleeve has an edge too: docs/decisions.md)
     if not edge.any():
         return np.zeros(0, dtype=np.int64)
     candidates, outward = tested[edge], -offset[edge] / size[edge, None]
@@ -124,10 +133,10 @@ def scan_boundary_points(points: np.ndarray, labels: np.ndarray, label: int,
         candidates, outward = candidates[facing], outward[facing]
         if not len(candidates):
             return np.zeros(0, dtype=np.int64)
-    q = np.ascontiguousarray(points[lower], dtype=np.float32)
-    d_low, i_low = KDTree(q).query(np.ascontiguousarray(points[candidates], dtype=np.float32),
-                                   k=4, distance_upper_bound=config.boundary_reach)
+    d_low, i_low = beneath_tree.query(np.ascontiguousarray(points[candidates],
+                                                           dtype=np.float32),
+                                      k=4, distance_upper_bound=config.boundary_reach)
     ok = np.isfinite(d_low)
-    past = ((q[np.where(ok, i_low, 0)] - points[candidates][:, None]) * outward[:, None]
-            ).sum(-1) > 0
+    past = ((beneath[np.where(ok, i_low, 0)] - points[candidates][:, None])
+            * outward[:, None]).sum(-1) > 0
     return candidates[(ok & past).any(1)]
