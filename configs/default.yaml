@@ -161,6 +161,10 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   geometry_points: 50000  # scan points per frame whose offset is measured (a random subset)
   offset_reach: 0.1    # m; a farther point's offset reads as this far out (the query stops
                        # there; every offset cost and weight is flat beyond 2 cm)
+  skin_level_smoothing: 0.025  # m; the first frame is labelled again with offsets from its skin
+                       # level: a field through its skin-labelled points, smooth over this
+                       # (a body off the model's shape space; 0: not fitted)
+  skin_level_reach: 0.1  # m; the skin level fades to 0 over this away from seen skin
   w_boundary: 2.0      # extra Potts weight where the offset has no step and colour is confused
   boundary_step: 0.004  # m; an offset step across which the extra weight is gone
   w_time: 1.0          # cost per vertex of a label other than the previous frame's

@@ -10,6 +10,8 @@ in memory with
   +boundary   +geometry, and Potts weights lowered across offset steps (segment.w_boundary);
   +time       +geometry, and the previous frame's labels as a prior (segment.w_time);
   full        the default settings (configs/default.yaml);
+  no_level    full, the offsets from the inner body itself (no skin level,
+              segment.skin_level_smoothing 0);
   no_prior    full, with the garment prior's costs set to zero;
   gmm_only    every scan point labelled by its colour alone (argmax of full's GMMs);
   no_refine   full, scan points labelled by their nearest vertex only;
@@ -59,7 +61,8 @@ def variants(base) -> dict:
     return {"colour": plain, "+geometry": geometry,
             "+boundary": dataclasses.replace(geometry, w_boundary=base.w_boundary or 2.0),
             "+time": dataclasses.replace(geometry, w_time=base.w_time or 1.0),
-            "full": base, "no_prior": dataclasses.replace(base, prior_costs=(0.0, 0.0, 0.0)),
+            "full": base, "no_level": dataclasses.replace(base, skin_level_smoothing=0.0),
+            "no_prior": dataclasses.replace(base, prior_costs=(0.0, 0.0, 0.0)),
             "no_refine": dataclasses.replace(base, boundary_neighbours=1)}
 
 

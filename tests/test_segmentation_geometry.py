@@ -178,10 +178,9 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
     """A beige top with cap sleeves on light skin (seed 2, not one the weights were chosen on),
     fitted by stage 1 (A-pose) and segmented with colour and prior only, then with the
-    geometric evidence (offset unary and offset-sensitive Potts): measured 0.932 -> 0.975 of
-    the points labelled right (seeds 3, 5, 6: 0.922 -> 0.929, 0.899 -> 0.911, 0.944 -> 0.992;
-    with every model round of stage 1, ``align.model_round_tolerance=0``: 0.933 -> 0.977,
-    0.916 -> 0.959, 0.901 -> 0.916, 0.935 -> 0.978)."""
+    geometric evidence (offset unary and offset-sensitive Potts, the skin level): measured
+    0.931 -> 0.989 of the points labelled right (seeds 3, 5, 6: 0.916 -> 0.971, 0.900 ->
+    0.943, 0.943 -> 0.959; without the skin level 0.987, 0.959, 0.941, 0.959)."""
     import dataclasses
 
     from clothcap_torch.stages.align.single_mesh import SingleMeshAligner
@@ -223,7 +222,8 @@ def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
     assert accuracy["geometry"] > 0.96, accuracy
     assert result.metrics["colour_confusion_tshirt"] > 0.3
     assert result.metrics["colour_confusion_shorts"] < 0.05
-    assert state.inner is not None
+    assert state.inner is not None and state.inner.level is not None   # the skin level
+    assert result.metrics["skin_level_p95_mm"] > 0
     with pytest.raises(SegmentationError, match="no body fit"):
         segmenter.segment(vertices, scan.points, scan.colors, None, 0, None)
 
@@ -265,9 +265,11 @@ def test_geometry_settings_are_checked():
     from clothcap_torch.errors import ConfigError
 
     for bad in ("w_boundary=-1.0", "confusion_full=0.0", "confusion_full=0.6",
-                "offset_width=0.0", "inner_rounds=0", "w_time=-0.5"):
+                "offset_width=0.0", "inner_rounds=0", "w_time=-0.5", "skin_level_reach=0",
+                "skin_level_smoothing=-0.01", "first_frame_rounds=0"):
         with pytest.raises(ConfigError):
             load_config(overrides=[f"segment.{bad}"])
+    load_config(overrides=["segment.first_frame_rounds=0", "segment.skin_level_smoothing=0"])
 
 
 def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keeps_it():
@@ -289,12 +291,15 @@ def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keep
     again = InnerBody.from_arrays(inner.to_arrays())
     assert again.skin_level == inner.skin_level
     np.testing.assert_allclose(drifted - again.level_shift(drifted, sure), first)
+    assert again.level is None
+    shaped = InnerBody(np.zeros(4), np.zeros(6), np.zeros(3), level=np.linspace(-0.004, 0.006, 9))
+    np.testing.assert_array_equal(InnerBody.from_arrays(shaped.to_arrays()).level, shaped.level)
 
 
 def test_points_at_a_boundary_are_measured_beyond_the_random_subset(open_model):
     """The unary measures a random subset of the offsets; a point whose label its own
     evidence chooses (at a boundary) is measured on demand, from the same body and with the
-    same levelling, and only once."""
+    same levelling (the sure skin's drift and the skin level), and only once."""
     import dataclasses
 
     from clothcap_torch.segmentation.geometry import InnerBody
@@ -317,6 +322,13 @@ def test_points_at_a_boundary_are_measured_beyond_the_random_subset(open_model):
     np.testing.assert_allclose(later.values, full[later.rows] - 0.002)
     others = np.setdiff1d(np.arange(3000), later.rows)[:40]
     np.testing.assert_allclose(later.more(others), full[others] - 0.002)
+    # a skin level (0 on the sure skin, which keeps the drift): subtracted from every offset
+    level = np.where(segmenter.sure_skin, 0.0, rng.normal(0, 0.003, len(vertices)))
+    shaped = dataclasses.replace(carried, level=level)
+    levelled = segmenter.measure_offsets(points, body, 0, shaped, near)
+    np.testing.assert_allclose(levelled.values, later.values - level[near.vertex[later.rows]])
+    np.testing.assert_allclose(levelled.more(others), full[others] - 0.002
+                               - level[near.vertex[others]])
 
     calls = []
     done = np.zeros(3000, dtype=bool)
@@ -358,3 +370,42 @@ def test_the_skin_cost_of_standing_off_is_trusted_as_far_as_the_nearest_sure_ski
     # nothing measured on the sure skin: full trust
     none = segmenter.skin_reliability(offsets, every, np.zeros(len(vertices), bool))
     np.testing.assert_array_equal(none, 1.0)
+
+
+def test_the_skin_level_follows_the_skin_off_the_shape_space_and_not_the_cloth(open_model):
+    """Skin 6 mm outside the inner body on the left upper arm and 5 mm inside it on the right
+    (smooth bumps 6 cm wide: a body off the model's shape space), a top 12 mm out on the torso
+    labelled cloth, and 5% of the skin-labelled points 25 mm out (cloth labelled skin): the
+    level comes back on the skin, is not pulled out by the cloth or the outliers, and fades to
+    0 away from seen skin."""
+    from clothcap_torch.segmentation.geometry import skin_level
+
+    data = open_model.data
+    rest = np.asarray(data.v_template, np.float64)
+    faces = data.faces.astype(np.int64)
+    surface = faces[surface_face_mask(faces, data.interior_mask)]
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                          load_config().segment)
+
+    def bump(part: str, height: float) -> np.ndarray:
+        centre = rest[data.part_labels == PART_INDEX[part]].mean(0)
+        return height * np.exp(-((rest - centre) ** 2).sum(1) / (2 * 0.06 ** 2))
+
+    truth = bump("upper_arm_l", 0.006) + bump("upper_arm_r", -0.005)
+    torso = data.part_labels == PART_INDEX["torso"]
+    rng = np.random.default_rng(5)
+    vertex = np.repeat(np.arange(len(rest)), 3)
+    skin = ~torso[vertex]
+    offsets = truth[vertex] + rng.normal(0, 0.0005, len(vertex)) + np.where(skin, 0.0, 0.012)
+    offsets[skin & (rng.random(len(vertex)) < 0.05)] = 0.025
+    level = skin_level(offsets, vertex, skin, rest, surface, segmenter.adjacency, sigma=0.005,
+                       smoothing=0.025, reach=0.1)
+    arms = np.isin(data.part_labels, [PART_INDEX["upper_arm_l"], PART_INDEX["upper_arm_r"]])
+    assert np.abs(truth[arms]).max() > 0.0045
+    assert np.median(np.abs(level - truth)[arms]) < 0.001
+    assert np.abs(level - truth)[~torso].max() < 0.003
+    assert np.abs(level[torso]).max() < 0.003            # the top does not pull it out
+    np.testing.assert_array_equal(skin_level(offsets, vertex, np.zeros_like(skin), rest,
+                                             surface, segmenter.adjacency, 0.005, 0.025, 0.1),
+                                  np.zeros(len(rest)))   # no skin seen: no level
+

@@ -261,6 +261,11 @@ class SegmentConfig:
     geometry_points: int = 50000      # scan points per frame whose offset is measured at most
     offset_reach: float = 0.1         # m; a farther point's offset reads as this far out (every
     #                                   offset cost and weight is flat beyond 2 cm)
+    # the skin level (segmentation/geometry.py skin_level): the first frame is labelled again
+    # with offsets from where its skin-labelled points lie, a field smooth over
+    # skin_level_smoothing (m; 0: not fitted) fading to 0 over skin_level_reach (m)
+    skin_level_smoothing: float = 0.025
+    skin_level_reach: float = 0.1
     # boundary: the extra Potts weight on edges without a step in the offset, where colour is
     # confused (0: plain Potts), and the step (m) across which the extra weight is gone
     w_boundary: float = 2.0
@@ -285,6 +290,7 @@ class SegmentConfig:
         "inner_shape_weight": "non_negative", "inner_rounds": "count",
         "inner_iterations": "count", "inner_points": "count", "geometry_points": "count",
         "offset_reach": "positive",
+        "skin_level_smoothing": "non_negative", "skin_level_reach": "positive",
         "w_boundary": "non_negative", "boundary_step": "positive", "w_time": "non_negative"}
 
     def validate(self) -> None:
@@ -292,6 +298,13 @@ class SegmentConfig:
                                                <= self.prior_costs[2]):
             raise ConfigError("segment.prior_costs", expected="three increasing costs for "
                               "likely, agnostic, unlikely", got=str(self.prior_costs))
+        if self.w_geometry > 0 and self.skin_level_smoothing > 0 \
+                and self.first_frame_rounds == 0:
+            raise ConfigError("segment.skin_level_smoothing", expected="0 (no skin level) "
+                              "when segment.first_frame_rounds is 0: the level is fitted to "
+                              "the first frame's first round of labels", got=str(
+                                  self.skin_level_smoothing), fix="set segment.first_frame_rounds"
+                              " >= 1, or segment.skin_level_smoothing=0")
         if not self.confusion_full <= 0.5:
             raise ConfigError("segment.confusion_full", expected="at most 0.5 (the confusion "
                               "of two equal colours)", got=str(self.confusion_full))

@@ -12,6 +12,13 @@ strongly (a scan cannot be inside the body it was taken of). Later frames pose t
 with their own stage-1 fit, corrected as the first frame's was (:class:`InnerBody`), and level
 their offsets by the sure skin's (:meth:`InnerBody.level_shift`).
 
+A body is not in the model's shape space: a subject's arm can be 5-10 mm thinner or thicker
+than any shape the model makes of the rest of her, and there the skin stands off the inner body
+like cloth, or the cloth lies on it like skin. So the first frame's labels give a *skin level*
+per vertex (:func:`skin_level`): a smooth field the skin-labelled points sit on, fading to 0
+where no skin is seen; the frame is labelled again with the offsets measured from it, and later
+frames keep it (the field lives on the body's vertices, like the shape).
+
 Every scan point then has a signed offset from the inner body (:func:`signed_offsets`, metres,
 positive outside), which :func:`offset_costs` turns into per-class costs, and
 :func:`colour_confusion` says how much the colour models leave to geometry: the weight of the
@@ -26,7 +33,10 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 import torch
+from scipy.sparse.csgraph import laplacian
+from scipy.sparse.linalg import spsolve
 
 from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points
 from ..geometry.linear_maps import gather_rows
@@ -60,6 +70,7 @@ class InnerBody:
     pose_delta: np.ndarray
     transl_delta: np.ndarray
     skin_level: float = float("nan")   # m; the first frame's median offset of sure skin
+    level: np.ndarray | None = None    # (V,) m; the skin level (:func:`skin_level`) or none
 
     @classmethod
     def between(cls, inner: BodyParameters, stage1: BodyParameters) -> "InnerBody":
@@ -88,6 +99,8 @@ class InnerBody:
                   "inner_transl_delta": self.transl_delta}
         if not np.isnan(self.skin_level):   # unset until offsets are measured
             arrays["inner_skin_level"] = np.float64(self.skin_level)
+        if self.level is not None:
+            arrays["inner_level"] = self.level
         return arrays
 
     @classmethod
@@ -97,7 +110,9 @@ class InnerBody:
         return cls(*(np.asarray(arrays[k], np.float64) for k in
                      ("inner_betas", "inner_pose_delta", "inner_transl_delta")),
                    float(arrays["inner_skin_level"]) if "inner_skin_level" in arrays
-                   else float("nan"))
+                   else float("nan"),
+                   np.asarray(arrays["inner_level"], np.float64) if "inner_level" in arrays
+                   else None)
 
 
 def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
@@ -225,6 +240,56 @@ def offsets_from(index: SurfaceIndex, points: np.ndarray, reach: float = float("
     out = functools.reduce(np.add, ((points[:, k] - corner[:, k]) * normal[:, k]
                                     for k in range(3)))
     return np.where(face >= 0, out, reach)
+
+
+def skin_level(offsets: np.ndarray, vertex: np.ndarray, skin: np.ndarray, rest: np.ndarray,
+               faces: np.ndarray, adjacency: sp.csr_matrix, sigma: float, smoothing: float,
+               reach: float, rounds: int = 5) -> np.ndarray:
+    """The skin level ``delta (V,)`` (m): where the skin lies off the inner body, per vertex.
+
+    Minimises ``sum_i w_i (offset_i - delta_{v_i})^2 / n + s sum_(a,b) (delta_a - delta_b)^2
+    + z sum_v (A_v / A) delta_v^2`` by iteratively reweighted least squares (``rounds``
+    sparse solves), ``w_i`` the Geman-McClure weight ``(sigma^2 / (e_i^2 + sigma^2))^2`` of
+    the residual ``e_i`` of a point labelled skin (``skin``; cloth says nothing of where the
+    skin is), ``n`` the mean number of those points per vertex they fall on. The first two
+    solves take 4 and 2 times ``sigma`` (graduated: a bulge of skin wider than ``sigma`` is
+    followed before the points beyond ``sigma`` count as outliers). The
+    graph Laplacian's membrane energy approximates the integral of ``|grad delta|^2`` over the
+    surface (its weights do not depend on the edge lengths), and the data and zero terms are
+    area integrals too, so the field is smooth over ``smoothing`` (m) where skin is seen
+    (``s = smoothing^2 / A``, ``A`` the mean vertex area) and fades to 0 over ``reach`` (m)
+    away from it (``z = s A / reach^2``).
+
+    Args:
+        offsets: (M,) signed offsets (m) of measured scan points from the inner body;
+        vertex: (M,) the body vertex each is attached to; skin: (M,) bool, labelled skin;
+        rest: (V, 3) rest vertices, faces: (F, 3) the surface (for the vertex areas);
+        adjacency: (V, V) sparse 0/1 vertex adjacency.
+    Returns:
+        (V,) float64 metres.
+    """
+    num = len(rest)
+    corner = rest[faces]
+    area = 0.5 * np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0],
+                                         corner[:, 2] - corner[:, 0]), axis=1)
+    vertex_area = np.bincount(faces.ravel(), np.repeat(area / 3.0, 3), minlength=num)
+    mean_area = vertex_area[vertex_area > 0].mean()
+    counts = np.bincount(vertex[skin], minlength=num)
+    if not counts.any():
+        return np.zeros(num)
+    per_vertex = counts[counts > 0].mean()
+    s = smoothing ** 2 / mean_area
+    fixed = s * laplacian(adjacency) + sp.diags(
+        s * vertex_area / reach ** 2)
+    vid, values = vertex[skin], np.asarray(offsets, np.float64)[skin]
+    level = np.zeros(num)
+    for k in range(rounds):
+        wide = sigma * max(1.0, 4.0 / 2 ** k)   # 4, 2, 1, 1, ... times sigma
+        w = (wide ** 2 / ((values - level[vid]) ** 2 + wide ** 2)) ** 2
+        data = np.bincount(vid, w, minlength=num) / per_vertex
+        target = np.bincount(vid, w * values, minlength=num) / per_vertex
+        level = spsolve((fixed + sp.diags(data)).tocsc(), target)
+    return level
 
 
 def skin_probability(offsets: np.ndarray, threshold: float, width: float) -> np.ndarray:

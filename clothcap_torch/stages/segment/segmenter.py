@@ -31,10 +31,14 @@ Per frame k, with the aligned mesh A_k (model topology), its stage-1 body fit an
 The first frame's GMMs come from k-means voting and are refit from its own MRF labels
 (``segment.first_frame_rounds``); later frames refit them from a pool of confident samples of
 the previous ``segment.history`` frames plus the first frame (segmentation/appearance.py).
+Where the offsets were measured, the first frame is then labelled again, all of it, with
+offsets from the skin level its labels found (segmentation/geometry.py :func:`skin_level`:
+where a body leaves the model's shape space), which later frames keep.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from typing import Callable
@@ -52,7 +56,7 @@ from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationE
 from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
                                      colour_confusion, evidence_metrics, fit_inner_body,
                                      labels_in_doubt, offset_costs, offsets_from,
-                                     skin_probability)
+                                     skin_level, skin_probability)
 from ...segmentation.mrf import alpha_expansion
 from ...segmentation.prior import (prior_cost, prior_levels, prior_vote_weight,
                                     why_no_samples)
@@ -61,6 +65,7 @@ from ...segmentation.rings import (GarmentRings, boundary_loops, name_rings, ver
                                    vertex_rings)
 from ...timing import timed
 from .evidence import Evidence, Offsets, softmax_neg
+from .quality import check_first_frame, frame_quality
 
 
 @dataclass
@@ -236,12 +241,16 @@ class Segmenter:
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
         index = SurfaceIndex(body_vertices(self.model, inner), self.surface_faces)
-        reach = self.config.offset_reach
-        values = offsets_from(index, points[rows], reach)
+        level = np.zeros(len(self.rest)) if carried.level is None else carried.level
+
+        def measure(at: np.ndarray) -> np.ndarray:   # from the skin level, where fitted
+            return offsets_from(index, points[at], self.config.offset_reach) \
+                - level[near.vertex[at]]
+
+        values = measure(rows)
         shift = carried.level_shift(values, near.attached[rows]
                                     & self.sure_skin[near.vertex[rows]])
-        return Offsets(rows, values - shift,
-                       lambda more: offsets_from(index, points[more], reach) - shift)
+        return Offsets(rows, values - shift, lambda more: measure(more) - shift)
 
     def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
                  gmms: ClassGMMs, near: "Attachment", num_vertices: int,
@@ -425,21 +434,17 @@ class Segmenter:
             if state is None else state.inner
 
     def _first_gmms(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
-                    near: Attachment, num_vertices: int, rng: np.random.Generator,
-                    warnings: list[str]) -> tuple[ClassGMMs, np.ndarray | None]:
+                    near: Attachment, rng: np.random.Generator, warnings: list[str]
+                    ) -> tuple[ClassGMMs, np.ndarray | None]:
         """The first frame's GMMs: from k-means voting, refit from the frame's own MRF labels
         ``segment.first_frame_rounds`` times; and the last labels (the MRF's warm start)."""
-        cfg = self.config
         gmms = self.first_appearance(features, near)
         init = None
-        for _ in range(cfg.first_frame_rounds):
-            seen = self.evidence(features, offsets, gmms, near, num_vertices)
-            labels, _, _ = self.solve(seen.posterior, near, num_vertices, init,
-                                      seen.vertex_cost, pair_weights=seen.pair_weights)
-            plabels, _ = self.label_points(labels, seen, near)
+        for _ in range(self.config.first_frame_rounds):
+            seen, init, _, _, plabels, _ = self._labelled(features, offsets, gmms, near, init,
+                                                          None, {})
             gmms = self._refit(gmms, self._samples(features, plabels, seen.posterior, near,
                                                    rng), warnings)
-            init = labels
         return gmms, init
 
     def _refit(self, gmms: ClassGMMs, samples: list[np.ndarray], warnings: list[str],
@@ -493,23 +498,31 @@ class Segmenter:
         warnings: list[str] = []
         metrics: dict[str, float] = {}
         carried = self._inner(points, body, state, frame_id)
-        inner = None if carried is None else carried.at(body)
-        offsets = None if inner is None else \
-            functools.cache(lambda: self.measure_offsets(points, inner, frame_id, carried,
-                                                         near))
+
+        def offsets_from_body(inner: InnerBody | None) -> Callable[[], Offsets] | None:
+            return None if inner is None else functools.cache(
+                lambda: self.measure_offsets(points, inner.at(body), frame_id, inner, near))
+
+        offsets = offsets_from_body(carried)
         if state is None:
-            gmms, init = self._first_gmms(features, offsets, near, num_vertices, rng, warnings)
-            reference, pool, previous = gmms, None, None
+            gmms, init = self._first_gmms(features, offsets, near, rng, warnings)
+            pool, previous = None, None
         else:
             gmms = self._updated_gmms(state, metrics, warnings)
-            reference, pool, init = state.reference, state.pool, state.vertex_labels
+            pool, init = state.pool, state.vertex_labels
             previous = state.vertex_labels
-        seen = self.evidence(features, offsets, gmms, near, num_vertices, metrics)
+        seen, labels, unary, value, plabels, scores = self._labelled(
+            features, offsets, gmms, near, init, previous, metrics)
+        if state is None and seen.point_cost is not None and cfg.skin_level_smoothing > 0:
+            carried = self._with_skin_level(carried, offsets(), plabels, near)
+            offsets = offsets_from_body(carried)   # the frame again, from its skin level
+            gmms, init = self._first_gmms(features, offsets, near, rng, warnings)
+            seen, labels, unary, value, plabels, scores = self._labelled(
+                features, offsets, gmms, near, init, previous, metrics)
+        reference = gmms if state is None else state.reference
+        if carried is not None and carried.level is not None:
+            metrics["skin_level_p95_mm"] = float(1e3 * np.percentile(np.abs(carried.level), 95))
         posterior = seen.posterior
-        labels, unary, value = self.solve(posterior, near, num_vertices, init, seen.vertex_cost,
-                                          self.time_cost(previous),
-                                          pair_weights=seen.pair_weights)
-        plabels, scores = self.label_points(labels, seen, near)
         rings = self.rings(labels)
         point_ring = np.where(near.attached, vertex_rings(
             self.garments, rings, num_vertices)[near.vertex], -1)
@@ -520,81 +533,33 @@ class Segmenter:
             pool.add(samples)
         warnings += [f"{name}: labels in doubt: {why}" for name, why in labels_in_doubt(
             metrics, self.garments.label_names[1:], cfg.min_label_evidence).items()]
-        metrics.update(self._quality(labels, plabels, scores, rings, near.attached,
-                                     warnings))
+        metrics.update(frame_quality(self.garments, cfg, self.unlikely, self.part_labels,
+                                     labels, plabels, scores, rings, near.attached, warnings))
         metrics["energy"] = value
         result = FrameSegmentation(labels, plabels, softmax_neg(unary), scores, rings,
                                    point_ring, value, metrics, warnings)
         if state is None:
-            self._check_first_frame(result)
+            check_first_frame(self.garments, cfg, metrics, warnings)
         return result, SegmentState(pool, reference, gmms, labels, carried)
 
-    def _quality(self, labels: np.ndarray, plabels: np.ndarray, posterior: np.ndarray,
-                 rings: list[GarmentRings], attached: np.ndarray, warnings: list[str]
-                 ) -> dict[str, float]:
-        cfg = self.config
-        against = self.unlikely[np.arange(len(labels)), labels]
-        violation = float(against.mean())
-        if not violation <= cfg.max_prior_violation:
-            parts = np.bincount(self.part_labels[against], minlength=len(PART_NAMES))
-            worst = [PART_NAMES[i] for i in np.argsort(-parts)[:3] if parts[i]]
-            warnings.append(f"the labels contradict the garment prior on {100 * violation:.1f}%"
-                            f" of the vertices (mostly {worst}): check the configuration")
-        labelled = plabels >= 0
-        confidence = float(posterior[labelled, plabels[labelled]].mean()) if labelled.any() \
-            else 0.0
-        fractions = np.bincount(plabels[labelled], minlength=self.num_classes) / max(
-            labelled.sum(), 1)
-        found = sum(len(r.named) for r in rings)
-        expected = found
-        for g, (garment, r) in enumerate(zip(self.garments.garments, rings)):
-            coverable = self.garments.coverable_rings(g)   # not missed where not found
-            missing = [name for name in garment.ring_names
-                       if name not in r.named and name not in coverable]
-            expected += len(missing)
-            if missing:
-                warnings.append(f"{garment.name}: rings {missing} not found")
-        for c, share in enumerate(fractions):
-            if not share >= cfg.min_class_fraction:
-                warnings.append(f"class {self.garments.label_names[c]} holds only "
-                                f"{100 * share:.2f}% of the scan points")
-        if not confidence >= cfg.min_confidence:   # NaN flagged
-            warnings.append(f"low confidence: mean posterior of the chosen labels (colour, "
-                            f"and offset where geometry is on) {confidence:.3f} < "
-                            f"{cfg.min_confidence}")
-        grown = ~attached & (plabels >= 0)   # labelled through the scan, beyond A_k
-        metrics = {"confidence": confidence, "prior_violation": violation,
-                   "rings_found": float(found),
-                   "rings_expected": float(expected),
-                   "unnamed_loops": float(sum(len(r.unnamed) for r in rings)),
-                   "unattached_points": float((~attached).sum()),
-                   "grown_points": float(grown.sum()),
-                   "low_confidence": float(bool(warnings))}
-        for c, name in enumerate(self.garments.label_names):
-            metrics[f"fraction_{name}"] = float(fractions[c])
-            mine = plabels == c
-            if c > 0 and mine.any():   # a garment A_k does not reach: its rings there are not
-                # where the scan's edges are (a skirt's hem beyond the single mesh's legs)
-                metrics[f"grown_share_{name}"] = float(grown[mine].mean())
-        return metrics
+    def _labelled(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
+                  gmms: ClassGMMs, near: Attachment, init: np.ndarray | None,
+                  previous: np.ndarray | None, metrics: dict[str, float]) -> tuple:
+        """A frame's evidence, MRF labels, unaries, energy, point labels and their scores."""
+        seen = self.evidence(features, offsets, gmms, near, len(self.rest), metrics)
+        labels, unary, value = self.solve(seen.posterior, near, len(self.rest), init,
+                                          seen.vertex_cost, self.time_cost(previous),
+                                          pair_weights=seen.pair_weights)
+        return (seen, labels, unary, value) + self.label_points(labels, seen, near)
 
-    def _check_first_frame(self, result: FrameSegmentation) -> None:
-        """A configuration whose garment takes (almost) no part of the A-pose scan is wrong, or
-        the garment is there but neither its colour nor its offset tells it from skin."""
-        names = self.garments.label_names
-        empty = [names[c] for c in range(1, self.num_classes)
-                 if result.metrics[f"fraction_{names[c]}"] < self.config.min_class_fraction]
-        if empty:
-            why = [w for w in result.warnings if w.startswith(tuple(f"{n}: " for n in empty))]
-            raise SegmentationError(
-                f"garment configuration {self.garments.name}: {empty} cover (almost) none of "
-                "the first frame", expected=f"every garment of {list(names[1:])} on at least "
-                f"{100 * self.config.min_class_fraction:.1f}% of the scan points",
-                got=", ".join([f"{n} {100 * result.metrics[f'fraction_{n}']:.2f}%"
-                               for n in names] + why),
-                fix="choose the configuration of the garments the subject wears" + (
-                    "; leave out one worn but told from skin by nothing (hair of the skin's "
-                    "colour): it is then labelled skin, or as the garment it falls over"
-                    if any("labels in doubt" in w for w in why) else ""))
-
-
+    def _with_skin_level(self, inner: InnerBody, measured: Offsets, point_labels: np.ndarray,
+                         near: Attachment) -> InnerBody:
+        """``inner`` with the skin level through the first frame's points labelled skin
+        (segmentation/geometry.py :func:`skin_level`), its sure-skin level to be set again."""
+        cfg, rows = self.config, measured.rows
+        with timed("optimisation"):
+            level = skin_level(measured.values, near.vertex[rows],
+                               near.attached[rows] & (point_labels[rows] == 0), self.rest,
+                               self.surface_faces, self.adjacency, cfg.inner_sigma,
+                               cfg.skin_level_smoothing, cfg.skin_level_reach)
+        return dataclasses.replace(inner, level=level, skin_level=float("nan"))
