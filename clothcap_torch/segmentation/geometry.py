@@ -253,12 +253,12 @@ def skin_level(offsets: np.ndarray, vertex: np.ndarray, skin: np.ndarray, rest: 
     the residual ``e_i`` of a point labelled skin (``skin``; cloth says nothing of where the
     skin is), ``n`` the mean number of those points per vertex they fall on. The first two
     solves take 4 and 2 times ``sigma`` (graduated: a bulge of skin wider than ``sigma`` is
-    followed before the points beyond ``sigma`` count as outliers). The
-    graph Laplacian's membrane energy approximates the integral of ``|grad delta|^2`` over the
-    surface (its weights do not depend on the edge lengths), and the data and zero terms are
-    area integrals too, so the field is smooth over ``smoothing`` (m) where skin is seen
-    (``s = smoothing^2 / A``, ``A`` the mean vertex area) and fades to 0 over ``reach`` (m)
-    away from it (``z = s A / reach^2``).
+    followed before the points beyond ``sigma`` count as outliers). The graph Laplacian's
+    membrane energy approximates the integral of ``|grad delta|^2`` over the surface (its
+    weights do not depend on the edge lengths), and the data and zero terms are area
+    integrals too, so the field is smooth over ``smoothing`` (m) where skin is seen
+    (``s = smoothing^2 / A``, ``A`` the mean vertex area and ``A_v`` vertex v's) and fades
+    to 0 over ``reach`` (m) away from it (``z = s A / reach^2``).
 
     Args:
         offsets: (M,) signed offsets (m) of measured scan points from the inner body;
@@ -279,8 +279,7 @@ def skin_level(offsets: np.ndarray, vertex: np.ndarray, skin: np.ndarray, rest: 
         return np.zeros(num)
     per_vertex = counts[counts > 0].mean()
     s = smoothing ** 2 / mean_area
-    fixed = s * laplacian(adjacency) + sp.diags(
-        s * vertex_area / reach ** 2)
+    fixed = s * laplacian(adjacency) + sp.diags(s * vertex_area / reach ** 2)
     vid, values = vertex[skin], np.asarray(offsets, np.float64)[skin]
     level = np.zeros(num)
     for k in range(rounds):
