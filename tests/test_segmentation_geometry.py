@@ -266,10 +266,9 @@ def test_geometry_settings_are_checked():
 
     for bad in ("w_boundary=-1.0", "confusion_full=0.0", "confusion_full=0.6",
                 "offset_width=0.0", "inner_rounds=0", "w_time=-0.5", "skin_level_reach=0",
-                "skin_level_smoothing=-0.01", "first_frame_rounds=0"):
+                "skin_level_smoothing=-0.01"):
         with pytest.raises(ConfigError):
             load_config(overrides=[f"segment.{bad}"])
-    load_config(overrides=["segment.first_frame_rounds=0", "segment.skin_level_smoothing=0"])
 
 
 def test_a_later_frames_offsets_are_levelled_by_the_sure_skin_and_the_state_keeps_it():

@@ -298,13 +298,6 @@ class SegmentConfig:
                                                <= self.prior_costs[2]):
             raise ConfigError("segment.prior_costs", expected="three increasing costs for "
                               "likely, agnostic, unlikely", got=str(self.prior_costs))
-        if self.w_geometry > 0 and self.skin_level_smoothing > 0 \
-                and self.first_frame_rounds == 0:
-            raise ConfigError("segment.skin_level_smoothing", expected="0 (no skin level) "
-                              "when segment.first_frame_rounds is 0: the level is fitted to "
-                              "the first frame's first round of labels", got=str(
-                                  self.skin_level_smoothing), fix="set segment.first_frame_rounds"
-                              " >= 1, or segment.skin_level_smoothing=0")
         if not self.confusion_full <= 0.5:
             raise ConfigError("segment.confusion_full", expected="at most 0.5 (the confusion "
                               "of two equal colours)", got=str(self.confusion_full))
