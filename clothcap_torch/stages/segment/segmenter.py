@@ -433,13 +433,14 @@ class Segmenter:
         return InnerBody.between(self.inner_body(points, body, frame_id), body) \
             if state is None else state.inner
 
-    def _first_gmms(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
-                    near: Attachment, rng: np.random.Generator, warnings: list[str]
+    def _first_gmms(self, features: np.ndarray, voted: ClassGMMs,
+                    offsets: Callable[[], Offsets] | None, near: Attachment,
+                    rng: np.random.Generator, warnings: list[str]
                     ) -> tuple[ClassGMMs, np.ndarray | None]:
-        """The first frame's GMMs: from k-means voting, refit from the frame's own MRF labels
-        ``segment.first_frame_rounds`` times; and the last labels (the MRF's warm start)."""
-        gmms = self.first_appearance(features, near)
-        init = None
+        """The first frame's GMMs: from k-means voting (``voted``, :meth:`first_appearance`),
+        refit from the frame's own MRF labels ``segment.first_frame_rounds`` times; and the
+        last labels (the MRF's warm start)."""
+        gmms, init = voted, None
         for _ in range(self.config.first_frame_rounds):
             seen, init, _, _, plabels, _ = self._labelled(features, offsets, gmms, near, init,
                                                           None, {})
@@ -504,8 +505,9 @@ class Segmenter:
                 lambda: self.measure_offsets(points, inner.at(body), frame_id, inner, near))
 
         offsets = offsets_from_body(carried)
-        if state is None:
-            gmms, init = self._first_gmms(features, offsets, near, rng, warnings)
+        if state is None:   # k-means votes on colour alone: both labellings start from it
+            voted = self.first_appearance(features, near)
+            gmms, init = self._first_gmms(features, voted, offsets, near, rng, warnings)
             pool, previous = None, None
         else:
             gmms = self._updated_gmms(state, metrics, warnings)
@@ -516,7 +518,7 @@ class Segmenter:
         if state is None and seen.point_cost is not None and cfg.skin_level_smoothing > 0:
             carried = self._with_skin_level(carried, offsets(), plabels, near)
             offsets = offsets_from_body(carried)   # the frame again, from its skin level
-            gmms, init = self._first_gmms(features, offsets, near, rng, warnings)
+            gmms, init = self._first_gmms(features, voted, offsets, near, rng, warnings)
             seen, labels, unary, value, plabels, scores = self._labelled(
                 features, offsets, gmms, near, init, previous, metrics)
         reference = gmms if state is None else state.reference
