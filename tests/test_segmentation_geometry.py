@@ -145,22 +145,6 @@ def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
     assert np.median(after[top]) > 0.010
 
 
-def _thin_arm_scan(model, hand_out: float = 0.0):
-    """Points on a drawn body (:func:`_sampled_body`) moved along their normals: the torso 12
-    mm out (a top), the left upper arm and forearm 10 mm in, the left hand ``hand_out`` m out.
-    Returns the body, the surface faces, its vertices, the points and the sure skin of the
-    hands and feet (``Segmenter.limb_ends``, tshirt_shorts)."""
-    start, surface, mesh, points, face, _ = _sampled_body(model)
-    part = model.data.part_labels[surface[face, 0]]
-    top = part == PART_INDEX["torso"]
-    thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
-    hand = part == PART_INDEX["hand_l"]
-    out = np.select([top, thin, hand], [0.012, -0.010, hand_out])
-    points = points + mesh.face_normals[face] * out[:, None]
-    ends = Segmenter(model, load_garment_config("tshirt_shorts"), load_config().segment).limb_ends
-    return start, surface, np.asarray(mesh.vertices), points, ends
-
-
 def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_model):
     """The left arm's skin 10 mm inside the body the model can make (the generator's
     cap-sleeve seed 3, docs/decisions.md), the torso 12 mm out (a top). Its points inside push
@@ -168,7 +152,14 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
     holding it the fit turns the arm off the scan (its hand about 11 cm away); with it the hand
     stays."""
     data = open_model.data
-    start, surface, truth, points, ends = _thin_arm_scan(open_model)
+    start, surface, mesh, points, face, _ = _sampled_body(open_model)
+    truth = np.asarray(mesh.vertices)
+    part = data.part_labels[surface[face, 0]]
+    top = part == PART_INDEX["torso"]
+    thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
+    points = points + mesh.face_normals[face] * np.select([top, thin], [0.012, -0.010])[:, None]
+    ends = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                     load_config().segment).limb_ends
     hand = data.part_labels == PART_INDEX["hand_l"]
     assert ends[hand].all() and not ends[data.part_labels == PART_INDEX["upper_arm_l"]].any()
     assert not ends[data.part_labels == PART_INDEX["head"]].any()
@@ -182,29 +173,6 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
         moved[weight] = float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
     assert moved[1.0] > 0.05
     assert moved[10.0] < 0.01
-
-
-def test_a_hand_bigger_than_the_shape_space_still_holds_its_arm(open_model):
-    """The arm of the test above, its hand's skin 10 mm outside the biggest hand the model can
-    make (cap-sleeve seed 6's right hand, docs/decisions.md). Pulled with the other points' 5
-    mm bandwidth its points lie where the pull is flat, and the arm turns off the scan; with
-    the anchors' wider bandwidth (``segment.inner_limb_end_sigma``) the hand stays. A hand the
-    model fits stays too, less tightly (about 10 mm against 2: the wide pull is softer near the
-    surface)."""
-    data = open_model.data
-    hand = data.part_labels == PART_INDEX["hand_l"]
-    moved = {}
-    for out, anchor_sigma in ((0.010, 0.005), (0.010, 0.010), (0.0, 0.010)):
-        start, surface, truth, points, ends = _thin_arm_scan(open_model, hand_out=out)
-        fit = fit_inner_body(open_model, points, start, surface, sigma=0.005,
-                             inside_weight=10.0, pose_weight=1.0, shape_weight=1e-3, rounds=6,
-                             iterations=20, max_points=8000, anchors=ends, anchor_weight=10.0,
-                             anchor_sigma=anchor_sigma)
-        v = body_vertices(open_model, fit)
-        moved[out, anchor_sigma] = float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
-    assert moved[0.010, 0.005] > 0.05
-    assert moved[0.010, 0.010] < 0.03
-    assert moved[0.0, 0.010] < 0.015   # the narrow pull: the test above
 
 
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):

@@ -253,7 +253,6 @@ class SegmentConfig:
     inner_sigma: float = 0.005        # m; Geman-McClure bandwidth of the inner body's fit
     inner_inside_weight: float = 10.0  # scan points inside the body push this much harder
     inner_limb_end_weight: float = 10.0  # sure skin of hands, feet: holds the body both sides
-    inner_limb_end_sigma: float = 0.01  # m; their pull's bandwidth (a hand bigger than the model's)
     inner_pose_weight: float = 1.0    # per rad^2 of pose change from the stage-1 fit
     inner_shape_weight: float = 0.001  # per unit beta^2
     inner_rounds: int = 6             # correspondence updates of the inner body's fit
@@ -287,7 +286,7 @@ class SegmentConfig:
         "confusion_full": "positive", "offset_threshold": "positive", "offset_width": "positive",
         "tight_cloth_cost": "non_negative", "inner_sigma": "positive",
         "inner_inside_weight": "non_negative", "inner_pose_weight": "non_negative",
-        "inner_limb_end_weight": "non_negative", "inner_limb_end_sigma": "positive",
+        "inner_limb_end_weight": "non_negative",
         "inner_shape_weight": "non_negative", "inner_rounds": "count",
         "inner_iterations": "count", "inner_points": "count", "geometry_points": "count",
         "offset_reach": "positive",

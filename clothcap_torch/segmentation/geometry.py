@@ -134,8 +134,8 @@ def signed_residuals(points: torch.Tensor, vertices: torch.Tensor, faces: torch.
 
 
 def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: float,
-                      anchored: torch.Tensor | None = None, anchor_weight: float = 1.0,
-                      anchor_sigma: float | None = None) -> torch.Tensor:
+                      anchored: torch.Tensor | None = None, anchor_weight: float = 1.0
+                      ) -> torch.Tensor:
     """The inner body's data term: mean over scan points of
     ``w_out rho(max(r, 0)) + w_in rho(max(-r, 0))`` with the Geman-McClure ``rho`` of bandwidth
     ``sigma`` (paper Eq. 4's robustifier).
@@ -146,13 +146,10 @@ def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: floa
     the limbs' ends (``anchored``: the hands and feet where no garment covers them) are skin
     wherever they lie, so they pull from outside ``anchor_weight`` times as hard (``w_out``; 1
     for the others): without them a limb the shape cannot make thin enough turns off the
-    scan, its points inside the body costing more than outside it. Being skin for sure, they
-    pull with their own bandwidth ``anchor_sigma`` (``sigma`` if None): a hand the shape
-    cannot make as big as it is leaves its points outside the model's hand, where a pull of
-    bandwidth ``sigma`` is flat and would let the arm turn away unheld.
+    scan, its points inside the body costing more than outside it.
 
     Args:
-        residuals: (N,) signed distances (m, positive outside); sigma, anchor_sigma: metres;
+        residuals: (N,) signed distances (m, positive outside); sigma: metres;
         anchored: (N,) bool or None.
     Returns:
         a scalar in [0, max(1, w_anchor) + w_in).
@@ -162,23 +159,22 @@ def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: floa
     s2 = sigma * sigma
     pull = outside / (outside + s2)
     if anchored is not None:
-        a2 = s2 if anchor_sigma is None else anchor_sigma * anchor_sigma
-        pull = torch.where(anchored, anchor_weight * outside / (outside + a2), pull)
+        pull = torch.where(anchored, anchor_weight * pull, pull)
     return (pull + inside_weight * inside / (inside + s2)).mean()
 
 
 def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.ndarray,
                    sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
                    rounds: int, iterations: int, max_points: int, seed: int = 0,
-                   anchors: np.ndarray | None = None, anchor_weight: float = 1.0,
-                   anchor_sigma: float | None = None) -> BodyParameters:
+                   anchors: np.ndarray | None = None, anchor_weight: float = 1.0
+                   ) -> BodyParameters:
     """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
     fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
     ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
     on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface.
     ``anchors (V,)`` marks the vertices that hold the body on both sides (the sure skin of the
     hands and feet): a point whose nearest face has all three is anchored with
-    ``anchor_weight`` and bandwidth ``anchor_sigma`` (:func:`inner_body_energy`)."""
+    ``anchor_weight`` (:func:`inner_body_energy`)."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:
@@ -205,8 +201,7 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
             optimizer.zero_grad()
             verts = model(betas, pose, transl).vertices[0]
             energy = (inner_body_energy(signed_residuals(pts, verts, faces_t, ids, bary),
-                                        sigma, inside_weight, anchored, anchor_weight,
-                                        anchor_sigma)
+                                        sigma, inside_weight, anchored, anchor_weight)
                       + pose_weight * ((pose - pose0) ** 2).sum()
                       + shape_weight * (betas ** 2).sum())
             energy.backward()

@@ -228,8 +228,7 @@ class Segmenter:
                               cfg.inner_inside_weight, cfg.inner_pose_weight,
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
                               cfg.inner_points, seed=self.seed + frame_id,
-                              anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight,
-                              anchor_sigma=cfg.inner_limb_end_sigma)
+                              anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight)
 
     def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
