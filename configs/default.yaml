@@ -153,6 +153,9 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   inner_limb_end_weight: 10.0  # points on the hands' and feet's sure skin (no garment covers
                        # it) hold the body on both sides this hard: a hand keeps its arm on
                        # the scan (the head, whose shape the model follows least, is not one)
+  inner_limb_end_size: true  # the inner body's fit gives each hand and foot a size of its own
+                       # (an offset along its normals): a hand bigger than the shape space
+                       # makes still lies on its points, and holds its arm
   inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
   inner_shape_weight: 0.001  # per unit beta^2
   inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)

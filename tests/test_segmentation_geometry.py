@@ -175,12 +175,49 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
     assert moved[10.0] < 0.01
 
 
+def test_a_hand_bigger_than_the_shape_space_still_holds_its_arm(open_model):
+    """The thin left arm of the test above, and its hand's skin 10 mm outside the hand the
+    model can make (the generator's cap-sleeve seed 6's right hand, docs/decisions.md). The
+    hand's points then lie where the Geman-McClure pull of 5 mm is nearly flat, and the fit
+    turned the arm off the scan (the hand about 15 cm away, measured); with a size of its own
+    per hand and foot the hand lies on its points and stays (3.6 mm, measured). A hand that
+    fits is left where it was."""
+    data = open_model.data
+    start, surface, mesh, points, face, _ = _sampled_body(open_model)
+    truth = np.asarray(mesh.vertices)
+    part = data.part_labels[surface[face, 0]]
+    top = part == PART_INDEX["torso"]
+    thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
+    big = part == PART_INDEX["hand_l"]
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                          load_config().segment)
+    groups = segmenter.limb_end_groups
+    hand = data.part_labels == PART_INDEX["hand_l"]
+    assert set(np.unique(groups[segmenter.limb_ends])) == {0, 1, 2, 3}
+    assert (groups[~segmenter.limb_ends] == -1).all() and len(np.unique(groups[hand])) == 1
+
+    def hand_moved(hand_out: float, sized: np.ndarray | None) -> float:
+        shift = np.select([top, thin, big], [0.012, -0.010, hand_out])[:, None]
+        fit = fit_inner_body(open_model, points + mesh.face_normals[face] * shift, start,
+                             surface, sigma=0.005, inside_weight=10.0, pose_weight=1.0,
+                             shape_weight=1e-3, rounds=6, iterations=20, max_points=8000,
+                             anchors=segmenter.limb_ends, anchor_weight=10.0, sized=sized)
+        v = body_vertices(open_model, fit)
+        return float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
+
+    assert hand_moved(0.010, None) > 0.05
+    assert hand_moved(0.010, groups) < 0.008
+    assert hand_moved(0.0, groups) < 0.004   # 2.1 mm measured (1.9 without the sizes)
+
+
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
     """A beige top with cap sleeves on light skin (seed 2, not one the weights were chosen on),
     fitted by stage 1 (A-pose) and segmented with colour and prior only, then with the
-    geometric evidence (offset unary and offset-sensitive Potts, the skin level): measured
-    0.931 -> 0.989 of the points labelled right (seeds 3, 5, 6: 0.916 -> 0.971, 0.900 ->
-    0.943, 0.943 -> 0.959; without the skin level 0.987, 0.959, 0.941, 0.959)."""
+    geometric evidence (offset unary and offset-sensitive Potts, the skin level, each limb
+    end sized on its own in the inner fit): measured 0.931 -> 0.988 of the points labelled
+    right (seeds 3, 5, 6: 0.916 -> 0.974, 0.900 -> 0.943, 0.943 -> 0.995; without the limb
+    ends' sizes 0.989, 0.971, 0.943, 0.959; without the skin level either 0.987, 0.959, 0.941,
+    0.959)."""
     import dataclasses
 
     from clothcap_torch.stages.align.single_mesh import SingleMeshAligner

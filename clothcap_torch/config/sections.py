@@ -253,6 +253,7 @@ class SegmentConfig:
     inner_sigma: float = 0.005        # m; Geman-McClure bandwidth of the inner body's fit
     inner_inside_weight: float = 10.0  # scan points inside the body push this much harder
     inner_limb_end_weight: float = 10.0  # sure skin of hands, feet: holds the body both sides
+    inner_limb_end_size: bool = True   # each limb end sized on its own in the inner fit
     inner_pose_weight: float = 1.0    # per rad^2 of pose change from the stage-1 fit
     inner_shape_weight: float = 0.001  # per unit beta^2
     inner_rounds: int = 6             # correspondence updates of the inner body's fit

@@ -29,6 +29,7 @@ colours keep deciding where they separate.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 from dataclasses import dataclass
 
@@ -166,15 +167,19 @@ def inner_body_energy(residuals: torch.Tensor, sigma: float, inside_weight: floa
 def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.ndarray,
                    sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
                    rounds: int, iterations: int, max_points: int, seed: int = 0,
-                   anchors: np.ndarray | None = None, anchor_weight: float = 1.0
-                   ) -> BodyParameters:
+                   anchors: np.ndarray | None = None, anchor_weight: float = 1.0,
+                   sized: np.ndarray | None = None) -> BodyParameters:
     """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
     fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
     ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
     on at most ``max_points`` of the scan ``points (N, 3)``; ``faces`` the model's surface.
     ``anchors (V,)`` marks the vertices that hold the body on both sides (the sure skin of the
     hands and feet): a point whose nearest face has all three is anchored with
-    ``anchor_weight`` (:func:`inner_body_energy`)."""
+    ``anchor_weight`` (:func:`inner_body_energy`). ``sized (V,)`` (ints, -1 for none) groups
+    vertices that each get a size of their own during the fit: one offset (m) along their
+    rest normals per group (a hand the shape space cannot make as big as the subject's then
+    still lies on its points, and holds its arm there; the returned body is the model's,
+    without the sizes)."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:
@@ -187,19 +192,20 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
                            for a in (start.betas, start.pose, start.transl))
     pose0 = pose.clone()
     params = [betas, pose, transl]
+    body = _sized_body(model, sized, params, faces_t)
     for p in params:
         p.requires_grad_(True)
     optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations,
                                   line_search_fn="strong_wolfe")
     for _ in range(rounds):
         with torch.no_grad():
-            current = model(betas, pose, transl).vertices[0]
+            current = body()
             ids, _, bary = closest_points(MeshIndex(current, faces_t), current, faces_t, pts)
             anchored = None if anchor_faces is None else anchor_faces[ids]
 
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
-            verts = model(betas, pose, transl).vertices[0]
+            verts = body()
             energy = (inner_body_energy(signed_residuals(pts, verts, faces_t, ids, bary),
                                         sigma, inside_weight, anchored, anchor_weight)
                       + pose_weight * ((pose - pose0) ** 2).sum()
@@ -209,7 +215,35 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
 
         with timed("optimisation"):
             optimizer.step(closure)
-    return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in params))
+    return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in params[:3]))
+
+
+def _sized_body(model, sized: np.ndarray | None, params: list[torch.Tensor],
+                faces: torch.Tensor) -> Callable[[], torch.Tensor]:
+    """The fit's posed vertices (V, 3) as a function of ``params`` (betas, pose, transl): the
+    model's, or with ``sized`` groups, the rest shape ``T(beta) + s_g n_i`` posed (``n_i`` the
+    template's rest normals on the vertices of group ``g``, its size ``s_g`` in metres; the
+    sizes (G,) are appended to ``params``)."""
+    betas, pose, transl = params
+    if sized is None or not (np.asarray(sized) >= 0).any():
+        return lambda: model(betas, pose, transl).vertices[0]
+    group = torch.as_tensor(np.asarray(sized), device=betas.device)
+    size = torch.zeros(int(group.max()) + 1, dtype=betas.dtype, device=betas.device)
+    params.append(size)
+    template = model.v_template
+    tri = template[faces]
+    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
+    normal = torch.zeros_like(template).index_add_(0, faces.reshape(-1),
+                                                   area.repeat_interleave(3, dim=0))
+    normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-12)
+    inside = group >= 0
+    direction = torch.where(inside[:, None], normal, torch.zeros_like(normal))
+    which = group.clamp(min=0)
+
+    def body() -> torch.Tensor:
+        rest = model.shape(betas)[0] + (size[which][:, None] * direction)[None]
+        return model.pose_vertices(rest, betas, pose, transl)[0]
+    return body
 
 
 def body_vertices(model, body: BodyParameters) -> np.ndarray:

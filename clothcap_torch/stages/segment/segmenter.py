@@ -124,6 +124,9 @@ class Segmenter:
         self.likely = levels == 0
         self.sure_skin = self.likely[:, 0] & self.unlikely[:, 1:].all(axis=1)
         self.limb_ends = self.sure_skin & np.isin(data.part_labels, LIMB_ENDS)  # hold limbs
+        self.limb_end_groups = np.full(data.num_vertices, -1)   # each its own size
+        for g, part in enumerate(LIMB_ENDS):
+            self.limb_end_groups[self.limb_ends & (data.part_labels == part)] = g
         sure = np.flatnonzero(self.sure_skin)   # each vertex's nearest sure-skin part (rest)
         self.judged_by = None if not len(sure) else self.part_labels[sure[KDTree(
             self.rest[sure]).query(self.rest, k=1)[1].astype(np.int64)]]
@@ -228,7 +231,8 @@ class Segmenter:
                               cfg.inner_inside_weight, cfg.inner_pose_weight,
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
                               cfg.inner_points, seed=self.seed + frame_id,
-                              anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight)
+                              anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight,
+                              sized=self.limb_end_groups if cfg.inner_limb_end_size else None)
 
     def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
