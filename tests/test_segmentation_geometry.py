@@ -145,6 +145,33 @@ def test_the_inner_body_lies_on_the_skin_and_under_the_cloth(open_model):
     assert np.median(after[top]) > 0.010
 
 
+def _thin_left_arm(model, hand_out: float = 0.0):
+    """The model's own surface, sampled (:func:`_sampled_body`), with the torso's points 12 mm
+    out (a top), the left upper arm's and forearm's 10 mm in (thinner than the shape space
+    makes them) and the left hand's ``hand_out`` (m) out: the start, the surface faces, the
+    true vertices (V, 3) and the points (N, 3)."""
+    start, surface, mesh, points, face, _ = _sampled_body(model)
+    part = model.data.part_labels[surface[face, 0]]
+    shift = np.select([part == PART_INDEX["torso"],
+                       np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]]),
+                       part == PART_INDEX["hand_l"]], [0.012, -0.010, hand_out])
+    moved = points + mesh.face_normals[face] * shift[:, None]
+    return start, surface, np.asarray(mesh.vertices), moved
+
+
+def _hand_moved(model, hand_out: float, segmenter: Segmenter, anchor_weight: float,
+                sized: np.ndarray | None = None) -> float:
+    """How far (m, mean over its vertices) the inner fit of :func:`_thin_left_arm` moves the
+    left hand from where it was."""
+    start, surface, truth, points = _thin_left_arm(model, hand_out)
+    fit = fit_inner_body(model, points, start, surface, sigma=0.005, inside_weight=10.0,
+                         pose_weight=1.0, shape_weight=1e-3, rounds=6, iterations=20,
+                         max_points=8000, anchors=segmenter.limb_ends,
+                         anchor_weight=anchor_weight, sized=sized)
+    hand = model.data.part_labels == PART_INDEX["hand_l"]
+    return float(np.linalg.norm(body_vertices(model, fit)[hand] - truth[hand], axis=1).mean())
+
+
 def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_model):
     """The left arm's skin 10 mm inside the body the model can make (the generator's
     cap-sleeve seed 3, docs/decisions.md), the torso 12 mm out (a top). Its points inside push
@@ -152,27 +179,15 @@ def test_the_hands_hold_an_arm_thinner_than_the_shape_space_on_the_scan(open_mod
     holding it the fit turns the arm off the scan (its hand about 11 cm away); with it the hand
     stays."""
     data = open_model.data
-    start, surface, mesh, points, face, _ = _sampled_body(open_model)
-    truth = np.asarray(mesh.vertices)
-    part = data.part_labels[surface[face, 0]]
-    top = part == PART_INDEX["torso"]
-    thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
-    points = points + mesh.face_normals[face] * np.select([top, thin], [0.012, -0.010])[:, None]
-    ends = Segmenter(open_model, load_garment_config("tshirt_shorts"),
-                     load_config().segment).limb_ends
-    hand = data.part_labels == PART_INDEX["hand_l"]
-    assert ends[hand].all() and not ends[data.part_labels == PART_INDEX["upper_arm_l"]].any()
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                          load_config().segment)
+    ends = segmenter.limb_ends
+    assert ends[data.part_labels == PART_INDEX["hand_l"]].all()
+    assert not ends[data.part_labels == PART_INDEX["upper_arm_l"]].any()
     assert not ends[data.part_labels == PART_INDEX["head"]].any()
-    moved = {}
-    for weight in (1.0, 10.0):   # 1: the outside pull of every other point (no anchor)
-        fit = fit_inner_body(open_model, points, start, surface, sigma=0.005,
-                             inside_weight=10.0, pose_weight=1.0, shape_weight=1e-3, rounds=6,
-                             iterations=20, max_points=8000, anchors=ends,
-                             anchor_weight=weight)
-        v = body_vertices(open_model, fit)
-        moved[weight] = float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
-    assert moved[1.0] > 0.05
-    assert moved[10.0] < 0.01
+    # weight 1: the outside pull of every other point (no anchor)
+    assert _hand_moved(open_model, 0.0, segmenter, 1.0) > 0.05
+    assert _hand_moved(open_model, 0.0, segmenter, 10.0) < 0.01
 
 
 def test_a_hand_bigger_than_the_shape_space_still_holds_its_arm(open_model):
@@ -182,32 +197,16 @@ def test_a_hand_bigger_than_the_shape_space_still_holds_its_arm(open_model):
     turned the arm off the scan (the hand about 15 cm away, measured); with a size of its own
     per hand and foot the hand lies on its points and stays (3.6 mm, measured). A hand that
     fits is left where it was."""
-    data = open_model.data
-    start, surface, mesh, points, face, _ = _sampled_body(open_model)
-    truth = np.asarray(mesh.vertices)
-    part = data.part_labels[surface[face, 0]]
-    top = part == PART_INDEX["torso"]
-    thin = np.isin(part, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
-    big = part == PART_INDEX["hand_l"]
     segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"),
                           load_config().segment)
     groups = segmenter.limb_end_groups
-    hand = data.part_labels == PART_INDEX["hand_l"]
+    hand = open_model.data.part_labels == PART_INDEX["hand_l"]
     assert set(np.unique(groups[segmenter.limb_ends])) == {0, 1, 2, 3}
     assert (groups[~segmenter.limb_ends] == -1).all() and len(np.unique(groups[hand])) == 1
-
-    def hand_moved(hand_out: float, sized: np.ndarray | None) -> float:
-        shift = np.select([top, thin, big], [0.012, -0.010, hand_out])[:, None]
-        fit = fit_inner_body(open_model, points + mesh.face_normals[face] * shift, start,
-                             surface, sigma=0.005, inside_weight=10.0, pose_weight=1.0,
-                             shape_weight=1e-3, rounds=6, iterations=20, max_points=8000,
-                             anchors=segmenter.limb_ends, anchor_weight=10.0, sized=sized)
-        v = body_vertices(open_model, fit)
-        return float(np.linalg.norm(v[hand] - truth[hand], axis=1).mean())
-
-    assert hand_moved(0.010, None) > 0.05
-    assert hand_moved(0.010, groups) < 0.008
-    assert hand_moved(0.0, groups) < 0.004   # 2.1 mm measured (1.9 without the sizes)
+    assert _hand_moved(open_model, 0.010, segmenter, 10.0) > 0.05
+    assert _hand_moved(open_model, 0.010, segmenter, 10.0, groups) < 0.008
+    # a hand that fits: 2.1 mm measured (1.9 without the sizes)
+    assert _hand_moved(open_model, 0.0, segmenter, 10.0, groups) < 0.004
 
 
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):
