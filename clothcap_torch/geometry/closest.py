@@ -275,6 +275,17 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
     return unit(vertex), unit(edge)
 
 
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals (V, 3) of a triangle mesh, in torch (a vertex in no
+    face gets 0)."""
+    tri = vertices[faces]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = torch.zeros_like(vertices)
+    for k in range(3):
+        normals.index_add_(0, faces[:, k], fn)
+    return normals / normals.norm(dim=1, keepdim=True).clamp(min=1e-15)
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unit face normals (F, 3) (right-handed vertex order)."""
     tri = vertices[faces]

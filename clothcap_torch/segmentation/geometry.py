@@ -39,7 +39,7 @@ import torch
 from scipy.sparse.csgraph import laplacian
 from scipy.sparse.linalg import spsolve
 
-from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points
+from ..geometry.closest import MeshIndex, SurfaceIndex, closest_points, vertex_normals
 from ..geometry.linear_maps import gather_rows
 from ..timing import timed
 from .appearance import ClassGMMs
@@ -191,8 +191,8 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
     betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None].clone()
                            for a in (start.betas, start.pose, start.transl))
     pose0 = pose.clone()
-    params = [betas, pose, transl]
-    body = _sized_body(model, sized, params, faces_t)
+    body, sizes = _sized_body(model, sized, betas, pose, transl, faces_t)
+    params = [betas, pose, transl, *sizes]
     for p in params:
         p.requires_grad_(True)
     optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations,
@@ -215,35 +215,28 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
 
         with timed("optimisation"):
             optimizer.step(closure)
-    return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in params[:3]))
+    return BodyParameters(*(p.detach()[0].cpu().double().numpy() for p in (betas, pose, transl)))
 
 
-def _sized_body(model, sized: np.ndarray | None, params: list[torch.Tensor],
-                faces: torch.Tensor) -> Callable[[], torch.Tensor]:
-    """The fit's posed vertices (V, 3) as a function of ``params`` (betas, pose, transl): the
+def _sized_body(model, sized: np.ndarray | None, betas: torch.Tensor, pose: torch.Tensor,
+                transl: torch.Tensor, faces: torch.Tensor
+                ) -> tuple[Callable[[], torch.Tensor], list[torch.Tensor]]:
+    """The fit's posed vertices (V, 3) as a function of ``betas``, ``pose``, ``transl``: the
     model's, or with ``sized`` groups, the rest shape ``T(beta) + s_g n_i`` posed (``n_i`` the
-    template's rest normals on the vertices of group ``g``, its size ``s_g`` in metres; the
-    sizes (G,) are appended to ``params``)."""
-    betas, pose, transl = params
+    template's rest normals on the vertices of group ``g``, its size ``s_g`` in metres); and
+    the sizes to optimise with them ((G,), or none)."""
     if sized is None or not (np.asarray(sized) >= 0).any():
-        return lambda: model(betas, pose, transl).vertices[0]
+        return (lambda: model(betas, pose, transl).vertices[0]), []
     group = torch.as_tensor(np.asarray(sized), device=betas.device)
     size = torch.zeros(int(group.max()) + 1, dtype=betas.dtype, device=betas.device)
-    params.append(size)
-    template = model.v_template
-    tri = template[faces]
-    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
-    normal = torch.zeros_like(template).index_add_(0, faces.reshape(-1),
-                                                   area.repeat_interleave(3, dim=0))
-    normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-12)
-    inside = group >= 0
-    direction = torch.where(inside[:, None], normal, torch.zeros_like(normal))
+    normal = vertex_normals(model.v_template, faces)
+    direction = torch.where((group >= 0)[:, None], normal, torch.zeros_like(normal))
     which = group.clamp(min=0)
 
     def body() -> torch.Tensor:
         rest = model.shape(betas)[0] + (size[which][:, None] * direction)[None]
         return model.pose_vertices(rest, betas, pose, transl)[0]
-    return body
+    return body, [size]
 
 
 def body_vertices(model, body: BodyParameters) -> np.ndarray:

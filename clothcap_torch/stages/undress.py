@@ -49,7 +49,8 @@ from ..config import Config, RetargetConfig
 from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
                               signed_cloth_distance, tight_to_cloth)
 from ..energies.terms import data_term, geman_mcclure
-from ..geometry.closest import MeshIndex, closest_on_mesh, closest_point_on_triangles
+from ..geometry.closest import (MeshIndex, closest_on_mesh, closest_point_on_triangles,
+                                vertex_normals)
 from ..geometry.uv import bake
 from ..io.chunk import is_seeded
 from ..io.exr import write_vector_map
@@ -137,7 +138,7 @@ class Undresser:
             closest, _ = closest_point_on_triangles(mine, tri)
             normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             normal = normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-15)
-            own = _vertex_normals(body.detach(), self.topology.surface_faces)[self.covered]
+            own = vertex_normals(body.detach(), self.topology.surface_faces)[self.covered]
             normal = torch.where(((normal * own).sum(1) < 0)[:, None], -normal, normal)
             near = (closest - mine).norm(dim=1) < self.config.cloth_radius
         return ClothTarget(self.covered[near], closest[near], normal[near])
@@ -293,15 +294,6 @@ class Undresser:
         cloth = self.cloth_target(posed, frame.cloth(posed))
         s = signed_cloth_distance(posed[cloth.vertices], cloth.closest, cloth.normals)
         return float((s > tolerance).to(torch.float64).mean()) if len(s) else 0.0
-
-
-def _vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    tri = vertices[faces]
-    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = torch.zeros_like(vertices)
-    for k in range(3):
-        normals.index_add_(0, faces[:, k], fn)
-    return normals / normals.norm(dim=1, keepdim=True).clamp(min=1e-15)
 
 
 @dataclass
