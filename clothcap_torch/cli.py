@@ -182,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     segp.add_argument("out", type=Path, help="the output folder of clothcap align")
     segp.add_argument("--garments", required=True,
                       help=f"garment configuration: {shipped} or a YAML file")
+    segp.add_argument("--mcs-scan", type=Path, default=None,
+                      help="a minimally clothed scan of the subject: its shape is the body "
+                           "under the cloth (default: the sequence manifest's minimal_scan)")
     _frame_flags(segp)
     _common(segp)
     segp.set_defaults(func=commands.cmd_segment)
@@ -245,8 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"garment configuration: {shipped} or a YAML file")
     runp.add_argument("--out", type=Path, default=None, help="the output folder")
     runp.add_argument("--mcs-scan", type=Path, default=None,
-                      help="a minimally clothed scan of the subject for undress (default: the "
-                           "manifest's minimal_scan, else estimated from the sequence)")
+                      help="a minimally clothed scan of the subject for segment and undress "
+                           "(default: the manifest's minimal_scan; else undress estimates the "
+                           "shape from the sequence)")
     runp.add_argument("--plan", type=Path, default=None,
                       help="a plan.json of clothcap plan / slurm: run one of its entries")
     runp.add_argument("--array-index", type=int, default=None,

@@ -181,7 +181,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     config = _config(args)
     model = _body_model(config)
     result = segment_sequence(args.out, args.garments, model, config, force=args.force,
-                              workers=args.workers, fail_fast=args.fail_fast)
+                              workers=args.workers, fail_fast=args.fail_fast,
+                              mcs_scan=args.mcs_scan)
     if result["flagged"]:
         log.warning("segment: %d frame(s) flagged low-confidence (see %s): %s",
                     len(result["flagged"]), stage_manifest(args.out, "segment"),

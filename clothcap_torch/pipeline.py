@@ -131,15 +131,16 @@ def align(scan_dir: str | Path, out: str | Path, config: Config | None = None,
 
 def segment(out: str | Path, garments: str | Path, config: Config | None = None,
             model: BodyModel | None = None, force: bool = False, workers: int = 1,
-            fail_fast: bool = False) -> StageResult:
+            fail_fast: bool = False, mcs_scan: str | Path | None = None) -> StageResult:
     """Garment segmentation of the aligned sequence in ``out`` (paper 5.2); ``garments`` is a
-    packaged configuration name or a YAML file."""
+    packaged configuration name or a YAML file; the body under the cloth from the minimally
+    clothed scan ``mcs_scan``, else the sequence's ``minimal_scan``, where there is one."""
     from .stages.segment.driver import segment_sequence
 
     config, model = _setup(config, model)
     out = Path(out)
     return _stage("segment", out, lambda: segment_sequence(out, garments, model, config, force,
-                                                           workers, fail_fast))
+                                                           workers, fail_fast, mcs_scan))
 
 
 def track_garments(out: str | Path, config: Config | None = None,
@@ -300,7 +301,7 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
         mcs_scan: str | Path | None = None) -> RunResult:
     """Every stage over the scan folder ``scan_dir`` into ``out`` (see the module
     docstring); ``progress`` is called with each stage's result as it ends; ``mcs_scan`` a
-    minimally clothed scan of the subject for ``undress``."""
+    minimally clothed scan of the subject for ``segment`` and ``undress``."""
     config, model = _setup(config, model)
     scan_dir, out = Path(scan_dir), Path(out)
     load_garment_config(garments)          # an unknown configuration fails before any work
@@ -316,7 +317,8 @@ def run(scan_dir: str | Path, garments: str | Path, out: str | Path,
     began = time.perf_counter()
     steps: dict[str, Callable[[], StageResult]] = {
         "align": lambda: align(scan_dir, out, config, model, force, workers, fail_fast),
-        "segment": lambda: segment(out, garments, config, model, force, workers, fail_fast),
+        "segment": lambda: segment(out, garments, config, model, force, workers, fail_fast,
+                                   mcs_scan),
         "track_garments": lambda: track_garments(out, config, model, force, workers,
                                                  fail_fast),
         "undress": lambda: undress(out, config, model, mcs_scan, force, workers, fail_fast)}

@@ -20,8 +20,10 @@ from clothcap_torch.config import garment_config_names, load_config, load_garmen
 from clothcap_torch.errors import ClothCapError, ConfigError
 from clothcap_torch.eval.segmentation import curve_distance_mm, evaluate_segmentation
 from clothcap_torch.io.schema import check_arrays, validate
+from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError,
                                                     colour_features, kmeans_voting, rgb_to_hsv)
+from clothcap_torch.segmentation.geometry import BodyParameters
 from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
                                              solve_exhaustive)
 from clothcap_torch.segmentation.region_growing import grow_labels, point_spacing
@@ -462,6 +464,30 @@ def test_outputs_follow_the_schema_and_the_manifest(segmented):
             probabilities = data["vertex_probabilities"]
             assert np.allclose(probabilities.sum(1), 1, atol=1e-4)
         assert frame["metrics"]["rings_found"] == 7 and "warnings" not in frame
+
+
+def test_the_minimally_clothed_scan_is_the_body_under_the_cloth(segmented):
+    """The sequence has a minimally clothed scan (the generator's minimal/scan.ply): its MCS is
+    fitted when the first frame is segmented, written, named in the manifest, and carried in
+    the state as the inner body's shape; a later frame's inner body is that shape posed."""
+    seq, out, model = segmented
+    run = json.loads((out / "segmentation" / "run.json").read_text())
+    scan = load_sequence(seq).minimal_scan.scan
+    assert run["input"]["minimal_scan"] == str(scan)
+    with np.load(out / ARTIFACTS["minimal_shape"]["path"]) as data:
+        rest, betas = data["vertices"], data["betas"]
+        assert str(data["source"]) == str(scan)
+        assert json.loads(str(data["stats"]))["scan_to_mesh_mean_mm"] < 3.0
+    assert rest.shape == (model.num_vertices, 3) and np.isfinite(rest).all()
+    state = segment_stage._load_state(out / ARTIFACTS["state"]["path"])[0]
+    np.testing.assert_allclose(state.inner.rest, rest, atol=1e-6)
+    np.testing.assert_allclose(state.inner.betas, betas, atol=1e-6)
+    with np.load(out / "alignment" / "frames" / "frame_000003.npz") as fit:
+        body = BodyParameters.of(fit)
+    with np.load(seq / "ground_truth" / "frames" / "frame_000003.npz") as gt:
+        truth = gt["body_vertices"].astype(np.float64)
+    inner = state.inner.vertices(model, body)   # frame 3's inner body, on the true body
+    assert np.linalg.norm(inner - truth, axis=1).mean() < 0.012
 
 
 def test_rerun_skips_and_an_interrupted_run_resumes_to_the_same_result(segmented, monkeypatch,

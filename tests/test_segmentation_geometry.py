@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from pykdtree.kdtree import KDTree
 
 from clothcap_torch.body.parts import PART_INDEX
 from clothcap_torch.config import SynthConfig, load_config, load_garment_config
 from clothcap_torch.geometry.topology import surface_face_mask
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import ClassGMMs, SegmentationError
-from clothcap_torch.segmentation.geometry import (BodyParameters, body_vertices,
+from clothcap_torch.segmentation.geometry import (BodyParameters, MinimalShape, body_vertices,
                                                   colour_confusion, fit_inner_body,
                                                   inner_body_energy, label_evidence, offset_costs,
                                                   offsets_from, signed_offsets,
@@ -207,6 +208,38 @@ def test_a_hand_bigger_than_the_shape_space_still_holds_its_arm(open_model):
     assert _hand_moved(open_model, 0.010, segmenter, 10.0, groups) < 0.008
     # a hand that fits: 2.1 mm measured (1.9 without the sizes)
     assert _hand_moved(open_model, 0.0, segmenter, 10.0, groups) < 0.004
+
+
+def test_a_minimally_clothed_shape_holds_an_arm_the_shape_space_cannot_make(open_model):
+    """The thin left arm of the tests above (its skin 10 mm inside the body the model makes),
+    the torso 12 mm out (a top), and the subject's minimally clothed shape known: the same
+    body with that arm 10 mm thinner (an MCS fitted to a minimally clothed scan carries it).
+    Fitted from a shifted start with the shape held, the inner body lies on the arm's skin;
+    the model's own fit leaves the arm's points millimetres inside (or turns the arm off
+    them; measured 0.1 mm against 25 mm, median). The top's points stay 12 mm out."""
+    start, surface, truth, points = _thin_left_arm(open_model)
+    parts = open_model.data.part_labels
+    arm = np.isin(parts, [PART_INDEX["upper_arm_l"], PART_INDEX["forearm_l"]])
+    normals = trimesh.Trimesh(truth, surface, process=False).vertex_normals
+    rest = truth - 0.010 * normals * arm[:, None]           # the zero pose: rest = posed
+    minimal = MinimalShape(rest, start.betas)
+    moved = BodyParameters(start.betas, start.pose + 0.005, np.array([0.004, -0.003, 0.002]))
+    _, nearest = KDTree(truth).query(points)                  # each point's vertex
+    on_arm, on_torso = arm[nearest], parts[nearest] == PART_INDEX["torso"]
+    segmenter = Segmenter(open_model, load_garment_config("tshirt_shorts"),
+                          load_config().segment)
+    settings = dict(sigma=0.005, inside_weight=10.0, pose_weight=1.0, shape_weight=1e-3,
+                    rounds=6, iterations=20, max_points=8000, anchors=segmenter.limb_ends,
+                    anchor_weight=10.0)
+    fit = fit_inner_body(open_model, points, minimal.start(open_model, moved), surface,
+                         rest=minimal.rest, **settings)
+    np.testing.assert_allclose(fit.betas, minimal.betas, atol=1e-6)   # the shape is held
+    held = signed_offsets(points, body_vertices(open_model, fit, minimal.rest), surface)
+    model_fit = fit_inner_body(open_model, points, moved, surface, **settings)
+    own = signed_offsets(points, body_vertices(open_model, model_fit), surface)
+    assert np.median(np.abs(held[on_arm])) < 0.0015
+    assert np.median(np.abs(own[on_arm])) > 0.004
+    assert np.median(held[on_torso]) > 0.010
 
 
 def test_geometry_tells_a_skin_coloured_top_from_skin(tmp_path, open_model):

@@ -107,6 +107,10 @@ _SEGMENT = {
                    "point_ring": {"dtype": "int16", "shape": ["N"]}}},
     "segmented_mesh": {"path": f"segmentation/frames/{FRAME}.ply", "format": "ply",
                        "description": "the alignment A_k coloured by vertex label"},
+    "minimal_shape": {"path": "segmentation/minimal_shape.npz", "format": "npz",
+                      "description": "the inner body's shape where a minimally clothed scan "
+                                     "was given: its MCS in the rest pose, vertices (V, 3), "
+                                     "betas, source (the scan), stats"},
     "state": {"path": "segmentation/state.npz", "format": "npz",
               "description": "the appearance state and the inner body's shape after the "
                              "last finished frame (resume)"},

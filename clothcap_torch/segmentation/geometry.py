@@ -61,6 +61,28 @@ class BodyParameters:
 
 
 @dataclass
+class MinimalShape:
+    """The subject's minimally clothed shape (the MCS, paper 5.4), fitted to a minimally
+    clothed scan: rest vertices ``rest (V, 3)`` (metres, ``T(beta) + D``, the detail D off the
+    shape space included) and the ``betas (S,)`` whose joints pose it."""
+
+    rest: np.ndarray
+    betas: np.ndarray
+
+    def start(self, model, stage1: BodyParameters) -> BodyParameters:
+        """The inner fit's start from a frame's stage-1 fit: its pose, and the translation that
+        puts this shape's root joint where the stage-1 body's is (the root joint J_0(beta)
+        moves with the betas, and the translation moves the root joint)."""
+        dev, dtype = model.v_template.device, model.v_template.dtype
+        with torch.no_grad():
+            joints = model.joints(torch.as_tensor(np.stack([stage1.betas, self.betas]),
+                                                  dtype=dtype, device=dev))
+        root = (joints[0, 0] - joints[1, 0]).cpu().double().numpy()
+        return BodyParameters(np.asarray(self.betas, np.float64), stage1.pose,
+                              stage1.transl + root)
+
+
+@dataclass
 class InnerBody:
     """The first frame's inner body as a change of that frame's stage-1 fit: the shape
     ``betas (S,)`` and the pose and translation corrections ``pose_delta (P,)``,
@@ -72,10 +94,14 @@ class InnerBody:
     transl_delta: np.ndarray
     skin_level: float = float("nan")   # m; the first frame's median offset of sure skin
     level: np.ndarray | None = None    # (V,) m; the skin level (:func:`skin_level`) or none
+    rest: np.ndarray | None = None     # (V, 3) m; the subject's minimally clothed shape, posed
+    # in place of the model's T(betas) (``betas`` are then that shape's), or none
 
     @classmethod
-    def between(cls, inner: BodyParameters, stage1: BodyParameters) -> "InnerBody":
-        return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl)
+    def between(cls, inner: BodyParameters, stage1: BodyParameters,
+                rest: np.ndarray | None = None) -> "InnerBody":
+        return cls(inner.betas, inner.pose - stage1.pose, inner.transl - stage1.transl,
+                   rest=rest)
 
     def level_shift(self, offsets: np.ndarray, sure_skin: np.ndarray) -> float:
         """The drift (m) of the sure-skin points' median offset (``sure_skin (M,)`` marks them
@@ -95,6 +121,10 @@ class InnerBody:
         return BodyParameters(self.betas, stage1.pose + self.pose_delta,
                               stage1.transl + self.transl_delta)
 
+    def vertices(self, model, stage1: BodyParameters) -> np.ndarray:
+        """``(V, 3)`` float64: the inner body of a frame whose stage-1 fit is ``stage1``."""
+        return body_vertices(model, self.at(stage1), self.rest)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {"inner_betas": self.betas, "inner_pose_delta": self.pose_delta,
                   "inner_transl_delta": self.transl_delta}
@@ -102,6 +132,8 @@ class InnerBody:
             arrays["inner_skin_level"] = np.float64(self.skin_level)
         if self.level is not None:
             arrays["inner_level"] = self.level
+        if self.rest is not None:
+            arrays["inner_rest"] = self.rest
         return arrays
 
     @classmethod
@@ -113,6 +145,8 @@ class InnerBody:
                    float(arrays["inner_skin_level"]) if "inner_skin_level" in arrays
                    else float("nan"),
                    np.asarray(arrays["inner_level"], np.float64) if "inner_level" in arrays
+                   else None,
+                   np.asarray(arrays["inner_rest"], np.float64) if "inner_rest" in arrays
                    else None)
 
 
@@ -168,7 +202,8 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
                    sigma: float, inside_weight: float, pose_weight: float, shape_weight: float,
                    rounds: int, iterations: int, max_points: int, seed: int = 0,
                    anchors: np.ndarray | None = None, anchor_weight: float = 1.0,
-                   sized: np.ndarray | None = None) -> BodyParameters:
+                   sized: np.ndarray | None = None, rest: np.ndarray | None = None
+                   ) -> BodyParameters:
     """The inner body of one frame: shape, pose and translation from ``start`` (the stage-1
     fit), minimising :func:`inner_body_energy` plus ``pose_weight |theta - theta_0|^2`` and
     ``shape_weight |beta|^2``; ``rounds`` correspondence updates of ``iterations`` LBFGS steps
@@ -179,7 +214,11 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
     vertices that each get a size of their own during the fit: one offset (m) along their
     rest normals per group (a hand the shape space cannot make as big as the subject's then
     still lies on its points, and holds its arm there; the returned body is the model's,
-    without the sizes)."""
+    without the sizes). ``rest (V, 3)``: the subject's minimally clothed shape (the MCS,
+    fitted to a minimally clothed scan), whose betas ``start.betas`` are; the shape is then
+    held and only the pose and translation are fitted (``sized`` unused, the shape term a
+    constant):
+    an arm the shape space cannot make is in that shape already."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:
@@ -191,8 +230,13 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
     betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None].clone()
                            for a in (start.betas, start.pose, start.transl))
     pose0 = pose.clone()
-    body, sizes = _sized_body(model, sized, betas, pose, transl, faces_t)
-    params = [betas, pose, transl, *sizes]
+    if rest is None:
+        body, sizes = _sized_body(model, sized, betas, pose, transl, faces_t)
+        params = [betas, pose, transl, *sizes]
+    else:
+        shape = torch.as_tensor(np.asarray(rest), dtype=dtype, device=dev)[None]
+        body = lambda: model.pose_vertices(shape, betas, pose, transl)[0]  # noqa: E731
+        params = [pose, transl]
     for p in params:
         p.requires_grad_(True)
     optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations,
@@ -239,13 +283,16 @@ def _sized_body(model, sized: np.ndarray | None, betas: torch.Tensor, pose: torc
     return body, [size]
 
 
-def body_vertices(model, body: BodyParameters) -> np.ndarray:
-    """``(V, 3)`` float64 vertices of the body model at ``body``."""
+def body_vertices(model, body: BodyParameters, rest: np.ndarray | None = None) -> np.ndarray:
+    """``(V, 3)`` float64 vertices of the body model at ``body``; with ``rest`` (V, 3), that
+    rest shape posed in place of ``T(betas)`` (on the joints of ``betas``)."""
     dev, dtype = model.v_template.device, model.v_template.dtype
+    betas, pose, transl = (torch.as_tensor(a, dtype=dtype, device=dev)[None]
+                           for a in (body.betas, body.pose, body.transl))
     with torch.no_grad():
-        out = model(*(torch.as_tensor(a, dtype=dtype, device=dev)[None]
-                      for a in (body.betas, body.pose, body.transl)))
-    return out.vertices[0].cpu().double().numpy()
+        out = model(betas, pose, transl).vertices if rest is None else model.pose_vertices(
+            torch.as_tensor(rest, dtype=dtype, device=dev)[None], betas, pose, transl)
+    return out[0].cpu().double().numpy()
 
 
 def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -376,34 +376,47 @@ def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
                       points[seg["point_labels"] == 0], t(np.asarray(betas)))
 
 
-def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> str:
-    """Where the MCS comes from: a scan's resolved path, or ``sequence`` (estimated)."""
-    if mcs_scan is not None and from_sequence:
-        raise RetargetError("a minimally clothed scan and an estimate from the sequence were "
-                            "both asked for", fix="pass --mcs-scan or --mcs-from-sequence")
+def minimal_scan_source(seq: Any, mcs_scan: str | Path | None) -> str | None:
+    """The minimally clothed scan of the subject: ``mcs_scan``'s resolved path, else the
+    sequence manifest's ``minimal_scan``, else None."""
     if mcs_scan is not None:
         if not Path(mcs_scan).is_file():
             raise RetargetError(f"minimally clothed scan {mcs_scan} does not exist",
                                 expected="a PLY, OBJ or NPZ scan of the subject",
                                 fix="check the --mcs-scan path")
         return str(Path(mcs_scan).resolve())
-    if seq.minimal_scan is not None and not from_sequence:
+    if seq.minimal_scan is not None:
         return str(seq.minimal_scan.scan)
-    return "sequence"
+    return None
+
+
+def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> str:
+    """Where the MCS comes from: a scan's resolved path, or ``sequence`` (estimated)."""
+    if mcs_scan is not None and from_sequence:
+        raise RetargetError("a minimally clothed scan and an estimate from the sequence were "
+                            "both asked for", fix="pass --mcs-scan or --mcs-from-sequence")
+    return "sequence" if from_sequence else (minimal_scan_source(seq, mcs_scan) or "sequence")
+
+
+def read_minimal_scan(seq: Any, mcs_scan: str | Path | None) -> np.ndarray:
+    """The points (N, 3), metres, of ``mcs_scan`` (in the sequence's units and up axis) or of
+    the manifest's minimally clothed scan."""
+    from ..io.scans import read_scan
+
+    scan = (read_scan(mcs_scan, units=seq.units, up_axis=seq.up_axis)
+            if mcs_scan is not None else seq.read_minimal_scan())
+    return scan.points
 
 
 def _make_mcs(out: Path, seq: Any, model: BodyModel, config: Config, undresser: Undresser,
               source: str, mcs_scan: str | Path | None, parts: list[Part], done: list[int],
               track_betas: np.ndarray) -> None:
     """The MCS from its ``source``, written to ``OUT/undress/mcs.npz`` and ``mcs.ply``."""
-    from ..io.scans import read_scan
-
     ref = model.v_template
     ids = [f.frame_id for f in seq.frames]
     if source != "sequence":
-        scan = (read_scan(mcs_scan, units=seq.units, up_axis=seq.up_axis)
-                if mcs_scan is not None else seq.read_minimal_scan())
-        mcs, betas, stats = mcs_from_scan(scan.points, model, config, undresser)
+        mcs, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config,
+                                          undresser)
     else:
         chosen = np.unique(np.linspace(0, len(done) - 1, config.retarget.mcs_frames)
                            .round().astype(int))
@@ -582,4 +595,5 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
 
 
 __all__ = ["ClothTarget", "FrameCloth", "Undresser", "Undressing", "frame_cloth",
-           "mcs_from_scan", "undress_one", "undress_sequence"]
+           "mcs_from_scan", "minimal_scan_source", "read_minimal_scan", "undress_one",
+           "undress_sequence"]

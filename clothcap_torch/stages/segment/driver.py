@@ -18,7 +18,7 @@ from ...io.schema import read_arrays
 from ...io.sequence import load_sequence
 from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...segmentation.appearance import AppearancePool, ClassGMMs
-from ...segmentation.geometry import BodyParameters, InnerBody
+from ...segmentation.geometry import BodyParameters, InnerBody, MinimalShape
 from ...segmentation.palette import label_colours
 from ..runner import RunManifest, drive_frames, require_done
 from .segmenter import FrameSegmentation, Segmenter, SegmentState
@@ -77,10 +77,28 @@ def _write_frame(out: Path, frame_id: int, result: FrameSegmentation, vertices: 
               point_ring=result.point_ring.astype(np.int16), **rings)
 
 
+def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
+                  model: BodyModel, config: Config) -> MinimalShape:
+    """The subject's minimally clothed shape, the inner body of the geometric evidence: the
+    MCS of the minimally clothed scan ``source`` (``mcs_scan`` or the manifest's), fitted as
+    undressing fits it (every vertex skin: nothing covers the scan), written to
+    ``OUT/segmentation/minimal_shape.npz``."""
+    from ..undress import Undresser, mcs_from_scan, read_minimal_scan
+
+    undresser = Undresser(model, config.retarget, np.zeros(model.num_vertices, bool))
+    rest, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config,
+                                       undresser)
+    shape = MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy())
+    write_npz(artifact_path(out, "segment", "minimal_shape"),
+              vertices=shape.rest.astype(np.float32), betas=shape.betas.astype(np.float32),
+              source=np.array(source), stats=np.array(json.dumps(stats)))
+    return shape
+
+
 @locks_output
 def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, config: Config,
-                     force: bool = False, workers: int = 1, fail_fast: bool = False
-                     ) -> dict[str, Any]:
+                     force: bool = False, workers: int = 1, fail_fast: bool = False,
+                     mcs_scan: str | Path | None = None) -> dict[str, Any]:
     """Segment every aligned frame of ``out`` (the folder of ``clothcap align``).
 
     Writes ``OUT/segmentation/`` (see :data:`ARTIFACTS`) and its manifest
@@ -88,6 +106,9 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
     comes from the earlier ones; a rerun resumes after the last finished frame. A frame whose
     result is doubtful (a ring not found, a class almost absent, low colour confidence) is done
     but carries ``warnings``; a frame that was not aligned, or whose scan cannot be read, fails.
+    With a minimally clothed scan of the subject (``mcs_scan``, else the manifest's
+    ``minimal_scan``) and ``segment.inner_from_minimal_scan``, the geometric evidence's inner
+    body is that scan's MCS (:func:`minimal_shape`), fitted when the first frame is segmented.
     """
     out = Path(out)
     aligned = load_stage_run(stage_manifest(out, "align"), model,
@@ -100,9 +121,17 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                   "ring_table": [list(r) for r in config_garments.ring_table],
                   "priors": {name: dict(prior.levels) for name, prior in
                              zip(config_garments.label_names, config_garments.priors)}}
+    cfg = config.segment
+    from ..undress import minimal_scan_source
+
+    source = minimal_scan_source(seq, mcs_scan) \
+        if cfg.w_geometry > 0 and cfg.inner_from_minimal_scan else None
+    inputs: dict[str, Any] = {"garments": config_doc}
+    if source is not None:
+        inputs["minimal_scan"] = source
     run = RunManifest(out, "segment", seq, model, config, force, config_garments.label_names,
-                      inputs={"garments": config_doc})
-    segmenter = Segmenter(model, config_garments, config.segment)
+                      inputs=inputs)
+    segmenter = Segmenter(model, config_garments, cfg)
     state: SegmentState | None = None
     start = 0
     state_path = artifact_path(out, "segment", "state")
@@ -116,6 +145,8 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
         # a later chunk starts from the appearance state chunk 0 ended with
         state, _ = _load_state(artifact_path(chunk.seed, "segment", "state"))
     run.write()
+    if state is None and source is not None:   # the first frame's inner body is the MCS
+        segmenter.minimal = minimal_shape(out, seq, mcs_scan, source, model, config)
     faces = model.data.faces
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:

@@ -15,11 +15,13 @@ from ...segmentation.appearance import row_max, row_sum
 class Offsets:
     """The scan points whose offset from the inner body was measured: ``rows (M,)`` into the
     scan, ``values (M,)`` signed offsets (m, positive outside); ``more`` measures further rows
-    alike (the same body and levelling)."""
+    alike (the same body and levelling); ``threshold`` (m) the offset between skin and cloth
+    for this inner body (None: ``segment.offset_threshold``)."""
 
     rows: np.ndarray
     values: np.ndarray
     more: Callable[[np.ndarray], np.ndarray] | None = None
+    threshold: float | None = None
 
 
 @dataclass

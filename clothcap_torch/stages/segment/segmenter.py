@@ -53,7 +53,7 @@ from ...geometry.closest import SurfaceIndex
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
-from ...segmentation.geometry import (BodyParameters, InnerBody, body_vertices,
+from ...segmentation.geometry import (BodyParameters, InnerBody, MinimalShape, body_vertices,
                                      colour_confusion, evidence_metrics, fit_inner_body,
                                      labels_in_doubt, offset_costs, offsets_from,
                                      skin_level, skin_probability)
@@ -110,12 +110,13 @@ class Segmenter:
     """The MRF of paper 5.2 on the body model's mesh graph, for one garment configuration."""
 
     def __init__(self, model: BodyModel, garments: GarmentConfig, config: SegmentConfig,
-                 seed: int = 0) -> None:
+                 seed: int = 0, minimal: MinimalShape | None = None) -> None:
         data = model.data
         self.model = model
         self.garments = garments
         self.config = config
         self.seed = seed
+        self.minimal = minimal   # the subject's minimally clothed shape: the inner body's
         self.num_classes = len(garments.label_names)
         self.part_labels = data.part_labels
         self.rest = np.asarray(data.v_template, np.float64)   # where rings are expected
@@ -225,14 +226,19 @@ class Segmenter:
     def inner_body(self, points: np.ndarray, body: BodyParameters, frame_id: int
                    ) -> BodyParameters:
         """The body under the cloth of the first frame, from its stage-1 fit
-        (segmentation/geometry.py)."""
+        (segmentation/geometry.py): the model's shape, or with a minimally clothed shape
+        (:attr:`minimal`), that shape posed (its pose and translation fitted)."""
         cfg = self.config
-        return fit_inner_body(self.model, points, body, self.surface_faces, cfg.inner_sigma,
+        minimal = self.minimal
+        sized = self.limb_end_groups if cfg.inner_limb_end_size and minimal is None else None
+        return fit_inner_body(self.model, points,
+                              body if minimal is None else minimal.start(self.model, body),
+                              self.surface_faces, cfg.inner_sigma,
                               cfg.inner_inside_weight, cfg.inner_pose_weight,
                               cfg.inner_shape_weight, cfg.inner_rounds, cfg.inner_iterations,
                               cfg.inner_points, seed=self.seed + frame_id,
                               anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight,
-                              sized=self.limb_end_groups if cfg.inner_limb_end_size else None)
+                              sized=sized, rest=None if minimal is None else minimal.rest)
 
     def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
@@ -244,7 +250,7 @@ class Segmenter:
         rows = np.arange(n) if n <= self.config.geometry_points else np.sort(
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
-        index = SurfaceIndex(body_vertices(self.model, inner), self.surface_faces)
+        index = SurfaceIndex(body_vertices(self.model, inner, carried.rest), self.surface_faces)
         level = np.zeros(len(self.rest)) if carried.level is None else carried.level
 
         def measure(at: np.ndarray) -> np.ndarray:   # from the skin level, where fitted
@@ -254,7 +260,9 @@ class Segmenter:
         values = measure(rows)
         shift = carried.level_shift(values, near.attached[rows]
                                     & self.sure_skin[near.vertex[rows]])
-        return Offsets(rows, values - shift, lambda more: measure(more) - shift)
+        threshold = self.config.offset_threshold if carried.rest is None \
+            else self.config.minimal_offset_threshold
+        return Offsets(rows, values - shift, lambda more: measure(more) - shift, threshold)
 
     def evidence(self, features: np.ndarray, offsets: "Callable[[], Offsets] | None",
                  gmms: ClassGMMs, near: "Attachment", num_vertices: int,
@@ -279,17 +287,18 @@ class Segmenter:
                                                 cfg.confusion_full, cfg.offset_threshold))
             return Evidence(posterior)
         measured = offsets()
+        tau = cfg.offset_threshold if measured.threshold is None else measured.threshold
         vertex, attached = near.vertex[measured.rows], near.attached[measured.rows]
         standoff = np.zeros(self.num_classes)
         for g in range(1, self.num_classes):
             on = attached & self.likely[vertex, g]
             standoff[g] = float(np.median(measured.values[on])) if on.any() else 0.0
-        weights = trust * np.clip(standoff / (2.0 * cfg.offset_threshold), 0.0, 1.0)
+        weights = trust * np.clip(standoff / (2.0 * tau), 0.0, 1.0)
         weights[0] = weights[1:].max(initial=0.0)
         reliability = self.skin_reliability(measured, vertex, attached)
 
         def costs(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            cost = offset_costs(values, cfg.offset_threshold, cfg.offset_width, weights,
+            cost = offset_costs(values, tau, cfg.offset_width, weights,
                                 -np.log(cfg.posterior_floor), cfg.tight_cloth_cost)
             cost[:, 0] *= reliability[near.vertex[rows]]
             return cost
@@ -308,7 +317,7 @@ class Segmenter:
                 if attached.any() else 0.0
             metrics["offset_reliability_least"] = float(reliability.min(initial=1.0))
             metrics.update(evidence_metrics(self.garments.label_names, confusion, standoff,
-                                            cfg.confusion_full, cfg.offset_threshold))
+                                            cfg.confusion_full, tau))
         return Evidence(posterior, point_cost,
                         self.vertex_unary(cost, vertex, attached, num_vertices), pairs,
                         measure, done)
@@ -327,8 +336,9 @@ class Segmenter:
             return out
         cfg = self.config
         parts = self.part_labels[vertex[sure]]
-        sums = np.bincount(parts, weights=skin_probability(
-            measured.values[sure], cfg.offset_threshold, cfg.offset_width),
+        tau = cfg.offset_threshold if measured.threshold is None else measured.threshold
+        sums = np.bincount(parts, weights=skin_probability(measured.values[sure], tau,
+                                                            cfg.offset_width),
             minlength=len(PART_NAMES))
         counts = np.bincount(parts, minlength=len(PART_NAMES))
         per_part = np.where(counts > 0, sums / np.maximum(counts, 1), 1.0)
@@ -434,8 +444,10 @@ class Segmenter:
                                     "without geometric evidence", expected="an inner body "
                                     "shape in the state", got="none (segment.w_geometry "
                                     "was 0)", fix="segment again with --force")
-        return InnerBody.between(self.inner_body(points, body, frame_id), body) \
-            if state is None else state.inner
+        if state is not None:
+            return state.inner
+        return InnerBody.between(self.inner_body(points, body, frame_id), body,
+                                 None if self.minimal is None else self.minimal.rest)
 
     def _first_gmms(self, features: np.ndarray, voted: ClassGMMs,
                     offsets: Callable[[], Offsets] | None, near: Attachment,
