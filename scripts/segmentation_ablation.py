@@ -20,9 +20,13 @@ and prints, per variant, the accuracy (share of true, non-outlier scan points la
 min and mean over frames), the least class IoU over frames and classes, the fewest rings the
 segmenter named in a frame and the least label evidence (``label_evidence_<garment>``: how much
 besides the prior tells a garment from skin), as a table, saved as JSON. ``--variants`` picks some.
+With ``--minimal-scan`` the variants with geometry take the sequence's minimally clothed scan's
+MCS as the inner body, as ``clothcap segment`` does where the manifest names one
+(``segment.inner_from_minimal_scan``); without it, the model fitted from inside (a capture with
+no minimally clothed scan).
 
 Usage: python scripts/segmentation_ablation.py OUT [OUT ...] --garments NAME [NAME ...]
-           [--variants colour full ...] [--json segmentation_ablation.json]
+           [--variants colour full ...] [--minimal-scan] [--json segmentation_ablation.json]
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import colour_features
 from clothcap_torch.segmentation.geometry import BodyParameters
+from clothcap_torch.stages.segment.driver import fit_minimal_shape
 from clothcap_torch.stages.segment.segmenter import Segmenter
 from clothcap_torch.io.layout import stage_manifest
 
@@ -66,16 +71,22 @@ def variants(base) -> dict:
             "no_refine": dataclasses.replace(base, boundary_neighbours=1)}
 
 
-def ablate(out: Path, garments: str, names: list[str]) -> dict[str, dict[str, float]]:
+def ablate(out: Path, garments: str, names: list[str], minimal_scan: bool = False
+           ) -> dict[str, dict[str, float]]:
     run = json.loads(stage_manifest(out, "align").read_text())
     seq = load_sequence(run["input"]["manifest"])
     model = load_body_model("open")
     config = load_garment_config(garments)
     settings_of = variants(load_config().segment)
+    minimal = None
+    if minimal_scan:
+        if seq.minimal_scan is None:
+            raise SystemExit(f"{out}: --minimal-scan, but its sequence has no minimal_scan")
+        minimal, _ = fit_minimal_shape(seq, None, model, load_config())
     scores: dict[str, list[tuple[float, float, float]]] = {name: [] for name in names}
     for name in names:
         settings = settings_of["full" if name == "gmm_only" else name]
-        segmenter = Segmenter(model, config, settings)
+        segmenter = Segmenter(model, config, settings, minimal=minimal)
         state = None
         for index, entry in enumerate(seq.frames):
             scan = seq.read_frame(index)
@@ -106,11 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", nargs="+", default=["colour", "+geometry", "+boundary",
                                                            "+time", "full", "gmm_only"],
                         choices=[*variants(load_config().segment), "gmm_only"])
+    parser.add_argument("--minimal-scan", action="store_true",
+                        help="the sequences' minimally clothed scans' MCS as the inner body")
     parser.add_argument("--json", type=Path, default=Path("segmentation_ablation.json"))
     args = parser.parse_args(argv)
     if len(args.garments) != len(args.outs):
         parser.error("give one --garments name per OUT folder")
-    results = {str(out): {"garments": g, **ablate(out, g, args.variants)}
+    results = {str(out): {"garments": g, **ablate(out, g, args.variants, args.minimal_scan)}
                for out, g in zip(args.outs, args.garments)}
     print(f"{'sequence':<40} {'variant':<10} {'acc min':>8} {'acc mean':>9} {'IoU min':>8} "
           f"{'rings':>6} {'evidence':>9}")

@@ -77,18 +77,23 @@ def _write_frame(out: Path, frame_id: int, result: FrameSegmentation, vertices: 
               point_ring=result.point_ring.astype(np.int16), **rings)
 
 
-def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
-                  model: BodyModel, config: Config) -> MinimalShape:
+def fit_minimal_shape(seq: Any, mcs_scan: str | Path | None, model: BodyModel,
+                      config: Config) -> tuple[MinimalShape, dict[str, Any]]:
     """The subject's minimally clothed shape, the inner body of the geometric evidence: the
-    MCS of the minimally clothed scan ``source`` (``mcs_scan`` or the manifest's), fitted as
-    undressing fits it (every vertex skin: nothing covers the scan), written to
-    ``OUT/segmentation/minimal_shape.npz``."""
+    MCS of the minimally clothed scan ``mcs_scan`` (else the manifest's), fitted as undressing
+    fits it (every vertex skin: nothing covers the scan); and the fit's statistics."""
     from ..undress import Undresser, mcs_from_scan, read_minimal_scan
 
     undresser = Undresser(model, config.retarget, np.zeros(model.num_vertices, bool))
     rest, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config,
                                        undresser)
-    shape = MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy())
+    return MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy()), stats
+
+
+def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
+                  model: BodyModel, config: Config) -> MinimalShape:
+    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``."""
+    shape, stats = fit_minimal_shape(seq, mcs_scan, model, config)
     write_npz(artifact_path(out, "segment", "minimal_shape"),
               vertices=shape.rest.astype(np.float32), betas=shape.betas.astype(np.float32),
               source=np.array(source), stats=np.array(json.dumps(stats)))
@@ -145,8 +150,6 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
         # a later chunk starts from the appearance state chunk 0 ended with
         state, _ = _load_state(artifact_path(chunk.seed, "segment", "state"))
     run.write()
-    if state is None and source is not None:   # the first frame's inner body is the MCS
-        segmenter.minimal = minimal_shape(out, seq, mcs_scan, source, model, config)
     faces = model.data.faces
 
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
@@ -158,6 +161,8 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                           f"clothcap align SCAN_DIR --out {out}")
         vertices = fit["vertices"].astype(np.float64)
         colors = item["colors"].numpy() if "colors" in item else None
+        if state is None and source is not None:   # the first frame's inner body: the MCS
+            segmenter.minimal = minimal_shape(out, seq, mcs_scan, source, model, config)
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
                                               state, frame_id, BodyParameters.of(fit))
         if state is None:   # the configuration with the first frame that fits it
@@ -176,4 +181,4 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                         lambda: state is None)
 
 
-__all__ = ["segment_run", "segment_sequence"]
+__all__ = ["fit_minimal_shape", "minimal_shape", "segment_run", "segment_sequence"]
