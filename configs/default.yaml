@@ -161,8 +161,8 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
                        # undress does) posed: an arm bigger than the shape space is in it
                        # (measured, cap sleeves seed 5: 0.944 -> 0.993 of the points right)
   minimal_offset_threshold: 0.004  # m; offset_threshold from that body: it lies on the skin,
-                       # where the model's fit lies a few mm inside (chosen on 4 frames of 12
-                       # hard cases, docs/decisions.md)
+                       # where the model's fit lies a few mm inside (chosen on 14 hard cases of
+                       # 4 x 30k, checked on 4 subjects made after; docs/decisions.md)
   inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
   inner_shape_weight: 0.001  # per unit beta^2
   inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)
