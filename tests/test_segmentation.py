@@ -23,7 +23,7 @@ from clothcap_torch.io.schema import check_arrays, validate
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError,
                                                     colour_features, kmeans_voting, rgb_to_hsv)
-from clothcap_torch.segmentation.geometry import BodyParameters
+from clothcap_torch.segmentation.geometry import BodyParameters, MinimalShape
 from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
                                              solve_exhaustive)
 from clothcap_torch.segmentation.region_growing import grow_labels, point_spacing
@@ -488,6 +488,27 @@ def test_the_minimally_clothed_scan_is_the_body_under_the_cloth(segmented):
         truth = gt["body_vertices"].astype(np.float64)
     inner = state.inner.vertices(model, body)   # frame 3's inner body, on the true body
     assert np.linalg.norm(inner - truth, axis=1).mean() < 0.012
+    assert not any("minimally clothed" in w for f in run["frames"]
+                   for w in f.get("warnings", []))
+
+
+def test_a_minimally_clothed_shape_far_from_its_scan_flags_the_first_frame(segmented,
+                                                                           monkeypatch,
+                                                                           tmp_path):
+    """An MCS that lies farther from its own scan than segment.minimal_max_residual (not the
+    subject, or not minimally clothed) is used, but the first frame says so and is flagged."""
+    _, out, model = segmented
+    with np.load(out / ARTIFACTS["minimal_shape"]["path"]) as data:
+        shape = MinimalShape(data["vertices"].astype(np.float64),
+                             data["betas"].astype(np.float64))
+    monkeypatch.setattr(segment_stage, "minimal_shape", lambda *args: (shape, 9.0))
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
+    result = segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)
+    assert result["done"] == [0, 1, 2, 3] and result["flagged"] == [0]
+    run = json.loads((copy / "segmentation" / "run.json").read_text())
+    warning = [w for w in run["frames"][0]["warnings"] if "minimally clothed" in w]
+    assert warning and "9.0 mm" in warning[0] and "inner_from_minimal_scan=false" in warning[0]
 
 
 def test_rerun_skips_and_an_interrupted_run_resumes_to_the_same_result(segmented, monkeypatch,

@@ -256,6 +256,7 @@ class SegmentConfig:
     inner_limb_end_size: bool = True   # each limb end sized on its own in the inner fit
     inner_from_minimal_scan: bool = True  # a minimally clothed scan's MCS is the inner body
     minimal_offset_threshold: float = 0.004  # m; offset_threshold from that inner body
+    minimal_max_residual: float = 0.005  # m; that MCS's mean distance from its scan, at most
     inner_pose_weight: float = 1.0    # per rad^2 of pose change from the stage-1 fit
     inner_shape_weight: float = 0.001  # per unit beta^2
     inner_rounds: int = 6             # correspondence updates of the inner body's fit
@@ -287,7 +288,7 @@ class SegmentConfig:
         "min_confidence": "share", "max_prior_violation": "share",
         "min_label_evidence": "share", "w_geometry": "non_negative",
         "confusion_full": "positive", "offset_threshold": "positive", "offset_width": "positive",
-        "minimal_offset_threshold": "positive",
+        "minimal_offset_threshold": "positive", "minimal_max_residual": "positive",
         "tight_cloth_cost": "non_negative", "inner_sigma": "positive",
         "inner_inside_weight": "non_negative", "inner_pose_weight": "non_negative",
         "inner_limb_end_weight": "non_negative",

@@ -217,8 +217,7 @@ def fit_inner_body(model, points: np.ndarray, start: BodyParameters, faces: np.n
     without the sizes). ``rest (V, 3)``: the subject's minimally clothed shape (the MCS,
     fitted to a minimally clothed scan), whose betas ``start.betas`` are; the shape is then
     held and only the pose and translation are fitted (``sized`` unused, the shape term a
-    constant):
-    an arm the shape space cannot make is in that shape already."""
+    constant): an arm the shape space cannot make is in that shape already."""
     dev, dtype = model.v_template.device, model.v_template.dtype
     pts = torch.as_tensor(np.asarray(points), dtype=dtype, device=dev)
     if len(pts) > max_points:

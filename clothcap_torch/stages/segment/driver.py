@@ -91,13 +91,14 @@ def fit_minimal_shape(seq: Any, mcs_scan: str | Path | None, model: BodyModel,
 
 
 def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
-                  model: BodyModel, config: Config) -> MinimalShape:
-    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``."""
+                  model: BodyModel, config: Config) -> tuple[MinimalShape, float]:
+    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``; and its
+    mean distance (mm) from the scan's points."""
     shape, stats = fit_minimal_shape(seq, mcs_scan, model, config)
     write_npz(artifact_path(out, "segment", "minimal_shape"),
               vertices=shape.rest.astype(np.float32), betas=shape.betas.astype(np.float32),
               source=np.array(source), stats=np.array(json.dumps(stats)))
-    return shape
+    return shape, float(stats["scan_to_mesh_mean_mm"])
 
 
 @locks_output
@@ -126,9 +127,9 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                   "ring_table": [list(r) for r in config_garments.ring_table],
                   "priors": {name: dict(prior.levels) for name, prior in
                              zip(config_garments.label_names, config_garments.priors)}}
-    cfg = config.segment
     from ..undress import minimal_scan_source
 
+    cfg = config.segment
     source = minimal_scan_source(seq, mcs_scan) \
         if cfg.w_geometry > 0 and cfg.inner_from_minimal_scan else None
     inputs: dict[str, Any] = {"garments": config_doc}
@@ -161,10 +162,19 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                           f"clothcap align SCAN_DIR --out {out}")
         vertices = fit["vertices"].astype(np.float64)
         colors = item["colors"].numpy() if "colors" in item else None
+        doubts = []
         if state is None and source is not None:   # the first frame's inner body: the MCS
-            segmenter.minimal = minimal_shape(out, seq, mcs_scan, source, model, config)
+            segmenter.minimal, residual = minimal_shape(out, seq, mcs_scan, source, model,
+                                                        config)
+            if not residual <= 1e3 * cfg.minimal_max_residual:
+                doubts.append(f"the minimally clothed scan's shape lies {residual:.1f} mm "
+                              f"(mean) from {source}, over "
+                              f"{1e3 * cfg.minimal_max_residual:.1f} mm: the body under the "
+                              "cloth may be off (not the subject, or not minimally clothed?); "
+                              "check the scan, or --set segment.inner_from_minimal_scan=false")
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
                                               state, frame_id, BodyParameters.of(fit))
+        result.warnings.extend(doubts)
         if state is None:   # the configuration with the first frame that fits it
             write_json(artifact_path(out, "segment", "garments"),
                        {**config_doc, "source": str(garments)})
