@@ -164,8 +164,9 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
                        # where the model's fit lies a few mm inside (chosen on 14 hard cases of
                        # 4 x 30k, checked on 4 subjects made after; docs/decisions.md)
   minimal_max_residual: 0.005  # m; that MCS farther (mean) from its own scan flags the first
-                       # frame: not the subject, or not minimally clothed (1.8-2.2 mm measured
-                       # on the generator's; set a priori, several times a scanner's noise)
+                       # frame: a failed fit, or a scan that is not one clean body (1.8-2.2 mm
+                       # measured on the generator's; set a priori, several times a scanner's
+                       # noise; a scan of another subject fits its own MCS and is not caught)
   inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
   inner_shape_weight: 0.001  # per unit beta^2
   inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)

@@ -495,13 +495,15 @@ def test_the_minimally_clothed_scan_is_the_body_under_the_cloth(segmented):
 def test_a_minimally_clothed_shape_far_from_its_scan_flags_the_first_frame(segmented,
                                                                            monkeypatch,
                                                                            tmp_path):
-    """An MCS that lies farther from its own scan than segment.minimal_max_residual (not the
-    subject, or not minimally clothed) is used, but the first frame says so and is flagged."""
+    """An MCS that lies farther from its own scan than segment.minimal_max_residual (a failed
+    fit, a scan that is not one clean body) is used, but the first frame says so and is
+    flagged."""
     _, out, model = segmented
     with np.load(out / ARTIFACTS["minimal_shape"]["path"]) as data:
         shape = MinimalShape(data["vertices"].astype(np.float64),
                              data["betas"].astype(np.float64))
-    monkeypatch.setattr(segment_stage, "minimal_shape", lambda *args: (shape, 9.0))
+    monkeypatch.setattr(segment_stage, "fit_minimal_shape",
+                        lambda *args: (shape, {"scan_to_mesh_mean_mm": 9.0}))
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
     result = segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)

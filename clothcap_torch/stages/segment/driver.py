@@ -91,14 +91,32 @@ def fit_minimal_shape(seq: Any, mcs_scan: str | Path | None, model: BodyModel,
 
 
 def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
-                  model: BodyModel, config: Config) -> tuple[MinimalShape, float]:
-    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``; and its
-    mean distance (mm) from the scan's points."""
+                  model: BodyModel, config: Config) -> tuple[MinimalShape, list[str]]:
+    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``; and the
+    first frame's warning where that shape lies farther than ``segment.minimal_max_residual``
+    (mean) from its own scan's points."""
     shape, stats = fit_minimal_shape(seq, mcs_scan, model, config)
     write_npz(artifact_path(out, "segment", "minimal_shape"),
               vertices=shape.rest.astype(np.float32), betas=shape.betas.astype(np.float32),
               source=np.array(source), stats=np.array(json.dumps(stats)))
-    return shape, float(stats["scan_to_mesh_mean_mm"])
+    residual = float(stats["scan_to_mesh_mean_mm"])
+    limit = 1e3 * config.segment.minimal_max_residual
+    if residual <= limit:
+        return shape, []
+    return shape, [f"the minimally clothed scan's shape lies {residual:.1f} mm (mean) from "
+                   f"{source}, over {limit:.1f} mm: its fit failed or the scan is not one "
+                   "clean body (units, clutter?), and the body under the cloth may be off; "
+                   "check the scan, or --set segment.inner_from_minimal_scan=false"]
+
+
+def _minimal_scan(seq: Any, mcs_scan: str | Path | None, config: Config) -> str | None:
+    """The minimally clothed scan the segmentation's inner body comes from, or None (none
+    given, or ``segment.inner_from_minimal_scan`` or the geometry off)."""
+    from ..undress import minimal_scan_source
+
+    cfg = config.segment
+    return minimal_scan_source(seq, mcs_scan) \
+        if cfg.w_geometry > 0 and cfg.inner_from_minimal_scan else None
 
 
 @locks_output
@@ -127,17 +145,11 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                   "ring_table": [list(r) for r in config_garments.ring_table],
                   "priors": {name: dict(prior.levels) for name, prior in
                              zip(config_garments.label_names, config_garments.priors)}}
-    from ..undress import minimal_scan_source
-
-    cfg = config.segment
-    source = minimal_scan_source(seq, mcs_scan) \
-        if cfg.w_geometry > 0 and cfg.inner_from_minimal_scan else None
-    inputs: dict[str, Any] = {"garments": config_doc}
-    if source is not None:
-        inputs["minimal_scan"] = source
+    source = _minimal_scan(seq, mcs_scan, config)
+    inputs = {"garments": config_doc, **({} if source is None else {"minimal_scan": source})}
     run = RunManifest(out, "segment", seq, model, config, force, config_garments.label_names,
                       inputs=inputs)
-    segmenter = Segmenter(model, config_garments, cfg)
+    segmenter = Segmenter(model, config_garments, config.segment)
     state: SegmentState | None = None
     start = 0
     state_path = artifact_path(out, "segment", "state")
@@ -162,16 +174,10 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                           f"clothcap align SCAN_DIR --out {out}")
         vertices = fit["vertices"].astype(np.float64)
         colors = item["colors"].numpy() if "colors" in item else None
-        doubts = []
-        if state is None and source is not None:   # the first frame's inner body: the MCS
-            segmenter.minimal, residual = minimal_shape(out, seq, mcs_scan, source, model,
-                                                        config)
-            if not residual <= 1e3 * cfg.minimal_max_residual:
-                doubts.append(f"the minimally clothed scan's shape lies {residual:.1f} mm "
-                              f"(mean) from {source}, over "
-                              f"{1e3 * cfg.minimal_max_residual:.1f} mm: the body under the "
-                              "cloth may be off (not the subject, or not minimally clothed?); "
-                              "check the scan, or --set segment.inner_from_minimal_scan=false")
+        doubts: list[str] = []
+        if state is None and source is not None and segmenter.minimal is None:
+            segmenter.minimal, doubts = minimal_shape(out, seq, mcs_scan, source, model,
+                                                      config)   # the first frame's inner body
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
                                               state, frame_id, BodyParameters.of(fit))
         result.warnings.extend(doubts)
