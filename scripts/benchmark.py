@@ -500,11 +500,10 @@ def segment_rows(points: int, frames: int = 6, skin_like: bool = False) -> list[
         "rings_s": _median_seconds(lambda: segmenter.rings(labels), 5),
     }
     if seg_state.inner is not None:   # the offsets' closest-point query, then the rest
-        inner = seg_state.inner.at(bodies[-1])
         parts["offsets_s"] = _median_seconds(lambda: segmenter.measure_offsets(
-            scan.points, inner, frames - 1, seg_state.inner, near), 5)
-        measured = segmenter.measure_offsets(scan.points, inner, frames - 1, seg_state.inner,
-                                             near)
+            scan.points, bodies[-1], frames - 1, seg_state.inner, near), 5)
+        measured = segmenter.measure_offsets(scan.points, bodies[-1], frames - 1,
+                                             seg_state.inner, near)
         parts["evidence_s"] = _median_seconds(lambda: segmenter.evidence(
             features, lambda: measured, seg_state.gmms, near, len(mesh)), 5)
     floor = parts["attach_s"] + parts["posterior_s"]

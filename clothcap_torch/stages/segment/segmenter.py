@@ -53,7 +53,7 @@ from ...geometry.closest import SurfaceIndex
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...segmentation.appearance import (AppearancePool, ClassGMMs, SegmentationError,
                                        balanced_samples, colour_features, drift, kmeans_voting)
-from ...segmentation.geometry import (BodyParameters, InnerBody, MinimalShape, body_vertices,
+from ...segmentation.geometry import (BodyParameters, InnerBody, MinimalShape,
                                      colour_confusion, evidence_metrics, fit_inner_body,
                                      labels_in_doubt, offset_costs, offsets_from,
                                      skin_level, skin_probability)
@@ -240,9 +240,10 @@ class Segmenter:
                               anchors=self.limb_ends, anchor_weight=cfg.inner_limb_end_weight,
                               sized=sized, rest=None if minimal is None else minimal.rest)
 
-    def measure_offsets(self, points: np.ndarray, inner: BodyParameters, frame_id: int,
+    def measure_offsets(self, points: np.ndarray, stage1: BodyParameters, frame_id: int,
                         carried: InnerBody, near: "Attachment") -> "Offsets":
-        """Signed offsets (m) from the inner body of at most ``segment.geometry_points`` scan
+        """Signed offsets (m) from the inner body ``carried`` of the frame whose stage-1 fit is
+        ``stage1``, of at most ``segment.geometry_points`` scan
         points (a random subset, drawn with the frame's seed: the closest-point query is the
         geometric evidence's main cost), levelled by the sure skin's drift
         (:meth:`InnerBody.level_shift`); more rows on demand (:attr:`Offsets.more`)."""
@@ -250,7 +251,7 @@ class Segmenter:
         rows = np.arange(n) if n <= self.config.geometry_points else np.sort(
             np.random.default_rng(self.seed + frame_id).choice(
                 n, self.config.geometry_points, replace=False))
-        index = SurfaceIndex(body_vertices(self.model, inner, carried.rest), self.surface_faces)
+        index = SurfaceIndex(carried.vertices(self.model, stage1), self.surface_faces)
         level = np.zeros(len(self.rest)) if carried.level is None else carried.level
 
         def measure(at: np.ndarray) -> np.ndarray:   # from the skin level, where fitted
@@ -287,7 +288,7 @@ class Segmenter:
                                                 cfg.confusion_full, cfg.offset_threshold))
             return Evidence(posterior)
         measured = offsets()
-        tau = cfg.offset_threshold if measured.threshold is None else measured.threshold
+        tau = self._threshold(measured)
         vertex, attached = near.vertex[measured.rows], near.attached[measured.rows]
         standoff = np.zeros(self.num_classes)
         for g in range(1, self.num_classes):
@@ -322,6 +323,11 @@ class Segmenter:
                         self.vertex_unary(cost, vertex, attached, num_vertices), pairs,
                         measure, done)
 
+    def _threshold(self, measured: "Offsets") -> float:
+        """The offset (m) between skin and cloth for ``measured``'s inner body."""
+        return self.config.offset_threshold if measured.threshold is None \
+            else measured.threshold
+
     def skin_reliability(self, measured: "Offsets", vertex: np.ndarray, attached: np.ndarray
                          ) -> np.ndarray:
         """``(V,)`` how far the offsets can be trusted to call a point standing off the body
@@ -336,7 +342,7 @@ class Segmenter:
             return out
         cfg = self.config
         parts = self.part_labels[vertex[sure]]
-        tau = cfg.offset_threshold if measured.threshold is None else measured.threshold
+        tau = self._threshold(measured)
         sums = np.bincount(parts, weights=skin_probability(measured.values[sure], tau,
                                                             cfg.offset_width),
             minlength=len(PART_NAMES))
@@ -518,7 +524,7 @@ class Segmenter:
 
         def offsets_from_body(inner: InnerBody | None) -> Callable[[], Offsets] | None:
             return None if inner is None else functools.cache(
-                lambda: self.measure_offsets(points, inner.at(body), frame_id, inner, near))
+                lambda: self.measure_offsets(points, body, frame_id, inner, near))
 
         offsets = offsets_from_body(carried)
         if state is None:   # k-means votes on colour alone: both labellings start from it
