@@ -166,7 +166,8 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   minimal_max_residual: 0.005  # m; that MCS farther (mean) from its own scan flags the first
                        # frame: a failed fit, or a scan that is not one clean body (1.8-2.2 mm
                        # measured on the generator's; set a priori, several times a scanner's
-                       # noise; a scan of another subject fits its own MCS and is not caught)
+                       # noise; a scan of another subject fits its own MCS: that is
+                       # retarget.mcs_max_skeleton_gap's check)
   inner_pose_weight: 1.0   # per rad^2 of pose change from the stage-1 fit
   inner_shape_weight: 0.001  # per unit beta^2
   inner_rounds: 6      # correspondence updates of the inner body's fit (first frame only)
@@ -281,6 +282,11 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   mcs_sigmas: [0.015, 0.01, 0.005, 0.005]  # the MCS, from a minimally clothed scan or the
                        # sequence: one round (correspondence update) per skin bandwidth (m)
   mcs_iterations: 30   # LBFGS iterations per round
+  mcs_max_skeleton_gap: 0.025  # m; a minimally clothed scan's MCS whose rest joints lie
+                       # farther (mean, centred) from the clothed frames' fit's flags the
+                       # frame: the scan of another subject (the subject's own: at most 14.7
+                       # mm over 30 generator takes, coats and shoes included; another
+                       # subject's: median 28 mm; docs/decisions.md)
   undress_sigmas: [0.015, 0.01, 0.005, 0.005]  # per frame: one round (correspondence update)
                        # of the undressed shape N_bar_k per skin-term bandwidth (m), coarse to
                        # fine (measured: 3 rounds at 5 mm left hands and feet 4-8 mm off)

@@ -42,8 +42,8 @@ from clothcap_torch.body import load_body_model
 from clothcap_torch.config import load_config, load_garment_config
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import colour_features
-from clothcap_torch.segmentation.geometry import BodyParameters
-from clothcap_torch.stages.segment.driver import fit_minimal_shape
+from clothcap_torch.segmentation.geometry import BodyParameters, MinimalShape
+from clothcap_torch.stages.minimal_scan import mcs_of_scan, minimal_scan_source
 from clothcap_torch.stages.segment.segmenter import Segmenter
 from clothcap_torch.io.layout import stage_manifest
 
@@ -82,7 +82,9 @@ def ablate(out: Path, garments: str, names: list[str], minimal_scan: bool = Fals
     if minimal_scan:
         if seq.minimal_scan is None:
             raise SystemExit(f"{out}: --minimal-scan, but its sequence has no minimal_scan")
-        minimal, _ = fit_minimal_shape(seq, None, model, load_config())
+        rest, betas, _, _ = mcs_of_scan(out, seq, None, minimal_scan_source(seq, None), model,
+                                        load_config())   # the segmentation's, if it made one
+        minimal = MinimalShape(rest[0].double().numpy(), betas[0].double().numpy())
     scores: dict[str, list[tuple[float, float, float]]] = {name: [] for name in names}
     for name in names:
         settings = settings_of["full" if name == "gmm_only" else name]

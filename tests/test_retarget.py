@@ -202,6 +202,39 @@ def test_undressed_shapes_against_the_true_body(undressed):
     assert all(f["metrics"]["outside_cloth_share"] <= 0.02 for f in run["frames"])
 
 
+def test_the_undressing_takes_the_segmentations_mcs_and_flags_another_subjects_scan(
+        undressed, tmp_path):
+    """The MCS of the minimal scan is fitted once, by the segmentation, and the undressing
+    takes it. A minimally clothed scan of another subject (the subject's own, 12% taller about
+    its lowest point) fits an MCS of its own, and its skeleton flags the first frame."""
+    import shutil
+
+    seq, out, model = undressed
+    with np.load(out / "undress" / "mcs.npz") as mcs, \
+            np.load(out / "segmentation" / "minimal_shape.npz") as fitted:
+        assert json.loads(str(mcs["stats"]))["fitted_by"] == "segment"
+        np.testing.assert_array_equal(mcs["vertices"], fitted["vertices"])
+        np.testing.assert_array_equal(mcs["betas"], fitted["betas"])
+    run = json.loads((out / "undress" / "run.json").read_text())
+    assert not any("warnings" in f for f in run["frames"])
+    scan = trimesh.load(seq / "minimal" / "scan.ply", process=False)
+    low = scan.vertices[scan.vertices[:, 1].argmin()]
+    scan.vertices = low + 1.12 * (scan.vertices - low)
+    other = tmp_path / "other_subject.ply"
+    scan.export(other)
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("retarget"))
+    assert main(["undress", str(copy), "--mcs-scan", str(other), "--force",
+                 "--set", "retarget.undress_iterations=5"]) == 0
+    with np.load(copy / "undress" / "mcs.npz") as mcs:
+        stats = json.loads(str(mcs["stats"]))
+    assert stats["fitted_by"] == "undress"
+    run = json.loads((copy / "undress" / "run.json").read_text())
+    warned = [f["frame_id"] for f in run["frames"] if any(
+        "another skeleton" in w and "--mcs-scan" in w for w in f.get("warnings", []))]
+    assert warned == [0], run["frames"][0].get("warnings")
+
+
 def test_the_mcs_estimated_from_the_sequence(undressed, tmp_path):
     import shutil
 

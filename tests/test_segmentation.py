@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from sklearn.mixture import GaussianMixture
 
@@ -23,7 +24,7 @@ from clothcap_torch.io.schema import check_arrays, validate
 from clothcap_torch.io.sequence import load_sequence
 from clothcap_torch.segmentation.appearance import (ClassGMMs, SegmentationError,
                                                     colour_features, kmeans_voting, rgb_to_hsv)
-from clothcap_torch.segmentation.geometry import BodyParameters, MinimalShape
+from clothcap_torch.segmentation.geometry import BodyParameters
 from clothcap_torch.segmentation.mrf import (alpha_expansion, energy, expansion_move,
                                              solve_exhaustive)
 from clothcap_torch.segmentation.region_growing import grow_labels, point_spacing
@@ -500,10 +501,9 @@ def test_a_minimally_clothed_shape_far_from_its_scan_flags_the_first_frame(segme
     flagged."""
     _, out, model = segmented
     with np.load(out / ARTIFACTS["minimal_shape"]["path"]) as data:
-        shape = MinimalShape(data["vertices"].astype(np.float64),
-                             data["betas"].astype(np.float64))
-    monkeypatch.setattr(segment_stage, "fit_minimal_shape",
-                        lambda *args: (shape, {"scan_to_mesh_mean_mm": 9.0}))
+        rest, betas = (torch.as_tensor(data[k])[None] for k in ("vertices", "betas"))
+    monkeypatch.setattr(segment_stage, "mcs_of_scan",
+                        lambda *args: (rest, betas, {"scan_to_mesh_mean_mm": 9.0}, True))
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
     result = segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)

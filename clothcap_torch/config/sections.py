@@ -413,6 +413,9 @@ class RetargetConfig:
     mcs_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # the MCS (from a minimally clothed
                                     # scan or the sequence): one round per skin bandwidth (m)
     mcs_iterations: int = 30        # LBFGS iterations per round
+    mcs_max_skeleton_gap: float = 0.025  # m; a minimally clothed scan's MCS whose joints lie
+                                    # farther (mean) from the clothed frames' fit's is flagged
+                                    # as another subject's (docs/decisions.md)
     undress_sigmas: tuple = (0.015, 0.01, 0.005, 0.005)  # per frame: one round (a
                                     # correspondence update) per skin-term bandwidth (m)
     undress_iterations: int = 30
@@ -436,8 +439,8 @@ class RetargetConfig:
     uv_resolution: int = 1024       # texels per side of a displacement map
 
     RANGES: ClassVar[dict[str, str]] = {"mcs_frames": "count", "mcs_sigmas": "positive",
-        "mcs_iterations": "count", "undress_sigmas": "positive", "undress_iterations": "count",
-        "undress_history": "count",
+        "mcs_iterations": "count", "mcs_max_skeleton_gap": "positive",
+        "undress_sigmas": "positive", "undress_iterations": "count", "undress_history": "count",
         "skin_points": "count", "w_skin": "non_negative", "w_skin_reverse": "non_negative",
         "w_outside": "non_negative", "w_tight": "non_negative", "tight_sigma": "positive",
         "w_mcs": "non_negative", "w_pose": "non_negative", "w_detail": "non_negative",

@@ -110,7 +110,8 @@ _SEGMENT = {
     "minimal_shape": {"path": "segmentation/minimal_shape.npz", "format": "npz",
                       "description": "the inner body's shape where a minimally clothed scan "
                                      "was given: its MCS in the rest pose, vertices (V, 3), "
-                                     "betas, source (the scan), stats"},
+                                     "betas, source (the scan), stats, key (what the fit "
+                                     "depends on; the undressing takes it where it matches)"},
     "state": {"path": "segmentation/state.npz", "format": "npz",
               "description": "the appearance state and the inner body's shape after the "
                              "last finished frame (resume)"},

@@ -5,8 +5,9 @@ Every shape lives in the body model's rest pose and is posed by the body model's
 
 1. **Minimally clothed shape** ``N_bar_mcs = T(beta) + D`` (:meth:`Undresser.mcs_from_frames`):
    on a minimally clothed scan (started from the single-mesh stage's model-only fit,
-   :func:`mcs_from_scan`), or, without one, over several tracked frames: on their visible skin,
-   inside the cloth and pulled out to where it is tight (:mod:`..energies.shape`).
+   :func:`.minimal_scan.mcs_from_scan`, fitted once a sequence), or, without one, over
+   several tracked frames: on their visible skin, inside the cloth and pulled out to where it
+   is tight (:mod:`..energies.shape`).
 2. **Undressed shape per frame** ``N_bar_k = N_bar_mcs + D_dyna_k`` (Eq. 22,
    :meth:`Undresser.undress_frame`): inside frame k's cloth, on its visible skin, close to the
    MCS. ``D_dyna_k`` are the dynamic shape displacements.
@@ -63,6 +64,7 @@ from .captured import (CapturedGarment, RetargetError, covered_vertices, garment
                        load_captured_garments, save_captured_garments, tracked_garments,
                        vertex_colours)
 from .garments.template import Part
+from .minimal_scan import mcs_of_scan, minimal_scan_source, scan_doubts
 from .runner import RunManifest, drive_frames, require_done, resume_walk
 
 
@@ -334,32 +336,6 @@ class ClothMesh:
     index: MeshIndex
 
 
-# ----- the MCS from a minimally clothed scan -------------------------------------------------
-def mcs_from_scan(points: np.ndarray, model: BodyModel, config: Config,
-                  undresser: Undresser) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
-    """The MCS of a minimally clothed scan (N, 3), metres: the single-mesh stage's model-only
-    fit (global alignment, then pose and shape, paper 5.1) starts ``T(beta) + D`` on every
-    scan point (:meth:`Undresser.mcs_from_frames` with one frame, no cloth). Returns the rest
-    vertices (1, V, 3), betas (1, S) and statistics."""
-    from ..geometry.metrics import scan_to_mesh
-    from .align.single_mesh import SingleMeshAligner
-
-    ref = model.v_template
-    pts = torch.as_tensor(points, dtype=ref.dtype, device=ref.device)
-    aligner = SingleMeshAligner(model, config.align)
-    state = aligner.fit_model(aligner.subset(pts))
-    frame = FrameCloth(-1, state.pose.detach(), state.transl.detach(), [], points,
-                       state.betas.detach())
-    rest, betas, history = undresser.mcs_from_frames([frame], state.betas.detach())
-    with torch.no_grad():
-        posed = model.pose_vertices(rest, betas, state.pose,
-                                    undresser.transl_for(frame, betas))[0]
-    residual = scan_to_mesh(pts, posed, aligner.topology.surface_faces)
-    stats = {"scan_to_mesh_mean_mm": float(residual.mean() * 1e3),
-             "energies": [r.energies for r in history]}
-    return rest, betas, stats
-
-
 def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
                 model: BodyModel, betas: np.ndarray) -> FrameCloth:
     """Frame ``frame_id``'s tracked garments, pose and skin points (``points`` its scan);
@@ -376,20 +352,6 @@ def frame_cloth(out: Path, frame_id: int, parts: list[Part], points: np.ndarray,
                       points[seg["point_labels"] == 0], t(np.asarray(betas)))
 
 
-def minimal_scan_source(seq: Any, mcs_scan: str | Path | None) -> str | None:
-    """The minimally clothed scan of the subject: ``mcs_scan``'s resolved path, else the
-    sequence manifest's ``minimal_scan``, else None."""
-    if mcs_scan is not None:
-        if not Path(mcs_scan).is_file():
-            raise RetargetError(f"minimally clothed scan {mcs_scan} does not exist",
-                                expected="a PLY, OBJ or NPZ scan of the subject",
-                                fix="check the --mcs-scan path")
-        return str(Path(mcs_scan).resolve())
-    if seq.minimal_scan is not None:
-        return str(seq.minimal_scan.scan)
-    return None
-
-
 def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> str:
     """Where the MCS comes from: a scan's resolved path, or ``sequence`` (estimated)."""
     if mcs_scan is not None and from_sequence:
@@ -398,25 +360,20 @@ def _mcs_source(seq: Any, mcs_scan: str | Path | None, from_sequence: bool) -> s
     return "sequence" if from_sequence else (minimal_scan_source(seq, mcs_scan) or "sequence")
 
 
-def read_minimal_scan(seq: Any, mcs_scan: str | Path | None) -> np.ndarray:
-    """The points (N, 3), metres, of ``mcs_scan`` (in the sequence's units and up axis) or of
-    the manifest's minimally clothed scan."""
-    from ..io.scans import read_scan
-
-    scan = (read_scan(mcs_scan, units=seq.units, up_axis=seq.up_axis)
-            if mcs_scan is not None else seq.read_minimal_scan())
-    return scan.points
-
-
 def _make_mcs(out: Path, seq: Any, model: BodyModel, config: Config, undresser: Undresser,
               source: str, mcs_scan: str | Path | None, parts: list[Part], done: list[int],
-              track_betas: np.ndarray) -> None:
-    """The MCS from its ``source``, written to ``OUT/undress/mcs.npz`` and ``mcs.ply``."""
+              track_betas: np.ndarray) -> list[str]:
+    """The MCS from its ``source``, written to ``OUT/undress/mcs.npz`` and ``mcs.ply``; the
+    warnings on a minimally clothed scan's (:func:`.minimal_scan.scan_doubts`)."""
     ref = model.v_template
     ids = [f.frame_id for f in seq.frames]
-    if source != "sequence":
-        mcs, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config,
-                                          undresser)
+    doubts: list[str] = []
+    if source != "sequence":   # the segmentation's fit where it made one of this scan
+        mcs, betas, stats, fitted = mcs_of_scan(out, seq, mcs_scan, source, model, config)
+        stats["fitted_by"] = "undress" if fitted else "segment"
+        doubts = scan_doubts(model, config, source, stats, betas[0].cpu().double().numpy(),
+                             np.asarray(track_betas, np.float64))
+        stats["warnings"] = doubts
     else:
         chosen = np.unique(np.linspace(0, len(done) - 1, config.retarget.mcs_frames)
                            .round().astype(int))
@@ -433,6 +390,7 @@ def _make_mcs(out: Path, seq: Any, model: BodyModel, config: Config, undresser: 
               stats=np.array(json.dumps(stats)))
     write_ply(artifact_path(out, "undress", "mcs_mesh"), mcs[0].cpu().numpy(),
               model.data.faces)
+    return doubts
 
 
 def _capture_garments(out: Path, frame_id: int, item: dict[str, Any], frame: FrameCloth,
@@ -577,9 +535,10 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
         raise RetargetError(f"{out}: a seeded chunk without chunk 0's MCS and garments",
                             expected="undress/mcs.npz and garments.npz copied from chunk 0",
                             fix="run the chunk through its plan (clothcap run --plan)")
+    doubts: list[str] = []   # the MCS's, on the first frame undressed with it
     if (force and not seeded) or not artifact_path(out, "undress", "mcs").is_file():
-        _make_mcs(out, seq, model, config, undresser, source, mcs_scan, parts, done,
-                  track_betas)
+        doubts = _make_mcs(out, seq, model, config, undresser, source, mcs_scan, parts, done,
+                           track_betas)
     start, shared = _resume(out, run, ids, model, config, parts, track_betas,
                             force and not seeded)
     run.write()
@@ -587,13 +546,18 @@ def undress_sequence(out: str | Path, model: BodyModel, config: Config,
     def process(item: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
         require_done(status, item["frame_id"], "track_garments", RetargetError)
         metrics = undress_one(out, item, model, config, undresser, parts, shared)
-        return {"metrics": metrics}, {"outside": f"{metrics['outside_cloth_share']:.3f}"}
+        entry: dict[str, Any] = {"metrics": metrics}
+        if doubts:
+            entry["warnings"] = doubts.copy()
+            doubts.clear()
+        return entry, {"outside": f"{metrics['outside_cloth_share']:.3f}"}
 
-    results: dict[str, Any] = {"done": [], "failed": [], "skipped": ids[:start]}
+    results: dict[str, Any] = {"done": [], "failed": [], "flagged": [],
+                               "skipped": ids[:start]}
     return drive_frames(run, seq, start, "undress", process, results, workers, fail_fast,
                         lambda: shared.layouts is None)   # no frame goes on without garments
 
 
 __all__ = ["ClothTarget", "FrameCloth", "Undresser", "Undressing", "frame_cloth",
-           "mcs_from_scan", "minimal_scan_source", "read_minimal_scan", "undress_one",
+           "undress_one",
            "undress_sequence"]

@@ -20,6 +20,8 @@ from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...segmentation.appearance import AppearancePool, ClassGMMs
 from ...segmentation.geometry import BodyParameters, InnerBody, MinimalShape
 from ...segmentation.palette import label_colours
+from ..minimal_scan import (fit_key, mcs_of_scan, minimal_scan_source, scan_doubts,
+                            write_minimal_shape)
 from ..runner import RunManifest, drive_frames, require_done
 from .segmenter import FrameSegmentation, Segmenter, SegmentState
 
@@ -77,43 +79,24 @@ def _write_frame(out: Path, frame_id: int, result: FrameSegmentation, vertices: 
               point_ring=result.point_ring.astype(np.int16), **rings)
 
 
-def fit_minimal_shape(seq: Any, mcs_scan: str | Path | None, model: BodyModel,
-                      config: Config) -> tuple[MinimalShape, dict[str, Any]]:
-    """The subject's minimally clothed shape, the inner body of the geometric evidence: the
-    MCS of the minimally clothed scan ``mcs_scan`` (else the manifest's), fitted as undressing
-    fits it (every vertex skin: nothing covers the scan); and the fit's statistics."""
-    from ..undress import Undresser, mcs_from_scan, read_minimal_scan
-
-    undresser = Undresser(model, config.retarget, np.zeros(model.num_vertices, bool))
-    rest, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config,
-                                       undresser)
-    return MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy()), stats
-
-
 def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
-                  model: BodyModel, config: Config) -> tuple[MinimalShape, list[str]]:
-    """:func:`fit_minimal_shape`, written to ``OUT/segmentation/minimal_shape.npz``; and the
-    first frame's warning where that shape lies farther than ``segment.minimal_max_residual``
-    (mean) from its own scan's points."""
-    shape, stats = fit_minimal_shape(seq, mcs_scan, model, config)
-    write_npz(artifact_path(out, "segment", "minimal_shape"),
-              vertices=shape.rest.astype(np.float32), betas=shape.betas.astype(np.float32),
-              source=np.array(source), stats=np.array(json.dumps(stats)))
-    residual = float(stats["scan_to_mesh_mean_mm"])
-    limit = 1e3 * config.segment.minimal_max_residual
-    if residual <= limit:
-        return shape, []
-    return shape, [f"the minimally clothed scan's shape lies {residual:.1f} mm (mean) from "
-                   f"{source}, over {limit:.1f} mm: its fit failed or the scan is not one "
-                   "clean body (units, clutter?), and the body under the cloth may be off; "
-                   "check the scan, or --set segment.inner_from_minimal_scan=false"]
+                  model: BodyModel, config: Config, clothed_betas: np.ndarray
+                  ) -> tuple[MinimalShape, list[str]]:
+    """The subject's minimally clothed shape, the inner body of the geometric evidence: the
+    MCS of the minimally clothed scan ``source`` (:func:`..minimal_scan.mcs_of_scan`), written
+    to ``OUT/segmentation/minimal_shape.npz`` where fitted now; and the first frame's warnings
+    on it (:func:`..minimal_scan.scan_doubts`, against that frame's stage-1 betas
+    ``clothed_betas`` (S,))."""
+    rest, betas, stats, fitted = mcs_of_scan(out, seq, mcs_scan, source, model, config)
+    if fitted:
+        write_minimal_shape(out, rest, betas, stats, source, fit_key(source, model, config))
+    shape = MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy())
+    return shape, scan_doubts(model, config, source, stats, shape.betas, clothed_betas)
 
 
 def _minimal_scan(seq: Any, mcs_scan: str | Path | None, config: Config) -> str | None:
     """The minimally clothed scan the segmentation's inner body comes from, or None (none
     given, or ``segment.inner_from_minimal_scan`` or the geometry off)."""
-    from ..undress import minimal_scan_source
-
     cfg = config.segment
     return minimal_scan_source(seq, mcs_scan) \
         if cfg.w_geometry > 0 and cfg.inner_from_minimal_scan else None
@@ -176,8 +159,8 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
         colors = item["colors"].numpy() if "colors" in item else None
         doubts: list[str] = []
         if state is None and source is not None and segmenter.minimal is None:
-            segmenter.minimal, doubts = minimal_shape(out, seq, mcs_scan, source, model,
-                                                      config)   # the first frame's inner body
+            segmenter.minimal, doubts = minimal_shape(   # the first frame's inner body
+                out, seq, mcs_scan, source, model, config, fit["betas"].astype(np.float64))
         result, new_state = segmenter.segment(vertices, item["points"].numpy(), colors,
                                               state, frame_id, BodyParameters.of(fit))
         result.warnings.extend(doubts)
@@ -197,4 +180,4 @@ def segment_sequence(out: str | Path, garments: str | Path, model: BodyModel, co
                         lambda: state is None)
 
 
-__all__ = ["fit_minimal_shape", "minimal_shape", "segment_run", "segment_sequence"]
+__all__ = ["minimal_shape", "segment_run", "segment_sequence"]
