@@ -25,7 +25,7 @@ from clothcap_torch.io.schema import validate
 from clothcap_torch.io.layout import STAGES
 from clothcap_torch.stages.garments.driver import check_template_labels, track_garments_sequence
 from clothcap_torch.stages.garments.hems import (cloth_labels, colour_sure, ring_openings,
-                                                scan_boundary_points)
+                                                scan_boundary_points, within_reach)
 from clothcap_torch.stages.garments.template import (face_labels, hem_heights,
                                                     parts_from_arrays, skirt_template,
                                                     template_arrays)
@@ -428,6 +428,22 @@ def test_cloth_labels_follow_a_confident_colour_and_drop_a_doubtful_one():
     out = cloth_labels(labels, probabilities, cfg)
     assert out.tolist() == [0, 0, -1, 1, -1, 2]
     assert cloth_labels(labels, None, cfg) is labels
+
+
+def test_a_colour_relabel_holds_only_within_reach_of_its_part():
+    """A point its colour moved to another class keeps it only where a vertex of that class's
+    part lies within the radius (a shirt seen inside a jacket's cuff, the shirt tracked only
+    down the front, is dropped); a point its segmentation labelled is never dropped."""
+    points = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    segmented = np.array([2, 2, 1, 1])
+    relabelled = np.array([1, 1, 1, -1])       # 0 and 1 moved to class 1, 3 dropped by colour
+    parts = {0: np.array([[0.3, 0.03, 0.0]]), 1: np.array([[0.0, 0.02, 0.0]]),
+             2: np.zeros((0, 3))}
+    out = within_reach(points, segmented, relabelled, parts, radius=0.05)
+    assert out.tolist() == [1, -1, 1, -1]
+    assert within_reach(points, segmented, relabelled, parts, radius=0.5).tolist() == [1, 1, 1, -1]
+    assert within_reach(points, segmented, np.array([0, 0, 1, -1]), parts, 0.05).tolist() == [
+        -1, 0, 1, -1]                          # 0 lies 0.3 m from the skin's vertex: dropped
 
 
 def test_posing_parts_matches_the_body_model_and_unposes_back(open_model):

@@ -24,7 +24,8 @@ from ...geometry.metrics import flipped_faces, scan_to_mesh
 from ...geometry.topology import surface_face_mask, unique_edges
 from ...optim import RoundRecord, make_lbfgs, run_round
 from ..align.correspondences import find_correspondences
-from .hems import cloth_labels, colour_sure, ring_openings, scan_boundary_points
+from .hems import (cloth_labels, colour_sure, ring_openings, scan_boundary_points,
+                   within_reach)
 from .template import MultiClothError, Part
 
 
@@ -176,11 +177,21 @@ class MultiClothAligner:
                    previous: "ClothState | None" = None,
                    surface: torch.Tensor | None = None) -> FrameData:
         """Split a segmented scan (N, 3), labels (N,) by part (relabelled by their colour
-        posteriors ``probabilities`` (N, C), see :func:`cloth_labels`); hem points per garment
+        posteriors ``probabilities`` (N, C), see :func:`cloth_labels`, where the new class's
+        part is within reach, :func:`within_reach`); hem points per garment
         (near the rings of ``previous``, the last frame's fit, when given). The rings' opening
         directions for the hem test come from ``surface`` (1, P, 3), default ``previous``'s
         vertices."""
-        labels = cloth_labels(labels, probabilities, self.config)
+        if surface is None and previous is not None:
+            surface = previous.vertices
+        shapes = None if surface is None else self.packed.split(surface[0].detach().cpu())
+        relabelled = cloth_labels(labels, probabilities, self.config)
+        if shapes is not None:   # a class's colour only where its part can reach
+            reach = {p.label: np.concatenate([s.numpy() for q, s in zip(self.parts, shapes)
+                                              if q.label == p.label]) for p in self.parts}
+            relabelled = within_reach(points, labels, relabelled, reach,
+                                      self.config.correspondence_radius)
+        labels = relabelled
         sure = colour_sure(labels, probabilities, self.config)
         ref = self.model.v_template
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=ref.dtype,  # noqa
@@ -195,9 +206,6 @@ class MultiClothAligner:
         per_part, every, hems = [], [], []
         placed = None if previous is None else self.packed.split(
             previous.vertices[0].detach().cpu())
-        if surface is None and previous is not None:
-            surface = previous.vertices
-        shapes = None if surface is None else self.packed.split(surface[0].detach().cpu())
         for index, part in enumerate(self.parts):
             mine = subset[labels[subset] == part.label]
             per_part.append(t(points[mine]))

@@ -33,6 +33,30 @@ def cloth_labels(labels: np.ndarray, probabilities: np.ndarray | None,
     return np.where(agree, labels, np.where(sure, best, -1))
 
 
+def within_reach(points: np.ndarray, segmented: np.ndarray, relabelled: np.ndarray,
+                 part_vertices: dict[int, np.ndarray], radius: float) -> np.ndarray:
+    """``relabelled`` (N,) (:func:`cloth_labels` of the ``segmented`` labels (N,)) with every
+    point that its colour moved to another class unlabelled (-1) where no vertex of that
+    class's part (``part_vertices``: label -> (V_c, 3), this frame's start) lies within
+    ``radius`` (m): no part there can fit it. A shirt's sleeve seen inside an open jacket's
+    cuff, where only the shirt's front is tracked (the body carries its hidden part), would
+    otherwise count 24 cm off against the shirt's fit."""
+    out = relabelled.copy()
+    moved = (relabelled >= 0) & (relabelled != segmented)
+    for label, vertices in part_vertices.items():
+        mine = np.flatnonzero(moved & (relabelled == label))
+        if len(mine) == 0:
+            continue
+        if len(vertices) == 0:
+            out[mine] = -1
+            continue
+        tree = KDTree(np.ascontiguousarray(vertices, dtype=np.float32))
+        d, _ = tree.query(np.ascontiguousarray(points[mine], dtype=np.float32),
+                          distance_upper_bound=radius)
+        out[mine[~np.isfinite(d)]] = -1
+    return out
+
+
 def colour_sure(labels: np.ndarray, probabilities: np.ndarray | None,
                 config: MultiClothConfig) -> np.ndarray | None:
     """(N,) bool: labelled points whose colour posterior of their label (N,) is at least
