@@ -503,7 +503,8 @@ def test_a_minimally_clothed_shape_far_from_its_scan_flags_the_first_frame(segme
     with np.load(out / ARTIFACTS["minimal_shape"]["path"]) as data:
         rest, betas = (torch.as_tensor(data[k])[None] for k in ("vertices", "betas"))
     monkeypatch.setattr(segment_stage, "mcs_of_scan",
-                        lambda *args: (rest, betas, {"scan_to_mesh_mean_mm": 9.0}, True))
+                        lambda *args, **kwargs: (rest, betas, {"scan_to_mesh_mean_mm": 9.0},
+                                                 True))
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segmentation"))
     result = segment_sequence(copy, "tshirt_longpants", model, load_config(), workers=0)

@@ -119,15 +119,20 @@ def fitted_minimal_shape(out: Path, key: str, model: BodyModel
 
 
 def mcs_of_scan(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
-                model: BodyModel, config: Config
+                model: BodyModel, config: Config, keep: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any], bool]:
     """The MCS of the scan at ``source`` (``mcs_scan``, else the manifest's): rest vertices
     (1, V, 3), betas (1, S), statistics, and whether it was fitted now (False: taken from the
-    segmentation's ``minimal_shape.npz``, :func:`fitted_minimal_shape`)."""
-    found = fitted_minimal_shape(out, fit_key(source, model, config), model)
+    segmentation's ``minimal_shape.npz``, :func:`fitted_minimal_shape`). With ``keep`` (the
+    segmentation, which owns that file), a fit made now is written there with its key."""
+    key = fit_key(source, model, config)
+    found = fitted_minimal_shape(out, key, model)
     if found is not None:
         return (*found, False)
-    return (*mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config), True)
+    rest, betas, stats = mcs_from_scan(read_minimal_scan(seq, mcs_scan), model, config)
+    if keep:
+        write_minimal_shape(out, rest, betas, stats, source, key)
+    return rest, betas, stats, True
 
 
 def skeleton_gap(model: BodyModel, betas: np.ndarray, clothed_betas: np.ndarray) -> float:
@@ -166,5 +171,6 @@ def scan_doubts(model: BodyModel, config: Config, source: str, stats: dict[str, 
     return doubts
 
 
-__all__ = ["fit_key", "fitted_minimal_shape", "mcs_from_scan", "mcs_of_scan", "minimal_scan_source",
-           "read_minimal_scan", "scan_doubts", "skeleton_gap", "write_minimal_shape"]
+__all__ = ["fit_key", "fitted_minimal_shape", "mcs_from_scan", "mcs_of_scan",
+           "minimal_scan_source", "read_minimal_scan", "scan_doubts", "skeleton_gap",
+           "write_minimal_shape"]

@@ -20,8 +20,7 @@ from ...io.writer import locks_output, write_json, write_npz, write_ply
 from ...segmentation.appearance import AppearancePool, ClassGMMs
 from ...segmentation.geometry import BodyParameters, InnerBody, MinimalShape
 from ...segmentation.palette import label_colours
-from ..minimal_scan import (fit_key, mcs_of_scan, minimal_scan_source, scan_doubts,
-                            write_minimal_shape)
+from ..minimal_scan import mcs_of_scan, minimal_scan_source, scan_doubts
 from ..runner import RunManifest, drive_frames, require_done
 from .segmenter import FrameSegmentation, Segmenter, SegmentState
 
@@ -87,9 +86,7 @@ def minimal_shape(out: Path, seq: Any, mcs_scan: str | Path | None, source: str,
     to ``OUT/segmentation/minimal_shape.npz`` where fitted now; and the first frame's warnings
     on it (:func:`..minimal_scan.scan_doubts`, against that frame's stage-1 betas
     ``clothed_betas`` (S,))."""
-    rest, betas, stats, fitted = mcs_of_scan(out, seq, mcs_scan, source, model, config)
-    if fitted:
-        write_minimal_shape(out, rest, betas, stats, source, fit_key(source, model, config))
+    rest, betas, stats, _ = mcs_of_scan(out, seq, mcs_scan, source, model, config, keep=True)
     shape = MinimalShape(rest[0].cpu().double().numpy(), betas[0].cpu().double().numpy())
     return shape, scan_doubts(model, config, source, stats, shape.betas, clothed_betas)
 
