@@ -127,6 +127,10 @@ segment:               # garment segmentation (paper 5.2); unary costs are per v
   w_appearance: 1.0    # appearance unary (Eq. 12), normalised by the mean points per vertex
   prior_costs: [0.0, 1.0, 8.0]  # garment prior (Eq. 13): likely, agnostic, unlikely
   w_pairwise: 1.0      # Potts weight per mesh edge (Eq. 14)
+  layered_labels: true  # after the MRF, a piece of an inner garment whose every neighbour is
+                       # one garment worn over it (not hair), flush with it (not boundary_step
+                       # beneath it: seen through its opening), takes that garment's label (a
+                       # print on a coat's back learnt as the shirt; segmentation/layers.py)
   first_frame_rounds: 2  # refits of the first frame's GMMs from its own MRF labels
   history: 5           # previous frames whose labels update the GMMs (plus the first frame)
   drift_tolerance: 2.0   # an update that costs the first frame's samples more (nats) is refused

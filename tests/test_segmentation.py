@@ -81,6 +81,93 @@ def test_mrf_rejects_bad_input():
 
 
 # ----- appearance --------------------------------------------------------------------------------
+def _labels_by_part(model, garments, parts_of: dict[str, tuple[str, ...]]) -> np.ndarray:
+    """Vertex labels of the body mesh: each class on the parts it is given, skin elsewhere."""
+    labels = np.zeros(model.data.num_vertices, dtype=np.int64)
+    for name, parts in parts_of.items():
+        on = np.isin(model.data.part_labels, [PART_INDEX[p] for p in parts])
+        labels[on] = garments.label_names.index(name)
+    return labels
+
+
+def _patch(model, part: str, near: tuple[float, float, float], radius: float) -> np.ndarray:
+    """The vertices of ``part`` within ``radius`` (m, rest pose) of its vertex nearest to
+    ``near`` (rest pose, m): a disc on its surface."""
+    rest = np.asarray(model.data.v_template)
+    on = np.flatnonzero(model.data.part_labels == PART_INDEX[part])
+    centre = rest[on[np.argmin(np.linalg.norm(rest[on] - np.asarray(near), axis=1))]]
+    return on[np.linalg.norm(rest[on] - centre, axis=1) < radius]
+
+
+def test_a_piece_seen_through_a_garment_worn_over_it_takes_that_garments_label(open_model):
+    from types import SimpleNamespace
+
+    from clothcap_torch.geometry.topology import unique_edges
+    from clothcap_torch.segmentation.layers import enclosed_pieces, recessed
+    from clothcap_torch.stages.segment.segmenter import Segmenter
+
+    edges = unique_edges(open_model.data.faces.astype(np.int64))
+    num = open_model.data.num_vertices
+    rest = np.asarray(open_model.data.v_template)
+    step = load_config().segment.boundary_step
+
+    def relabel(name, labels, offset):
+        """One scan point on each vertex, ``offset (V,)`` m from the inner body."""
+        seg = Segmenter(open_model, load_garment_config(name), load_config().segment)
+        measured = SimpleNamespace(rows=np.arange(num), values=offset)
+        return enclosed_pieces(labels, edges, seg.under, seg.likely, lambda p, a: recessed(
+            measured, np.arange(num), np.ones(num, dtype=bool), p, a, step))
+
+    coat = load_garment_config("outer_longsleeve_longpants")
+    skin, lower, upper, outer = range(4)
+    labels = _labels_by_part(open_model, coat, {
+        "outer": ("torso", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r"),
+        "lower": ("hips", "thigh_l", "thigh_r", "calf_l", "calf_r")})
+    back = _patch(open_model, "torso", (0, 0.47, -0.1), 0.05)           # the shoulder blades
+    print_patch = _patch(open_model, "torso", (0, 0.3, -0.1), 0.04)     # the small of the back
+    labels[back] = upper                         # a shirt-coloured print on the coat's back
+    labels[print_patch] = skin                   # and a skin-coloured one
+    torso = open_model.data.part_labels == PART_INDEX["torso"]
+    front = torso & (np.abs(rest[:, 0]) < 0.04) & (rest[:, 2] > rest[back, 2].max() + 0.05)
+    labels[front] = upper          # the shirt down the open front: it borders the neck's skin
+    assert len(back) > 10 and len(print_patch) > 10 and front.sum() > 50
+    apart = np.isin(edges, back).any(1) & np.isin(edges, print_patch).any(1)
+    assert not apart.any()                       # two pieces, not one touching both
+    offset = np.where(labels == outer, 0.015, 0.004)   # the coat stands 15 mm off the body
+    offset[back] = offset[print_patch] = 0.015         # the prints lie on it
+    out = relabel("outer_longsleeve_longpants", labels, offset)
+    assert (out[back] == outer).all() and (out[print_patch] == outer).all()
+    changed = np.zeros(num, dtype=bool)
+    changed[back] = changed[print_patch] = True
+    assert (out[~changed] == labels[~changed]).all()   # the front, hands, head, feet: kept
+    # the coat closed around the neck: the shirt's front is enclosed, but lies 11 mm beneath
+    # the coat's edge, seen through its opening: kept; the prints still go
+    labels[open_model.data.part_labels == PART_INDEX["neck"]] = outer
+    out = relabel("outer_longsleeve_longpants", labels, offset)
+    assert (out[front] == upper).all()
+    assert (out[back] == outer).all() and (out[print_patch] == outer).all()
+    # a piece whose offsets are not measured cannot be told: kept
+    no_points = SimpleNamespace(rows=np.zeros(0, dtype=np.int64), values=np.zeros(0))
+    assert recessed(no_points, np.arange(num), np.ones(num, dtype=bool), back, front, step)
+
+    # a shoe below a trouser leg is enclosed by the trousers on a closed mesh, but lies past
+    # their end: kept; a skin cut-out in one layer (a dress's back) is kept, hair hides nothing
+    flush = np.full(num, 0.01)
+    shoes = load_garment_config("longsleeve_longpants_shoes")
+    labels = _labels_by_part(open_model, shoes, {
+        "shoe": ("foot_l", "foot_r"), "lower": ("hips", "thigh_l", "thigh_r", "calf_l",
+                                                 "calf_r"), "upper": ("torso",)})
+    assert (relabel("longsleeve_longpants_shoes", labels, flush) == labels).all()
+    dress = load_garment_config("hair_dress_shoes")
+    labels = _labels_by_part(open_model, dress, {
+        "upper": ("torso", "hips", "thigh_l", "thigh_r"), "hair": ("head", "neck")})
+    labels[back] = dress.label_names.index("skin")
+    hair_patch = _patch(open_model, "head", (0, 1.0, -0.2), 0.03)
+    labels[hair_patch] = dress.label_names.index("upper")
+    assert len(hair_patch) > 3
+    assert (relabel("hair_dress_shoes", labels, flush) == labels).all()
+
+
 def test_hsv_matches_colorsys_and_the_cone_is_circular_in_hue():
     rng = np.random.default_rng(2)
     rgb = rng.integers(0, 256, (500, 3)).astype(np.uint8)

@@ -224,6 +224,8 @@ class SegmentConfig:
     gmm_components: int = 3           # Gaussians per class
     gmm_samples: int = 4000           # colour samples per class and frame behind a GMM
     posterior_floor: float = 0.001    # per-point -log posterior is at most -log(floor)
+    layered_labels: bool = True       # an inner garment's piece inside one worn over it is that
+    #                                   one's (segmentation/layers.py)
     prior_in_posterior: bool = True   # the colour posterior of a point weighs classes by prior
     w_appearance: float = 1.0
     prior_costs: tuple = (0.0, 1.0, 8.0)  # Eq. 13 cost of likely, agnostic, unlikely

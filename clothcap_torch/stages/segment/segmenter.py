@@ -57,7 +57,8 @@ from ...segmentation.geometry import (BodyParameters, InnerBody, MinimalShape,
                                      colour_confusion, evidence_metrics, fit_inner_body,
                                      labels_in_doubt, offset_costs, offsets_from,
                                      skin_level, skin_probability)
-from ...segmentation.mrf import alpha_expansion
+from ...segmentation.layers import enclosed_pieces, layers_under, recessed
+from ...segmentation.mrf import alpha_expansion, energy
 from ...segmentation.prior import (prior_cost, prior_levels, prior_vote_weight,
                                     why_no_samples)
 from ...segmentation.region_growing import grow_labels, point_spacing
@@ -138,6 +139,7 @@ class Segmenter:
         self.edges = unique_edges(faces)
         self.adjacency = vertex_adjacency(self.edges, data.num_vertices)
         self.pair_weights = np.full(len(self.edges), float(config.w_pairwise))
+        self.under = layers_under(garments) if config.layered_labels else None
         self.neighbours = config.boundary_neighbours
 
     # ----- the pieces of a frame ------------------------------------------------------------
@@ -569,11 +571,20 @@ class Segmenter:
     def _labelled(self, features: np.ndarray, offsets: Callable[[], Offsets] | None,
                   gmms: ClassGMMs, near: Attachment, init: np.ndarray | None,
                   previous: np.ndarray | None, metrics: dict[str, float]) -> tuple:
-        """A frame's evidence, MRF labels, unaries, energy, point labels and their scores."""
+        """A frame's evidence, MRF labels, unaries, energy, point labels and their scores; with
+        ``segment.layered_labels`` the labels read the garments' layering (segmentation/
+        layers.py: ``enclosed_vertices`` in the metrics) and the energy is theirs."""
         seen = self.evidence(features, offsets, gmms, near, len(self.rest), metrics)
         labels, unary, value = self.solve(seen.posterior, near, len(self.rest), init,
                                           seen.vertex_cost, self.time_cost(previous),
                                           pair_weights=seen.pair_weights)
+        if self.under is not None and offsets is not None:
+            layered = enclosed_pieces(labels, self.edges, self.under, self.likely, lambda p, a: (
+                recessed(offsets(), near.vertex, near.attached, p, a, self.config.boundary_step)))
+            metrics["enclosed_vertices"] = metrics.get("enclosed_vertices", 0.0) + float(
+                (layered != labels).sum())   # the first frame's GMM refits not counted
+            weights = self.pair_weights if seen.pair_weights is None else seen.pair_weights
+            labels, value = layered, energy(layered, unary, self.edges, weights)
         return (seen, labels, unary, value) + self.label_points(labels, seen, near)
 
     def _with_skin_level(self, inner: InnerBody, measured: Offsets, point_labels: np.ndarray,
