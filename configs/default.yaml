@@ -5,6 +5,7 @@ runtime:
   dtype: float32       # float32 for runs (float64 only in gradient checks)
   threads: 1           # torch intra-op threads; 2 can be slower than 1 on a busy 2-core machine
   blas_threads: 1      # numpy's and scipy's BLAS threads: their spinning slowed torch's threads
+  exr_threads: null    # OpenEXR's compression threads (null: every core this process may use)
   flush_denormal: true # denormal floats made LBS 10-30x slower on CPU
 body:
   model: open          # "open" (shipped, licence-free) or the path of an SMPL .pkl/.npz

@@ -3,6 +3,8 @@ a checked range (issue 18: a NaN, negative or meaningless zero is a config error
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 import yaml
@@ -91,8 +93,8 @@ def test_zero_where_meaningless_is_refused():
 
 def test_runtime_sets_the_threads_of_numpy_and_scipy_blas_and_of_openexr_too():
     """runtime.blas_threads reaches the OpenBLAS of numpy and of scipy (threadpoolctl),
-    runtime.threads torch and OpenEXR's compression; all are put back afterwards (conftest:
-    BLAS 1)."""
+    runtime.threads torch, runtime.exr_threads OpenEXR's compression (by default every core
+    the process may use); all are put back afterwards (conftest: BLAS 1)."""
     import OpenEXR
     from threadpoolctl import threadpool_info
 
@@ -105,7 +107,10 @@ def test_runtime_sets_the_threads_of_numpy_and_scipy_blas_and_of_openexr_too():
         blas = {i["filepath"]: i["num_threads"] for i in threadpool_info()
                 if i["user_api"] == "blas"}
         assert len(blas) >= 2 and set(blas.values()) == {2}, blas   # numpy's and scipy's
-        assert torch.get_num_threads() == 3 and OpenEXR.global_thread_count() == 3
+        assert torch.get_num_threads() == 3
+        assert OpenEXR.global_thread_count() == len(os.sched_getaffinity(0))
+        RuntimeConfig(threads=1, exr_threads=5).apply()
+        assert torch.get_num_threads() == 1 and OpenEXR.global_thread_count() == 5
     finally:
         limit_blas_threads(1)
         torch.set_num_threads(torch_threads)

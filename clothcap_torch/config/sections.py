@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -25,15 +26,23 @@ def limit_blas_threads(threads: int) -> None:
     threadpool_limits(limits=threads, user_api="blas")
 
 
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a Slurm task's allocation)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1
     blas_threads: int = 1
+    exr_threads: int | None = None
     flush_denormal: bool = True
 
-    RANGES: ClassVar[dict[str, str]] = {"threads": "count", "blas_threads": "count"}
+    RANGES: ClassVar[dict[str, str]] = {"threads": "count", "blas_threads": "count",
+                                        "exr_threads": "count"}
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -49,17 +58,20 @@ class RuntimeConfig:
                               got=repr(self.device)) from exc
 
     def apply(self) -> torch.device:
-        """Set torch's thread count (OpenEXR's compression threads too), numpy's and scipy's
+        """Set torch's thread count, OpenEXR's compression threads, numpy's and scipy's
         BLAS threads and denormal flushing; return the device.
 
         BLAS gets ``blas_threads`` (1 by default): after each call OpenBLAS's threads spin for
         a while, waiting for the next one, and take the cores from torch's threads (a colour
         model's log-likelihood took 60-90 ms right after an EM refit, 2.5 ms otherwise), while
-        the library's numpy products are (N, 3) by (3, 3) and gain nothing from threads."""
+        the library's numpy products are (N, 3) by (3, 3) and gain nothing from threads.
+        OpenEXR gets ``exr_threads``, by default every core the process may use
+        (:func:`available_cores`), not torch's: a map is written while torch is idle (a
+        1024^2 map's ZIP on two cores 137-141 -> 75-83 ms, docs/decisions.md)."""
         import OpenEXR
 
         torch.set_num_threads(self.threads)
-        OpenEXR.set_global_thread_count(self.threads)   # a 1024^2 map's ZIP: 95 -> 55 ms at 2
+        OpenEXR.set_global_thread_count(self.exr_threads or available_cores())
         limit_blas_threads(self.blas_threads)
         if self.flush_denormal:
             torch.set_flush_denormal(True)
