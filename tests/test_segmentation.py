@@ -256,13 +256,18 @@ def test_kmeans_voting_learns_an_inner_layer_from_what_shows_where_it_ties():
     """A shirt (2) under an open jacket (3), both likely on the torso, the jacket alone on the
     arms, skin (0) on the head and hands, trousers (1) on the legs: the shirt is never the one
     most likely class, yet its colour is found (common on the torso, rare on the arms) when the
-    configuration says it shares its parts; otherwise it gets no votes (a garment not worn)."""
+    configuration says it shares its parts; otherwise it gets no votes (a garment not worn).
+    The shirt seen inside the jacket's cuffs, where the jacket alone is likely, trains
+    neither: not the jacket, whose model would learn the shirt's colour."""
     rng = np.random.default_rng(7)
     colours = np.array([[0.3, 0.1, 0.8], [-0.3, 0.2, 0.3], [0.0, -0.4, 0.6], [0.2, 0.4, 0.2]])
     part = rng.choice(["head", "legs", "arms", "torso"], size=6000, p=[0.15, 0.35, 0.2, 0.3])
     truth = np.select([part == "head", part == "legs", part == "arms"], [0, 1, 3], 3)
     torso = np.flatnonzero(part == "torso")
     truth[torso[rng.random(len(torso)) < 0.25]] = 2        # the open front shows the shirt
+    arms = np.flatnonzero(part == "arms")
+    cuffs = arms[rng.random(len(arms)) < 0.05]
+    truth[cuffs] = 2                                       # and so do the cuffs
     features = colours[truth] + rng.normal(scale=0.03, size=(6000, 3))
     weight = np.full((6000, 4), 0.1)
     weight[part == "head", 0] = weight[part == "legs", 1] = weight[part == "arms", 3] = 1.0
@@ -271,8 +276,9 @@ def test_kmeans_voting_learns_an_inner_layer_from_what_shows_where_it_ties():
     labels = kmeans_voting(features, weight, clusters_per_class=2, shared=(2,))
     shirt = labels == 2
     assert shirt.sum() > 0.8 * (truth == 2).sum() and (truth[shirt] == 2).all()
+    assert (labels[cuffs] == -1).all()
     kept = labels >= 0
-    assert (labels[kept] == truth[kept]).mean() > 0.99
+    assert (labels[kept] == truth[kept]).all()
 
 
 # ----- rings -------------------------------------------------------------------------------------

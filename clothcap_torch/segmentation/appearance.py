@@ -219,7 +219,12 @@ def _layered_votes(labels: np.ndarray, c: int, cluster: np.ndarray, prior_weight
     (``share (K, C)``, of each class's own voters): the jacket's colour is as common on its
     sleeves, where it alone is likely, as where the two tie, and the skin's on the head and
     hands; what is common only where they tie is the shirt showing between. A class unlikely
-    there does not count (trousers of the shirt's stripe colour, on the legs)."""
+    there does not count (trousers of the shirt's stripe colour, on the legs).
+
+    Such a cluster is ``c``'s alone: the votes the other classes possible there cast in it are
+    dropped. They are ``c`` seen where it is not expected (a shirt inside a jacket's cuffs,
+    where only the jacket is likely), and kept they gave the jacket's model a component of the
+    shirt's colour that took the shirt's shaded front beside the jacket (docs/decisions.md)."""
     top = prior_weight.max(axis=1)
     tied = (prior_weight[:, c] == top) & (top > 0) & (labels < 0)
     if not tied.any():
@@ -232,6 +237,8 @@ def _layered_votes(labels: np.ndarray, c: int, cluster: np.ndarray, prior_weight
     mine = tied_share > contrast * share[:, possible].max(axis=1)
     out = labels.copy()
     out[tied & mine[cluster]] = c
+    elsewhere = ~tied & mine[cluster] & (labels >= 0)
+    out[elsewhere & possible[np.maximum(labels, 0)]] = -1
     return out
 
 
