@@ -310,6 +310,9 @@ retarget:              # undressing and retargeting (paper 5.4, Eq. 22-25); ener
   w_mcs: 0.02          # per frame: N_bar_k close to the MCS
   w_pose: 10.0         # per frame: the pose, refined with N_bar_k on the MCS's joints, held near
                        # the tracking's (sum of squared radians)
+  w_knee_hinge: 100.0  # per frame: the knees' turn off their flexion axis (squared radians): under
+                       # a long skirt the single mesh's knees bent 11 deg sideways to fill it
+                       # (measured: covered V2V 13.3 -> 11.3 mm; docs/decisions.md)
   w_detail: 0.002      # MCS from the sequence: the detail D off the model's shape space
   w_laplacian: 20.0    # smoothness of D (and of D_dyna) in the rest pose
   w_shape_prior: 0.001 # betas of the MCS estimate

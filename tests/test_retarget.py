@@ -13,8 +13,8 @@ import torch
 import trimesh
 
 from clothcap_torch.cli import main
-from clothcap_torch.energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
-                                           signed_cloth_distance, tight_to_cloth)
+from clothcap_torch.energies.shape import (knee_hinge, offset_laplacian, offset_magnitude,
+                                           outside_cloth, signed_cloth_distance, tight_to_cloth)
 from clothcap_torch.eval.undress import evaluate_undress
 from clothcap_torch.geometry.closest import penetration_depth
 from clothcap_torch.geometry.linear_maps import LinearMap
@@ -45,6 +45,27 @@ def test_outside_and_tight_terms_are_one_sided_with_analytic_values_and_gradient
     for fn in (lambda b: outside_cloth(b, closest, normals),
                lambda b: tight_to_cloth(b, closest, normals, sigma)):
         assert torch.autograd.gradcheck(fn, (body,))
+
+
+def test_the_knee_hinge_costs_a_knee_turned_off_its_flexion_axis_only(open_model):
+    """The open model's knees flex about their x axis: so turned, the ankle moves in the body's
+    sagittal plane, and the hinge costs nothing; bent sideways (z) or twisted (y) it costs
+    the squared angles. Gradcheck in float64."""
+    names = open_model.joint_names
+    knees = torch.tensor([names.index("left_knee"), names.index("right_knee")])
+    ankle = names.index("left_ankle")
+    pose = torch.zeros(2, 3 * len(names), dtype=torch.float64)
+    pose[0, 3 * knees[0]] = 0.8                          # flexion
+    pose[1, 3 * knees[0] + 1], pose[1, 3 * knees[1] + 2] = 0.1, -0.2
+    assert torch.allclose(knee_hinge(pose, knees), torch.tensor([0.0, 0.05],
+                                                                dtype=torch.float64))
+    with torch.no_grad():
+        joints = [open_model(pose=p[None].float()).joints[0, ankle] for p in
+                  (torch.zeros_like(pose[0]), pose[0])]
+    moved = joints[1] - joints[0]
+    assert moved.norm() > 0.1 and abs(float(moved[0])) < 0.05 * float(moved.norm())
+    free = torch.randn(1, 3 * len(names), dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: knee_hinge(p, knees), (free,))
 
 
 def test_offset_terms_vanish_for_constant_offsets_and_pass_gradcheck():

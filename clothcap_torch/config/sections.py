@@ -444,6 +444,7 @@ class RetargetConfig:
     tight_sigma: float = 0.01       # m; bandwidth of that pull: looser cloth hardly pulls
     w_mcs: float = 0.02             # per frame: N_bar_k close to the MCS
     w_pose: float = 10.0            # per frame: the refined pose near the tracking's (rad^2)
+    w_knee_hinge: float = 100.0     # per frame: the knees turned off their flexion axis (rad^2)
     w_detail: float = 0.002         # MCS from the sequence: detail D off the shape space
     w_laplacian: float = 20.0       # smoothness of D (and of D_dyna) in the rest pose
     w_shape_prior: float = 0.001    # betas of the MCS estimate
@@ -457,8 +458,8 @@ class RetargetConfig:
         "undress_sigmas": "positive", "undress_iterations": "count", "undress_history": "count",
         "skin_points": "count", "w_skin": "non_negative", "w_skin_reverse": "non_negative",
         "w_outside": "non_negative", "w_tight": "non_negative", "tight_sigma": "positive",
-        "w_mcs": "non_negative", "w_pose": "non_negative", "w_detail": "non_negative",
-        "w_laplacian": "non_negative", "w_shape_prior": "non_negative",
+        "w_mcs": "non_negative", "w_pose": "non_negative", "w_knee_hinge": "non_negative",
+        "w_detail": "non_negative", "w_laplacian": "non_negative", "w_shape_prior": "non_negative",
         "cloth_radius": "positive", "margin": "non_negative", "resolve_rounds": "count",
         "uv_resolution": "count"}
 

@@ -62,5 +62,14 @@ def offset_laplacian(offsets: torch.Tensor,
     return (laplacian(offsets) ** 2).sum(-1).mean() * MM2
 
 
-__all__ = ["offset_laplacian", "offset_magnitude", "outside_cloth", "signed_cloth_distance",
-           "tight_to_cloth"]
+def knee_hinge(pose: torch.Tensor, knees: torch.Tensor) -> torch.Tensor:
+    """``sum_j (r_jy^2 + r_jz^2)`` (B,) in rad^2 over the knee joints ``knees`` (J,) of the
+    axis-angle pose (B, 3K), ``r_j`` joint j's axis-angle vector: zero for a knee that turns
+    about its x axis only, the flexion axis of the SMPL family's joint frames. A knee hardly
+    bends sideways or twists; under a skirt nothing else says so (docs/decisions.md)."""
+    joints = pose.view(pose.shape[0], -1, 3)[:, knees]
+    return (joints[..., 1:] ** 2).sum((-1, -2))
+
+
+__all__ = ["knee_hinge", "offset_laplacian", "offset_magnitude", "outside_cloth",
+           "signed_cloth_distance", "tight_to_cloth"]

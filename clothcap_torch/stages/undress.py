@@ -10,7 +10,9 @@ Every shape lives in the body model's rest pose and is posed by the body model's
    is tight (:mod:`..energies.shape`).
 2. **Undressed shape per frame** ``N_bar_k = N_bar_mcs + D_dyna_k`` (Eq. 22,
    :meth:`Undresser.undress_frame`): inside frame k's cloth, on its visible skin, close to the
-   MCS. ``D_dyna_k`` are the dynamic shape displacements.
+   MCS. ``D_dyna_k`` are the dynamic shape displacements. The pose is refined with it, held
+   near the tracking's and its knees near their hinge (:func:`..energies.shape.knee_hinge`:
+   under a long skirt the single mesh's knees bent sideways to fill it).
 3. **Cloth displacements** ``D_cloth_k^g = G_bar_k^g - U^g N_bar_k`` (Eq. 23): ``G_bar_k^g``
    is garment g of the multi-cloth alignment unposed with the MCS's joints, ``U^g`` the
    garment-to-body association (each garment vertex's closest point on the MCS, barycentric).
@@ -47,7 +49,7 @@ from pykdtree.kdtree import KDTree
 
 from ..body import BodyModel
 from ..config import Config, RetargetConfig
-from ..energies.shape import (offset_laplacian, offset_magnitude, outside_cloth,
+from ..energies.shape import (knee_hinge, offset_laplacian, offset_magnitude, outside_cloth,
                               signed_cloth_distance, tight_to_cloth)
 from ..energies.terms import data_term, geman_mcclure
 from ..geometry.closest import (MeshIndex, closest_on_mesh, closest_point_on_triangles,
@@ -94,6 +96,14 @@ class Undresser:
         usable = ~covered if model.data.interior_mask is None else (
             ~covered & ~model.data.interior_mask)
         self.skin_ids = torch.as_tensor(np.flatnonzero(usable), device=ref.device)
+        names = model.joint_names
+        if config.w_knee_hinge > 0 and not {"left_knee", "right_knee"} <= set(names):
+            raise RetargetError("retarget.w_knee_hinge needs the body model's knee joints",
+                                expected="joints named left_knee and right_knee",
+                                got=f"{len(names)} joints without them",
+                                fix="set retarget.w_knee_hinge=0 for this body model")
+        self.knees = torch.as_tensor([names.index(n) for n in ("left_knee", "right_knee")
+                                      if n in names], device=ref.device)
 
     def transl_for(self, frame: "FrameCloth", betas: torch.Tensor,
                    transl: torch.Tensor | None = None, own: torch.Tensor | None = None
@@ -283,6 +293,8 @@ class Undresser:
                     terms["laplacian"] = c.w_laplacian * offset_laplacian(dyna[0],
                                                                           topo.laplacian)
                     terms["pose"] = c.w_pose * ((pose - frame.pose) ** 2).sum()
+                    if c.w_knee_hinge > 0:
+                        terms["knee_hinge"] = c.w_knee_hinge * knee_hinge(pose, self.knees)[0]
                     return terms
                 return energy
 
