@@ -68,6 +68,25 @@ def test_the_knee_hinge_costs_a_knee_turned_off_its_flexion_axis_only(open_model
     assert torch.autograd.gradcheck(lambda p: knee_hinge(p, knees), (free,))
 
 
+def test_a_body_model_without_knees_is_refused_by_the_knee_hinge_and_taken_without_it(
+        open_model):
+    """A body model whose joints carry other names has no knees to hinge: the undressing
+    says so and how to go on (the weight 0), instead of hinging some other joint."""
+    import dataclasses
+
+    from clothcap_torch.body import BodyModel
+    from clothcap_torch.config import load_config
+    from clothcap_torch.stages.undress import Undresser
+
+    names = tuple(f"joint_{i}" for i in range(open_model.num_joints))
+    renamed = BodyModel(dataclasses.replace(open_model.data, joint_names=names))
+    covered = np.zeros(open_model.num_vertices, bool)
+    with pytest.raises(RetargetError, match="w_knee_hinge=0"):
+        Undresser(renamed, load_config().retarget, covered)
+    config = dataclasses.replace(load_config().retarget, w_knee_hinge=0.0)
+    assert len(Undresser(renamed, config, covered).knees) == 0
+
+
 def test_offset_terms_vanish_for_constant_offsets_and_pass_gradcheck():
     mesh = trimesh.creation.icosphere(subdivisions=1)
     edges = torch.as_tensor(np.array(mesh.edges_unique))
